@@ -1,0 +1,1 @@
+"""Reading, checking, synthesising and serving BDD-OIA data."""

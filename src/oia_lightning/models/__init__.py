@@ -1,0 +1,1 @@
+"""The OIA network as swappable components."""

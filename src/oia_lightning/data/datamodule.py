@@ -1,0 +1,244 @@
+"""The LightningDataModule serving BDD-OIA frames (or a folder of unlabelled JPEGs) as batches.
+
+A batch is a dict:
+
+* ``"image"``: (B, 3, H, W) uint8 RGB — or, when the frames of a batch differ in size (only with
+  ``image_size=None``), a list of B (3, H_i, W_i) uint8 tensors;
+* ``"actions"``: (B, 4) float32 and ``"explanations"``: (B, 21) float32, in ``labels`` order
+  (absent for unlabelled images);
+* ``"file_name"``: list of B str;
+* ``"orig_size"``: (B, 2) long, (height, width) of the image file before any resize.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lightning.pytorch import LightningDataModule
+from lightning.pytorch.utilities import rank_zero_info
+from torch.utils.data import DataLoader, Dataset
+
+from oia_lightning.data.bdd_oia import (
+    SPLITS,
+    DatasetError,
+    Sample,
+    SplitData,
+    available_splits,
+    no_label_files_message,
+    read_split,
+)
+from oia_lightning.data.transforms import AugmentConfig, OIATransform, decode_image, seed_worker, to_tensor
+from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+PREDICT = "predict"
+
+_STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}
+
+
+def _load(
+    path: Path,
+    transform: OIATransform | None,
+    actions: np.ndarray | None = None,
+    explanations: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Decode and transform one frame into an item; labels (4,) and (21,) float32 or None."""
+    image = decode_image(path)
+    orig_size = torch.tensor(image.shape[:2], dtype=torch.long)
+    if transform is not None:
+        out = transform(image, actions, explanations)
+        image, actions, explanations = out.image, out.actions, out.explanations
+    item: dict[str, Any] = {"image": to_tensor(image), "file_name": path.name, "orig_size": orig_size}
+    if actions is not None:
+        item["actions"] = torch.from_numpy(np.ascontiguousarray(actions))
+        item["explanations"] = torch.from_numpy(np.ascontiguousarray(explanations))
+    return item
+
+
+class OIADataset(Dataset):
+    """The labelled samples of one split.
+
+    Item: ``image`` (3, H, W) uint8, ``actions`` (4,) float32, ``explanations`` (21,) float32,
+    ``file_name`` str, ``orig_size`` (2,) long (height, width before resizing).
+    """
+
+    def __init__(self, samples: Sequence[Sample], transform: OIATransform | None = None) -> None:
+        self.samples = list(samples)
+        self.transform = transform
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        s = self.samples[index]
+        actions = np.asarray(s.actions, dtype=np.float32)
+        explanations = np.asarray(s.explanations, dtype=np.float32)
+        return _load(s.image_path, self.transform, actions, explanations)
+
+
+class ImageFolderDataset(Dataset):
+    """The images (JPEG or PNG, any size) directly in ``folder``, sorted by name; no labels.
+
+    Item: ``image`` (3, H, W) uint8, ``file_name`` str, ``orig_size`` (2,) long.
+    """
+
+    def __init__(self, folder: str | os.PathLike[str], transform: OIATransform | None = None) -> None:
+        folder = Path(folder).expanduser()
+        if not folder.is_dir():
+            raise DatasetError(f"Image folder {folder} does not exist.")
+        self.paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        if not self.paths:
+            raise DatasetError(f"Image folder {folder} holds no {', '.join(IMAGE_SUFFIXES)} files.")
+        self.transform = transform
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return _load(self.paths[index], self.transform)
+
+
+def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Items -> a batch (see the module docstring): images stacked when they share a size."""
+    images = [item["image"] for item in items]
+    same_size = all(im.shape == images[0].shape for im in images)
+    batch: dict[str, Any] = {
+        "image": torch.stack(images) if same_size else images,
+        "file_name": [item["file_name"] for item in items],
+        "orig_size": torch.stack([item["orig_size"] for item in items]),
+    }
+    if "actions" in items[0]:
+        batch["actions"] = torch.stack([item["actions"] for item in items])
+        batch["explanations"] = torch.stack([item["explanations"] for item in items])
+    return batch
+
+
+class OIADataModule(LightningDataModule):
+    """BDD-OIA train/val/test splits, and prediction on a split or a folder of images.
+
+    Args:
+        root: the dataset folder (label files at its top or in ``data/``; images in ``data/``
+            when it exists, else next to the label files).
+        batch_size: frames per batch (the paper uses 2).
+        num_workers: DataLoader worker processes (each seeds its own augmentations).
+        image_size: (H, W) to resize every frame to; None keeps the native size (the paper's).
+        hflip: probability of mirroring a training frame; its labels are permuted with it.
+        augment: training augmentations, a list of ``{name: <albumentations transform>, ...}``
+            (see ``oia_lightning.data.transforms``); None for none (the paper's).
+        keep_confused: keep samples whose confuse bit is set (dropped by default, as the authors do).
+        strict: refuse data with any problem (missing images, records in one label file only, ...)
+            instead of dropping those records.
+        predict_split: the split served by ``predict_dataloader`` when ``images`` is not given.
+        images: a folder of unlabelled images (any size) to predict on instead of a split.
+        pin_memory: pin batches in page-locked memory (for faster copies to a GPU).
+    """
+
+    def __init__(
+        self,
+        root: str = "data/synthetic",
+        batch_size: int = 2,
+        num_workers: int = 2,
+        image_size: tuple[int, int] | None = None,
+        hflip: float = 0.0,
+        augment: AugmentConfig | None = None,
+        keep_confused: bool = False,
+        strict: bool = False,
+        predict_split: str = "test",
+        images: str | None = None,
+        pin_memory: bool = False,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        if predict_split not in SPLITS:
+            raise ValueError(f"predict_split must be one of {', '.join(SPLITS)}, got {predict_split!r}")
+        if batch_size < 1 or num_workers < 0:
+            raise ValueError(f"batch_size must be >= 1 and num_workers >= 0, got {batch_size} and {num_workers}")
+        self.root = Path(root).expanduser()
+        # Built now, so that a bad augment config fails at construction rather than mid-epoch.
+        self.train_transform = OIATransform(image_size, augment, hflip)
+        self.eval_transform = OIATransform(image_size)
+        self._splits: dict[str, SplitData] = {}
+        self._datasets: dict[str, Dataset] = {}
+
+    @property
+    def num_actions(self) -> int:
+        return NUM_ACTIONS
+
+    @property
+    def num_explanations(self) -> int:
+        return NUM_EXPLANATIONS
+
+    def setup(self, stage: str | None = None) -> None:
+        """Read the labels the stage needs (all available splits when ``stage`` is None)."""
+        if stage == PREDICT:
+            self.dataset(PREDICT)
+            return
+        if stage in _STAGE_SPLITS:
+            splits: Sequence[str] = _STAGE_SPLITS[stage]
+        else:
+            splits = available_splits(self.root)
+            if not splits:
+                raise DatasetError(no_label_files_message(self.root))
+        for split in splits:
+            self.dataset(split)
+
+    def split_data(self, split: str) -> SplitData:
+        """The reader's view of ``split``: samples, and what was dropped and why (read once)."""
+        if split not in self._splits:
+            data = read_split(self.root, split, keep_confused=self.hparams.keep_confused, strict=self.hparams.strict)
+            if not data.samples:
+                raise DatasetError(
+                    f"{data.label_files[0]}: the {split} split has no usable samples "
+                    f"({data.num_dropped} dropped). Run `oia data check --root {self.root}` for details."
+                )
+            if data.dropped:
+                why = ", ".join(f"{reason} {len(names)}" for reason, names in sorted(data.dropped.items()))
+                rank_zero_info(f"BDD-OIA {split}: {len(data.samples)} samples, {data.num_dropped} dropped ({why})")
+            self._splits[split] = data
+        return self._splits[split]
+
+    def dataset(self, split: str) -> Dataset:
+        """The dataset of ``split`` (one of ``SPLITS``), or of ``"predict"``."""
+        if split not in self._datasets:
+            if split == PREDICT:
+                if self.hparams.images is not None:
+                    ds: Dataset = ImageFolderDataset(self.hparams.images, self.eval_transform)
+                else:
+                    ds = self.dataset(self.hparams.predict_split)
+            elif split in SPLITS:
+                transform = self.train_transform if split == "train" else self.eval_transform
+                ds = OIADataset(self.split_data(split).samples, transform)
+            else:
+                raise ValueError(f"Unknown split {split!r}: expected one of {', '.join(SPLITS)} or {PREDICT!r}")
+            self._datasets[split] = ds
+        return self._datasets[split]
+
+    def _loader(self, split: str, shuffle: bool = False) -> DataLoader:
+        workers = self.hparams.num_workers
+        return DataLoader(
+            self.dataset(split),
+            batch_size=self.hparams.batch_size,
+            shuffle=shuffle,
+            num_workers=workers,
+            collate_fn=collate,
+            pin_memory=self.hparams.pin_memory,
+            worker_init_fn=seed_worker,
+            persistent_workers=workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val")
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test")
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(PREDICT)

@@ -1,0 +1,202 @@
+"""Decoding and augmenting BDD-OIA frames; the horizontal flip that carries the labels along.
+
+One frame goes: JPEG file -> :func:`decode_image` (OpenCV, RGB, (H, W, 3) uint8) ->
+:class:`OIATransform` (optional resize to ``image_size``, optional augmentations, optional
+horizontal flip with the label permutation) -> :func:`to_tensor` ((3, H, W) uint8).
+
+The paper trains on the native 720x1280 frame with no augmentation, which is the default here.
+
+Augmentation config
+-------------------
+``augment`` is a list of albumentations transforms, each a mapping with the class ``name`` and
+its constructor arguments; composites (``OneOf``, ``SomeOf``, ``Sequential``) take their children
+under ``transforms``. In YAML::
+
+    augment:
+      - name: RandomBrightnessContrast
+        brightness_limit: 0.2
+        contrast_limit: 0.2
+        p: 0.5
+      - name: OneOf
+        p: 0.3
+        transforms:
+          - {name: GaussNoise}
+          - {name: MotionBlur, blur_limit: 5}
+
+Unknown transforms and unknown or invalid arguments are errors (``Compose(strict=True)``).
+Transforms that mirror or rotate the frame by 90 degrees (``HorizontalFlip``, ``Transpose``,
+``D4``, ``SquareSymmetry``, ``RandomRotate90``) are refused: left and right would change without
+the labels following. Use ``hflip`` for the flip: it permutes the labels (``labels.ACTION_FLIP``,
+``labels.EXPLANATION_FLIP``) whenever it flips the image.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import albumentations as A
+import cv2
+import numpy as np
+import torch
+
+from oia_lightning.labels import ACTION_FLIP, EXPLANATION_FLIP
+
+#: The ``augment`` option: a list of ``{"name": <albumentations class>, **arguments}`` mappings.
+AugmentConfig = list[dict[str, Any]]
+
+_MIRRORING = frozenset({"HorizontalFlip", "Transpose", "D4", "SquareSymmetry", "RandomRotate90"})
+_FLIP = "HorizontalFlip"
+
+
+def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """Decode an image file with OpenCV into an (H, W, 3) uint8 RGB array.
+
+    Raises:
+        ValueError: the file cannot be read or decoded.
+    """
+    try:
+        data = np.fromfile(path, dtype=np.uint8)  # imdecode, unlike imread, copes with any path
+    except OSError as e:
+        raise ValueError(f"{path}: cannot be read ({e.strerror or e})") from None
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{path}: cannot be decoded as an image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (3, H, W) uint8 tensor (no scaling: the model converts to float)."""
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+
+
+def flip_labels(actions: np.ndarray, explanations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The labels of the mirrored frame: (4,) and (21,) -> (4,) and (21,), left and right swapped."""
+    return actions[list(ACTION_FLIP)], explanations[list(EXPLANATION_FLIP)]
+
+
+def build_augmentations(config: Sequence[Mapping[str, Any]] | None, where: str = "augment") -> list[Any]:
+    """Albumentations transforms from ``augment`` entries (see the module docstring).
+
+    Raises:
+        ValueError: naming the entry (``augment[1]``) that is not a valid transform.
+    """
+    if config is None:
+        return []
+    if isinstance(config, (str, bytes)) or not isinstance(config, Sequence):
+        raise ValueError(f"{where}: expected a list of {{name: <transform>, ...}} entries, got {config!r}")
+    built = []
+    for i, entry in enumerate(config):
+        at = f"{where}[{i}]"
+        if not isinstance(entry, Mapping) or not isinstance(entry.get("name"), str):
+            raise ValueError(f"{at}: expected a mapping with the transform's 'name', got {entry!r}")
+        kwargs = dict(entry)
+        name = kwargs.pop("name")
+        if name in _MIRRORING:
+            raise ValueError(
+                f"{at}: {name} would mirror or rotate the frame without permuting the labels; "
+                "use the hflip option for horizontal flips"
+            )
+        cls = getattr(A, name, None)
+        if not (isinstance(cls, type) and issubclass(cls, (A.BasicTransform, A.BaseCompose))):
+            raise ValueError(f"{at}: {name!r} is not an albumentations transform")
+        if "transforms" in kwargs:
+            kwargs["transforms"] = build_augmentations(kwargs["transforms"], f"{at}.transforms")
+        try:
+            # Unknown arguments only warn here; Compose(strict=True) then refuses them.
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                built.append(cls(**kwargs))
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{at} ({name}): {e}") from None
+    return built
+
+
+@dataclass
+class Transformed:
+    """One transformed frame: image (H, W, 3) uint8; labels (4,) and (21,) or None."""
+
+    image: np.ndarray
+    actions: np.ndarray | None
+    explanations: np.ndarray | None
+    flipped: bool
+
+
+class OIATransform:
+    """Resize, augment and (with probability ``hflip``) mirror a frame, keeping labels in step.
+
+    Args:
+        image_size: (H, W) to resize to; None keeps the native size (as the paper does).
+        augment: albumentations entries (see the module docstring); None for none.
+        hflip: probability of a horizontal flip, which also permutes the labels.
+        seed: seed of the random transforms; None takes it from torch's seed, so
+            ``seed_everything`` governs it. DataLoader workers reseed it (:func:`seed_worker`).
+    """
+
+    def __init__(
+        self,
+        image_size: tuple[int, int] | None = None,
+        augment: Sequence[Mapping[str, Any]] | None = None,
+        hflip: float = 0.0,
+        seed: int | None = None,
+    ) -> None:
+        if not 0.0 <= hflip <= 1.0:
+            raise ValueError(f"hflip is a probability, got {hflip}")
+        steps = []
+        if image_size is not None:
+            height, width = _check_size(image_size)
+            steps.append(A.Resize(height, width, interpolation=cv2.INTER_AREA))
+        steps += build_augmentations(augment)
+        if hflip > 0:
+            steps.append(A.HorizontalFlip(p=hflip))
+        self.image_size = image_size
+        self.hflip = hflip
+        self.compose: A.Compose | None = None
+        if steps:
+            try:
+                # save_applied_params: the applied steps are reported, so a flip is known for sure.
+                self.compose = A.Compose(steps, strict=True, save_applied_params=True)
+            except ValueError as e:
+                raise ValueError(f"augment: {e}") from None
+            self.set_random_seed(torch.initial_seed() if seed is None else seed)
+
+    def set_random_seed(self, seed: int) -> None:
+        """Reseed the random transforms (each DataLoader worker calls this with its own seed)."""
+        if self.compose is not None:
+            self.compose.set_random_seed(seed % 2**32)
+
+    def __call__(
+        self,
+        image: np.ndarray,
+        actions: np.ndarray | None = None,
+        explanations: np.ndarray | None = None,
+    ) -> Transformed:
+        """image (H, W, 3) uint8 RGB -> (H', W', 3); labels permuted when the image is flipped."""
+        if self.compose is None:
+            return Transformed(image, actions, explanations, flipped=False)
+        out = self.compose(image=image)
+        flipped = any(name == _FLIP for name, _ in out["applied_transforms"])
+        if flipped and actions is not None and explanations is not None:
+            actions, explanations = flip_labels(actions, explanations)
+        return Transformed(out["image"], actions, explanations, flipped)
+
+
+def _check_size(size: Sequence[int]) -> tuple[int, int]:
+    if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
+        raise ValueError(f"image_size is (height, width) in pixels, got {size!r}")
+    return int(size[0]), int(size[1])
+
+
+def seed_worker(worker_id: int) -> None:
+    """DataLoader ``worker_init_fn``: give each worker's transform torch's per-worker seed.
+
+    Without it every worker starts from the same copy of albumentations' generator and the
+    workers repeat each other's augmentations.
+    """
+    info = torch.utils.data.get_worker_info()
+    transform = getattr(info.dataset, "transform", None) if info is not None else None
+    if isinstance(transform, OIATransform):
+        transform.set_random_seed(info.seed)

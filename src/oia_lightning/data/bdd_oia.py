@@ -276,7 +276,7 @@ _ACTION_LENGTHS = (NUM_ACTIONS, NUM_ACTIONS + 1)
 def _parse_actions(path: Path, problems: list[Problem]) -> _Parsed:
     """The COCO-like actions file: ``images`` joined to ``annotations`` by ``id``."""
     data = _load_json(path)
-    if not (isinstance(data, dict) and isinstance(data.get("images"), list) and isinstance(data.get("annotations"), list)):
+    if not (isinstance(data, dict) and all(isinstance(data.get(k), list) for k in ("images", "annotations"))):
         raise DatasetError(f"{path}: expected a COCO-like object with 'images' and 'annotations' lists.")
     parsed = _Parsed(path)
 
@@ -312,7 +312,8 @@ def _parse_actions(path: Path, problems: list[Problem]) -> _Parsed:
             _bad(parsed, name, record, error, problems)
             continue
         actions, confuse = _split_actions(category)
-        labels = _Labels(record, actions, confuse, width=_int_or_none(img.get("width")), height=_int_or_none(img.get("height")))
+        width, height = _int_or_none(img.get("width")), _int_or_none(img.get("height"))
+        labels = _Labels(record, actions, confuse, width=width, height=height)
         _add(parsed, name, labels, problems)
 
     for key, (j, _) in by_id.items():

@@ -52,7 +52,8 @@ def _check(args: argparse.Namespace) -> int:
     print(report.to_text())
     if report.ok:
         return EXIT_OK
-    print(f"oia data check: {report.num_errors} errors in {report.root}; first: {report.first_error()}", file=sys.stderr)
+    first = report.first_error()
+    print(f"oia data check: {report.num_errors} errors in {report.root}; first: {first}", file=sys.stderr)
     return EXIT_FAILED
 
 

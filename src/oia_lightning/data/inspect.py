@@ -219,7 +219,9 @@ def _check_images(report: SplitCheck, samples: list[Sample], label_file: Path, b
         recorded = (sample.height, sample.width)
         if None not in recorded and recorded != hw:
             report.problems.append(
-                Problem(sample.image_path, "", f"is {_wxh(hw)} but {label_file.name} records {_wxh(recorded)}", "warning")
+                Problem(
+                    sample.image_path, "", f"is {_wxh(hw)} but {label_file.name} records {_wxh(recorded)}", "warning"
+                )
             )
     report.sizes = Counter(sizes.values())
     if len(report.sizes) > 1:
@@ -387,8 +389,9 @@ class StatsReport:
         lines.append(row("no positive action", (s.no_action for s in columns.values())))
         lines.append(row("actions per sample", (f"{s.action_cardinality:.3f}" for s in columns.values())))
         lines.append(row("explanations per sample", (f"{s.explanation_cardinality:.3f}" for s in columns.values())))
-        for title, keys, attr in (("Actions", ACTION_KEYS, "actions"), ("Explanations", EXPLANATION_KEYS, "explanations")):
-            lines += ["", f"{'idx':>3} {title.lower():<26}{head}"]
+        tables = (("actions", ACTION_KEYS), ("explanations", EXPLANATION_KEYS))
+        for attr, keys in tables:
+            lines += ["", f"{'idx':>3} {attr:<26}{head}"]
             for i, key in enumerate(keys):
                 lines.append(f"{i:>3} {key:<26}" + "".join(f"{getattr(s, attr)[i]:>9}" for s in columns.values()))
         return "\n".join(lines)

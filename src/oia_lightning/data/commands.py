@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -83,6 +84,9 @@ def main(argv: list[str]) -> int:
     run = {"check": _check, "stats": _stats, "synth": _synth}[args.command]
     try:
         return run(args)
+    except BrokenPipeError:  # the output went to a pager or `head` that stopped reading
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit flush stays quiet
+        return EXIT_FAILED
     except (OSError, ValueError) as e:  # DatasetError included: its message names file and record
         print(f"oia data {args.command}: {e}", file=sys.stderr)
     except KeyboardInterrupt:

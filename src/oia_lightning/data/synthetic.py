@@ -64,10 +64,11 @@ So L is possible iff no ``no_l_*`` reason holds; an ``l_*`` reason only comes wi
 Quirks of the release mirrored here (the reader handles both): about ``CONFUSE_RATE`` of the
 images carry the confuse bit (the reader drops them by default); the train image at position
 ``ALL_ZERO_INDEX`` has an all-zero action row (its reasons are kept). The annotation list is
-shuffled against the image list (join by ``id``) and the reasons are sorted by file name.
+shuffled against the image list (join by ``id``) and the reasons are sorted by file name
+(join by ``file_name``); neither is ever in image order.
 Images are deterministic for a seed: image ``i`` of a split is drawn from
-``numpy.random.default_rng([seed, split number, i])``, so it does not depend on the other
-splits' sizes.
+``numpy.random.default_rng([seed, split number, i])`` (:func:`sample_image`), so it does not
+depend on the other splits' sizes.
 """
 
 from __future__ import annotations
@@ -93,10 +94,13 @@ __all__ = [
     "Scene",
     "SideLane",
     "Sign",
+    "SyntheticImage",
+    "check_scene",
     "detection_labels_path",
     "generate",
     "labels_for",
     "render",
+    "sample_image",
     "sample_scene",
 ]
 
@@ -261,12 +265,31 @@ def road_edges(road: Road) -> tuple[float, float]:
     return -w / 2 - (w if road.left else 0.0), w / 2 + (w if road.right else 0.0)
 
 
+def check_scene(scene: Scene) -> None:
+    """Raise ValueError if ``scene`` names an unknown kind or puts an agent in a missing lane."""
+    lanes = {LEFT: scene.road.left, RIGHT: scene.road.right}
+    for i, agent in enumerate(scene.agents):
+        if agent.kind not in AGENT_KINDS:
+            raise ValueError(f"agents[{i}]: unknown kind {agent.kind!r}, expected one of {AGENT_KINDS}")
+        if agent.region not in REGIONS:
+            raise ValueError(f"agents[{i}]: unknown region {agent.region!r}, expected one of {REGIONS}")
+        if agent.region in lanes and lanes[agent.region] is None:
+            raise ValueError(f"agents[{i}]: a {agent.kind} in the {agent.region} lane, but the road has none")
+    for i, sign in enumerate(scene.signs):
+        if sign.kind not in SIGN_KINDS:
+            raise ValueError(f"signs[{i}]: unknown kind {sign.kind!r}, expected one of {SIGN_KINDS}")
+    for line in (lane.line for lane in lanes.values() if lane is not None):
+        if line not in LINE_KINDS:
+            raise ValueError(f"unknown lane line {line!r}, expected one of {LINE_KINDS}")
+
+
 def labels_for(scene: Scene) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """The scene's labels by the rules in the module docstring.
 
     Returns ``(actions, explanations)``: 4 ints in ``labels.ACTIONS`` order and 21 in
     ``labels.EXPLANATIONS`` order.
     """
+    check_scene(scene)
     reasons: set[str] = set()
     ahead = sorted((a for a in scene.agents if a.region == EGO), key=lambda a: a.z)
     facing = [light for light in scene.lights if light.facing]
@@ -408,11 +431,9 @@ def sample_scene(rng: np.random.Generator) -> Scene:
         agents.append(_vehicle(rng, EGO, float(rng.uniform(6, 15))))
     elif u < 0.44:
         agents.append(_person(rng, EGO, float(rng.uniform(6, 13)), float(rng.uniform(-1.2, 1.2))))
-    elif u < 0.48:
+    elif u < 0.48:  # (no riders far ahead: too thin to see at 224x384)
         agents.append(_rider(rng, EGO, float(rng.uniform(6, 13)), crossing=rng.random() < 0.4))
-    elif u < 0.50:
-        agents.append(_rider(rng, EGO, float(rng.uniform(24, 32)), crossing=False))
-    elif u < 0.54:
+    elif u < 0.52:
         agents.append(_obstacle(rng, EGO, float(rng.uniform(6, 13))))
     if agents and agents[0].kind == "car":
         v = rng.random()
@@ -1157,6 +1178,7 @@ def render(scene: Scene, height: int = 224, width: int = 384, *, noise: bool = T
     Returns an RGB ``uint8`` image of shape (height, width, 3) and the boxes of the drawn objects
     (pixels, clipped to the image) in drawing order, far to near.
     """
+    check_scene(scene)
     p = _Painter(scene, height, width)
     rng = np.random.default_rng([scene.detail_seed, 0])  # decoration: independent of the objects
     _draw_background(p, rng)
@@ -1248,14 +1270,31 @@ _WEATHER = {"day": "clear", "overcast": "overcast", "dusk": "clear", "night": "c
 _SCENE_TYPE = {"city": "city street", "suburb": "residential", "open": "highway"}
 
 
-def _video_id(rng: np.random.Generator, taken: set[str]) -> str:
-    """A BDD100K-like video id, e.g. ``3f9a1c2e-0b7d44a1``, unique within ``taken``."""
-    while True:
+@dataclass(frozen=True)
+class SyntheticImage:
+    """One image of a generated split: its file name, what it shows, and its confuse bit."""
+
+    file_name: str
+    scene: Scene
+    confuse: bool
+
+
+def sample_image(seed: int, split: str, index: int, taken: set[str] | None = None) -> SyntheticImage:
+    """Image ``index`` of ``split`` as :func:`generate` makes it for ``seed``.
+
+    ``taken`` holds the file names already used (a new name is drawn on a clash, which at 64
+    random bits does not happen in practice); the name chosen is added to it.
+    """
+    rng = np.random.default_rng([seed, SPLITS.index(split), index])
+    taken = set() if taken is None else taken
+    while True:  # a BDD100K-like video id, e.g. 3f9a1c2e-0b7d44a1
         a, b = (int(v) for v in rng.integers(0, 2**32, size=2, dtype=np.uint64))
-        name = f"{a:08x}-{b:08x}"
+        name = f"{a:08x}-{b:08x}.jpg"
         if name not in taken:
             taken.add(name)
-            return name
+            break
+    scene = sample_scene(rng)
+    return SyntheticImage(name, scene, bool(rng.random() < CONFUSE_RATE))
 
 
 def _write_json(path: Path, data: object) -> None:
@@ -1322,10 +1361,8 @@ def generate(
             confused = 0
             box_id = 0
             for i in range(counts[split]):
-                rng = np.random.default_rng([seed, split_no, i])
-                name = _video_id(rng, taken) + ".jpg"
-                scene = sample_scene(rng)
-                confuse = bool(rng.random() < CONFUSE_RATE)
+                image = sample_image(seed, split, i, taken)
+                name, scene, confuse = image.file_name, image.scene, image.confuse
                 actions, explanations = labels_for(scene)
                 category = list(actions) + [int(confuse)]
                 if split == "train" and i == ALL_ZERO_INDEX:
@@ -1362,14 +1399,22 @@ def generate(
                 })
                 bar.update(1)
 
-            order = np.random.default_rng([seed, split_no]).permutation(len(annotations))
+            # The release's three lists are in three orders: annotations shuffled against the
+            # images (join by id), reasons by file name (join by name). Small splits could come
+            # out in image order by chance, so that is ruled out.
+            order = list(np.random.default_rng([seed, split_no]).permutation(len(annotations)))
+            reasons.sort(key=lambda r: r["file_name"])
+            if len(images) > 1 and order == sorted(order):
+                order = order[1:] + order[:1]
+            if len(images) > 1 and [r["file_name"] for r in reasons] == [img["file_name"] for img in images]:
+                reasons = reasons[1:] + reasons[:1]
             paths = {
                 "actions": root / ACTIONS_FILE.format(split=split),
                 "reasons": root / REASONS_FILE.format(split=split),
                 "detections": detection_labels_path(root, split),
             }
             _write_json(paths["actions"], {"images": images, "annotations": [annotations[j] for j in order]})
-            _write_json(paths["reasons"], sorted(reasons, key=lambda r: r["file_name"]))
+            _write_json(paths["reasons"], reasons)
             _write_json(paths["detections"], frames)
             summary["splits"][split] = {"images": len(images), "confuse": confused,
                                         **{k: str(v) for k, v in paths.items()}}

@@ -1,0 +1,339 @@
+"""Backbones: what the trainable part of the network sees of an image.
+
+Every backbone maps a batch of images to a :class:`BackboneOutput`:
+
+* ``global_features`` (B, C_g, h, w): a feature map of the whole scene;
+* per image ``i``, the N_i detected objects: ``object_features[i]`` (N_i, C_o, 7, 7),
+  ``boxes[i]`` (N_i, 4) as x1, y1, x2, y2 in input-image pixels, ``scores[i]`` (N_i,),
+  ``classes[i]`` (N_i,) detector class indices (1 = first of ``classes``; 0 is background).
+
+Images come in as the data module serves them: a uint8 (B, 3, H, W) tensor, or a list of
+uint8 (3, H_i, W_i) tensors when sizes differ. Floats in [0, 1] are accepted too.
+
+:class:`FasterRCNNBackbone` is the paper's frozen detector; :class:`ResNetBackbone` is the
+paper's image-only baseline (no objects).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import torch
+import torchvision
+from torch import Tensor, nn
+from torchvision.models.detection.transform import GeneralizedRCNNTransform
+
+DetectorArchitecture = Literal[
+    "fasterrcnn_resnet50_fpn",
+    "fasterrcnn_resnet50_fpn_v2",
+    "fasterrcnn_mobilenet_v3_large_fpn",
+    "fasterrcnn_mobilenet_v3_large_320_fpn",
+]
+
+# torchvision's COCO detectors predict 91 classes (0 = background).
+COCO_NUM_CLASSES = 91
+
+
+class WeightsError(RuntimeError):
+    """Weights could not be had or do not fit the architecture; the message says what to do."""
+
+
+@dataclass
+class BackboneOutput:
+    global_features: Tensor
+    object_features: list[Tensor] = field(default_factory=list)
+    boxes: list[Tensor] = field(default_factory=list)
+    scores: list[Tensor] = field(default_factory=list)
+    classes: list[Tensor] = field(default_factory=list)
+
+    @property
+    def num_objects(self) -> list[int]:
+        return [len(b) for b in self.boxes]
+
+
+def to_float_images(images: Tensor | list[Tensor]) -> list[Tensor]:
+    """uint8 or float images, batched or listed -> a list of float (3, H, W) tensors in [0, 1]."""
+    out = []
+    for img in images:
+        out.append(img.float().div_(255) if img.dtype == torch.uint8 else img.float())
+    return out
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _load_weights_file(path: Path, architecture: str) -> tuple[dict[str, Tensor], list[str] | None]:
+    """A local weights file: a plain state dict, or the detector export ``{"architecture", "classes", "state_dict"}``."""
+    if not path.is_file():
+        raise WeightsError(f"Detector weights file {path} does not exist.")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a weights file"
+        raise WeightsError(f"{path} is not a loadable weights file ({type(err).__name__}: {err}).") from err
+    classes = None
+    if isinstance(obj, dict) and "state_dict" in obj:
+        saved_arch = obj.get("architecture")
+        if saved_arch is not None and saved_arch != architecture:
+            raise WeightsError(
+                f"{path} holds a {saved_arch} detector, but the backbone is configured as {architecture}: "
+                f"set `architecture: {saved_arch}` or pass weights for {architecture}."
+            )
+        classes = obj.get("classes")
+        obj = obj["state_dict"]
+    if not isinstance(obj, dict):
+        raise WeightsError(f"{path} does not hold a state dict.")
+    return obj, classes
+
+
+def _is_path(weights: str) -> bool:
+    return bool(Path(weights).suffix) or Path(weights).exists() or "/" in weights
+
+
+def build_torchvision_model(
+    architecture: str, weights: str | None, seed: int = 0, classes: list[str] | None = None, **kwargs
+) -> tuple[nn.Module, list[str] | None]:
+    """Build a torchvision model from a weights name, a local file, or ``None`` (random, seeded).
+
+    Returns the model and its class names when known. Never downloads a backbone for a random
+    model; a failed download of named weights becomes a :class:`WeightsError` saying what to do.
+    """
+    builder = torchvision.models.get_model_builder(architecture)
+    detector = architecture.startswith("fasterrcnn")
+    if detector:
+        kwargs.setdefault("weights_backbone", None)
+    if weights is None:
+        if detector:
+            kwargs["num_classes"] = len(classes) + 1 if classes else COCO_NUM_CLASSES
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return builder(weights=None, **kwargs), classes
+    if _is_path(weights):
+        state, saved_classes = _load_weights_file(Path(weights), architecture)
+        classes = saved_classes or classes
+        if detector:
+            cls_key = "roi_heads.box_predictor.cls_score.weight"
+            kwargs["num_classes"] = len(classes) + 1 if classes else state[cls_key].shape[0] if cls_key in state else COCO_NUM_CLASSES
+        model = builder(weights=None, **kwargs)
+        try:
+            model.load_state_dict(state)
+        except RuntimeError as err:
+            raise WeightsError(f"{weights} does not fit {architecture}: {str(err).splitlines()[0]}") from err
+        return model, classes
+    try:
+        enum = torchvision.models.get_model_weights(architecture)[weights]
+    except KeyError as err:
+        raise WeightsError(
+            f"Unknown weights {weights!r} for {architecture}: use a torchvision weights name "
+            f"(e.g. DEFAULT), a path to a local file, or null."
+        ) from err
+    try:
+        model = builder(weights=enum, **kwargs)
+    except Exception as err:  # noqa: BLE001 - a failed download shows up as many error types
+        raise WeightsError(
+            f"Could not load the torchvision weights {architecture} {weights} ({type(err).__name__}: {err}); "
+            f"they are downloaded on first use, which needs a network. Pass a local file with "
+            f"`--model.backbone.init_args.weights /path/to/weights.pt`, or `null` for random weights."
+        ) from err
+    categories = list(enum.meta.get("categories", []))
+    return model, (categories[1:] if detector else categories) or None
+
+
+class FasterRCNNBackbone(nn.Module):
+    """A frozen torchvision Faster R-CNN: global feature map plus the detected objects' ROI features.
+
+    Objects follow the authors' adaptive rule: keep detections scoring above
+    ``score_threshold``; while fewer than ``min_objects`` survive, halve the threshold (down to
+    ``min_score``); keep at most ``max_objects``. Images are not resized (the paper feeds the
+    720x1280 frame as is): resizing is the data module's ``image_size``.
+
+    Args:
+        architecture: a torchvision Faster R-CNN builder name.
+        weights: ``"DEFAULT"`` (or another torchvision weights name) for COCO weights, a path to
+            a local checkpoint (a state dict or an ``oia detector export`` file), or ``None`` for
+            a randomly initialised detector (seeded by ``seed``).
+        classes: class names for a local checkpoint trained on another label set; read from the
+            export file when it records them. ``None`` with a plain state dict infers the count.
+        global_level: FPN level used as the global feature map; ``None`` picks the stride-16 level.
+    """
+
+    def __init__(
+        self,
+        architecture: DetectorArchitecture = "fasterrcnn_resnet50_fpn",
+        weights: str | None = "DEFAULT",
+        classes: list[str] | None = None,
+        score_threshold: float = 0.4,
+        min_objects: int = 10,
+        max_objects: int = 100,
+        min_score: float = 0.01,
+        nms_threshold: float = 0.5,
+        global_level: str | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.architecture = architecture
+        self.weights = weights
+        self.score_threshold = score_threshold
+        self.min_objects = min_objects
+        self.max_objects = max_objects
+        self.min_score = min_score
+        self.seed = seed
+        self.detector, self.classes = build_torchvision_model(architecture, weights, seed, classes)
+        # No resize, no box filtering beyond `min_score`: the adaptive rule below decides.
+        t = self.detector.transform
+        self.detector.transform = _NoResizeTransform(t.image_mean, t.image_std, t.size_divisible)
+        rh = self.detector.roi_heads
+        rh.score_thresh = min_score
+        rh.nms_thresh = nms_threshold
+        rh.detections_per_img = max_objects
+        self._global_level = global_level
+        self.requires_grad_(False)
+        self.eval()
+
+    # A frozen detector can be rebuilt from its weights, so checkpoints leave it out;
+    # a random one cannot, so it is saved with the model.
+    @property
+    def frozen(self) -> bool:
+        return True
+
+    @property
+    def persistent(self) -> bool:
+        return self.weights is None
+
+    @property
+    def global_channels(self) -> int:
+        return self.detector.backbone.out_channels
+
+    @property
+    def object_channels(self) -> int:
+        return self.detector.backbone.out_channels
+
+    def train(self, mode: bool = True) -> FasterRCNNBackbone:
+        # Frozen: batch norm statistics and dropout stay in inference mode whatever the caller says.
+        return super().train(False)
+
+    def _select(self, boxes: Tensor, scores: Tensor, labels: Tensor) -> Tensor:
+        """Indices kept by the adaptive threshold (``scores`` is sorted, highest first)."""
+        thr = self.score_threshold
+        keep = scores > thr
+        while int(keep.sum()) < self.min_objects and thr / 2 >= self.min_score:
+            thr /= 2
+            keep = scores > thr
+        if int(keep.sum()) < self.min_objects:
+            keep = scores >= self.min_score
+        return keep.nonzero().flatten()[: self.max_objects]
+
+    def _pick_level(self, features: dict[str, Tensor], padded_height: int) -> str:
+        if self._global_level is not None:
+            return self._global_level
+        return min(features, key=lambda k: abs(features[k].shape[-2] * 16 - padded_height))
+
+    @torch.no_grad()
+    def forward(self, images: Tensor | list[Tensor]) -> BackboneOutput:
+        det = self.detector
+        image_list, _ = det.transform(to_float_images(images))
+        features = det.backbone(image_list.tensors)
+        proposals, _ = det.rpn(image_list, features)
+        detections, _ = det.roi_heads(features, proposals, image_list.image_sizes)
+        boxes, scores, classes = [], [], []
+        for d in detections:
+            idx = self._select(d["boxes"], d["scores"], d["labels"])
+            boxes.append(d["boxes"][idx])
+            scores.append(d["scores"][idx])
+            classes.append(d["labels"][idx])
+        pooled = det.roi_heads.box_roi_pool(features, boxes, image_list.image_sizes)
+        level = self._pick_level(features, image_list.tensors.shape[-2])
+        return BackboneOutput(
+            global_features=features[level],
+            object_features=list(pooled.split([len(b) for b in boxes])),
+            boxes=boxes,
+            scores=scores,
+            classes=classes,
+        )
+
+
+class _NoResizeTransform(GeneralizedRCNNTransform):
+    """Normalises and pads to a batch, without torchvision's resize (boxes stay in input pixels)."""
+
+    def __init__(self, image_mean, image_std, size_divisible: int = 32) -> None:
+        super().__init__(min_size=1, max_size=1, image_mean=image_mean, image_std=image_std, size_divisible=size_divisible)
+
+    def resize(self, image, target=None):
+        return image, target
+
+    def postprocess(self, result, image_shapes, original_image_sizes):
+        return result
+
+
+ResNetArchitecture = Literal["resnet18", "resnet34", "resnet50", "resnet101", "resnet152"]
+
+
+class ResNetBackbone(nn.Module):
+    """An ImageNet ResNet on a resized image: the paper's baseline (global features, no objects).
+
+    Returns ``global_features`` (B, 2048, h, w) (512 for resnet18/34) and no objects. The image
+    is resized to ``input_size`` (the paper: 224x224) and normalised here.
+    """
+
+    def __init__(
+        self,
+        architecture: ResNetArchitecture = "resnet101",
+        weights: str | None = "DEFAULT",
+        input_size: tuple[int, int] = (224, 224),
+        frozen: bool = False,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.architecture = architecture
+        self.weights = weights
+        self.input_size = tuple(input_size)
+        self._frozen = frozen
+        self.seed = seed
+        net, _ = build_torchvision_model(architecture, weights, seed)
+        self.body = nn.Sequential(*list(net.children())[:-2])  # drop avgpool + fc
+        self._channels = net.fc.in_features
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
+        if frozen:
+            self.requires_grad_(False)
+            self.eval()
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen
+
+    @property
+    def persistent(self) -> bool:
+        return not self._frozen or self.weights is None
+
+    @property
+    def global_channels(self) -> int:
+        return self._channels
+
+    @property
+    def object_channels(self) -> int:
+        return 0
+
+    @property
+    def global_size(self) -> tuple[int, int]:
+        """(h, w) of the global feature map (stride 32)."""
+        return (-(-self.input_size[0] // 32), -(-self.input_size[1] // 32))
+
+    def train(self, mode: bool = True) -> ResNetBackbone:
+        return super().train(mode and not self._frozen)
+
+    def forward(self, images: Tensor | list[Tensor]) -> BackboneOutput:
+        x = torch.stack(
+            [nn.functional.interpolate(i[None], size=self.input_size, mode="bilinear", antialias=True)[0]
+             for i in to_float_images(images)]
+        )
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self._frozen):
+            feats = self.body((x - self.mean) / self.std)
+        return BackboneOutput(global_features=feats)

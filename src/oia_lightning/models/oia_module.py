@@ -1,0 +1,241 @@
+"""The OIA LightningModule: backbone -> global module + selector -> head -> loss and metrics.
+
+One image's path: the frozen backbone gives a global feature map and N objects; the global
+module turns the map into scene context (B, C_g, 7, 7); the selector scores each object-scene
+tensor and keeps the k action-inducing objects; the head predicts 4 action and 21 explanation
+logits. Loss: ``action_weight * L_A + lambda * L_E`` (both BCE with logits; actions weighted
+per class by ``action_pos_weight``). ``lambda = 0`` trains actions only; "lambda = infinity"
+(explanations only) is ``action_weight: 0``.
+
+Ablations are configurations: ``selector: null`` with a :class:`GlobalHead` is the only-global
+branch (and, with a :class:`ResNetBackbone`, the paper's baseline); ``global_module: null``
+drops the scene context from the object tensors (only-local, local selector).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from lightning.pytorch import LightningModule
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS
+from oia_lightning.metrics import MultilabelF1Scores
+from oia_lightning.models.backbones import BackboneOutput
+from oia_lightning.models.heads import GlobalHead
+from oia_lightning.models.selectors import Selection
+
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN or infinite loss; the message names the step."""
+
+
+@dataclass
+class OIAOutput:
+    action_logits: Tensor  # (B, 4)
+    explanation_logits: Tensor  # (B, 21)
+    features: BackboneOutput
+    selection: Selection | None = None
+
+
+class OIAModule(LightningModule):
+    """The paper's network with swappable components.
+
+    Args:
+        backbone: a :mod:`~oia_lightning.models.backbones` module (frozen detector or ResNet).
+        head: :class:`~oia_lightning.models.heads.OIAHead` after a selector, or
+            :class:`~oia_lightning.models.heads.GlobalHead` without one.
+        global_module: scene context for the object tensors; ``None`` for none.
+        selector: a :mod:`~oia_lightning.models.selectors` module; ``None`` predicts from
+            the (global-module or backbone) scene features alone.
+        explanation_weight: lambda, the weight of the explanation loss.
+        action_weight: weight of the action loss (0 = explanations only).
+        action_pos_weight: BCE positive-class weight per action (F, S, L, R).
+        optimizer: builds the optimiser from the trainable parameters (default: the paper's
+            Adam, lr 1e-3, weight decay 1e-4).
+        lr_scheduler: builds the schedule (default: the paper's StepLR, step 10 epochs, gamma 0.1).
+    """
+
+    def __init__(
+        self,
+        backbone: nn.Module,
+        head: nn.Module,
+        global_module: nn.Module | None = None,
+        selector: nn.Module | None = None,
+        explanation_weight: float = 1.0,
+        action_weight: float = 1.0,
+        action_pos_weight: list[float] = [1.0, 1.0, 2.0, 2.0],  # noqa: B006 - read only; jsonargparse needs a literal
+        optimizer: OptimizerCallable | None = None,
+        lr_scheduler: LRSchedulerCallable | None = None,
+    ) -> None:
+        super().__init__()
+        # Under the Lightning CLI the hparams are the parsed config (class paths and plain values),
+        # kept whole so a checkpoint records its architecture; built from Python, modules and
+        # callables are not hyper-parameters. Parameters are logged by the tracking callback.
+        components = ["backbone", "head", "global_module", "selector", "optimizer", "lr_scheduler"]
+        self.save_hyperparameters(ignore=None if _given_hyperparameters.get() is not None else components, logger=False)
+        self.backbone = backbone
+        self.global_module = global_module
+        self.selector = selector
+        self.head = head
+        self.explanation_weight = explanation_weight
+        self.action_weight = action_weight
+        self.register_buffer("action_pos_weight", torch.tensor(action_pos_weight, dtype=torch.float32), persistent=False)
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = lr_scheduler
+        self._wire()
+        self.metrics = nn.ModuleDict(
+            {
+                f"{stage}_{kind}": MultilabelF1Scores(n)
+                for stage in ("val", "test")
+                for kind, n in (("action", NUM_ACTIONS), ("explanation", NUM_EXPLANATIONS))
+            }
+        )
+
+    def _wire(self) -> None:
+        """Let channel counts follow the inputs: build what was left ``None``."""
+        bb = self.backbone
+        if self.global_module is not None:
+            self.global_module.build(bb.global_channels)
+            scene_channels = self.global_module.out_channels
+            scene_size = self.global_module.pool_size**2
+        else:
+            scene_channels = bb.global_channels
+            scene_size = None if not hasattr(bb, "global_size") else bb.global_size[0] * bb.global_size[1]
+        if self.selector is None:
+            if not isinstance(self.head, GlobalHead):
+                raise ValueError("without a selector the head must be a GlobalHead")
+            if self.head.pool == "flatten" and scene_size is None:
+                raise ValueError("GlobalHead(pool='flatten') needs a global module (or a backbone of fixed output size)")
+            self.head.build(scene_channels, scene_size or 1)
+            return
+        if bb.object_channels == 0:
+            raise ValueError(f"{type(bb).__name__} detects no objects: use `selector: null` with a GlobalHead")
+        channels = self.selector.build(bb.object_channels, scene_channels if self.global_module is not None else 0)
+        self.head.build(channels, self.selector.k)
+
+    # ----------------------------------------------------------------- forward
+    def encode(self, batch: dict) -> BackboneOutput:
+        """Backbone outputs for a batch: run the backbone on ``image``."""
+        return self.backbone(batch["image"])
+
+    def forward(self, batch: dict) -> OIAOutput:
+        feats = self.encode(batch)
+        scene = self.global_module(feats.global_features) if self.global_module is not None else None
+        if self.selector is None:
+            actions, explanations = self.head(scene if scene is not None else feats.global_features)
+            return OIAOutput(actions, explanations, feats)
+        selection = self.selector(feats.object_features, scene)
+        actions, explanations = self.head(selection)
+        return OIAOutput(actions, explanations, feats, selection)
+
+    def losses(self, out: OIAOutput, batch: dict) -> dict[str, Tensor]:
+        action = F.binary_cross_entropy_with_logits(out.action_logits, batch["actions"], pos_weight=self.action_pos_weight)
+        explanation = F.binary_cross_entropy_with_logits(out.explanation_logits, batch["explanations"])
+        total = self.action_weight * action + self.explanation_weight * explanation
+        return {"loss": total, "action_loss": action, "explanation_loss": explanation}
+
+    # ---------------------------------------------------------------- training
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        out = self(batch)
+        losses = self.losses(out, batch)
+        if not torch.isfinite(losses["loss"]):
+            raise NonFiniteLossError(
+                f"The training loss became {losses['loss'].item()} at step {self.global_step} "
+                f"(epoch {self.current_epoch}, batch {batch_idx}); the run stops, earlier checkpoints are kept."
+            )
+        bs = len(batch["file_name"])
+        # Epoch-level points only: an interrupted epoch then leaves no partial points behind,
+        # so resuming never duplicates or loses a logged value.
+        self.log_dict({f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs)
+        self.log("loss", losses["loss"], prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
+        return losses["loss"]
+
+    def _eval_step(self, batch: dict, stage: str) -> None:
+        out = self(batch)
+        losses = self.losses(out, batch)
+        self.log(f"{stage}/loss", losses["loss"], on_epoch=True, batch_size=len(batch["file_name"]), sync_dist=True)
+        self.metrics[f"{stage}_action"].update(out.action_logits, batch["actions"])
+        self.metrics[f"{stage}_explanation"].update(out.explanation_logits, batch["explanations"])
+
+    def _log_metrics(self, stage: str) -> None:
+        for kind, keys in (("action", ACTION_KEYS), ("explanation", EXPLANATION_KEYS)):
+            metric = self.metrics[f"{stage}_{kind}"]
+            result = metric.compute()
+            values = {f"{stage}/{kind}_f1_all": result["f1_all"], f"{stage}/{kind}_mf1": result["mf1"]}
+            values.update({f"{stage}/{kind}_f1_{k}": v for k, v in zip(keys, result["per_class"])})
+            self.log_dict(values, prog_bar=False)
+            metric.reset()
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics("test")
+
+    def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
+        """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""
+        out = self(batch)
+        a = torch.sigmoid(out.action_logits).cpu()
+        e = torch.sigmoid(out.explanation_logits).cpu()
+        rows = []
+        for i, name in enumerate(batch["file_name"]):
+            row = {"file_name": name, "actions": a[i], "explanations": e[i]}
+            if out.features.boxes:
+                row.update(
+                    boxes=out.features.boxes[i].cpu(), scores=out.features.scores[i].cpu(), classes=out.features.classes[i].cpu()
+                )
+            if out.selection is not None:
+                sel = out.selection
+                row["selected"] = sel.indices[i][sel.mask[i]].cpu()
+                if sel.scores is not None:
+                    row["selection_scores"] = sel.scores[i].detach().cpu()
+            if "orig_size" in batch:
+                row["orig_size"] = batch["orig_size"][i].cpu()
+            if "image" in batch:
+                img = batch["image"][i]
+                row["input_size"] = torch.tensor(img.shape[-2:])
+            for key in ("actions", "explanations"):
+                if key in batch:
+                    row[f"true_{key}"] = batch[key][i].cpu()
+            rows.append(row)
+        return rows
+
+    # --------------------------------------------------------------- optimiser
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        if self.optimizer_factory is None:
+            optimizer = torch.optim.Adam(params, lr=1e-3, weight_decay=1e-4)
+        else:
+            optimizer = self.optimizer_factory(params)
+        if self.scheduler_factory is None:
+            scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=10, gamma=0.1)
+        else:
+            scheduler = self.scheduler_factory(optimizer)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+    # ------------------------------------------------------------- checkpoints
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        # A frozen backbone with reloadable weights is rebuilt from them, not stored.
+        if not getattr(self.backbone, "persistent", True):
+            state = checkpoint["state_dict"]
+            for key in [k for k in state if k.startswith("backbone.")]:
+                del state[key]
+            checkpoint["oia_backbone_omitted"] = True
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        if checkpoint.get("oia_backbone_omitted"):
+            state = checkpoint["state_dict"]
+            for key, value in self.backbone.state_dict().items():
+                state.setdefault(f"backbone.{key}", value)

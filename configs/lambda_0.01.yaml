@@ -1,0 +1,4 @@
+# Table 3: the full model with explanation-loss weight lambda = 0.01.
+base: top10.yaml
+model:
+  explanation_weight: 0.01

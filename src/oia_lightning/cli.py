@@ -1,0 +1,270 @@
+"""``oia``: the Lightning CLI (fit, validate, test, predict) plus the project's own commands.
+
+    oia fit --config configs/top10.yaml [--trainer.max_epochs 5 ...]
+    oia fit --config configs/top10.yaml --ckpt_path last     # resume into the same MLflow run
+    oia test --config configs/top10.yaml --ckpt_path best    # test the best checkpoint, same run
+    oia data check|stats|synth ...
+
+Config files may start with ``base: other.yaml`` (a path relative to the file): the base is
+loaded first and the file's keys are merged over it (omegaconf), so an ablation lists only what
+it changes. ``${...}`` interpolation works within the merged file.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import yaml
+from lightning.pytorch import Trainer
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.cli import LightningCLI
+
+from oia_lightning import tracking
+from oia_lightning.data.bdd_oia import DatasetError
+from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.models.backbones import WeightsError
+from oia_lightning.models.oia_module import NonFiniteLossError, OIAModule
+
+BASE_KEY = "base"
+CHECKPOINT_ALIASES = ("last", "best")
+# Model arguments that may change between a checkpoint and the config resuming or testing it.
+_NON_ARCHITECTURE_KEYS = {"weights"}
+
+
+class UsageError(Exception):
+    """A mistake in how a command was called; the message says what to do."""
+
+
+# --------------------------------------------------------------------------- configs
+def load_config(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
+    """A config file with its ``base:`` chain merged (interpolations left for the CLI to resolve)."""
+    from omegaconf import OmegaConf
+
+    path = Path(path)
+    if not path.is_file():
+        raise UsageError(f"Config file {path} does not exist.")
+    if path.resolve() in _seen:
+        raise UsageError(f"Config {path} includes itself through `{BASE_KEY}:`.")
+    try:
+        conf = OmegaConf.load(path)
+    except Exception as err:  # noqa: BLE001 - yaml and omegaconf errors alike
+        raise UsageError(f"Cannot read config {path}: {err}") from err
+    data = OmegaConf.to_container(conf, resolve=False) or {}
+    base = data.pop(BASE_KEY, None)
+    if base is None:
+        return data
+    return merge_configs(load_config(path.parent / str(base), _seen + (path.resolve(),)), data)
+
+
+def merge_configs(base: dict, override: dict) -> dict:
+    """Deep-merge ``override`` into ``base``. A component whose ``class_path`` changes is
+    replaced whole, so the new class never receives the old one's ``init_args``."""
+    out = dict(base)
+    for key, value in override.items():
+        old = out.get(key)
+        same_class = not (isinstance(value, dict) and "class_path" in value) or (
+            isinstance(old, dict) and old.get("class_path") == value["class_path"]
+        )
+        if isinstance(value, dict) and isinstance(old, dict) and same_class:
+            out[key] = merge_configs(old, value)
+        else:
+            out[key] = value
+    return out
+
+
+def expand_configs(args: list[str]) -> tuple[list[str], list[str]]:
+    """Replace each ``--config FILE`` by its merged content; returns (args, config file names)."""
+    out, names = [], []
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        if arg == "--config" or arg.startswith("--config="):
+            if "=" in arg:
+                value = arg.split("=", 1)[1]
+            elif i + 1 < len(args):
+                i += 1
+                value = args[i]
+            else:
+                raise UsageError("--config needs a file name")
+            names.append(value)
+            out += ["--config", yaml.safe_dump(load_config(value), sort_keys=False)]
+        else:
+            out.append(arg)
+        i += 1
+    return out, names
+
+
+def _architecture(model_config: dict) -> dict:
+    """The parts of a model config that decide the shape of its weights."""
+    arch = {}
+    for part in ("backbone", "global_module", "selector", "head"):
+        value = model_config.get(part)
+        if isinstance(value, dict):
+            init = {k: v for k, v in (value.get("init_args") or {}).items() if k not in _NON_ARCHITECTURE_KEYS}
+            value = {"class_path": value.get("class_path"), "init_args": init}
+        arch[part] = value
+    return arch
+
+
+def _describe_difference(saved: dict, current: dict) -> str:
+    diffs = []
+    for part in saved:
+        a, b = saved[part], current.get(part)
+        if a == b:
+            continue
+        if not isinstance(a, dict) or not isinstance(b, dict) or a.get("class_path") != b.get("class_path"):
+            name = lambda v: v.get("class_path") if isinstance(v, dict) else v  # noqa: E731
+            diffs.append(f"{part}: checkpoint {name(a)}, config {name(b)}")
+            continue
+        for key in sorted(set(a["init_args"]) | set(b["init_args"])):
+            if a["init_args"].get(key) != b["init_args"].get(key):
+                diffs.append(f"{part}.{key}: checkpoint {a['init_args'].get(key)!r}, config {b['init_args'].get(key)!r}")
+    return "; ".join(diffs)
+
+
+# ------------------------------------------------------------------------------ CLI
+class OIACLI(LightningCLI):
+    """The Lightning CLI with MLflow tracking, resume into the same run, and safe checkpoint loading."""
+
+    config_names: list[str] = []
+
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.add_argument("--experiment", type=str, default=tracking.DEFAULT_EXPERIMENT, help="MLflow experiment name")
+        parser.add_argument("--run_name", type=str | None, default=None, help="MLflow run name")
+        parser.add_argument("--tags", type=dict[str, str], default={}, help="extra MLflow run tags")
+        parser.add_argument("--checkpoint_monitor", type=str, default="val/action_mf1", help="metric that picks the best checkpoint")
+
+    # --- checkpoints --------------------------------------------------------------
+    def _parse_ckpt_path(self) -> None:
+        """Resolve ``last``/``best`` to a file and refuse a checkpoint of another architecture.
+
+        Unlike Lightning's default, the checkpoint's saved hyper-parameters do not override the
+        config: the config (and command line) is what runs."""
+        self.resume_run_id = None
+        sub = self.config.get("subcommand")
+        if not sub:
+            return
+        cfg = self.config[sub]
+        ckpt = cfg.get("ckpt_path")
+        if not ckpt:
+            return
+        if ckpt in CHECKPOINT_ALIASES:
+            config_name = self._config_name()
+            run = tracking.newest_run(cfg.experiment, config_name) if config_name else None
+            if run is None:
+                raise UsageError(
+                    f"--ckpt_path {ckpt}: no earlier run of {config_name or 'this config'} in experiment "
+                    f"{cfg.experiment!r} of {tracking.tracking_uri()}; pass a checkpoint file instead."
+                )
+            path = tracking.checkpoint_dir(run.info.run_id) / f"{ckpt}.ckpt"
+            if not path.is_file():
+                raise UsageError(f"--ckpt_path {ckpt}: run {run.info.run_id} has no {path.name} (looked in {path.parent}).")
+            cfg.ckpt_path = str(path)
+        path = Path(cfg.ckpt_path)
+        if not path.is_file():
+            raise UsageError(f"Checkpoint {path} does not exist.")
+        import torch
+
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        saved = checkpoint.get("hyper_parameters") or {}
+        current = yaml.safe_load(self._parser(sub).dump(cfg, skip_none=False))["model"]
+        if "backbone" in saved:
+            a, b = _architecture(saved), _architecture(current)
+            if a != b:
+                raise UsageError(f"Checkpoint {path} was trained with another model ({_describe_difference(a, b)}).")
+        run_id = checkpoint.get(tracking.RUN_ID_KEY)
+        if run_id and tracking.run_exists(run_id):
+            self.resume_run_id = run_id
+
+    def _config_name(self) -> str | None:
+        return self.config_names[-1] if self.config_names else None
+
+    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
+        kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        kwargs["weights_only"] = True  # a downloaded checkpoint must not be able to run code
+        return kwargs
+
+    # --- tracking ---------------------------------------------------------------------
+    def instantiate_trainer(self, **kwargs: Any) -> Trainer:
+        sub = self.subcommand
+        cfg = self.config[sub]
+        trainer_cfg = cfg.trainer
+        if sub == "predict" or trainer_cfg.get("fast_dev_run"):
+            kwargs.setdefault("logger", False)
+            return super().instantiate_trainer(**kwargs)
+
+        # Read the labels now: a bad data root is reported before any MLflow run is made.
+        self.datamodule.setup({"fit": "fit", "validate": "validate", "test": "test"}[sub])
+        # Processes that DDP starts beside rank 0 inherit its environment: they join its run.
+        rank = int(os.environ.get("LOCAL_RANK", "0")) + int(os.environ.get("NODE_RANK", "0"))
+        run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or self.resume_run_id
+        if run_id is None:
+            tags = {tracking.CONFIG_TAG: self._config_name() or "", "oia.subcommand": sub, **cfg.tags}
+            run_id = tracking.create_run(cfg.experiment, cfg.run_name, tags)
+        os.environ[tracking.RUN_ID_ENV] = run_id
+        logger = tracking.OIAMLFlowLogger(
+            experiment_name=cfg.experiment, tracking_uri=tracking.tracking_uri(), run_id=run_id, log_model=False
+        )
+        ckpt_dir = tracking.checkpoint_dir(run_id)
+        config_yaml = self._parser(sub).dump(cfg, skip_none=False)
+        params = tracking.flatten_config(
+            {k: v for k, v in yaml.safe_load(config_yaml).items() if k in ("model", "data", "trainer", "seed_everything")}
+        )
+        params = {k: v for k, v in params.items() if v != "None" or not k.startswith("trainer.")}
+        callbacks = [tracking.TrackingCallback(logger, config_yaml, params, ckpt_dir)]
+        if sub == "fit":
+            callbacks.append(
+                ModelCheckpoint(
+                    dirpath=ckpt_dir,
+                    filename="best",
+                    monitor=cfg.checkpoint_monitor,
+                    mode="min" if cfg.checkpoint_monitor.endswith("loss") else "max",
+                    save_last=True,
+                    save_top_k=1,
+                    auto_insert_metric_name=False,
+                    enable_version_counter=False,
+                )
+            )
+        existing = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
+        kwargs["callbacks"] = list(existing) + callbacks
+        kwargs["logger"] = logger
+        return super().instantiate_trainer(**kwargs)
+
+
+# ------------------------------------------------------------------------- entry point
+def cli_main(args: list[str]) -> OIACLI:
+    """Run a Lightning subcommand in-process (the tests call this)."""
+    expanded, names = expand_configs(args)
+    OIACLI.config_names = names
+    return OIACLI(
+        OIAModule,
+        OIADataModule,
+        args=expanded,
+        parser_kwargs={"parser_mode": "omegaconf"},
+        save_config_callback=None,  # replaced by the tracking callback: Lightning's breaks with MLflow
+        seed_everything_default=0,
+        auto_configure_optimizers=False,
+    )
+
+
+_KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, NonFiniteLossError)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "data":
+        from oia_lightning.data import commands
+
+        sys.exit(commands.main(argv[1:]))
+    try:
+        cli_main(argv)
+    except _KNOWN_ERRORS as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

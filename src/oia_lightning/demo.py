@@ -1,0 +1,59 @@
+"""``make demo``: train the full model on the synthetic scenes, test its best checkpoint, and
+show how it compares with always predicting each label's training-set majority."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import torch
+
+from oia_lightning import tracking
+from oia_lightning.cli import cli_main
+from oia_lightning.data.bdd_oia import read_split
+from oia_lightning.labels import ACTION_KEYS
+from oia_lightning.metrics import majority_baseline
+
+
+def _targets(root: str, split: str) -> tuple[torch.Tensor, torch.Tensor]:
+    samples = read_split(root, split).samples
+    return (torch.tensor([s.actions for s in samples]), torch.tensor([s.explanations for s in samples]))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m oia_lightning.demo", description=__doc__)
+    parser.add_argument("--data", default="data/synthetic", help="dataset folder (default: %(default)s)")
+    parser.add_argument("--config", default="configs/demo.yaml")
+    parser.add_argument("overrides", nargs="*", help="extra `oia fit` arguments, after `--`")
+    args = parser.parse_args(argv)
+    common = ["--config", args.config, "--data.root", args.data, *args.overrides]
+
+    start = time.time()
+    fit = cli_main(["fit", *common])
+    run_id = fit.trainer.logger.run_id
+    cli_main(["test", *common, "--ckpt_path", "best"])
+    minutes = (time.time() - start) / 60
+
+    metrics = tracking.client().get_run(run_id).data.metrics
+    train_a, train_e = _targets(args.data, "train")
+    test_a, test_e = _targets(args.data, "test")
+    base_a, base_e = majority_baseline(train_a, test_a), majority_baseline(train_e, test_e)
+
+    rows = [
+        ("action mF1", metrics["test/action_mf1"], base_a["mf1"]),
+        ("action F1_all", metrics["test/action_f1_all"], base_a["f1_all"]),
+        ("explanation mF1", metrics["test/explanation_mf1"], base_e["mf1"]),
+        ("explanation F1_all", metrics["test/explanation_f1_all"], base_e["f1_all"]),
+    ]
+    rows += [(f"action F1 {k}", metrics[f"test/action_f1_{k}"], base_a["per_class"][i]) for i, k in enumerate(ACTION_KEYS)]
+    print(f"\nDemo finished in {minutes:.1f} min. Test split of {args.data} ({len(test_a)} images), best checkpoint on val:")
+    print(f"  {'metric':<20} {'model':>7} {'majority':>9}")
+    for name, model, base in rows:
+        print(f"  {name:<20} {model:7.3f} {float(base):9.3f}")
+    print(f"\nMLflow run {run_id} in {tracking.tracking_uri()}. Browse it with:  make ui   (then open http://127.0.0.1:5000)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

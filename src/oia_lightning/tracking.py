@@ -1,0 +1,180 @@
+"""Where runs are tracked: MLflow store, run lookup, checkpoints, and the run id carried for resume.
+
+The store is ``$MLFLOW_TRACKING_URI`` when set (a team server works unchanged), else
+``sqlite:///mlruns/mlflow.db``; artifacts of a local store live under ``mlruns/``. Each training
+run's checkpoints are written into the run's own artifact folder (``.../artifacts/checkpoints``)
+when that folder is local, so the MLflow UI lists them and a new process finds them again;
+for a remote artifact store they are kept in ``mlruns/checkpoints/<run id>`` and uploaded.
+Every checkpoint records its MLflow run id, so resuming continues the same run.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+from urllib.parse import unquote, urlparse
+
+import torch
+from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.loggers import MLFlowLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
+DEFAULT_EXPERIMENT = "oia"
+CONFIG_TAG = "oia.config"
+RUN_ID_KEY = "mlflow_run_id"
+# Set by the process that created the run, so DDP worker processes join it instead of making their own.
+RUN_ID_ENV = "OIA_MLFLOW_RUN_ID"
+
+
+def tracking_uri() -> str:
+    uri = os.environ.get("MLFLOW_TRACKING_URI") or DEFAULT_TRACKING_URI
+    if uri.startswith("sqlite:///"):
+        Path(uri[len("sqlite:///") :]).parent.mkdir(parents=True, exist_ok=True)
+    return uri
+
+
+def client():
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri())
+
+
+def local_path(uri: str) -> Path | None:
+    """The local folder behind an artifact URI, or ``None`` when it is remote."""
+    parsed = urlparse(uri)
+    if parsed.scheme in ("", "file"):
+        return Path(unquote(parsed.path))
+    return None
+
+
+def checkpoint_dir(run_id: str) -> Path:
+    run = client().get_run(run_id)
+    root = local_path(run.info.artifact_uri)
+    return root / "checkpoints" if root is not None else Path("mlruns") / "checkpoints" / run_id
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def get_or_create_experiment(name: str) -> str:
+    c = client()
+    exp = c.get_experiment_by_name(name)
+    if exp is not None:
+        if exp.lifecycle_stage == "deleted":
+            c.restore_experiment(exp.experiment_id)
+        return exp.experiment_id
+    return c.create_experiment(name)
+
+
+def create_run(experiment: str, run_name: str | None, tags: dict[str, str]) -> str:
+    from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
+
+    tags = dict(tags)
+    if run_name:
+        tags[MLFLOW_RUN_NAME] = run_name
+    commit = git_commit()
+    if commit:
+        tags.setdefault("mlflow.source.git.commit", commit)
+    run = client().create_run(get_or_create_experiment(experiment), tags=tags)
+    return run.info.run_id
+
+
+def newest_run(experiment: str, config: str):
+    """The most recently started run of ``config`` in ``experiment``, or ``None``."""
+    c = client()
+    exp = c.get_experiment_by_name(experiment)
+    if exp is None:
+        return None
+    runs = c.search_runs(
+        [exp.experiment_id], filter_string=f"tags.`{CONFIG_TAG}` = '{config}'", order_by=["attributes.start_time DESC"], max_results=1
+    )
+    return runs[0] if runs else None
+
+
+def run_exists(run_id: str) -> bool:
+    from mlflow.exceptions import MlflowException
+
+    try:
+        client().get_run(run_id)
+    except MlflowException:
+        return False
+    return True
+
+
+def checkpoint_run_id(path: str | Path) -> str | None:
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    return ckpt.get(RUN_ID_KEY)
+
+
+class OIAMLFlowLogger(MLFlowLogger):
+    """MLflow logger that marks interrupted runs KILLED (not FAILED, never left RUNNING)."""
+
+    killed = False
+
+    def finalize(self, status: str = "success") -> None:
+        if status == "failed" and self.killed:
+            status = "KILLED"
+        super().finalize(status)
+
+
+class TrackingCallback(Callback):
+    """Logs the resolved config, flat parameters and tags; stamps checkpoints with the run id;
+    on Ctrl-C or SIGTERM leaves a resumable ``last.ckpt`` and marks the run KILLED."""
+
+    def __init__(self, logger: OIAMLFlowLogger, config_yaml: str, params: dict[str, str], checkpoint_dir: Path) -> None:
+        self.logger = logger
+        self.config_yaml = config_yaml
+        self.params = params
+        self.checkpoint_dir = checkpoint_dir
+
+    def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        if not trainer.is_global_zero:
+            return
+        c, run_id = self.logger.experiment, self.logger.run_id
+        run = c.get_run(run_id)
+        existing = run.data.params
+        from mlflow.entities import Param
+
+        new = [Param(k, v[:6000]) for k, v in self.params.items() if k not in existing]
+        for i in range(0, len(new), 100):
+            c.log_batch(run_id, params=new[i : i + 100])
+        names = {a.path for a in c.list_artifacts(run_id)}
+        name = "config.yaml"
+        n = 1
+        while name in names:
+            name = f"config_{stage}_{n}.yaml"
+            n += 1
+        c.log_text(run_id, self.config_yaml, name)
+
+    def on_save_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict) -> None:
+        checkpoint[RUN_ID_KEY] = self.logger.run_id
+
+    def on_exception(self, trainer: Trainer, pl_module: LightningModule, exception: BaseException) -> None:
+        if not isinstance(exception, (KeyboardInterrupt, SIGTERMException)):
+            return
+        self.logger.killed = True
+        last = self.checkpoint_dir / "last.ckpt"
+        if trainer.state.fn == "fit" and not last.exists():
+            trainer.save_checkpoint(last)
+
+
+def flatten_config(config: dict, prefix: str = "") -> dict[str, str]:
+    """Readable flat parameters: ``model.selector.k = 10``, ``model.selector = TopKSelector``."""
+    flat: dict[str, str] = {}
+    for key, value in config.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict) and "class_path" in value:
+            flat[name] = str(value["class_path"]).rsplit(".", 1)[-1]
+            flat.update(flatten_config(value.get("init_args") or {}, f"{name}."))
+        elif isinstance(value, dict):
+            flat.update(flatten_config(value, f"{name}."))
+        else:
+            flat[name] = str(value)
+    return flat

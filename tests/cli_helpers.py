@@ -1,0 +1,26 @@
+"""Callbacks the CLI tests load by class path (``--trainer.callbacks+=cli_helpers.InterruptAt``)."""
+
+from lightning.pytorch import Callback
+
+
+class InterruptAt(Callback):
+    """Raises KeyboardInterrupt (as Ctrl-C would) at ``batch`` of ``epoch``."""
+
+    def __init__(self, epoch: int = 1, batch: int = 1) -> None:
+        self.epoch = epoch
+        self.batch = batch
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if trainer.current_epoch == self.epoch and batch_idx == self.batch:
+            raise KeyboardInterrupt
+
+
+class PoisonLossAt(Callback):
+    """Makes the model's output NaN from ``step`` on, to exercise the non-finite loss stop."""
+
+    def __init__(self, step: int = 2) -> None:
+        self.step = step
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if trainer.global_step >= self.step:
+            batch["actions"][:] = float("nan")

@@ -1,0 +1,116 @@
+"""The real entry point, in-process: every shipped config, resume into the same MLflow run,
+refusal of a mismatched checkpoint, and clear errors for bad input."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
+
+from oia_lightning import tracking
+from oia_lightning.cli import cli_main, main
+
+SHIPPED = sorted(p.name for p in CONFIGS.glob("*.yaml"))
+
+
+def _tiny(config: str, root) -> list[str]:
+    args = ["--config", str(CONFIGS / config), "--data.root", str(root), *TINY_DATA]
+    if config.startswith("baseline"):
+        return args + ["--model.backbone.init_args.architecture", "resnet18", "--model.backbone.init_args.weights", "null",
+                       "--model.backbone.init_args.input_size", "[64, 64]"]
+    return args + TINY_DETECTOR
+
+
+def test_every_config_is_shipped():
+    expected = {"top10", "top5", "random10", "local_only", "global_only", "baseline_resnet101", "local_selector", "demo"}
+    expected |= {f"lambda_{x}" for x in ("0", "0.01", "0.1", "1", "inf")}
+    assert expected <= {n.removesuffix(".yaml") for n in SHIPPED}
+
+
+@pytest.mark.parametrize("config", SHIPPED)
+def test_fast_dev_run_every_config(config, tiny_root, mlflow_store, in_tmp_cwd):
+    cli = cli_main(["fit", *_tiny(config, tiny_root), "--trainer.fast_dev_run", "1"])
+    assert cli.trainer.state.finished
+
+
+def _history(run_id: str, key: str) -> list[tuple[int, float]]:
+    return [(m.step, m.value) for m in tracking.client().get_metric_history(run_id, key)]
+
+
+def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
+    config = in_tmp_cwd / "resume.yaml"
+    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: resume-test\n")
+    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    interrupted = base + ["--trainer.max_epochs", "3", "--trainer.callbacks+=cli_helpers.InterruptAt",
+                          "--trainer.callbacks.epoch", "1", "--trainer.callbacks.batch", "2"]
+    with pytest.raises(SystemExit):
+        cli_main(["fit", *interrupted])
+    run = tracking.newest_run("resume-test", str(config))
+    run_id = run.info.run_id
+    assert run.info.status == "KILLED"
+    assert [s for s, _ in _history(run_id, "val/action_mf1")] == [5]  # epoch 0 only (6 batches/epoch)
+
+    cli = cli_main(["fit", *base, "--trainer.max_epochs", "3", "--ckpt_path", "last"])
+    assert cli.trainer.current_epoch == 3
+    # Resuming again with a larger budget continues the same run once more.
+    cli_main(["fit", *base, "--trainer.max_epochs", "4", "--ckpt_path", "last"])
+    run = tracking.client().get_run(run_id)
+    assert run.info.status == "FINISHED"
+    assert tracking.newest_run("resume-test", str(config)).info.run_id == run_id
+    for key in ("val/action_mf1", "train/loss", "val/explanation_f1_all"):
+        steps = [s for s, _ in _history(run_id, key)]
+        assert steps == [5, 11, 17, 23], (key, steps)  # one point per epoch, none lost or repeated
+
+    # test on the best checkpoint of that run logs into the same run
+    cli_main(["test", *base, "--ckpt_path", "best"])
+    assert "test/action_mf1" in tracking.client().get_run(run_id).data.metrics
+
+
+def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_cwd, capsys):
+    config = in_tmp_cwd / "mismatch.yaml"
+    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: mismatch-test\n")
+    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"])
+    with pytest.raises(SystemExit) as exit_info:
+        main(["test", *base, "--model.selector.init_args.k", "3", "--ckpt_path", "last"])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert "another model" in err and "selector.k" in err and "Traceback" not in err
+
+
+def test_nan_loss_stops_with_the_step(tiny_root, mlflow_store, in_tmp_cwd, capsys):
+    args = _tiny("demo.yaml", tiny_root) + ["--experiment", "nan-test", "--trainer.max_epochs", "2",
+                                           "--trainer.callbacks+=cli_helpers.PoisonLossAt", "--trainer.callbacks.step", "7"]
+    with pytest.raises(SystemExit):
+        main(["fit", *args])
+    err = capsys.readouterr().err
+    assert "at step 7" in err and "Traceback" not in err
+    exp = tracking.client().get_experiment_by_name("nan-test")
+    run = tracking.client().search_runs([exp.experiment_id])[0]
+    assert run.info.status == "FAILED"
+    assert (tracking.checkpoint_dir(run.info.run_id) / "last.ckpt").is_file()  # epoch 0's, intact
+
+
+def test_unknown_key_is_a_parser_error(tiny_root, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", *_tiny("demo.yaml", tiny_root), "--model.selector.init_args.kk", "3"])
+    assert exit_info.value.code != 0
+    assert "kk" in capsys.readouterr().err
+
+
+def test_missing_data_root_is_one_sentence(tmp_path, mlflow_store, in_tmp_cwd, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tmp_path / "nowhere"), *TINY_DETECTOR])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err.strip()
+    assert str(tmp_path / "nowhere") in err and "oia data synth" in err and "oia data check" in err
+    assert "Traceback" not in err
+
+
+def test_base_chain_and_interpolation(tmp_path):
+    from oia_lightning.cli import load_config
+
+    (tmp_path / "a.yaml").write_text("model:\n  selector:\n    class_path: x.TopK\n    init_args: {k: 10, hard: false}\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\nmodel:\n  selector:\n    class_path: x.Random\n    init_args: {k: 3}\n")
+    (tmp_path / "c.yaml").write_text("base: a.yaml\nk: 4\nmodel:\n  selector:\n    init_args: {k: '${k}'}\n")
+    assert load_config(tmp_path / "b.yaml")["model"]["selector"] == {"class_path": "x.Random", "init_args": {"k": 3}}
+    assert load_config(tmp_path / "c.yaml")["model"]["selector"]["init_args"] == {"k": "${k}", "hard": False}

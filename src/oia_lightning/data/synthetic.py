@@ -127,6 +127,10 @@ RIDERS = ("bicycle", "motorcycle")  # a person riding one
 PEDESTRIAN = "pedestrian"
 OBSTACLES = ("cones", "crate", "barrier")  # "obstacle: others"; no BDD100K class
 AGENT_KINDS = VEHICLES + RIDERS + (PEDESTRIAN,) + OBSTACLES
+# The BDD100K classes the boxes use; checked against the schema so a renamed class fails loudly.
+BOX_CATEGORIES = (*VEHICLES, *RIDERS, PEDESTRIAN, "rider", "traffic light", "traffic sign")
+if not set(BOX_CATEGORIES) <= set(DETECTION_CLASSES):
+    raise ImportError(f"box categories {set(BOX_CATEGORIES) - set(DETECTION_CLASSES)} not in labels.DETECTION_CLASSES")
 SIGN_KINDS = ("stop", "stop_back", "speed", "warning", "no_parking", "info")
 LINE_KINDS = ("dashed", "solid", "double")
 
@@ -753,7 +757,7 @@ def _draw_vehicle(p: _Painter, agent: Agent, x: float) -> tuple[float, float, fl
                 solid.patch(f, u0 + 0.03, u1 - 0.03, lo, hi, p.lamp(colour))
                 if agent.turning == side:  # the lit indicator, with a glow seen from afar
                     u, v = p.uv(tuple(np.mean(np.asarray(_face_at(f, u0, u1, lo, hi)), axis=0)))
-                    p.disc(u, v, max(1.6, 0.22 * p.scale(agent.z)), p.lamp(_AMBER_LAMP))
+                    p.disc(u, v, max(0.0042 * p.w, 0.13 * p.scale(agent.z)), p.lamp(_AMBER_LAMP))
             solid.patch(f, 0.38, 0.62, 0.22, 0.45, p.lit((225, 225, 215)))  # number plate
         elif name == "front":
             head = (255, 250, 225) if p.night else (225, 225, 215)

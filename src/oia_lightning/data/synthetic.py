@@ -84,6 +84,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from oia_lightning.data.bdd_oia import ACTIONS_FILE, REASONS_FILE, SPLITS
 from oia_lightning.labels import DETECTION_CLASSES, EXPLANATION_KEYS, NUM_ACTIONS
 
 __all__ = [
@@ -104,10 +105,7 @@ __all__ = [
     "sample_scene",
 ]
 
-SPLITS: tuple[str, ...] = ("train", "val", "test")
 IMAGE_DIR = "data"
-ACTIONS_FILE = "{split}_25k_images_actions.json"
-REASONS_FILE = "{split}_25k_images_reasons.json"
 DETECTION_FILE = "labels/det_20/det_{split}.json"
 
 NEAR = 18.0  # metres: an object at most this deep is "close" (a stop reason, or blocks a lane)

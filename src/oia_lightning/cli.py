@@ -4,6 +4,7 @@
     oia fit --config configs/top10.yaml --ckpt_path last     # resume into the same MLflow run
     oia test --config configs/top10.yaml --ckpt_path best    # test the best checkpoint, same run
     oia data check|stats|synth ...
+    oia detector fit|validate|test|export ...   oia cache ...   oia report ...
 
 Config files may start with ``base: other.yaml`` (a path relative to the file): the base is
 loaded first and the file's keys are merged over it (omegaconf), so an ablation lists only what
@@ -12,6 +13,7 @@ it changes. ``${...}`` interpolation works within the merged file.
 
 from __future__ import annotations
 
+import importlib
 import os
 import sys
 from pathlib import Path
@@ -252,13 +254,21 @@ def cli_main(args: list[str]) -> OIACLI:
 
 _KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, NonFiniteLossError)
 
+# `oia <group> ...` commands beside the Lightning subcommands; each module has `main(argv) -> int`.
+_COMMAND_GROUPS = {
+    "data": "oia_lightning.data.commands",
+    "detector": "oia_lightning.detector.cli",
+    "cache": "oia_lightning.cache",
+    "report": "oia_lightning.report",
+}
+
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "data":
-        from oia_lightning.data import commands
-
-        sys.exit(commands.main(argv[1:]))
+    group = _COMMAND_GROUPS.get(argv[0]) if argv else None
+    if group is not None:
+        module = importlib.import_module(group)
+        sys.exit(module.main(argv[1:]))
     try:
         cli_main(argv)
     except _KNOWN_ERRORS as err:

@@ -1,0 +1,212 @@
+"""Explanations a person and a program can read: thresholds, sentences, one JSON record per image.
+
+* :class:`Thresholds`: the per-label probability cut that turns probabilities into decisions
+  (0.5 everywhere by default, the test metrics' threshold; or values tuned on val, from a file).
+* :func:`explanation_text`: a plain sentence from predicted action and explanation keys, grouped
+  by action, e.g. "Stop or slow down: the traffic light is red; a pedestrian is in the way.
+  Turn left is not possible: solid line on the left."
+* :func:`prediction_record`: one image's prediction (a row of ``OIAModule.predict_step``) as the
+  JSON object ``oia predict`` writes (schema in the function's docstring).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from oia_lightning.labels import ACTION_KEYS, ACTIONS, EXPLANATION_KEYS, EXPLANATIONS, GROUP_HEADINGS, Group, keys_of
+
+DEFAULT_THRESHOLD = 0.5  # sigmoid(logit) > 0.5, as the metrics decide
+
+# The explanations that argue for each action, and against it ("... is not possible").
+_FOR_ACTION = {"forward": Group.FORWARD, "stop": Group.STOP, "left": Group.LEFT, "right": Group.RIGHT}
+_AGAINST_ACTION = {"left": Group.NOT_LEFT, "right": Group.NOT_RIGHT}
+_SENTENCE = {e.key: e.sentence for e in EXPLANATIONS}
+_GROUP = {e.key: e.group for e in EXPLANATIONS}
+
+
+# ------------------------------------------------------------------------------ thresholds
+@dataclass(frozen=True)
+class Thresholds:
+    """Per-label thresholds: a label is predicted when its probability is greater than its value.
+
+    ``source`` says where the values come from: ``"default"`` (0.5 everywhere) or a file name.
+    """
+
+    actions: dict[str, float] = field(default_factory=lambda: dict.fromkeys(ACTION_KEYS, DEFAULT_THRESHOLD))
+    explanations: dict[str, float] = field(default_factory=lambda: dict.fromkeys(EXPLANATION_KEYS, DEFAULT_THRESHOLD))
+    source: str = "default"
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Thresholds:
+        """Read thresholds tuned on val from a JSON file.
+
+        The file holds ``{"actions": {key: t}, "explanations": {key: t}}`` or one flat
+        ``{key: t}`` object (keys are unique across actions and explanations); labels it does
+        not name keep 0.5. Raises ``ValueError`` for an unknown key or a value outside (0, 1).
+        """
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"Cannot read thresholds file {path}: {err}") from err
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object of thresholds, got {type(data).__name__}")
+        flat: dict = {}
+        for key, value in data.items():
+            if key in ("actions", "explanations") and isinstance(value, dict):
+                flat.update(value)
+            else:
+                flat[key] = value
+        actions = dict.fromkeys(ACTION_KEYS, DEFAULT_THRESHOLD)
+        explanations = dict.fromkeys(EXPLANATION_KEYS, DEFAULT_THRESHOLD)
+        for key, value in flat.items():
+            target = actions if key in actions else explanations if key in explanations else None
+            if target is None:
+                raise ValueError(f"{path}: unknown label {key!r}; labels are {', '.join(ACTION_KEYS + EXPLANATION_KEYS)}")
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1:
+                raise ValueError(f"{path}: the threshold of {key} must be a number in (0, 1), got {value!r}")
+            target[key] = float(value)
+        return cls(actions, explanations, source=str(path))
+
+    def to_dict(self) -> dict:
+        return {"source": self.source, "actions": dict(self.actions), "explanations": dict(self.explanations)}
+
+    def predicted(self, probabilities: Sequence[float], kind: str) -> list[str]:
+        """The keys of ``kind`` ("actions" or "explanations") whose probability exceeds its threshold."""
+        keys, cuts = (ACTION_KEYS, self.actions) if kind == "actions" else (EXPLANATION_KEYS, self.explanations)
+        if len(probabilities) != len(keys):
+            raise ValueError(f"expected {len(keys)} {kind} probabilities, got {len(probabilities)}")
+        return [k for k, p in zip(keys, probabilities) if float(p) > cuts[k]]
+
+
+# ------------------------------------------------------------------------------- sentences
+def _clauses(keys: Iterable[str]) -> str:
+    return "; ".join(_SENTENCE[k] for k in keys)
+
+
+def explanation_text(actions: Iterable[str], explanations: Iterable[str]) -> str:
+    """A plain sentence from predicted action keys and explanation keys, grouped by action.
+
+    Each predicted action (in label order) reads "<action>: <its explanations>." For left and
+    right when they are *not* predicted, their not-possible explanations read
+    "Turn left is not possible: <explanations>." Every explanation is said exactly once:
+    one that goes with neither (e.g. "the road is clear" without "move forward") is listed
+    at the end under its group, so the text never hides what the model predicted.
+    """
+    actions = set(actions)
+    explanations = list(explanations)
+    unknown = (actions - set(ACTION_KEYS)) | (set(explanations) - set(EXPLANATION_KEYS))
+    if unknown:
+        raise ValueError(f"unknown label keys: {', '.join(sorted(unknown))}")
+    said: set[str] = set()
+    sentences = []
+
+    def of_group(group: Group) -> list[str]:
+        return [k for k in EXPLANATION_KEYS if k in explanations and _GROUP[k] == group]
+
+    for action in ACTIONS:
+        if action.key in actions:
+            keys = of_group(_FOR_ACTION[action.key])
+            sentences.append(f"{action.sentence}: {_clauses(keys)}." if keys else f"{action.sentence}.")
+        elif action.key in _AGAINST_ACTION:
+            group = _AGAINST_ACTION[action.key]
+            keys = of_group(group)
+            if not keys:
+                continue
+            sentences.append(f"{GROUP_HEADINGS[group]}: {_clauses(keys)}.")
+        else:
+            continue
+        said.update(keys)
+    rest = [k for k in EXPLANATION_KEYS if k in explanations and k not in said]
+    if rest:
+        listed = "; ".join(f"{_SENTENCE[k]} ({GROUP_HEADINGS[_GROUP[k]].lower()})" for k in rest)
+        sentences.append(f"Also predicted: {listed}.")
+    return " ".join(sentences) if sentences else "No action predicted."
+
+
+# --------------------------------------------------------------------------------- records
+def _floats(values, digits: int = 6) -> list[float]:
+    return [round(float(v), digits) for v in values]
+
+
+def class_name(index: int, classes: Sequence[str] | None) -> str:
+    """A detector class index (1 = first of ``classes``, 0 = background) as a name; the index
+    itself as a string when the names are unknown (a randomly initialised COCO-sized detector)."""
+    if classes is not None and 1 <= index <= len(classes):
+        return str(classes[index - 1])
+    return str(index)
+
+
+def prediction_record(
+    row: dict,
+    thresholds: Thresholds | None = None,
+    classes: Sequence[str] | None = None,
+    selects_objects: bool = True,
+) -> dict:
+    """One image's prediction as a JSON-ready dict.
+
+    ``row`` is one element of ``OIAModule.predict_step``'s list (tensors: ``actions`` (4,),
+    ``explanations`` (21,) probabilities; optional ``boxes`` (N, 4) in the model's input
+    pixels, ``scores``/``classes`` (N,), ``selected`` (n <= k,) indices in rank order,
+    ``selection_scores`` (N,), ``orig_size``/``input_size`` (2,) as (height, width),
+    ``true_actions``/``true_explanations`` 0/1). ``selects_objects=False`` for a selector whose
+    "selection" is not a choice among the objects (all objects pooled): none is marked selected.
+
+    Returns::
+
+        {"file_name", "image_size": [H, W] (original),
+         "actions": {key: p}, "explanations": {key: p},
+         "predicted_actions": [keys], "predicted_explanations": [keys],
+         "objects": [{"box": [x1, y1, x2, y2] (original-image pixels), "score", "class",
+                      "selected": bool, "rank": 1..k or None, "selection_score": float or None}],
+         "text": "...", "thresholds": {"source", "actions", "explanations"},
+         "true_actions": [keys], "true_explanations": [keys]}   # the last two when labelled
+    """
+    thresholds = thresholds or Thresholds()
+    actions = _floats(row["actions"])
+    explanations = _floats(row["explanations"])
+    predicted_actions = thresholds.predicted(row["actions"], "actions")
+    predicted_explanations = thresholds.predicted(row["explanations"], "explanations")
+
+    orig = [int(v) for v in row["orig_size"]] if row.get("orig_size") is not None else None
+    inp = [int(v) for v in row["input_size"]] if row.get("input_size") is not None else None
+    # Boxes come in the model's input pixels: map them back when the data module resized.
+    sy, sx = (orig[0] / inp[0], orig[1] / inp[1]) if orig and inp else (1.0, 1.0)
+    objects = []
+    boxes = row.get("boxes")
+    if boxes is not None:
+        selected = [int(i) for i in row.get("selected", [])] if selects_objects else []
+        rank = {idx: r + 1 for r, idx in enumerate(selected)}
+        sel_scores = row.get("selection_scores")
+        for i, box in enumerate(boxes.tolist()):
+            x1, y1, x2, y2 = box
+            objects.append(
+                {
+                    "box": [round(x1 * sx, 1), round(y1 * sy, 1), round(x2 * sx, 1), round(y2 * sy, 1)],
+                    "score": round(float(row["scores"][i]), 4),
+                    "class": class_name(int(row["classes"][i]), classes),
+                    "selected": i in rank,
+                    "rank": rank.get(i),
+                    "selection_score": None if sel_scores is None or not math.isfinite(s := float(sel_scores[i])) else round(s, 4),
+                }
+            )
+    record = {
+        "file_name": row["file_name"],
+        "image_size": orig or inp,
+        "actions": dict(zip(ACTION_KEYS, actions)),
+        "explanations": dict(zip(EXPLANATION_KEYS, explanations)),
+        "predicted_actions": predicted_actions,
+        "predicted_explanations": predicted_explanations,
+        "objects": objects,
+        "text": explanation_text(predicted_actions, predicted_explanations),
+        "thresholds": thresholds.to_dict(),
+    }
+    if row.get("true_actions") is not None:
+        record["true_actions"] = keys_of([v > 0.5 for v in row["true_actions"].tolist()], ACTION_KEYS)
+        record["true_explanations"] = keys_of([v > 0.5 for v in row["true_explanations"].tolist()], EXPLANATION_KEYS)
+    return record

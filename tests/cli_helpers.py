@@ -24,3 +24,14 @@ class PoisonLossAt(Callback):
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         if trainer.global_step >= self.step:
             batch["actions"][:] = float("nan")
+
+
+class InterruptPredictAt(Callback):
+    """Raises KeyboardInterrupt (as Ctrl-C would) when predict batch ``batch`` starts."""
+
+    def __init__(self, batch: int = 1) -> None:
+        self.batch = batch
+
+    def on_predict_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0) -> None:
+        if batch_idx == self.batch:
+            raise KeyboardInterrupt

@@ -3,6 +3,9 @@
     oia fit --config configs/top10.yaml [--trainer.max_epochs 5 ...]
     oia fit --config configs/top10.yaml --ckpt_path last     # resume into the same MLflow run
     oia test --config configs/top10.yaml --ckpt_path best    # test the best checkpoint, same run
+                                                             # (figures logged: see callbacks.TestFigures)
+    oia predict --config configs/top10.yaml --ckpt_path best --output preds.jsonl [--render DIR]
+        [--data.images DIR] [--thresholds FILE.json] [--feature_maps FILE.png]   # see callbacks.py
     oia data check|stats|synth ...
     oia detector fit|validate|test|export ...   oia cache ...   oia report ...
 
@@ -25,6 +28,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from oia_lightning import tracking
+from oia_lightning.callbacks import PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.backbones import WeightsError
@@ -139,6 +143,13 @@ class OIACLI(LightningCLI):
         parser.add_argument("--tags", type=dict[str, str], default={}, help="extra MLflow run tags")
         parser.add_argument("--checkpoint_monitor", type=str, default="val/action_mf1", help="metric that picks the best checkpoint")
 
+    def _prepare_subcommand_parser(self, klass: type, subcommand: str, **kwargs: Any):
+        parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
+        extra = {"predict": add_predict_arguments, "test": add_test_arguments}.get(subcommand)
+        if extra is not None:
+            extra(parser)
+        return parser
+
     # --- checkpoints --------------------------------------------------------------
     def _parse_ckpt_path(self) -> None:
         """Resolve ``last``/``best`` to a file and refuse a checkpoint of another architecture.
@@ -187,6 +198,8 @@ class OIACLI(LightningCLI):
     def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
         kwargs = super()._prepare_subcommand_kwargs(subcommand)
         kwargs["weights_only"] = True  # a downloaded checkpoint must not be able to run code
+        if subcommand == "predict" and kwargs.get("return_predictions") is None:
+            kwargs["return_predictions"] = False  # the writer has them; the CLI would only hold them in memory
         return kwargs
 
     # --- tracking ---------------------------------------------------------------------
@@ -194,6 +207,15 @@ class OIACLI(LightningCLI):
         sub = self.subcommand
         cfg = self.config[sub]
         trainer_cfg = cfg.trainer
+        existing = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
+        if sub == "predict":
+            if not (cfg.output or cfg.render or cfg.feature_maps):
+                raise UsageError("oia predict writes nothing without --output FILE.jsonl, --render DIR or --feature_maps FILE.png.")
+            try:
+                writer = PredictionWriter(cfg.output, cfg.render, cfg.thresholds, cfg.feature_maps)
+            except ValueError as err:  # a bad thresholds file
+                raise UsageError(str(err)) from err
+            kwargs["callbacks"] = list(existing) + [writer]
         if sub == "predict" or trainer_cfg.get("fast_dev_run"):
             kwargs.setdefault("logger", False)
             return super().instantiate_trainer(**kwargs)
@@ -230,7 +252,8 @@ class OIACLI(LightningCLI):
                     enable_version_counter=False,
                 )
             )
-        existing = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
+        if sub == "test" and isinstance(self.model, OIAModule):
+            callbacks.append(TestFigures(logger, cfg.num_renders))
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)

@@ -1,7 +1,7 @@
 """``oia data``: check, count and synthesise BDD-OIA data.
 
     oia data check --root DIR [--strict] [--keep-confused] [--quick]
-    oia data stats --root DIR [--json] [--keep-confused]
+    oia data stats --root DIR [--json] [--keep-confused] [--plot FILE.png]
     oia data synth --out DIR [--train N] [--val N] [--test N] [--height H] [--width W] [--seed S]
 
 :func:`main` takes the arguments after ``data`` and returns the exit status; errors are one line
@@ -34,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
     stats.add_argument("--root", required=True, help="the dataset folder")
     stats.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     stats.add_argument("--keep-confused", action="store_true", help="keep samples whose confuse bit is set")
+    stats.add_argument("--plot", metavar="FILE", help="also draw the label distribution per split into this PNG")
 
     synth = commands.add_parser("synth", help="write synthetic scenes in the released BDD-OIA format")
     synth.add_argument("--out", required=True, help="the folder to write")
@@ -63,6 +64,10 @@ def _stats(args: argparse.Namespace) -> int:
 
     report = stats(args.root, keep_confused=args.keep_confused)
     print(json.dumps(report.to_dict(), indent=2) if args.json else report.to_text())
+    if args.plot:
+        report.plot(args.plot)
+        if not args.json:  # keep --json output one JSON object
+            print(f"\nLabel distribution drawn in {args.plot}")
     return EXIT_OK
 
 

@@ -396,6 +396,13 @@ class StatsReport:
                 lines.append(f"{i:>3} {key:<26}" + "".join(f"{getattr(s, attr)[i]:>9}" for s in columns.values()))
         return "\n".join(lines)
 
+    def plot(self, path: str | os.PathLike[str]) -> None:
+        """Draw the label distribution of every split (share of its samples, with counts) as a PNG."""
+        from oia_lightning.viz import label_frequency_chart
+
+        splits = {name: (s.samples, s.actions, s.explanations) for name, s in self.splits.items()}
+        label_frequency_chart(splits, f"Label frequency of {self.root}", path)
+
 
 def stats(root: str | os.PathLike[str], *, keep_confused: bool = False) -> StatsReport:
     """Count every action and explanation per split (by true index) and overall.

@@ -156,12 +156,13 @@ class OIAModule(LightningModule):
         self.log("loss", losses["loss"], prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
         return losses["loss"]
 
-    def _eval_step(self, batch: dict, stage: str) -> None:
+    def _eval_step(self, batch: dict, stage: str) -> OIAOutput:
         out = self(batch)
         losses = self.losses(out, batch)
         self.log(f"{stage}/loss", losses["loss"], on_epoch=True, batch_size=len(batch["file_name"]), sync_dist=True)
         self.metrics[f"{stage}_action"].update(out.action_logits, batch["actions"])
         self.metrics[f"{stage}_explanation"].update(out.explanation_logits, batch["explanations"])
+        return out
 
     def _log_metrics(self, stage: str) -> None:
         for kind, keys in (("action", ACTION_KEYS), ("explanation", EXPLANATION_KEYS)):
@@ -178,15 +179,18 @@ class OIAModule(LightningModule):
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
 
-    def test_step(self, batch: dict, batch_idx: int) -> None:
-        self._eval_step(batch, "test")
+    def test_step(self, batch: dict, batch_idx: int) -> OIAOutput:
+        return self._eval_step(batch, "test")  # the outputs feed the test figures
 
     def on_test_epoch_end(self) -> None:
         self._log_metrics("test")
 
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
         """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""
-        out = self(batch)
+        return self.prediction_rows(self(batch), batch)
+
+    def prediction_rows(self, out: OIAOutput, batch: dict) -> list[dict]:
+        """``out`` of ``batch`` as one dict per image (see :meth:`predict_step`)."""
         a = torch.sigmoid(out.action_logits).cpu()
         e = torch.sigmoid(out.explanation_logits).cpu()
         rows = []

@@ -36,5 +36,17 @@ test-all: $(STAMP)
 ui: $(STAMP)
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns
 
+# The paper's Tables 3-6 as MLflow runs, then `oia report` (resumable: run it again to continue).
+#   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [SUITE=name] [EXTRA="cli overrides"] [DETECTOR=FILE]
+# Without DATA_ROOT: demo scale on the synthetic scenes. EXTRA is appended to every run's command line.
+SEEDS ?= 0 1 2
+SUITE ?=
+DATA_ROOT ?=
+DETECTOR ?=
+EXTRA ?=
+ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.json)
+	$(PY) -m oia_lightning.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
+	  $(if $(DETECTOR),--detector $(DETECTOR)) -- $(EXTRA)
+
 clean-demo:
 	rm -rf $(DEMO_DATA)

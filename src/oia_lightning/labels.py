@@ -120,6 +120,37 @@ def keys_of(vector, keys: tuple[str, ...]) -> list[str]:
     return [k for k, v in zip(keys, vector, strict=True) if v]
 
 
+# --- One action per image (the paper's Table 6, "single action") ---
+
+#: How :func:`single_action` reads "the action the driver took" from the possible actions, in order.
+SINGLE_ACTION_RULE = (
+    "stop if stop/slow down is set; else left if left is possible and the car is on the left-turn lane "
+    "(l_on_turn_lane), right likewise (r_on_turn_lane); else forward if set; else left, then right, "
+    "if possible; else (no action set) forward"
+)
+
+
+def single_action(actions, explanations) -> int:
+    """The one action index of an image whose labels are the 0/1 vectors ``actions`` (4,) and
+    ``explanations`` (21,), by :data:`SINGLE_ACTION_RULE`.
+
+    The paper took the single action from BDD100K's IMU data (what the car did), which the
+    release lacks. The rule stands in for it: a scene that calls for stopping is one where the car
+    slows; a car on a turn lane that may turn, turns; otherwise it keeps going.
+    """
+    a = dict(zip(ACTION_KEYS, (bool(v) for v in actions), strict=True))
+    e = dict(zip(EXPLANATION_KEYS, (bool(v) for v in explanations), strict=True))
+    if a["stop"]:
+        return ACTION_KEYS.index("stop")
+    for turn, lane in (("left", "l_on_turn_lane"), ("right", "r_on_turn_lane")):
+        if a[turn] and e[lane]:
+            return ACTION_KEYS.index(turn)
+    for key in ("forward", "left", "right"):
+        if a[key]:
+            return ACTION_KEYS.index(key)
+    return ACTION_KEYS.index("forward")
+
+
 # --- Object detection (BDD100K detection labels, used to pre-train the detector) ---
 
 #: The 10 BDD100K detection classes; a detector's class ``i + 1`` is ``DETECTION_CLASSES[i]``

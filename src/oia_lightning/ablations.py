@@ -1,0 +1,526 @@
+"""``oia ablations`` (``make ablations``): the paper's Tables 3-6 as MLflow runs, resumable.
+
+    oia ablations [--data DIR] [--seeds 0 1 2] [--suite NAME] [--experiment NAME]
+                  [--tables 3 4 5 6] [--only ABLATION ...] [--epochs N] [--detector FILE]
+                  [--dry-run] [--no-report] [-- EXTRA CLI ARGS ...]
+
+Every ablation (a config of :mod:`oia_lightning.paper`) x seed is one MLflow run in one experiment,
+tagged ``suite``, ``ablation`` and ``seed``. Each run is ``oia fit`` (the checkpoint picked on val)
+then ``oia test`` of that run's best checkpoint, logged into the same run, with per-class
+thresholds tuned on val logged beside as ``test_tuned/...``. Every CLI call runs in its own
+process: a failing run is recorded and the others go on; the summary lists what failed.
+
+Resumable: re-running a suite skips the runs that are finished (FINISHED with test metrics), tests
+a run whose fit finished, continues an interrupted run from its ``last.ckpt`` (same run id), and
+replaces a run that died before its first checkpoint (it is deleted, so no duplicate remains).
+Only one runner per suite at a time (a lock file): a run left RUNNING is therefore a dead one.
+A finished run is never retrained, even if the arguments change: name a new ``--suite`` for that.
+
+Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
+if absent), so that it finishes on a 2-core CPU: the shipped configs with the overrides below
+(``DEMO_*``) composed on the command line: a MobileNetV3 detector with at most 20 objects
+(``--detector FILE``: the demo's detector pre-trained on the scenes' boxes; without one a
+random detector, whose features carry almost nothing), a narrower global module and selector,
+a ResNet-18 from scratch at 64x112 for the ResNet-101 baseline, batch 16, ``--epochs`` epochs.
+With ``--data`` the shipped configs run as they are (plus ``--detector`` and ``EXTRA``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from oia_lightning import paper, tracking
+
+SUITE_TAG = "suite"
+ABLATION_TAG = "ablation"
+SEED_TAG = "seed"
+KIND_TAG = "oia.kind"  # "summary" on the report's run
+FIT_DONE_TAG = "oia.fit_done"
+MONITOR_TAG = "checkpoint_monitor"
+DATA_TAG = "data"  # "synthetic" on runs of the synthetic scenes
+DONE_METRIC = "test/action_mf1"
+DEFAULT_EXPERIMENT = "oia-ablations"
+CONFIGS = Path("configs")
+LOG_DIR = Path("mlruns") / "ablation-logs"
+
+# Demo scale: the synthetic scenes that `make demo` uses, small models, few epochs.
+DEMO_DATA = Path("data/synthetic")
+DEMO_SYNTH = {"train": 800, "val": 200, "test": 300, "height": 224, "width": 384, "seed": 0}
+DEMO_EPOCHS = 5
+DEMO_COMMON = [
+    "--trainer.accelerator", "cpu",
+    "--data.batch_size", "16",
+    "--data.num_workers", "2",
+]
+DEMO_DETECTOR = [
+    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "--model.backbone.init_args.max_objects", "20",
+]
+# The ResNet-101 baseline at demo scale: a ResNet-18 from scratch (no ImageNet weights offline) on
+# the frame shrunk as the paper shrinks 720x1280 to 224 (about 0.3x): 224x384 -> 64x112.
+DEMO_RESNET = [
+    "--model.backbone.init_args.architecture", "resnet18",
+    "--model.backbone.init_args.weights", "null",
+    "--model.backbone.init_args.input_size", "[64, 112]",
+]
+# Narrower trainable parts (the paper's widths are for 1024-channel maps of 720x1280 frames).
+DEMO_GLOBAL_MODULE = ["--model.global_module.init_args.hidden_channels", "128", "--model.global_module.init_args.out_channels", "64"]
+DEMO_SELECTOR = ["--model.selector.init_args.hidden", "[64, 16]"]
+# Every run of the suite: quiet logs (one file per run) instead of progress bars.
+QUIET = ["--trainer.enable_progress_bar", "false"]
+TUNED = ["--trainer.callbacks+=oia_lightning.thresholds.ValTunedThresholds"]
+
+
+class SuiteError(Exception):
+    """The suite cannot start (bad arguments, another runner holds the suite); the message says why."""
+
+
+# ------------------------------------------------------------------------ run lookup
+def run_tags(suite: str, ablation: str, seed: int) -> dict[str, str]:
+    return {SUITE_TAG: suite, ABLATION_TAG: ablation, SEED_TAG: str(seed)}
+
+
+def search(experiment: str, filter_string: str = "") -> list:
+    """All active runs of ``experiment`` matching ``filter_string``, newest first ([] if no experiment)."""
+    c = tracking.client()
+    exp = c.get_experiment_by_name(experiment)
+    if exp is None:
+        return []
+    runs, token = [], None
+    while True:
+        page = c.search_runs(
+            [exp.experiment_id], filter_string, order_by=["attributes.start_time DESC"], max_results=1000, page_token=token
+        )
+        runs += list(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def find_runs(experiment: str, suite: str, ablation: str | None = None, seed: int | None = None) -> list:
+    """The active training runs of ``suite`` (optionally one ablation / seed), newest first."""
+    clauses = [f"tags.{SUITE_TAG} = '{suite}'"]
+    if ablation is not None:
+        clauses.append(f"tags.{ABLATION_TAG} = '{ablation}'")
+    if seed is not None:
+        clauses.append(f"tags.{SEED_TAG} = '{seed}'")
+    return [r for r in search(experiment, " and ".join(clauses)) if r.data.tags.get(KIND_TAG) != "summary"]
+
+
+def is_done(run) -> bool:
+    return run.info.status == "FINISHED" and DONE_METRIC in run.data.metrics
+
+
+@dataclass
+class Plan:
+    """What to do for one (ablation, seed): ``skip``, ``test``, ``resume`` or ``new``."""
+
+    action: str
+    run_id: str | None = None
+    checkpoint: Path | None = None
+    stale: list[str] = field(default_factory=list)  # dead runs without a checkpoint, to delete
+    duplicates: list[str] = field(default_factory=list)  # other resumable runs left alone
+
+
+def plan_run(runs: list) -> Plan:
+    """Decide from the runs of one (ablation, seed), newest first (see the module docstring)."""
+    done = [r for r in runs if is_done(r)]
+    if done:
+        return Plan("skip", done[0].info.run_id, duplicates=[r.info.run_id for r in runs if r is not done[0]])
+    resumable = []
+    stale = []
+    for r in runs:
+        ckpt = tracking.checkpoint_dir(r.info.run_id)
+        best, last = ckpt / "best.ckpt", ckpt / "last.ckpt"
+        if r.data.tags.get(FIT_DONE_TAG) == "true" and (best.is_file() or last.is_file()):
+            resumable.append(Plan("test", r.info.run_id, best if best.is_file() else last))
+        elif last.is_file():
+            resumable.append(Plan("resume", r.info.run_id, last))
+        else:
+            stale.append(r.info.run_id)
+    if resumable:
+        chosen = resumable[0]
+        chosen.stale = stale
+        chosen.duplicates = [p.run_id for p in resumable[1:]]
+        return chosen
+    return Plan("new", stale=stale)
+
+
+# ------------------------------------------------------------------------- commands
+@dataclass
+class Suite:
+    """Everything that makes the runs' command lines."""
+
+    suite: str
+    experiment: str
+    data: Path
+    demo: bool
+    epochs: int | None = None
+    detector: str | None = None
+    extra: list[str] = field(default_factory=list)
+    configs: Path = CONFIGS
+    log_dir: Path = LOG_DIR
+    use_cache: bool = True
+    _caches: dict[str, list[str]] = field(default_factory=dict, repr=False)
+    _verified: set[str] = field(default_factory=set, repr=False)
+
+    def config_path(self, ablation: str) -> Path:
+        return self.configs / f"{ablation}.yaml"
+
+    def model_config(self, ablation: str) -> dict:
+        from oia_lightning.cli import load_config
+
+        return load_config(self.config_path(ablation)).get("model") or {}
+
+    def _component(self, ablation: str, part: str) -> str:
+        """The class name of a model component of the ablation's config ("" for none)."""
+        value = self.model_config(ablation).get(part) or {}
+        return str(value.get("class_path", "")).rsplit(".", 1)[-1] if isinstance(value, dict) else ""
+
+    def uses_detector(self, ablation: str) -> bool:
+        return self._component(ablation, "backbone") == "FasterRCNNBackbone"
+
+    def monitor(self, ablation: str) -> str:
+        """The val metric that picks the checkpoint: action mF1, or explanation F1_all for a
+        model trained on explanations only (its action head is untrained)."""
+        weight = self.model_config(ablation).get("action_weight", 1.0)
+        return "val/explanation_f1_all" if float(weight) == 0 else "val/action_mf1"
+
+    def scale_args(self, ablation: str) -> list[str]:
+        args = ["--data.root", str(self.data)]
+        if self.demo:
+            args += DEMO_COMMON
+            if self.uses_detector(ablation):
+                args += DEMO_DETECTOR + ["--model.backbone.init_args.weights", self.detector or "null"]
+            elif self._component(ablation, "backbone") == "ResNetBackbone":
+                args += DEMO_RESNET
+            if self._component(ablation, "global_module") == "GlobalModule":
+                args += DEMO_GLOBAL_MODULE
+            if self._component(ablation, "selector") in ("TopKSelector", "LocalSelector"):
+                args += DEMO_SELECTOR
+        elif self.detector and self.uses_detector(ablation):
+            args += ["--model.backbone.init_args.weights", self.detector]
+        if self.epochs is not None:
+            args += ["--trainer.max_epochs", str(self.epochs)]
+        return args
+
+    def feature_args(self, ablation: str) -> list[str]:
+        """``--data.features DIR``: the frozen detector's outputs, computed once (``oia cache``) and
+        read by every run that shares the detector, its weights and the image size. Empty for a
+        trainable backbone, with ``use_cache`` off, or when the cache cannot be built (the run
+        then runs its detector inline; the reason is printed)."""
+        if not self.use_cache or not self.uses_detector(ablation):
+            return []
+        if ablation not in self._caches:
+            args = ["--config", str(self.config_path(ablation)), *self.scale_args(ablation), *self.extra]
+            try:
+                from oia_lightning import cache
+
+                # The first build of the session checks every shard's checksum; later ones their sizes.
+                folder = str(cache.ensure_cache(args, verify=not self._verified, progress=False))
+            except Exception as err:  # noqa: BLE001 - without a cache the run still runs, slower
+                print(f"      feature cache not used for {ablation}: {type(err).__name__}: {err}", flush=True)
+                folder = None
+            if folder is not None:
+                self._verified.add(folder)
+            self._caches[ablation] = ["--data.features", folder] if folder else []
+        return self._caches[ablation]
+
+    def tags(self, ablation: str, seed: int) -> dict[str, str]:
+        tags = {**run_tags(self.suite, ablation, seed), MONITOR_TAG: self.monitor(ablation)}
+        if self.demo or is_synthetic(self.data):
+            tags[DATA_TAG] = "synthetic"
+        return tags
+
+    def common_args(self, ablation: str, seed: int, features: bool = True) -> list[str]:
+        return [
+            "--config", str(self.config_path(ablation)),
+            "--experiment", self.experiment,
+            "--run_name", f"{ablation}-s{seed}",
+            "--tags", json.dumps(self.tags(ablation, seed)),
+            "--seed_everything", str(seed),
+            "--checkpoint_monitor", self.monitor(ablation),
+            *self.scale_args(ablation),
+            *(self.feature_args(ablation) if features else []),
+            *QUIET,
+            *self.extra,
+        ]
+
+    def fit_command(self, ablation: str, seed: int, checkpoint: Path | None = None, features: bool = True) -> list[str]:
+        cmd = ["fit", *self.common_args(ablation, seed, features)]
+        return cmd + (["--ckpt_path", str(checkpoint)] if checkpoint else [])
+
+    def test_command(self, ablation: str, seed: int, checkpoint: Path) -> list[str]:
+        return ["test", *self.common_args(ablation, seed), *TUNED, "--ckpt_path", str(checkpoint)]
+
+    def log_file(self, ablation: str, seed: int) -> Path:
+        return self.log_dir / self.experiment / self.suite / f"{ablation}-s{seed}.log"
+
+
+# The suite lock's file descriptor, inherited by every run's process: a run that outlives its
+# runner (killed with -9) still holds the suite, so no second runner can resume it meanwhile.
+_lock_fd: int | None = None
+
+
+def run_cli(args: list[str], log: Path) -> int:
+    """``oia <args>`` in its own process, its output appended to ``log``; the exit code.
+
+    On Ctrl-C (which the child receives too) or SIGTERM, the child is given time to save its
+    ``last.ckpt`` and mark its run KILLED before the runner stops."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as out:
+        out.write(f"\n$ oia {' '.join(args)}\n")
+        out.flush()
+        env = {**os.environ, "NO_ALBUMENTATIONS_UPDATE": "1"}
+        env.pop(tracking.RUN_ID_ENV, None)  # never join the run of a parent process
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "oia_lightning.cli", *args],
+            stdout=out, stderr=subprocess.STDOUT, env=env, pass_fds=() if _lock_fd is None else (_lock_fd,),
+        )
+        previous = signal.signal(signal.SIGTERM, lambda *_: (proc.terminate(), _raise_interrupt()))
+        try:
+            return proc.wait()
+        except KeyboardInterrupt:
+            try:
+                proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            raise
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _raise_interrupt() -> None:
+    raise KeyboardInterrupt
+
+
+def tail(path: Path, lines: int = 15) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
+    except OSError:
+        return ""
+
+
+@dataclass
+class Outcome:
+    ablation: str
+    seed: int
+    action: str  # skip | test | resume | new | dry-run
+    ok: bool
+    run_id: str | None = None
+    seconds: float = 0.0
+    detail: str = ""
+
+
+def execute(suite: Suite, ablation: str, seed: int, dry_run: bool = False, runner=run_cli) -> Outcome:
+    """Bring one (ablation, seed) to "finished with test metrics", doing only what is missing."""
+    start = time.time()
+    plan = plan_run(find_runs(suite.experiment, suite.suite, ablation, seed))
+    out = Outcome(ablation, seed, plan.action, True, plan.run_id)
+    notes = [f"ignored duplicate runs {', '.join(plan.duplicates)}"] if plan.duplicates else []
+    if dry_run or plan.action == "skip":
+        out.action = plan.action if not dry_run else f"{plan.action} (dry run)"
+        if dry_run and plan.action != "skip":
+            cache = " [+ --data.features <cache>]" if suite.use_cache and suite.uses_detector(ablation) else ""
+            command = suite.fit_command(ablation, seed, plan.checkpoint, features=False) if plan.action != "test" else ["test", "..."]
+            notes.append(f"\n        oia {' '.join(command)}{cache}")
+        out.detail = "; ".join(notes)
+        return out
+    c = tracking.client()
+    for run_id in plan.stale:  # died before its first checkpoint: nothing to continue
+        c.delete_run(run_id)
+        notes.append(f"deleted run {run_id} (no checkpoint)")
+    log = suite.log_file(ablation, seed)
+    run_id, checkpoint = plan.run_id, plan.checkpoint
+    suite.feature_args(ablation)  # build (or check) the shared feature cache before the run's processes
+    if plan.action in ("new", "resume"):
+        code = runner(suite.fit_command(ablation, seed, checkpoint if plan.action == "resume" else None), log)
+        if run_id is None:
+            runs = find_runs(suite.experiment, suite.suite, ablation, seed)
+            run_id = runs[0].info.run_id if runs else None
+        out.run_id = run_id
+        if code != 0 or run_id is None:
+            out.ok = False
+            out.detail = "; ".join(notes + [f"fit failed (exit {code}); log {log}"])
+            out.seconds = time.time() - start
+            return out
+        c.set_tag(run_id, FIT_DONE_TAG, "true")
+        ckpt = tracking.checkpoint_dir(run_id)
+        checkpoint = ckpt / "best.ckpt" if (ckpt / "best.ckpt").is_file() else ckpt / "last.ckpt"
+    code = runner(suite.test_command(ablation, seed, checkpoint), log)
+    out.seconds = time.time() - start
+    if code != 0:
+        out.ok = False
+        notes.append(f"test failed (exit {code}); log {log}")
+    elif not is_done(c.get_run(run_id)):
+        out.ok = False
+        notes.append(f"test ran but run {run_id} has no {DONE_METRIC}; log {log}")
+    if log.is_file() and run_id:
+        try:
+            c.log_artifact(run_id, str(log))
+        except Exception:  # noqa: BLE001 - a missing log artifact must not fail the run
+            pass
+    out.detail = "; ".join(notes)
+    return out
+
+
+# ---------------------------------------------------------------------------- suite
+@contextmanager
+def suite_lock(experiment: str, suite: str):
+    """Hold ``mlruns/.ablations-<experiment>-<suite>.lock`` for the suite's lifetime."""
+    import fcntl
+
+    path = Path("mlruns") / f".ablations-{experiment}-{suite}.lock"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            raise SuiteError(f"another runner of suite {suite!r} (experiment {experiment!r}) is running: {f.read().strip()}") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()}\n")
+        f.flush()
+        global _lock_fd
+        _lock_fd = f.fileno()
+        try:
+            yield
+        finally:
+            # No explicit unlock: closing the file releases the lock once no run's process holds it.
+            _lock_fd = None
+
+
+def is_synthetic(root: Path) -> bool:
+    """Whether ``root`` was written by ``oia data synth`` (its README says so)."""
+    try:
+        return (root / "README.md").read_text(errors="replace").startswith("# Synthetic")
+    except OSError:
+        return False
+
+
+def ensure_demo_data(root: Path) -> None:
+    from oia_lightning.data.bdd_oia import available_splits
+
+    if available_splits(root):
+        return
+    from oia_lightning.data.synthetic import generate
+
+    print(f"Making the synthetic scenes in {root} ...", flush=True)
+    generate(root, **DEMO_SYNTH)
+
+
+def run_suite(suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli) -> list[Outcome]:
+    outcomes = []
+    with suite_lock(suite.experiment, suite.suite):
+        for i, (ablation, seed) in enumerate(jobs, 1):
+            print(f"[{i}/{len(jobs)}] {ablation} seed {seed} ...", flush=True)
+            try:
+                out = execute(suite, ablation, seed, dry_run, runner)
+            except Exception as err:  # noqa: BLE001 - one broken run must not stop the suite
+                out = Outcome(ablation, seed, "error", False, detail=f"{type(err).__name__}: {err}")
+            outcomes.append(out)
+            state = "ok" if out.ok else "FAILED"
+            print(f"      {out.action}: {state} ({out.seconds / 60:.1f} min) run {out.run_id or '-'} {out.detail}", flush=True)
+            if not out.ok and out.detail and "log " in out.detail:
+                print(tail(suite.log_file(ablation, seed)), flush=True)
+    return outcomes
+
+
+def summary(outcomes: list[Outcome], minutes: float) -> str:
+    lines = [f"\nSuite finished in {minutes:.1f} min: {sum(o.ok for o in outcomes)}/{len(outcomes)} runs ok."]
+    lines.append(f"  {'ablation':<20} {'seed':>4}  {'action':<18} {'result':<7} {'min':>5}  run")
+    for o in outcomes:
+        lines.append(f"  {o.ablation:<20} {o.seed:>4}  {o.action:<18} {'ok' if o.ok else 'FAILED':<7} {o.seconds / 60:5.1f}  {o.run_id or '-'}")
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        lines.append("Failed:")
+        lines += [f"  {o.ablation} seed {o.seed}: {o.detail}" for o in failed]
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="oia ablations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--data", default=None, help="BDD-OIA root; without it: demo scale on the synthetic scenes")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--suite", default=None, help="the suite tag (default: 'demo' on the synthetic scenes, else 'main')")
+    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
+    parser.add_argument("--tables", type=int, nargs="+", default=None, help="only these tables (default: 3 4 5 6)")
+    parser.add_argument("--only", nargs="+", default=None, help="only these ablations (config names)")
+    parser.add_argument("--epochs", type=int, default=None, help=f"trainer.max_epochs (demo scale default: {DEMO_EPOCHS})")
+    parser.add_argument("--detector", default=None, help="detector weights file for every detector backbone")
+    parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every run (no feature cache)")
+    parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
+    parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    parser.add_argument("--report-out", default=None, help="report file (default: reports/ablations-<suite>.md)")
+    parser.add_argument("extra", nargs=argparse.REMAINDER, help="after `--`: appended to every run's command line")
+    args = parser.parse_args(argv)
+    if args.extra and args.extra[0] == "--":
+        args.extra = args.extra[1:]
+    return args
+
+
+def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]:
+    demo = args.data is None
+    data = DEMO_DATA if demo else Path(args.data).expanduser()
+    ablations = paper.ablations(tuple(args.tables) if args.tables else None)
+    if args.only:
+        unknown = sorted(set(args.only) - set(paper.ablations()))
+        if unknown:
+            raise SuiteError(f"unknown ablation(s) {', '.join(unknown)}; the suite's are {', '.join(paper.ablations())}")
+        ablations = [a for a in ablations if a in args.only]
+    name = args.suite or ("demo" if demo else "main")
+    if not name or any(ch in name for ch in "'\"`\\") or name != name.strip():
+        raise SuiteError(f"--suite {name!r}: use a name without quotes, backslashes or surrounding spaces")
+    suite = Suite(
+        suite=name,
+        experiment=args.experiment,
+        data=data,
+        demo=demo,
+        epochs=args.epochs if args.epochs is not None else (DEMO_EPOCHS if demo else None),
+        detector=args.detector,
+        extra=list(args.extra),
+        use_cache=not args.no_cache,
+    )
+    missing = [a for a in ablations if not suite.config_path(a).is_file()]
+    if missing:
+        raise SuiteError(f"no config for {', '.join(missing)} in {suite.configs}/ (run from the repository root)")
+    return suite, [(a, s) for a in ablations for s in args.seeds]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        suite, jobs = build_suite(args)
+        if suite.demo and not args.dry_run:
+            ensure_demo_data(suite.data)
+        print(f"Suite {suite.suite!r}: {len(jobs)} runs into experiment {suite.experiment!r} of {tracking.tracking_uri()}", flush=True)
+        start = time.time()
+        outcomes = run_suite(suite, jobs, args.dry_run)
+    except SuiteError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("\nInterrupted: the run in progress kept its last checkpoint. Run the same command again to "
+              "continue; finished runs are skipped.", file=sys.stderr)
+        return 130
+    print(summary(outcomes, (time.time() - start) / 60), flush=True)
+    if not args.no_report and not args.dry_run:
+        from oia_lightning import report
+
+        out = args.report_out or f"reports/ablations-{suite.suite}.md"
+        report.main(["--experiment", suite.experiment, "--suite", suite.suite, "--out", out])
+    return 0 if all(o.ok for o in outcomes) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,115 @@
+"""The paper's experiments (Tables 3-6): which config makes each row, and the published numbers.
+
+Every row names an *ablation*: a config in ``configs/`` (``configs/<ablation>.yaml``). The suite
+runner trains each ablation once per seed; a row that appears in several tables (the full model,
+``top10``) reuses the same runs. lambda = 1 in Table 3 *is* the full model (``configs/lambda_1.yaml``
+equals ``configs/top10.yaml``), so its row shows the ``top10`` runs.
+
+The published numbers are the paper's test-split results (facts sheet, section 4), on the real
+BDD-OIA data; ``None`` where the paper prints none.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+#: Report columns: (heading, metric name after ``test/``).
+COLUMNS: tuple[tuple[str, str], ...] = (
+    ("F", "action_f1_forward"),
+    ("S", "action_f1_stop"),
+    ("L", "action_f1_left"),
+    ("R", "action_f1_right"),
+    ("act mF1", "action_mf1"),
+    ("act F1_all", "action_f1_all"),
+    ("expl mF1", "explanation_mf1"),
+    ("expl F1_all", "explanation_f1_all"),
+)
+COLUMN_NAMES = tuple(c for c, _ in COLUMNS)
+
+
+def _scores(*values: float | None) -> dict[str, float | None]:
+    if len(values) != len(COLUMNS):
+        raise ValueError(f"expected {len(COLUMNS)} values, got {len(values)}")
+    return dict(zip(COLUMN_NAMES, values, strict=True))
+
+
+@dataclass(frozen=True)
+class Row:
+    label: str  # the paper's row name
+    ablation: str  # the config that makes it
+    paper: dict[str, float | None]  # column -> published value
+
+
+@dataclass(frozen=True)
+class Table:
+    number: int
+    title: str
+    rows: tuple[Row, ...]
+    note: str = ""
+
+
+_ = None
+FULL = _scores(0.829, 0.781, 0.630, 0.634, 0.718, 0.734, 0.208, 0.422)
+
+TABLES: tuple[Table, ...] = (
+    Table(
+        3,
+        "Explanation-loss weight lambda on the full model",
+        (
+            Row("lambda = 0", "lambda_0", _scores(0.783, 0.758, 0.419, 0.568, 0.632, 0.675, _, _)),
+            Row("lambda = 0.01", "lambda_0.01", _scores(0.819, 0.760, 0.504, 0.605, 0.672, 0.696, _, 0.329)),
+            Row("lambda = 0.1", "lambda_0.1", _scores(0.784, 0.769, 0.562, 0.627, 0.686, 0.709, _, 0.371)),
+            Row("lambda = 1 (full model)", "top10", {**FULL, "expl mF1": None}),
+            Row("lambda = inf (explanations only)", "lambda_inf", _scores(_, _, _, _, _, _, _, 0.418)),
+        ),
+        "The paper reports no explanation mF1 in this table. lambda = 0 trains no explanations and "
+        "lambda = inf no actions, so those columns of those rows measure an untrained head.",
+    ),
+    Table(
+        4,
+        "Local and global branches, and the object selector",
+        (
+            Row("only local branch", "local_only", _scores(0.760, 0.649, 0.413, 0.473, 0.574, 0.605, 0.139, 0.351)),
+            Row("only global branch", "global_only", _scores(0.820, 0.777, 0.499, 0.621, 0.679, 0.704, 0.206, 0.419)),
+            Row("random selection", "random10", _scores(0.823, 0.778, 0.499, 0.637, 0.685, 0.709, 0.197, 0.413)),
+            Row("top-5", "top5", _scores(0.821, 0.768, 0.617, 0.625, 0.708, 0.720, 0.212, 0.416)),
+            Row("top-10 (full model)", "top10", FULL),
+        ),
+    ),
+    Table(
+        5,
+        "Comparison with the baselines",
+        (
+            Row("ResNet-101 baseline", "baseline_resnet101", _scores(0.755, 0.607, 0.098, 0.108, 0.392, 0.601, 0.180, 0.331)),
+            Row("local selector (Wang et al. 2019)", "local_selector", _scores(0.810, 0.762, 0.600, 0.624, 0.699, 0.711, 0.196, 0.406)),
+            Row("full model (top-10)", "top10", FULL),
+        ),
+    ),
+    Table(
+        6,
+        "Single action (softmax) vs multiple actions",
+        (
+            Row("single action", "single_action", _scores(0.791, 0.636, 0.133, 0.261, 0.455, 0.715, _, _)),
+            Row("multiple actions (full model)", "top10", _scores(0.795, 0.680, 0.522, 0.594, 0.648, 0.665, _, _)),
+        ),
+        "The paper's Table 6 is on the images with BDD100K IMU labels (11,236 train / 3,249 test), "
+        "hence its multiple-action row differs from Table 4's. The single-action prediction (the "
+        "softmax's argmax, one action) is scored against the multi-label truth.",
+    ),
+)
+
+
+def table(number: int) -> Table:
+    for t in TABLES:
+        if t.number == number:
+            return t
+    raise KeyError(f"no Table {number}; the paper's tables here are {', '.join(str(t.number) for t in TABLES)}")
+
+
+def ablations(numbers: tuple[int, ...] | None = None) -> list[str]:
+    """The distinct ablations of the given tables (all by default), in table order."""
+    out: list[str] = []
+    for t in TABLES:
+        if numbers is None or t.number in numbers:
+            out += [r.ablation for r in t.rows if r.ablation not in out]
+    return out

@@ -1,0 +1,286 @@
+"""``oia report``: the paper's Tables 3-6 from the MLflow runs of an ablation suite.
+
+    oia report [--experiment NAME] [--suite NAME] [--tables 3 4 5 6] [--out FILE.md] [--no-log]
+
+One row per config: F, S, L, R (per-action F1), action mF1 and F1_all, explanation mF1 and
+F1_all, as mean +- sample standard deviation over the finished seeds, with the number of seeds;
+under it the paper's published number and the difference (ours - paper). Runs that are not
+finished (no test metrics) and seeds missing from a config are flagged. A second set of tables
+shows the same runs with per-class thresholds tuned on val (``test_tuned/...``).
+
+The Markdown goes to stdout and to ``--out`` (with a ``.csv`` of the same numbers beside it); it
+is also logged as ``report.md`` / ``report.csv`` of one summary run per suite (tagged
+``oia.kind = summary``), which is reused each time the report is made again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from oia_lightning import paper, tracking
+from oia_lightning.ablations import (
+    ABLATION_TAG,
+    DATA_TAG,
+    DEFAULT_EXPERIMENT,
+    KIND_TAG,
+    MONITOR_TAG,
+    SEED_TAG,
+    SUITE_TAG,
+    find_runs,
+    is_done,
+    search,
+)
+from oia_lightning.labels import SINGLE_ACTION_RULE
+
+METRIC_SETS = {
+    "test": "threshold 0.5 for every label (the paper's protocol)",
+    "test_tuned": "per-class thresholds tuned on val (each maximising that class's F1 on val), applied to test",
+}
+
+
+class ReportError(Exception):
+    """Nothing to report (no such experiment or suite); the message says what exists."""
+
+
+@dataclass
+class Cell:
+    values: list[float]
+    paper: float | None
+
+    @property
+    def mean(self) -> float | None:
+        return statistics.fmean(self.values) if self.values else None
+
+    @property
+    def std(self) -> float | None:
+        return statistics.stdev(self.values) if len(self.values) > 1 else None
+
+    @property
+    def delta(self) -> float | None:
+        return None if self.mean is None or self.paper is None else self.mean - self.paper
+
+
+@dataclass
+class RowResult:
+    row: paper.Row
+    seeds: list[str]  # finished seeds
+    cells: dict[str, Cell]
+    flags: list[str] = field(default_factory=list)
+
+
+def _fmt(x: float | None, signed: bool = False) -> str:
+    if x is None:
+        return "–"
+    return f"{x:+.3f}" if signed else f"{x:.3f}"
+
+
+def _mean_std(cell: Cell) -> str:
+    if cell.mean is None:
+        return "–"
+    return _fmt(cell.mean) if cell.std is None else f"{cell.mean:.3f} ± {cell.std:.3f}"
+
+
+def _seed_key(seed: str) -> tuple[int, str]:
+    return (int(seed), seed) if seed.lstrip("-").isdigit() else (sys.maxsize, seed)
+
+
+def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: str = "test") -> RowResult:
+    """Aggregate the runs of ``row.ablation`` (finished ones only) into one table row."""
+    mine = [r for r in runs if r.data.tags.get(ABLATION_TAG) == row.ablation]
+    finished: dict[str, object] = {}
+    flags = []
+    for r in sorted(mine, key=lambda r: r.info.start_time or 0, reverse=True):
+        seed = r.data.tags.get(SEED_TAG, "?")
+        if is_done(r):
+            if seed in finished:
+                flags.append(f"seed {seed}: duplicate finished run {r.info.run_id} ignored")
+            else:
+                finished[seed] = r
+    for r in mine:
+        seed = r.data.tags.get(SEED_TAG, "?")
+        if not is_done(r) and seed not in finished:
+            flags.append(f"seed {seed}: unfinished ({r.info.status}, no test metrics), run {r.info.run_id}")
+    present = {r.data.tags.get(SEED_TAG, "?") for r in mine}
+    missing = [s for s in expected_seeds if s not in present]
+    if missing:
+        flags.append(f"seed{'s' if len(missing) > 1 else ''} {', '.join(missing)}: missing (no run)")
+    cells = {}
+    for column, metric in paper.COLUMNS:
+        values = [r.data.metrics[f"{prefix}/{metric}"] for r in finished.values() if f"{prefix}/{metric}" in r.data.metrics]
+        cells[column] = Cell(values, row.paper.get(column))
+    return RowResult(row, sorted(finished, key=_seed_key), cells, flags)
+
+
+def markdown_table(results: list[RowResult], with_paper: bool = True) -> str:
+    header = ["config", "n", *paper.COLUMN_NAMES]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for res in results:
+        n = f"{len(res.seeds)}" + (" ⚠" if res.flags else "")
+        lines.append(f"| {res.row.label} (`{res.row.ablation}`) | {n} | " + " | ".join(_mean_std(res.cells[c]) for c in paper.COLUMN_NAMES) + " |")
+        if with_paper:
+            lines.append("| *paper* | | " + " | ".join(_fmt(res.cells[c].paper) for c in paper.COLUMN_NAMES) + " |")
+            lines.append("| *ours − paper* | | " + " | ".join(_fmt(res.cells[c].delta, signed=True) for c in paper.COLUMN_NAMES) + " |")
+    return "\n".join(lines)
+
+
+def csv_rows(table: paper.Table, results: list[RowResult], prefix: str) -> list[dict]:
+    out = []
+    for res in results:
+        rec = {"metrics": prefix, "table": table.number, "row": res.row.label, "ablation": res.row.ablation,
+               "n_seeds": len(res.seeds), "seeds": " ".join(res.seeds), "flags": "; ".join(res.flags)}
+        for c in paper.COLUMN_NAMES:
+            cell = res.cells[c]
+            rec.update({f"{c} mean": cell.mean, f"{c} std": cell.std, f"{c} paper": cell.paper, f"{c} delta": cell.delta})
+        out.append(rec)
+    return out
+
+
+def _suites(experiment: str) -> list[str]:
+    runs = find_all(experiment)
+    newest = sorted(runs, key=lambda r: r.info.start_time or 0, reverse=True)
+    names: list[str] = []
+    for r in newest:
+        s = r.data.tags.get(SUITE_TAG)
+        if s and s not in names:
+            names.append(s)
+    return names
+
+
+def find_all(experiment: str) -> list:
+    """Every suite run of ``experiment`` (the summary runs left out)."""
+    if tracking.client().get_experiment_by_name(experiment) is None:
+        raise ReportError(f"no experiment {experiment!r} in {tracking.tracking_uri()}; run `make ablations` first")
+    return [r for r in search(experiment) if SUITE_TAG in r.data.tags and r.data.tags.get(KIND_TAG) != "summary"]
+
+
+@dataclass
+class Report:
+    markdown: str
+    csv: str
+
+
+def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = None) -> Report:
+    runs = find_runs(experiment, suite)
+    if not runs:
+        known = _suites(experiment)
+        raise ReportError(f"no runs of suite {suite!r} in experiment {experiment!r}; suites there: {', '.join(known) or 'none'}")
+    seeds = sorted({r.data.tags.get(SEED_TAG, "?") for r in runs}, key=_seed_key)
+    synthetic = any(r.data.tags.get(DATA_TAG) == "synthetic" for r in runs)
+    roots = sorted({r.data.params.get("data.root", "?") for r in runs})
+    monitors = sorted({r.data.tags.get(MONITOR_TAG, "val/action_mf1") for r in runs})
+    labels_files = sorted({r.data.params.get("data.single_action_labels", "None") for r in runs if r.data.tags.get(ABLATION_TAG) == "single_action"})
+    commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:10] for r in runs})
+    done = [r for r in runs if is_done(r)]
+    minutes = sum(((r.info.end_time or r.info.start_time) - r.info.start_time) for r in runs if r.info.start_time) / 6e4
+    run_time = f"{minutes:.0f} min" if minutes < 120 else f"{minutes / 60:.1f} h"
+
+    md = [f"# The paper's tables: suite `{suite}`", ""]
+    md.append(f"Experiment `{experiment}` in `{tracking.tracking_uri()}`; {len(done)} of {len(runs)} runs finished, "
+              f"seeds {', '.join(seeds)}; {run_time} of run time in all; commit(s) {', '.join(commits)}; data {', '.join(roots)}.")
+    md.append("")
+    if synthetic:
+        md.append("> **Synthetic data.** These runs are on the project's procedurally drawn scenes, not on BDD-OIA: "
+                  "the scenes, their label rules, the image size, the models' scale and the training budget all differ "
+                  "from the paper's. The paper's numbers are shown for reference only; a difference from them says "
+                  "nothing about the reproduction of the paper.")
+        md.append("")
+    md.append(f"**Protocol.** Every number is on the **test** split, evaluated once per run with the checkpoint of the "
+              f"epoch with the best {' / '.join(f'`{m}`' for m in monitors)} on **val** (the explanations-only model is "
+              f"picked by `val/explanation_f1_all`). Each cell: mean ± sample standard deviation over the finished "
+              f"seeds (n); one seed shows no ±. Under each row, *paper*: the paper's published test result "
+              f"(real BDD-OIA, CVPR 2020), and *ours − paper*. ⚠: some seeds unfinished or missing (listed under the table).")
+    md.append("")
+    csv_records: list[dict] = []
+    wanted = [t for t in paper.TABLES if tables is None or t.number in tables]
+    for prefix, what in METRIC_SETS.items():
+        if prefix != "test":
+            md += [f"## With thresholds tuned on val (`{prefix}/...`)", "", f"Same runs and checkpoints; {what}.", ""]
+        for table in wanted:
+            results = [row_result(row, runs, seeds, prefix) for row in table.rows]
+            csv_records += csv_rows(table, results, prefix)
+            md.append(f"{'##' if prefix == 'test' else '###'} Table {table.number}: {table.title}")
+            md.append("")
+            md.append(markdown_table(results, with_paper=prefix == "test"))
+            md.append("")
+            if prefix == "test":
+                notes = [table.note] if table.note else []
+                if table.number == 6:
+                    source = ", ".join(f for f in labels_files if f != "None")
+                    notes.append(f"Single-action labels: from {source}." if source else
+                                 f"Single-action labels: no label file; derived from the multi-label vectors by the rule: {SINGLE_ACTION_RULE}.")
+                md += [f"*{n}*" for n in notes] + ([""] if notes else [])
+            flags = [f"- `{r.row.ablation}` {f}" for r in results for f in r.flags]
+            if flags and prefix == "test":
+                md += ["Unfinished or missing:", *dict.fromkeys(flags), ""]
+    buf = io.StringIO()
+    if csv_records:
+        writer = csv.DictWriter(buf, fieldnames=list(csv_records[0]))
+        writer.writeheader()
+        writer.writerows(csv_records)
+    return Report("\n".join(md).rstrip() + "\n", buf.getvalue())
+
+
+def summary_run(experiment: str, suite: str) -> str:
+    """The id of the suite's one summary run (made the first time)."""
+    c = tracking.client()
+    exp_id = tracking.get_or_create_experiment(experiment)
+    found = c.search_runs([exp_id], f"tags.{SUITE_TAG} = '{suite}' and tags.`{KIND_TAG}` = 'summary'", max_results=1,
+                          order_by=["attributes.start_time ASC"])
+    if found:
+        return found[0].info.run_id
+    return tracking.create_run(experiment, f"report-{suite}", {SUITE_TAG: suite, KIND_TAG: "summary"})
+
+
+def log_report(experiment: str, suite: str, report: Report) -> str:
+    c = tracking.client()
+    run_id = summary_run(experiment, suite)
+    c.log_text(run_id, report.markdown, "report.md")
+    c.log_text(run_id, report.csv, "report.csv")
+    c.set_tag(run_id, "report.updated", time.strftime("%Y-%m-%d %H:%M:%S"))
+    c.set_terminated(run_id, "FINISHED")
+    return run_id
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="oia report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
+    parser.add_argument("--suite", default=None, help="suite tag (default: the suite of the newest run)")
+    parser.add_argument("--tables", type=int, nargs="+", default=None, help="only these tables (default: all)")
+    parser.add_argument("--out", default=None, help="also write the Markdown here (and a .csv beside it)")
+    parser.add_argument("--no-log", action="store_true", help="do not log the report to the suite's summary run")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        suite = args.suite
+        if suite is None:
+            suites = _suites(args.experiment)
+            if not suites:
+                raise ReportError(f"experiment {args.experiment!r} has no suite runs; run `make ablations` first")
+            suite = suites[0]
+            if len(suites) > 1:
+                print(f"(suite {suite!r}, the newest; others: {', '.join(suites[1:])}; pick one with --suite)", file=sys.stderr)
+        report = build_report(args.experiment, suite, tuple(args.tables) if args.tables else None)
+    except ReportError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(report.markdown)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(report.markdown)
+        out.with_suffix(".csv").write_text(report.csv)
+        print(f"Written {out} and {out.with_suffix('.csv')}", file=sys.stderr)
+    if not args.no_log:
+        run_id = log_report(args.experiment, suite, report)
+        print(f"Logged as report.md of run {run_id} (suite {suite!r}, experiment {args.experiment!r})", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,220 @@
+"""The suite runner's resume/skip logic on hand-made MLflow runs (no training), and one real
+end-to-end smoke suite of two configs (slow)."""
+
+from __future__ import annotations
+
+import json
+import uuid
+from pathlib import Path
+
+import pytest
+from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
+
+from oia_lightning import ablations, tracking
+from oia_lightning.ablations import FIT_DONE_TAG, Suite, execute, plan_run, run_suite, suite_lock
+
+
+def _experiment() -> str:
+    return f"abl-{uuid.uuid4().hex[:8]}"
+
+
+def _run(experiment, ablation, seed, status="FINISHED", metrics=(), checkpoints=(), tags=None, suite="s"):
+    """A hand-made run of the suite, with empty checkpoint files where asked."""
+    c = tracking.client()
+    run_id = tracking.create_run(experiment, None, {**ablations.run_tags(suite, ablation, seed), **(tags or {})})
+    for key in metrics:
+        c.log_metric(run_id, key, 0.5)
+    folder = tracking.checkpoint_dir(run_id)
+    for name in checkpoints:
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_bytes(b"")
+    if status != "RUNNING":
+        c.set_terminated(run_id, status)
+    return run_id
+
+
+class FakeCLI:
+    """Stands in for `oia fit` / `oia test` processes: records the calls and leaves in MLflow
+    what the real ones would (a run with checkpoints after fit, test metrics after test)."""
+
+    def __init__(self, experiment, fail=()):
+        self.experiment = experiment
+        self.calls: list[tuple[str, str, str | None]] = []  # (subcommand, run_name, ckpt_path)
+        self.fail = set(fail)
+
+    def __call__(self, args, log):
+        sub = args[0]
+        name = args[args.index("--run_name") + 1]
+        ckpt = args[args.index("--ckpt_path") + 1] if "--ckpt_path" in args else None
+        self.calls.append((sub, name, ckpt))
+        if (sub, name) in self.fail:
+            return 1
+        c = tracking.client()
+        if sub == "fit":
+            if ckpt is None:
+                tags = json.loads(args[args.index("--tags") + 1])
+                run_id = tracking.create_run(self.experiment, name, tags)
+            else:
+                run_id = self._run_of(ckpt)
+            folder = tracking.checkpoint_dir(run_id)
+            folder.mkdir(parents=True, exist_ok=True)
+            for f in ("best.ckpt", "last.ckpt"):
+                (folder / f).write_bytes(b"")
+        else:
+            run_id = self._run_of(ckpt)
+            c.log_metric(run_id, ablations.DONE_METRIC, 0.7)
+        c.set_terminated(run_id, "FINISHED")
+        return 0
+
+    def _run_of(self, ckpt):
+        for r in ablations.search(self.experiment):
+            if Path(ckpt).parent == tracking.checkpoint_dir(r.info.run_id):
+                return r.info.run_id
+        raise AssertionError(f"no run owns {ckpt}")
+
+
+def _suite(experiment, tmp_path):
+    return Suite(suite="s", experiment=experiment, data=tmp_path, demo=False, configs=CONFIGS, log_dir=tmp_path / "logs")
+
+
+def test_plan_from_hand_made_runs(mlflow_store, in_tmp_cwd):
+    exp = _experiment()
+    done = _run(exp, "top10", 0, metrics=[ablations.DONE_METRIC])
+    assert plan_run(ablations.find_runs(exp, "s", "top10", 0)) .action == "skip"
+
+    fitted = _run(exp, "top10", 1, checkpoints=["best.ckpt", "last.ckpt"], tags={FIT_DONE_TAG: "true"})
+    plan = plan_run(ablations.find_runs(exp, "s", "top10", 1))
+    assert (plan.action, plan.run_id, plan.checkpoint.name) == ("test", fitted, "best.ckpt")
+
+    killed = _run(exp, "top10", 2, status="KILLED", checkpoints=["last.ckpt"])
+    dead = _run(exp, "top10", 2, status="RUNNING")  # newer, died before any checkpoint
+    plan = plan_run(ablations.find_runs(exp, "s", "top10", 2))
+    assert (plan.action, plan.run_id, plan.checkpoint.name, plan.stale) == ("resume", killed, "last.ckpt", [dead])
+
+    # A FINISHED run without test metrics and without the fit-done mark was cut off between fit
+    # and test: continue it from last.ckpt (a no-op fit) rather than trusting it.
+    cut = _run(exp, "top5", 0, checkpoints=["best.ckpt", "last.ckpt"])
+    assert plan_run(ablations.find_runs(exp, "s", "top5", 0)).action == "resume"
+
+    failed = _run(exp, "top5", 1, status="FAILED")
+    plan = plan_run(ablations.find_runs(exp, "s", "top5", 1))
+    assert (plan.action, plan.stale) == ("new", [failed])
+    assert plan_run([]).action == "new"
+    # another suite's runs are not this one's
+    assert ablations.find_runs(exp, "other") == [] and {done, cut} <= {r.info.run_id for r in ablations.find_runs(exp, "s")}
+
+
+def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
+    exp = _experiment()
+    done = _run(exp, "top10", 0, metrics=[ablations.DONE_METRIC])
+    fitted = _run(exp, "top10", 1, checkpoints=["best.ckpt", "last.ckpt"], tags={FIT_DONE_TAG: "true"})
+    killed = _run(exp, "top5", 0, status="KILLED", checkpoints=["last.ckpt"])
+    dead = _run(exp, "top5", 1, status="RUNNING")
+    cli = FakeCLI(exp, fail={("fit", "lambda_0-s0")})
+    suite = _suite(exp, in_tmp_cwd)
+    jobs = [(a, s) for a in ("top10", "top5", "lambda_0") for s in (0, 1)]
+    outcomes = run_suite(suite, jobs, runner=cli)
+
+    by_job = {(o.ablation, o.seed): o for o in outcomes}
+    assert [o.action for o in outcomes] == ["skip", "test", "resume", "new", "new", "new"]
+    killed_ckpt = str(tracking.checkpoint_dir(killed) / "last.ckpt")
+    assert cli.calls[:3] == [
+        ("test", "top10-s1", str(tracking.checkpoint_dir(fitted) / "best.ckpt")),
+        ("fit", "top5-s0", killed_ckpt),  # continued from its last checkpoint, same run
+        ("test", "top5-s0", str(tracking.checkpoint_dir(killed) / "best.ckpt")),
+    ]
+    assert by_job["top10", 0].run_id == done and by_job["top10", 1].run_id == fitted and by_job["top5", 0].run_id == killed
+    # the failing fit is reported; the suite went on to the next run
+    assert not by_job["lambda_0", 0].ok and "fit failed" in by_job["lambda_0", 0].detail
+    assert by_job["lambda_0", 1].ok and cli.calls[-1][:2] == ("test", "lambda_0-s1")
+    # the dead run without a checkpoint was replaced, not duplicated
+    assert dead not in {r.info.run_id for r in ablations.search(exp)}
+    for ablation, seed in [("top10", 0), ("top10", 1), ("top5", 0), ("top5", 1), ("lambda_0", 1)]:
+        runs = ablations.find_runs(exp, "s", ablation, seed)
+        assert len(runs) == 1 and ablations.is_done(runs[0]), (ablation, seed)
+
+    # Re-running: everything finished is skipped; only the failed one is retried (its dead run replaced).
+    cli2 = FakeCLI(exp)
+    again = run_suite(suite, jobs, runner=cli2)
+    assert [o.action for o in again] == ["skip"] * 4 + ["new", "skip"]
+    assert [c[:2] for c in cli2.calls] == [("fit", "lambda_0-s0"), ("test", "lambda_0-s0")]
+    assert all(len(ablations.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
+
+
+def test_fit_done_is_marked_and_test_failure_reported(mlflow_store, in_tmp_cwd):
+    exp = _experiment()
+    cli = FakeCLI(exp, fail={("test", "top10-s0")})
+    out = execute(_suite(exp, in_tmp_cwd), "top10", 0, runner=cli)
+    assert not out.ok and "test failed" in out.detail
+    run = tracking.client().get_run(out.run_id)
+    assert run.data.tags[FIT_DONE_TAG] == "true"
+    # next time only the test is run
+    cli2 = FakeCLI(exp)
+    out = execute(_suite(exp, in_tmp_cwd), "top10", 0, runner=cli2)
+    assert out.ok and [c[0] for c in cli2.calls] == ["test"]
+
+
+def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
+    suite = Suite(suite="s", experiment="e", data=tmp_path, demo=True, epochs=2, detector="det.pt",
+                  extra=["--trainer.limit_train_batches", "2"], configs=CONFIGS)
+    fit = suite.fit_command("top5", 3)
+    assert fit[0] == "fit" and fit[-2:] == ["--trainer.limit_train_batches", "2"]  # EXTRA last: it wins
+    tags = json.loads(fit[fit.index("--tags") + 1])
+    assert tags == {"suite": "s", "ablation": "top5", "seed": "3", "checkpoint_monitor": "val/action_mf1", "data": "synthetic"}
+    assert fit[fit.index("--seed_everything") + 1] == "3"
+    assert fit[fit.index("--model.backbone.init_args.weights") + 1] == "det.pt"
+    assert fit[fit.index("--trainer.max_epochs") + 1] == "2"
+    # the ResNet baseline gets the small ResNet, not the detector's arguments
+    base = suite.fit_command("baseline_resnet101", 0)
+    assert base[base.index("--model.backbone.init_args.architecture") + 1] == "resnet18"
+    # explanations only: the checkpoint is picked on explanations
+    inf = suite.fit_command("lambda_inf", 0)
+    assert inf[inf.index("--checkpoint_monitor") + 1] == "val/explanation_f1_all"
+    test = suite.test_command("top5", 3, Path("x/best.ckpt"))
+    assert test[0] == "test" and test[-2:] == ["--ckpt_path", "x/best.ckpt"] and any("ValTunedThresholds" in a for a in test)
+
+
+def test_one_runner_per_suite(in_tmp_cwd):
+    with suite_lock("e", "s"):
+        with pytest.raises(ablations.SuiteError, match="another runner"):
+            with suite_lock("e", "s"):
+                pass
+        with suite_lock("e", "other"):  # another suite may run beside it
+            pass
+    with suite_lock("e", "s"):  # released
+        pass
+
+
+def test_tables_cover_the_paper_and_configs_exist():
+    names = ablations.paper.ablations()
+    assert names[:5] == ["lambda_0", "lambda_0.01", "lambda_0.1", "top10", "lambda_inf"]
+    assert {"local_only", "global_only", "random10", "top5", "baseline_resnet101", "local_selector", "single_action"} <= set(names)
+    assert len(names) == len(set(names)) == 12  # top10 is trained once for the four tables
+    assert all((CONFIGS / f"{n}.yaml").is_file() for n in names)
+
+
+@pytest.mark.slow
+def test_real_smoke_suite_of_two_configs(tiny_root, mlflow_store, in_tmp_cwd):
+    """Two real configs, one seed, one epoch of two batches, through `oia fit` / `oia test`
+    processes; then the same suite again: nothing is recomputed."""
+    from oia_lightning import report
+
+    exp = _experiment()
+    extra = [*TINY_DETECTOR, *TINY_DATA, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2"]
+    suite = Suite(suite="smoke", experiment=exp, data=tiny_root, demo=False, extra=extra, configs=CONFIGS,
+                  log_dir=in_tmp_cwd / "logs", use_cache=False)
+    jobs = [("top10", 0), ("single_action", 0)]
+    outcomes = run_suite(suite, jobs)
+    assert all(o.ok for o in outcomes), [o.detail for o in outcomes]
+    for o in outcomes:
+        run = tracking.client().get_run(o.run_id)
+        assert run.info.status == "FINISHED"
+        m = run.data.metrics
+        assert {"val/action_mf1", "test/action_mf1", "test/explanation_f1_all", "test_tuned/action_mf1"} <= set(m)
+        assert run.data.params["model.selector.k"] == "10" and run.data.tags["seed"] == "0"
+    assert tracking.client().get_run(outcomes[1].run_id).data.params["model.action_loss"] == "softmax"
+
+    again = run_suite(suite, jobs)
+    assert [o.action for o in again] == ["skip", "skip"] and [o.run_id for o in again] == [o.run_id for o in outcomes]
+    md = report.build_report(exp, "smoke").markdown
+    assert "Table 6" in md and "single action (`single_action`) | 1 |" in md

@@ -1,0 +1,110 @@
+"""`oia report` from a hand-built MLflow store of known metric values: mean, std and delta exact."""
+
+from __future__ import annotations
+
+import csv
+import io
+import statistics
+import uuid
+
+import pytest
+
+from oia_lightning import ablations, paper, report, tracking
+from oia_lightning.paper import COLUMNS
+
+
+def _run(exp, ablation, seed, values=None, status="FINISHED", suite="known", tags=None):
+    c = tracking.client()
+    run_id = tracking.create_run(exp, f"{ablation}-s{seed}", {**ablations.run_tags(suite, ablation, seed), **(tags or {})})
+    for key, value in (values or {}).items():
+        c.log_metric(run_id, key, value)
+    c.log_param(run_id, "data.root", "data/synthetic")
+    if status != "RUNNING":
+        c.set_terminated(run_id, status)
+    return run_id
+
+
+def _metrics(base: float, prefix: str = "test") -> dict[str, float]:
+    """Every report column, column i at base + i / 100."""
+    return {f"{prefix}/{metric}": base + i / 100 for i, (_, metric) in enumerate(COLUMNS)}
+
+
+@pytest.fixture(scope="module")
+def store(mlflow_store, tmp_path_factory):
+    exp = f"report-{uuid.uuid4().hex[:8]}"
+    synthetic = {"data": "synthetic"}
+    for seed, base in enumerate((0.50, 0.60, 0.70)):  # top10: 3 seeds
+        _run(exp, "top10", seed, {**_metrics(base), **_metrics(base + 0.05, "test_tuned")}, tags=synthetic)
+    _run(exp, "top5", 0, _metrics(0.40), tags=synthetic)
+    _run(exp, "top5", 1, _metrics(0.42), tags=synthetic)
+    _run(exp, "top5", 2, {"val/action_mf1": 0.3}, status="KILLED", tags=synthetic)  # unfinished
+    _run(exp, "local_only", 0, _metrics(0.30), tags=synthetic)  # seeds 1 and 2 missing
+    _run(exp, "top10", 0, _metrics(0.99), suite="other")  # another suite: never mixed in
+    return exp
+
+
+def test_report_values_are_exact(store):
+    rep = report.build_report(store, "known")
+    rows = list(csv.DictReader(io.StringIO(rep.csv)))
+    full = next(r for r in rows if r["metrics"] == "test" and r["table"] == "4" and r["ablation"] == "top10")
+    assert full["n_seeds"] == "3" and full["seeds"] == "0 1 2" and full["flags"] == ""
+    for i, (column, _) in enumerate(COLUMNS):
+        values = [0.50 + i / 100, 0.60 + i / 100, 0.70 + i / 100]
+        mean, std = statistics.fmean(values), statistics.stdev(values)
+        assert float(full[f"{column} mean"]) == pytest.approx(mean, abs=1e-12)
+        assert float(full[f"{column} std"]) == pytest.approx(std, abs=1e-12)
+        published = paper.table(4).rows[-1].paper[column]
+        assert float(full[f"{column} paper"]) == published
+        assert float(full[f"{column} delta"]) == pytest.approx(mean - published, abs=1e-12)
+
+    md = rep.markdown
+    # act mF1 is column 4: seeds 0.54, 0.64, 0.74 -> 0.640 +- 0.100; paper 0.718 -> -0.078
+    assert "| top-10 (full model) (`top10`) | 3 | 0.600 ± 0.100 | 0.610 ± 0.100 | 0.620 ± 0.100 | 0.630 ± 0.100 | 0.640 ± 0.100 |" in md
+    assert "| *paper* | | 0.829 | 0.781 | 0.630 | 0.634 | 0.718 | 0.734 | 0.208 | 0.422 |" in md
+    assert "| *ours − paper* | | -0.229 | -0.171 | -0.010 | -0.004 | -0.078 | -0.084 | +0.452 | +0.248 |" in md
+    # a row without a published number shows a dash, not a difference
+    assert "| *paper* | | – | – | – | – | – | – | – | 0.418 |" in md
+
+
+def test_unfinished_and_missing_are_flagged(store):
+    rep = report.build_report(store, "known")
+    md = rep.markdown
+    assert "| top-5 (`top5`) | 2 ⚠ | 0.410 ± 0.014 |" in md  # the KILLED seed is not averaged in
+    assert "`top5` seed 2: unfinished (KILLED, no test metrics)" in md
+    assert "`local_only` seeds 1, 2: missing (no run)" in md
+    assert "| only local branch (`local_only`) | 1 ⚠ | 0.300 |" in md  # one seed: no std
+    assert "`lambda_0` seeds 0, 1, 2: missing (no run)" in md  # a config of the tables with no run at all
+    assert "| lambda = 0 (`lambda_0`) | 0 ⚠ | – |" in md
+
+
+def test_report_states_protocol_data_and_tuned_thresholds(store):
+    md = report.build_report(store, "known").markdown
+    assert "Synthetic data." in md and "for reference only" in md
+    assert "**test** split" in md and "best `val/action_mf1` on **val**" in md
+    assert "derived from the multi-label vectors by the rule" in md  # Table 6's single action
+    for number in (3, 4, 5, 6):
+        assert f"## Table {number}:" in md and f"### Table {number}:" in md
+    tuned = md.split("With thresholds tuned on val")[1]
+    assert "| top-10 (full model) (`top10`) | 3 | 0.650 ± 0.100 |" in tuned and "*paper*" not in tuned
+    assert "0.990" not in md  # the other suite's run
+
+
+def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cwd, capsys):
+    out = in_tmp_cwd / "rep" / "tables.md"
+    assert report.main(["--experiment", store, "--suite", "known", "--out", str(out)]) == 0
+    assert report.main(["--experiment", store, "--suite", "known", "--out", str(out)]) == 0
+    assert out.read_text().startswith("# The paper's tables: suite `known`")
+    assert out.with_suffix(".csv").read_text().startswith("metrics,table,row,ablation")
+    assert "## Table 3:" in capsys.readouterr().out
+    summaries = [r for r in ablations.search(store) if r.data.tags.get(ablations.KIND_TAG) == "summary"]
+    assert len(summaries) == 1 and summaries[0].data.tags["suite"] == "known"
+    names = {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id)}
+    assert {"report.md", "report.csv"} <= names
+    # the summary run is not a suite run: it never shows up as one
+    assert all(r.data.tags.get(ablations.KIND_TAG) != "summary" for r in ablations.find_runs(store, "known"))
+
+
+def test_report_errors_say_what_exists(store, capsys):
+    assert report.main(["--experiment", store, "--suite", "nope", "--no-log"]) == 1
+    assert "suites there: " in capsys.readouterr().err
+    assert report.main(["--experiment", "no-such-experiment", "--no-log"]) == 1

@@ -37,7 +37,7 @@ from oia_lightning.models.oia_module import NonFiniteLossError, OIAModule
 BASE_KEY = "base"
 CHECKPOINT_ALIASES = ("last", "best")
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
-_NON_ARCHITECTURE_KEYS = {"weights"}
+_NON_ARCHITECTURE_KEYS = {"weights", "precision"}
 
 
 class UsageError(Exception):

@@ -162,6 +162,10 @@ class FasterRCNNBackbone(nn.Module):
         classes: class names for a local checkpoint trained on another label set; read from the
             export file when it records them. ``None`` with a plain state dict infers the count.
         global_level: FPN level used as the global feature map; ``None`` picks the stride-16 level.
+        precision: ``"32"``, or ``"bf16"`` to run the detector under bfloat16 autocast (about twice
+            as fast on CPUs with AMX and on recent GPUs, together with the model's ``channels_last``;
+            detections change slightly). The detector keeps its own precision whatever the trainer's,
+            so that cached and inline features agree; outputs are always float32.
     """
 
     def __init__(
@@ -176,6 +180,7 @@ class FasterRCNNBackbone(nn.Module):
         nms_threshold: float = 0.5,
         global_level: str | None = None,
         seed: int = 0,
+        precision: Literal["32", "bf16"] = "32",
     ) -> None:
         super().__init__()
         self.architecture = architecture
@@ -184,7 +189,9 @@ class FasterRCNNBackbone(nn.Module):
         self.min_objects = min_objects
         self.max_objects = max_objects
         self.min_score = min_score
+        self.nms_threshold = nms_threshold
         self.seed = seed
+        self.precision = precision
         self.detector, self.classes = build_torchvision_model(architecture, weights, seed, classes)
         # No resize, no box filtering beyond `min_score`: the adaptive rule below decides.
         t = self.detector.transform
@@ -237,6 +244,17 @@ class FasterRCNNBackbone(nn.Module):
 
     @torch.no_grad()
     def forward(self, images: Tensor | list[Tensor]) -> BackboneOutput:
+        device = images.device if isinstance(images, Tensor) else images[0].device
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = self._detect(images)
+        if self.precision != "32":
+            out.global_features = out.global_features.float()
+            out.object_features = [o.float() for o in out.object_features]
+            out.boxes = [b.float() for b in out.boxes]
+            out.scores = [s.float() for s in out.scores]
+        return out
+
+    def _detect(self, images: Tensor | list[Tensor]) -> BackboneOutput:
         det = self.detector
         image_list, _ = det.transform(to_float_images(images))
         features = det.backbone(image_list.tensors)

@@ -1,0 +1,652 @@
+"""The feature cache: the frozen backbone runs once per image, every run after it reads its outputs.
+
+    oia cache --config configs/top10.yaml [--data.root DIR] [--out DIR] [--splits train val]
+    oia fit   --config configs/top10.yaml --data.features DIR
+
+The same config (and command-line overrides) that trains builds the cache. Per image it holds
+what the trainable part needs, the :class:`~oia_lightning.models.backbones.BackboneOutput`:
+the global feature map and the N detected objects' ROI features (float16 by default), boxes,
+scores and classes. Reads are memory-mapped, so memory does not grow with the dataset.
+
+Layout of a cache folder::
+
+    key.json                what made the content: see :func:`cache_key`
+    <split>/plan.json       the split's images (name and byte size) in cache order, shard size
+    <split>/shard-00000/    images [0, shard_size) of the plan, written whole or not at all
+        global.npy          (n, C_g, h, w)   float16 (or float32)
+        objects.npy         (sum N_i, C_o, 7, 7)   (absent for a backbone without objects)
+        boxes.npy           (sum N_i, 4) float32, in the cached image's pixels
+        scores.npy          (sum N_i,) float32
+        classes.npy         (sum N_i,) int64
+        offsets.npy         (n + 1,) int64: image i's objects are rows offsets[i]:offsets[i+1]
+        manifest.json       file names, original sizes, and each array's shape, byte size, sha256
+
+A shard is written into a temporary folder and renamed into place, so an interrupted build
+leaves only whole shards and the next build resumes after them. Every build checks the shards
+it finds (byte sizes and sha256) and rebuilds a truncated or corrupt one; training checks that
+every shard is there at its recorded size and refuses the cache otherwise.
+
+The key records everything that changes the content: the backbone's class and settings (for the
+detector: architecture, object thresholds, ``max_objects``, NMS, feature level, precision), its
+weights (the sha256 of a weights file, the torchvision weights name, or the seed of a random
+one), the image size and the storage dtype. A cache whose key differs from the config's is
+refused with the differences named, never used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import inspect
+import json
+import math
+import os
+import shutil
+import sys
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from oia_lightning.data.bdd_oia import SPLITS, DatasetError, Sample
+from oia_lightning.models.backbones import BackboneOutput, _is_path, file_sha256
+
+FORMAT_VERSION = 1
+DTYPES = ("float16", "float32")
+DEFAULT_SHARD_SIZE = 32
+DEFAULT_ROOT = Path("data") / "cache"
+KEY_FILE = "key.json"
+PLAN_FILE = "plan.json"
+MANIFEST_FILE = "manifest.json"
+ARRAYS = ("global", "objects", "boxes", "scores", "classes", "offsets")
+# Open shards kept per process: each holds a few memory maps (and their file descriptors).
+_OPEN_SHARDS = 16
+
+
+class CacheError(DatasetError):
+    """A feature cache is missing, incomplete, or was built from something else; the message says what to do."""
+
+
+# ------------------------------------------------------------------------------- the key
+def _plain(value: Any) -> Any:
+    """JSON's view of a value (tuples become lists), so a stored key compares equal to a fresh one."""
+    return json.loads(json.dumps(value))
+
+
+def backbone_key(backbone: nn.Module) -> dict:
+    """What about ``backbone`` decides its outputs: class, settings and weights.
+
+    Settings are the constructor's arguments as the built module holds them (``name`` or
+    ``_name``). Weights: ``{"sha256": ...}`` of a weights file, ``{"torchvision": ...}`` for a
+    torchvision weights name, ``{"random_seed": ...}`` for a random backbone.
+
+    Raises:
+        CacheError: the backbone trains (its outputs change as it learns), or a setting
+            cannot be read from it.
+    """
+    cls = type(backbone)
+    name = f"{cls.__module__}.{cls.__qualname__}"
+    if not getattr(backbone, "frozen", False):
+        raise CacheError(f"{cls.__name__} is not frozen (it trains with the model): its outputs cannot be cached.")
+    settings = {}
+    for arg, param in inspect.signature(cls.__init__).parameters.items():
+        if arg in ("self", "weights", "seed") or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
+            continue
+        for attr in (arg, f"_{arg}"):
+            if hasattr(backbone, attr):
+                settings[arg] = _plain(getattr(backbone, attr))
+                break
+        else:
+            raise CacheError(f"Cannot key a feature cache on {cls.__name__}: the built module does not hold its `{arg}`.")
+    weights = getattr(backbone, "weights", None)
+    if weights is None:
+        source: dict[str, Any] = {"random_seed": getattr(backbone, "seed", None)}
+    elif _is_path(weights):
+        source = {"file": Path(weights).name, "sha256": file_sha256(weights)}
+    else:
+        import torchvision
+
+        source = {"torchvision": str(torchvision.models.get_model_weights(backbone.architecture)[weights])}
+    return {"class": name, "settings": settings, "weights": source}
+
+
+def cache_key(backbone: nn.Module, image_size: Sequence[int] | None, dtype: str = "float16") -> dict:
+    """The key of the cache ``backbone`` makes of images resized to ``image_size`` (None: native)."""
+    if dtype not in DTYPES:
+        raise CacheError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
+    return {
+        "format": FORMAT_VERSION,
+        "backbone": backbone_key(backbone),
+        "image_size": _plain(list(image_size)) if image_size is not None else None,
+        "dtype": dtype,
+    }
+
+
+def key_digest(key: dict) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+
+def describe_difference(stored: Any, current: Any, prefix: str = "") -> list[str]:
+    """The leaves where two keys differ, as ``path: cache X, config Y``."""
+    if isinstance(stored, dict) and isinstance(current, dict):
+        out = []
+        for k in sorted(set(stored) | set(current), key=str):
+            out += describe_difference(stored.get(k), current.get(k), f"{prefix}{k}.")
+        return out
+    if stored != current:
+        return [f"{prefix.rstrip('.')}: cache {stored!r}, config {current!r}"]
+    return []
+
+
+# ---------------------------------------------------------------------------- the shards
+def _split_dir(folder: Path, split: str) -> Path:
+    return folder / split
+
+
+def _shard_dir(folder: Path, split: str, index: int) -> Path:
+    return _split_dir(folder, split) / f"shard-{index:05d}"
+
+
+def _sha256(path: Path) -> str:
+    return file_sha256(path)
+
+
+def _check_shard(path: Path, names: list[str], full: bool) -> str | None:
+    """Why the shard at ``path`` cannot be used (``None``: it can). ``full`` also checks sha256."""
+    if not path.is_dir():
+        return "missing"
+    try:
+        manifest = json.loads((path / MANIFEST_FILE).read_text())
+    except (OSError, ValueError):
+        return "no readable manifest"
+    if manifest.get("file_names") != names:
+        return "holds other images than the plan"
+    for name, info in manifest["arrays"].items():
+        file = path / f"{name}.npy"
+        if not file.is_file():
+            return f"{file.name} missing"
+        size = file.stat().st_size
+        if size != info["bytes"]:
+            return f"{file.name} is {size} bytes, {info['bytes']} expected (truncated?)"
+        if full and _sha256(file) != info["sha256"]:
+            return f"{file.name} does not match its checksum (corrupt)"
+    return None
+
+
+def _encode(array: np.ndarray, dtype: str, where: Path) -> tuple[np.ndarray, int]:
+    """``array`` in ``dtype``, and the power of two it was divided by first (0 unless needed).
+
+    float16 holds ordinary feature magnitudes to 0.05%; a random detector's features can lie far
+    outside its range (a random MobileNet's are ~1e-7), so such an array is scaled by a power of
+    two (exact) to bring its largest value near 1, and read back in float32."""
+    if not np.isfinite(array).all():
+        raise CacheError(f"The backbone produced non-finite outputs (NaN or inf) for images of {where.parent.parent}.")
+    scale = float(np.abs(array).max()) if array.size else 0.0
+    exponent = 0
+    for attempt in range(2):
+        out = (array * np.float32(2.0**-exponent)).astype(dtype)
+        err = float(np.abs(out.astype(np.float32) * np.float32(2.0**exponent) - array).max()) if array.size else 0.0
+        if dtype == "float32" or err <= 1e-3 * scale:
+            return out, exponent
+        exponent = int(np.floor(np.log2(scale)))
+    raise CacheError(f"Backbone outputs do not fit {dtype} in {where.parent.parent}: build the cache with --dtype float32.")
+
+
+def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
+    """Write one shard atomically: into a temporary folder, then renamed to ``path``."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    counts = [len(r["scores"]) for r in records]
+    arrays = {
+        "global": np.stack([r["global"] for r in records]),
+        "boxes": np.concatenate([r["boxes"] for r in records]).astype(np.float32).reshape(-1, 4),
+        "scores": np.concatenate([r["scores"] for r in records]).astype(np.float32),
+        "classes": np.concatenate([r["classes"] for r in records]).astype(np.int64),
+        "offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+    }
+    if records[0]["objects"] is not None:
+        arrays["objects"] = np.concatenate([r["objects"] for r in records])
+    exponents = {}
+    for name in ("global", "objects"):
+        if name in arrays:
+            arrays[name], exponents[name] = _encode(arrays[name], dtype, path)
+    info = {}
+    for name, array in arrays.items():
+        file = tmp / f"{name}.npy"
+        np.save(file, array)
+        info[name] = {"shape": list(array.shape), "dtype": str(array.dtype), "bytes": file.stat().st_size, "sha256": _sha256(file)}
+        if exponents.get(name):
+            info[name]["exponent"] = exponents[name]  # stored values are value / 2**exponent
+    manifest = {"file_names": [r["file_name"] for r in records], "orig_sizes": [r["orig_size"] for r in records], "arrays": info}
+    (tmp / MANIFEST_FILE).write_text(json.dumps(manifest))
+    if path.exists():
+        shutil.rmtree(path)
+    os.replace(tmp, path)
+
+
+class _Shard:
+    """One shard's arrays, memory-mapped read-only."""
+
+    def __init__(self, path: Path) -> None:
+        manifest = json.loads((path / MANIFEST_FILE).read_text())
+        self.orig_sizes = manifest["orig_sizes"]
+        self.arrays = {name: np.load(path / f"{name}.npy", mmap_mode="r") for name in manifest["arrays"]}
+        self.exponents = {name: info.get("exponent", 0) for name, info in manifest["arrays"].items()}
+        self.offsets = np.asarray(self.arrays["offsets"])
+
+    def _read(self, name: str, index) -> Tensor:
+        t = torch.from_numpy(np.array(self.arrays[name][index]))  # a copy: the map stays untouched
+        k = self.exponents[name]
+        return t.float() * 2.0**k if k else t
+
+    def item(self, row: int) -> dict[str, Tensor]:
+        a, b = int(self.offsets[row]), int(self.offsets[row + 1])
+        out = {
+            "global_features": self._read("global", row),
+            "boxes": self._read("boxes", slice(a, b)),
+            "scores": self._read("scores", slice(a, b)),
+            "classes": self._read("classes", slice(a, b)),
+        }
+        if "objects" in self.arrays:
+            out["object_features"] = self._read("objects", slice(a, b))
+        return out
+
+
+class CachedSplit:
+    """The cached backbone outputs of one split, looked up by image file name.
+
+    Opening checks that every shard of the plan is there at its recorded size. Shards are
+    memory-mapped when first read; at most a few are kept open per process.
+    """
+
+    def __init__(self, folder: Path, split: str) -> None:
+        self.folder = folder
+        self.split = split
+        plan_path = _split_dir(folder, split) / PLAN_FILE
+        if not plan_path.is_file():
+            raise CacheError(
+                f"Feature cache {folder} has no {split} split. Build it with "
+                f"`oia cache --config FILE --out {folder} --splits {split}` (the config that trains)."
+            )
+        plan = json.loads(plan_path.read_text())
+        self.shard_size = plan["shard_size"]
+        self.sizes = {e["file_name"]: e["bytes"] for e in plan["images"]}
+        names = [e["file_name"] for e in plan["images"]]
+        self.index = {name: i for i, name in enumerate(names)}
+        bad = []
+        for s in range(math.ceil(len(names) / self.shard_size)):
+            why = _check_shard(_shard_dir(folder, split, s), names[s * self.shard_size : (s + 1) * self.shard_size], full=False)
+            if why is not None:
+                bad.append(f"shard-{s:05d}: {why}")
+        if bad:
+            shown = "; ".join(bad[:3]) + (f"; and {len(bad) - 3} more" if len(bad) > 3 else "")
+            raise CacheError(
+                f"Feature cache {folder}, {split} split: {len(bad)} shard(s) unusable ({shown}). Run `oia cache` "
+                f"with the same config and --out {folder} to finish or repair it."
+            )
+        self._open: OrderedDict[int, _Shard] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __contains__(self, file_name: str) -> bool:
+        return file_name in self.index
+
+    def check_samples(self, samples: Sequence[Sample]) -> None:
+        """Every sample must be cached, from an image file of the same byte size."""
+        missing = [s.file_name for s in samples if s.image_path.name not in self.index]
+        changed = [s.file_name for s in samples if s.image_path.name in self.index and self._changed(s)]
+        if missing or changed:
+            what = []
+            if missing:
+                what.append(f"{len(missing)} image(s) not cached (e.g. {missing[0]})")
+            if changed:
+                what.append(f"{len(changed)} image file(s) changed since caching (e.g. {changed[0]})")
+            raise CacheError(
+                f"Feature cache {self.folder}, {self.split} split: {' and '.join(what)}. Rebuild it with "
+                f"`oia cache --config FILE --out {self.folder} --overwrite`, or point data.features at the cache of this data."
+            )
+
+    def _changed(self, sample: Sample) -> bool:
+        try:
+            return sample.image_path.stat().st_size != self.sizes[sample.image_path.name]
+        except OSError:
+            return False  # the image is not needed: its features are cached
+
+    def _shard(self, index: int) -> _Shard:
+        shard = self._open.get(index)
+        if shard is None:
+            shard = self._open[index] = _Shard(_shard_dir(self.folder, self.split, index))
+            if len(self._open) > _OPEN_SHARDS:
+                self._open.popitem(last=False)
+        else:
+            self._open.move_to_end(index)
+        return shard
+
+    def item(self, file_name: str) -> dict[str, Any]:
+        """``{"features": {...}, "file_name", "orig_size"}`` for one image (tensors copied out of the maps)."""
+        i = self.index[file_name]
+        shard, row = self._shard(i // self.shard_size), i % self.shard_size
+        return {
+            "features": shard.item(row),
+            "file_name": file_name,
+            "orig_size": torch.tensor(shard.orig_sizes[row], dtype=torch.long),
+        }
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_open"] = OrderedDict()  # memory maps are reopened in each DataLoader worker
+        return state
+
+
+def collate_features(items: list[dict[str, Tensor]]) -> BackboneOutput:
+    """Cached items (``CachedSplit.item(...)["features"]``) -> a batch's BackboneOutput (as stored:
+    float16, or float32 for a float32 cache or a rescaled shard)."""
+    has_objects = "object_features" in items[0]
+    dtypes = {it["global_features"].dtype for it in items}
+    dtype = dtypes.pop() if len(dtypes) == 1 else torch.float32
+    return BackboneOutput(
+        global_features=torch.stack([it["global_features"].to(dtype) for it in items]),
+        object_features=[it["object_features"] for it in items] if has_objects else [],
+        boxes=[it["boxes"] for it in items] if has_objects else [],
+        scores=[it["scores"] for it in items] if has_objects else [],
+        classes=[it["classes"] for it in items] if has_objects else [],
+    )
+
+
+class FeatureCache:
+    """A cache folder, for reading: its key and its splits."""
+
+    def __init__(self, folder: str | os.PathLike[str]) -> None:
+        self.folder = Path(folder).expanduser()
+        key_path = self.folder / KEY_FILE
+        if not key_path.is_file():
+            raise CacheError(
+                f"{self.folder} is not a feature cache (no {KEY_FILE}). Build one with "
+                f"`oia cache --config FILE --out {self.folder}`."
+            )
+        stored = json.loads(key_path.read_text())
+        self.key: dict = stored["key"]
+        self.command: str | None = stored.get("command")
+        if self.key.get("format") != FORMAT_VERSION:
+            raise CacheError(f"Feature cache {self.folder} has format {self.key.get('format')}; this version reads {FORMAT_VERSION}: rebuild it.")
+        self._splits: dict[str, CachedSplit] = {}
+
+    def split(self, name: str) -> CachedSplit:
+        if name not in self._splits:
+            self._splits[name] = CachedSplit(self.folder, name)
+        return self._splits[name]
+
+    def _refuse(self, what: str, diffs: list[str]) -> None:
+        built = f" It was built with: {self.command}." if self.command else ""
+        raise CacheError(
+            f"Feature cache {self.folder} was built with another {what} ({'; '.join(diffs)}).{built} "
+            f"Build the cache of this config with `oia cache --config FILE` (it prints the folder), "
+            f"or point data.features at the matching cache."
+        )
+
+    def check_image_size(self, image_size: Sequence[int] | None) -> None:
+        current = _plain(list(image_size)) if image_size is not None else None
+        if current != self.key["image_size"]:
+            self._refuse("image size", [f"image_size: cache {self.key['image_size']}, config {current}"])
+
+    def check_backbone(self, backbone: nn.Module) -> None:
+        """Refuse the cache unless ``backbone`` would produce its content."""
+        diffs = describe_difference(self.key["backbone"], backbone_key(backbone), "backbone.")
+        if diffs:
+            self._refuse("backbone", diffs)
+
+
+# --------------------------------------------------------------------------------- build
+def _records(out: BackboneOutput, batch: dict) -> list[dict]:
+    """One batch of backbone outputs -> per-image numpy records (float32; cast when written)."""
+    recs = []
+    for i, name in enumerate(batch["file_name"]):
+        has_objects = bool(out.object_features)
+        recs.append(
+            {
+                "file_name": name,
+                "orig_size": [int(v) for v in batch["orig_size"][i]],
+                "global": out.global_features[i].float().cpu().numpy(),
+                "objects": out.object_features[i].float().cpu().numpy() if has_objects else None,
+                "boxes": out.boxes[i].float().cpu().numpy() if has_objects else np.zeros((0, 4), np.float32),
+                "scores": out.scores[i].float().cpu().numpy() if has_objects else np.zeros(0, np.float32),
+                "classes": out.classes[i].cpu().numpy() if has_objects else np.zeros(0, np.int64),
+            }
+        )
+    return recs
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+def build(
+    folder: str | os.PathLike[str],
+    backbone: nn.Module,
+    datamodule,
+    splits: Sequence[str] | None = None,
+    dtype: str = "float16",
+    shard_size: int = DEFAULT_SHARD_SIZE,
+    device: str | torch.device = "cpu",
+    verify: bool = True,
+    overwrite: bool = False,
+    progress: bool = True,
+    command: str | None = None,
+) -> Path:
+    """Run ``backbone`` over the splits of ``datamodule`` not yet in the cache at ``folder``.
+
+    Images are read as the data module's evaluation transform serves them (resized to its
+    ``image_size``; no augmentation), ``batch_size`` at a time with its ``num_workers``.
+    Existing shards are checked (sha256 too when ``verify``) and kept, or rebuilt when damaged.
+
+    Raises:
+        CacheError: ``folder`` holds a cache with another key, or of other images (unless
+            ``overwrite``, which deletes it first).
+    """
+    from torch.utils.data import DataLoader
+    from tqdm.auto import tqdm
+
+    from oia_lightning.data.bdd_oia import available_splits
+    from oia_lightning.data.datamodule import OIADataset, collate
+
+    folder = Path(folder).expanduser()
+    key = cache_key(backbone, datamodule.hparams.image_size, dtype)
+    key_path = folder / KEY_FILE
+    if key_path.is_file():
+        stored = json.loads(key_path.read_text())
+        if stored.get("key") != key:
+            if not overwrite:
+                diffs = describe_difference(stored.get("key"), key)
+                raise CacheError(
+                    f"{folder} holds a feature cache with another key ({'; '.join(diffs)}). "
+                    f"Use another --out, or --overwrite to replace it."
+                )
+            shutil.rmtree(folder)
+    elif folder.is_dir() and any(folder.iterdir()):
+        if not overwrite:
+            raise CacheError(f"{folder} exists and is not a feature cache: use another --out, or --overwrite to replace it.")
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not key_path.is_file():
+        _write_json(key_path, {"key": key, "command": command})
+
+    splits = list(splits) if splits is not None else list(available_splits(datamodule.root))
+    backbone = backbone.to(device).eval()
+    for split in splits:
+        if split not in SPLITS:
+            raise CacheError(f"Unknown split {split!r}: expected some of {', '.join(SPLITS)}")
+        samples = datamodule.split_data(split).samples
+        images = [{"file_name": s.image_path.name, "bytes": s.image_path.stat().st_size} for s in samples]
+        split_dir = _split_dir(folder, split)
+        plan_path = split_dir / PLAN_FILE
+        if plan_path.is_file():
+            plan = json.loads(plan_path.read_text())
+            if plan["images"] != images:
+                if not overwrite:
+                    raise CacheError(
+                        f"{folder}, {split} split: cached from other images than {datamodule.root} holds now. "
+                        f"Use another --out, or --overwrite to rebuild it."
+                    )
+                shutil.rmtree(split_dir)
+                plan = None
+        else:
+            plan = None
+        if plan is None:
+            split_dir.mkdir(parents=True, exist_ok=True)
+            plan = {"shard_size": shard_size, "images": images}
+            _write_json(plan_path, plan)
+        size = plan["shard_size"]
+        for stale in split_dir.glob(".shard-*.tmp-*"):  # left by an interrupted build
+            shutil.rmtree(stale, ignore_errors=True)
+
+        todo: list[tuple[int, list[Sample]]] = []
+        for s in range(math.ceil(len(samples) / size)):
+            part = samples[s * size : (s + 1) * size]
+            why = _check_shard(_shard_dir(folder, split, s), [p.image_path.name for p in part], full=verify)
+            if why is not None:
+                if why != "missing":
+                    print(f"cache: {split} shard-{s:05d} {why}; rebuilding it", file=sys.stderr)
+                todo.append((s, part))
+        if not todo:
+            continue
+        flat = [p for _, part in todo for p in part]
+        loader = DataLoader(
+            OIADataset(flat, datamodule.eval_transform),
+            batch_size=datamodule.hparams.batch_size,
+            num_workers=datamodule.hparams.num_workers,
+            collate_fn=collate,
+        )
+        pending = iter(todo)
+        shard_index, shard_samples = next(pending)
+        buffer: list[dict] = []
+        bar = tqdm(total=len(flat), desc=f"cache {split}", unit="img", disable=not progress)
+        with torch.inference_mode():
+            for batch in loader:
+                images_in = batch["image"]
+                images_in = images_in.to(device) if isinstance(images_in, Tensor) else [im.to(device) for im in images_in]
+                buffer += _records(backbone(images_in), batch)
+                bar.update(len(batch["file_name"]))
+                while shard_index is not None and len(buffer) >= len(shard_samples):
+                    n = len(shard_samples)
+                    _write_shard(_shard_dir(folder, split, shard_index), buffer[:n], dtype)
+                    buffer = buffer[n:]
+                    shard_index, shard_samples = next(pending, (None, None))
+        bar.close()
+    return folder
+
+
+# ------------------------------------------------------------------ from a training config
+def load_components(config_args: Sequence[str]):
+    """The model and data module a training config (``--config FILE`` plus overrides) builds."""
+    from oia_lightning.cli import OIACLI, expand_configs
+    from oia_lightning.data.datamodule import OIADataModule
+    from oia_lightning.models.oia_module import OIAModule
+
+    class ConfigOnly(OIACLI):
+        def instantiate_trainer(self, **kwargs):  # the cache needs no trainer (nor an MLflow run)
+            return None
+
+    expanded, names = expand_configs(list(config_args))
+    OIACLI.config_names = names
+    cli = ConfigOnly(
+        OIAModule,
+        OIADataModule,
+        args=expanded,
+        run=False,
+        parser_kwargs={"parser_mode": "omegaconf"},
+        save_config_callback=None,
+        seed_everything_default=0,
+        auto_configure_optimizers=False,
+    )
+    return cli.model, cli.datamodule
+
+
+def default_folder(key: dict, data_root: Path) -> Path:
+    """``data/cache/<dataset folder>-<digest>``: one folder per key and dataset."""
+    digest = hashlib.sha256((key_digest(key) + str(Path(data_root).resolve())).encode()).hexdigest()[:12]
+    return DEFAULT_ROOT / f"{Path(data_root).resolve().name}-{digest}"
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def ensure_cache(
+    config_args: Sequence[str],
+    out: str | os.PathLike[str] | None = None,
+    splits: Sequence[str] | None = None,
+    dtype: str = "float16",
+    shard_size: int = DEFAULT_SHARD_SIZE,
+    device: str = "auto",
+    verify: bool = True,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Build (or finish, or check) the feature cache of a training config; returns its folder.
+
+    ``config_args`` are the arguments a training command would get (``["--config", FILE,
+    "--data.root", DIR, ...]``); every config that shares the backbone, its weights and the image
+    size shares the cache. Pass the folder on with ``--data.features FOLDER``. Without ``out``
+    the folder is :func:`default_folder` (under ``data/cache/``).
+    """
+    model, datamodule = load_components(config_args)
+    key = cache_key(model.backbone, datamodule.hparams.image_size, dtype)
+    folder = Path(out) if out is not None else default_folder(key, datamodule.root)
+    command = " ".join(["oia cache", *config_args] + (["--out", str(folder)] if out is not None else []))
+    return build(
+        folder, model.backbone, datamodule, splits, dtype, shard_size, _device(device), verify, overwrite, progress, command
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="oia cache",
+        description="Run the frozen backbone of a training config once over the dataset and store its outputs. "
+        "Other arguments (--config FILE, --data.root DIR, --model.backbone.init_args.weights FILE, ...) "
+        "are those of `oia fit`.",
+    )
+    parser.add_argument("--out", help="cache folder (default: data/cache/<dataset>-<key digest>)")
+    parser.add_argument("--splits", nargs="+", choices=SPLITS, help="splits to cache (default: all that exist)")
+    parser.add_argument("--dtype", choices=DTYPES, default="float16", help="storage dtype of the feature maps (default: %(default)s)")
+    parser.add_argument("--shard_size", type=int, default=DEFAULT_SHARD_SIZE, help="images per shard (default: %(default)s)")
+    parser.add_argument("--device", default="auto", help="where the backbone runs: auto, cpu, cuda, cuda:1, ... (default: %(default)s)")
+    parser.add_argument("--no_verify", action="store_true", help="check existing shards by size only, not by sha256")
+    parser.add_argument("--overwrite", action="store_true", help="replace a cache with another key or of other images")
+    parser.add_argument("--no_progress", action="store_true", help="no progress bar")
+    args, config_args = parser.parse_known_args(argv)
+    if not any(a == "--config" or a.startswith("--config=") for a in config_args):
+        parser.error("--config FILE is required (the config that trains)")
+    from oia_lightning.cli import _KNOWN_ERRORS
+
+    try:
+        folder = ensure_cache(
+            config_args,
+            out=args.out,
+            splits=args.splits,
+            dtype=args.dtype,
+            shard_size=args.shard_size,
+            device=args.device,
+            verify=not args.no_verify,
+            overwrite=args.overwrite,
+            progress=not args.no_progress,
+        )
+    except (*_KNOWN_ERRORS, CacheError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"Feature cache in {folder}. Train from it with:  oia fit {' '.join(config_args)} --data.features {folder}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -222,17 +222,21 @@ class OIACLI(LightningCLI):
 
         # Read the labels now: a bad data root is reported before any MLflow run is made.
         self.datamodule.setup({"fit": "fit", "validate": "validate", "test": "test"}[sub])
-        # Processes that DDP starts beside rank 0 inherit its environment: they join its run.
-        rank = int(os.environ.get("LOCAL_RANK", "0")) + int(os.environ.get("NODE_RANK", "0"))
+        # Processes that DDP starts beside rank 0 inherit its environment: they join its run. Only
+        # rank 0 makes a run; a rank started apart from it (another node, SLURM, torchrun) has no
+        # run id and needs none, since only rank 0 writes to MLflow and ModelCheckpoint takes
+        # rank 0's folder.
+        rank = _launch_rank()
         run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or self.resume_run_id
-        if run_id is None:
+        if run_id is None and rank == 0:
             tags = {tracking.CONFIG_TAG: self._config_name() or "", "oia.subcommand": sub, **cfg.tags}
             run_id = tracking.create_run(cfg.experiment, cfg.run_name, tags)
-        os.environ[tracking.RUN_ID_ENV] = run_id
+        if run_id is not None:
+            os.environ[tracking.RUN_ID_ENV] = run_id
         logger = tracking.OIAMLFlowLogger(
             experiment_name=cfg.experiment, tracking_uri=tracking.tracking_uri(), run_id=run_id, log_model=False
         )
-        ckpt_dir = tracking.checkpoint_dir(run_id)
+        ckpt_dir = tracking.checkpoint_dir(run_id) if run_id is not None else None
         config_yaml = self._parser(sub).dump(cfg, skip_none=False)
         params = tracking.flatten_config(
             {k: v for k, v in yaml.safe_load(config_yaml).items() if k in ("model", "data", "trainer", "seed_everything")}
@@ -257,6 +261,12 @@ class OIACLI(LightningCLI):
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)
+
+
+def _launch_rank() -> int:
+    """Non-zero in every process but the one DDP's rank 0 runs in (read before DDP starts)."""
+    names = ("RANK", "LOCAL_RANK", "NODE_RANK", "SLURM_PROCID")  # torchrun, Lightning, Lightning, SLURM
+    return max(int(os.environ.get(name) or 0) for name in names)
 
 
 # ------------------------------------------------------------------------- entry point

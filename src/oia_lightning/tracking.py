@@ -128,7 +128,7 @@ class TrackingCallback(Callback):
     """Logs the resolved config, flat parameters and tags; stamps checkpoints with the run id;
     on Ctrl-C or SIGTERM leaves a resumable ``last.ckpt`` and marks the run KILLED."""
 
-    def __init__(self, logger: OIAMLFlowLogger, config_yaml: str, params: dict[str, str], checkpoint_dir: Path) -> None:
+    def __init__(self, logger: OIAMLFlowLogger, config_yaml: str, params: dict[str, str], checkpoint_dir: Path | None) -> None:
         self.logger = logger
         self.config_yaml = config_yaml
         self.params = params
@@ -160,8 +160,11 @@ class TrackingCallback(Callback):
         if not isinstance(exception, (KeyboardInterrupt, SIGTERMException)):
             return
         self.logger.killed = True
-        last = self.checkpoint_dir / "last.ckpt"
-        if trainer.state.fn == "fit" and not last.exists():
+        if trainer.state.fn != "fit":
+            return
+        # A DDP rank started apart from rank 0 has no run (checkpoint_dir None): rank 0's folder.
+        last = Path(self.checkpoint_dir or trainer.checkpoint_callback.dirpath) / "last.ckpt"
+        if not last.exists():
             trainer.save_checkpoint(last)
 
 

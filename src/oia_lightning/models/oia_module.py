@@ -152,7 +152,7 @@ class OIAModule(LightningModule):
         bs = len(batch["file_name"])
         # Epoch-level points only: an interrupted epoch then leaves no partial points behind,
         # so resuming never duplicates or loses a logged value.
-        self.log_dict({f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs)
+        self.log_dict({f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
         self.log("loss", losses["loss"], prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
         return losses["loss"]
 
@@ -170,7 +170,9 @@ class OIAModule(LightningModule):
             result = metric.compute()
             values = {f"{stage}/{kind}_f1_all": result["f1_all"], f"{stage}/{kind}_mf1": result["mf1"]}
             values.update({f"{stage}/{kind}_f1_{k}": v for k, v in zip(keys, result["per_class"])})
-            self.log_dict(values, prog_bar=False)
+            # Already the same on every DDP rank (the metric syncs its states); sync_dist=True only
+            # tells Lightning so (a mean of equal values).
+            self.log_dict(values, prog_bar=False, sync_dist=True)
             metric.reset()
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:

@@ -6,12 +6,19 @@ A batch is a dict:
   ``image_size=None``), a list of B (3, H_i, W_i) uint8 tensors;
 * ``"actions"``: (B, 4) float32 and ``"explanations"``: (B, 21) float32, in ``labels`` order
   (absent for unlabelled images);
+* ``"single_action"``: (B,) long, one action index per frame (-1 where unknown), only when the
+  data module has a ``single_action_labels`` file;
 * ``"file_name"``: list of B str;
 * ``"orig_size"``: (B, 2) long, (height, width) of the image file before any resize.
+
+With ``features`` (a folder made by ``oia cache``) the splits' batches carry ``"features"``, the
+frozen backbone's cached :class:`~oia_lightning.models.backbones.BackboneOutput` (float16), in
+place of ``"image"``: nothing is decoded and the model skips its backbone.
 """
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,8 +39,9 @@ from oia_lightning.data.bdd_oia import (
     no_label_files_message,
     read_split,
 )
+from oia_lightning.cache import CachedSplit, FeatureCache, collate_features
 from oia_lightning.data.transforms import AugmentConfig, OIATransform, decode_image, seed_worker, to_tensor
-from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
+from oia_lightning.labels import ACTION_FLIP, ACTIONS, NUM_ACTIONS, NUM_EXPLANATIONS
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 PREDICT = "predict"
@@ -46,14 +54,25 @@ def _load(
     transform: OIATransform | None,
     actions: np.ndarray | None = None,
     explanations: np.ndarray | None = None,
+    single_action: int | None = None,
+    features: CachedSplit | None = None,
 ) -> dict[str, Any]:
-    """Decode and transform one frame into an item; labels (4,) and (21,) float32 or None."""
-    image = decode_image(path)
-    orig_size = torch.tensor(image.shape[:2], dtype=torch.long)
-    if transform is not None:
-        out = transform(image, actions, explanations)
-        image, actions, explanations = out.image, out.actions, out.explanations
-    item: dict[str, Any] = {"image": to_tensor(image), "file_name": path.name, "orig_size": orig_size}
+    """Decode and transform one frame into an item; labels (4,) and (21,) float32 or None;
+    ``single_action`` an action index (-1 for unknown) or None. With ``features``, the frame's
+    cached backbone outputs stand in for it (no decoding, no transform)."""
+    if features is not None:
+        item: dict[str, Any] = features.item(path.name)
+    else:
+        image = decode_image(path)
+        orig_size = torch.tensor(image.shape[:2], dtype=torch.long)
+        if transform is not None:
+            out = transform(image, actions, explanations)
+            image, actions, explanations = out.image, out.actions, out.explanations
+            if out.flipped and single_action is not None and single_action >= 0:
+                single_action = ACTION_FLIP.index(single_action)
+        item = {"image": to_tensor(image), "file_name": path.name, "orig_size": orig_size}
+    if single_action is not None:
+        item["single_action"] = single_action
     if actions is not None:
         item["actions"] = torch.from_numpy(np.ascontiguousarray(actions))
         item["explanations"] = torch.from_numpy(np.ascontiguousarray(explanations))
@@ -67,9 +86,17 @@ class OIADataset(Dataset):
     ``file_name`` str, ``orig_size`` (2,) long (height, width before resizing).
     """
 
-    def __init__(self, samples: Sequence[Sample], transform: OIATransform | None = None) -> None:
+    def __init__(
+        self,
+        samples: Sequence[Sample],
+        transform: OIATransform | None = None,
+        single_actions: dict[str, int] | None = None,
+        features: CachedSplit | None = None,
+    ) -> None:
         self.samples = list(samples)
         self.transform = transform
+        self.single_actions = single_actions
+        self.features = features  # cached backbone outputs served instead of the frames
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -78,7 +105,8 @@ class OIADataset(Dataset):
         s = self.samples[index]
         actions = np.asarray(s.actions, dtype=np.float32)
         explanations = np.asarray(s.explanations, dtype=np.float32)
-        return _load(s.image_path, self.transform, actions, explanations)
+        single = None if self.single_actions is None else self.single_actions.get(s.file_name, -1)
+        return _load(s.image_path, self.transform, actions, explanations, single, self.features)
 
 
 class ImageFolderDataset(Dataset):
@@ -105,17 +133,41 @@ class ImageFolderDataset(Dataset):
 
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     """Items -> a batch (see the module docstring): images stacked when they share a size."""
-    images = [item["image"] for item in items]
-    same_size = all(im.shape == images[0].shape for im in images)
     batch: dict[str, Any] = {
-        "image": torch.stack(images) if same_size else images,
         "file_name": [item["file_name"] for item in items],
         "orig_size": torch.stack([item["orig_size"] for item in items]),
     }
+    if "image" in items[0]:
+        images = [item["image"] for item in items]
+        same_size = all(im.shape == images[0].shape for im in images)
+        batch["image"] = torch.stack(images) if same_size else images
+    if "features" in items[0]:
+        batch["features"] = collate_features([item["features"] for item in items])
     if "actions" in items[0]:
         batch["actions"] = torch.stack([item["actions"] for item in items])
         batch["explanations"] = torch.stack([item["explanations"] for item in items])
+    if "single_action" in items[0]:
+        batch["single_action"] = torch.tensor([item["single_action"] for item in items], dtype=torch.long)
     return batch
+
+
+def read_single_actions(path: str | os.PathLike[str]) -> dict[str, int]:
+    """A single-action label file: a JSON object ``{file_name: action}``, the action an
+    :data:`~oia_lightning.labels.ACTIONS` key (``"forward"``) or letter (``"F"``). -> {file_name: index}."""
+    path = Path(path).expanduser()
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise DatasetError(f"Cannot read the single-action label file {path}: {err}") from err
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: expected a JSON object {{file_name: action}}, got {type(data).__name__}")
+    index = {name: i for i, a in enumerate(ACTIONS) for name in (a.key, a.short)}
+    out = {}
+    for name, action in data.items():
+        if action not in index:
+            raise DatasetError(f"{path}: {name}: unknown action {action!r}; expected one of {', '.join(index)}")
+        out[name] = index[action]
+    return out
 
 
 class OIADataModule(LightningDataModule):
@@ -136,6 +188,13 @@ class OIADataModule(LightningDataModule):
         predict_split: the split served by ``predict_dataloader`` when ``images`` is not given.
         images: a folder of unlabelled images (any size) to predict on instead of a split.
         pin_memory: pin batches in page-locked memory (for faster copies to a GPU).
+        features: a feature cache folder (``oia cache``) to serve the splits from instead of
+            the frames; it must hold every sample, at this ``image_size``, from the model's
+            backbone (checked). Augmentations and ``hflip`` act on frames, so they are refused.
+        single_action_labels: a JSON file ``{file_name: action}`` of one action per frame (the
+            paper's Table 6; see :func:`read_single_actions`); batches then carry ``single_action``
+            (-1 for a frame the file does not name). Without it, a softmax action head derives the
+            action from the labels (:func:`oia_lightning.labels.single_action`).
     """
 
     def __init__(
@@ -151,9 +210,11 @@ class OIADataModule(LightningDataModule):
         predict_split: str = "test",
         images: str | None = None,
         pin_memory: bool = False,
+        single_action_labels: str | None = None,
+        features: str | None = None,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters()
+        self.save_hyperparameters(logger=False)  # logged as flat `data.*` params by the tracking callback
         if predict_split not in SPLITS:
             raise ValueError(f"predict_split must be one of {', '.join(SPLITS)}, got {predict_split!r}")
         if batch_size < 1 or num_workers < 0:
@@ -164,6 +225,12 @@ class OIADataModule(LightningDataModule):
         self.eval_transform = OIATransform(image_size)
         self._splits: dict[str, SplitData] = {}
         self._datasets: dict[str, Dataset] = {}
+        self._single_actions = None if single_action_labels is None else read_single_actions(single_action_labels)
+        if features is not None and (augment or hflip > 0):
+            raise ValueError("data.features serves cached features of unaugmented frames: set augment: null and hflip: 0")
+        self.feature_cache = FeatureCache(features) if features is not None else None
+        if self.feature_cache is not None:
+            self.feature_cache.check_image_size(image_size)
 
     @property
     def num_actions(self) -> int:
@@ -212,7 +279,11 @@ class OIADataModule(LightningDataModule):
                     ds = self.dataset(self.hparams.predict_split)
             elif split in SPLITS:
                 transform = self.train_transform if split == "train" else self.eval_transform
-                ds = OIADataset(self.split_data(split).samples, transform)
+                samples = self.split_data(split).samples
+                cached = self.feature_cache.split(split) if self.feature_cache is not None else None
+                if cached is not None:
+                    cached.check_samples(samples)
+                ds = OIADataset(samples, transform, self._single_actions, cached)
             else:
                 raise ValueError(f"Unknown split {split!r}: expected one of {', '.join(SPLITS)} or {PREDICT!r}")
             self._datasets[split] = ds

@@ -15,6 +15,7 @@ drops the scene context from the object tensors (only-local, local selector).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from lightning.pytorch import LightningModule
@@ -23,7 +24,7 @@ from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS
+from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores
 from oia_lightning.models.backbones import BackboneOutput
 from oia_lightning.models.heads import GlobalHead
@@ -56,6 +57,14 @@ class OIAModule(LightningModule):
         explanation_weight: lambda, the weight of the explanation loss.
         action_weight: weight of the action loss (0 = explanations only).
         action_pos_weight: BCE positive-class weight per action (F, S, L, R).
+        action_loss: ``"bce"``, the paper's multiple actions (one sigmoid each), or ``"softmax"``,
+            its Table 6 single action: a 4-way softmax trained with cross-entropy on one action per
+            image (the batch's ``single_action`` (B,) when the data module has a label file, else
+            :func:`~oia_lightning.labels.single_action` of its labels). Its prediction, for the
+            metrics, is the one-hot argmax, scored against the multi-label truth.
+        channels_last: keep 4-D weights (and so activations) in the channels-last memory layout,
+            which oneDNN (CPU) and cuDNN run faster, above all under bf16 autocast
+            (``trainer.precision: bf16-mixed``).
         optimizer: builds the optimiser from the trainable parameters (default: the paper's
             Adam, lr 1e-3, weight decay 1e-4).
         lr_scheduler: builds the schedule (default: the paper's StepLR, step 10 epochs, gamma 0.1).
@@ -70,6 +79,8 @@ class OIAModule(LightningModule):
         explanation_weight: float = 1.0,
         action_weight: float = 1.0,
         action_pos_weight: list[float] = [1.0, 1.0, 2.0, 2.0],  # noqa: B006 - read only; jsonargparse needs a literal
+        action_loss: Literal["bce", "softmax"] = "bce",
+        channels_last: bool = False,
         optimizer: OptimizerCallable | None = None,
         lr_scheduler: LRSchedulerCallable | None = None,
     ) -> None:
@@ -85,6 +96,7 @@ class OIAModule(LightningModule):
         self.head = head
         self.explanation_weight = explanation_weight
         self.action_weight = action_weight
+        self.action_loss = action_loss
         self.register_buffer("action_pos_weight", torch.tensor(action_pos_weight, dtype=torch.float32), persistent=False)
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
@@ -96,6 +108,8 @@ class OIAModule(LightningModule):
                 for kind, n in (("action", NUM_ACTIONS), ("explanation", NUM_EXPLANATIONS))
             }
         )
+        if channels_last:
+            self.to(memory_format=torch.channels_last)
 
     def _wire(self) -> None:
         """Let channel counts follow the inputs: build what was left ``None``."""
@@ -121,8 +135,20 @@ class OIAModule(LightningModule):
 
     # ----------------------------------------------------------------- forward
     def encode(self, batch: dict) -> BackboneOutput:
-        """Backbone outputs for a batch: run the backbone on ``image``."""
+        """Backbone outputs for a batch: ``batch["features"]`` when the data module serves the
+        feature cache (the frozen backbone does not run), else the backbone run on ``image``."""
+        if "features" in batch:
+            f = batch["features"]  # stored in float16: compute in the model's own dtype
+            return BackboneOutput(
+                f.global_features.to(self.dtype), [o.to(self.dtype) for o in f.object_features], f.boxes, f.scores, f.classes
+            )
         return self.backbone(batch["image"])
+
+    def setup(self, stage: str) -> None:
+        # Features cached by another backbone than this one are refused, never silently used.
+        cache = getattr(getattr(self.trainer, "datamodule", None), "feature_cache", None)
+        if cache is not None:
+            cache.check_backbone(self.backbone)
 
     def forward(self, batch: dict) -> OIAOutput:
         feats = self.encode(batch)
@@ -135,10 +161,29 @@ class OIAModule(LightningModule):
         return OIAOutput(actions, explanations, feats, selection)
 
     def losses(self, out: OIAOutput, batch: dict) -> dict[str, Tensor]:
-        action = F.binary_cross_entropy_with_logits(out.action_logits, batch["actions"], pos_weight=self.action_pos_weight)
+        if self.action_loss == "softmax":
+            target = self.single_action_targets(batch)
+            known = target >= 0  # -1: a frame the single-action label file does not name
+            action = F.cross_entropy(out.action_logits[known], target[known]) if known.any() else out.action_logits.sum() * 0
+        else:
+            action = F.binary_cross_entropy_with_logits(out.action_logits, batch["actions"], pos_weight=self.action_pos_weight)
         explanation = F.binary_cross_entropy_with_logits(out.explanation_logits, batch["explanations"])
         total = self.action_weight * action + self.explanation_weight * explanation
         return {"loss": total, "action_loss": action, "explanation_loss": explanation}
+
+    def single_action_targets(self, batch: dict) -> Tensor:
+        """(B,) long: the one action per image of the softmax action head (-1 where unknown)."""
+        if "single_action" in batch:
+            return batch["single_action"]
+        rows = zip(batch["actions"].tolist(), batch["explanations"].tolist(), strict=True)
+        return torch.tensor([single_action(a, e) for a, e in rows], device=batch["actions"].device)
+
+    def action_decision_logits(self, out: OIAOutput) -> Tensor:
+        """(B, 4) scores the action metrics threshold at 0: the logits, or for the softmax head its
+        one-hot argmax as +1 (predicted) / -1 (not)."""
+        if self.action_loss != "softmax":
+            return out.action_logits
+        return F.one_hot(out.action_logits.argmax(dim=1), out.action_logits.shape[1]).to(out.action_logits.dtype) * 2 - 1
 
     # ---------------------------------------------------------------- training
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
@@ -160,7 +205,7 @@ class OIAModule(LightningModule):
         out = self(batch)
         losses = self.losses(out, batch)
         self.log(f"{stage}/loss", losses["loss"], on_epoch=True, batch_size=len(batch["file_name"]), sync_dist=True)
-        self.metrics[f"{stage}_action"].update(out.action_logits, batch["actions"])
+        self.metrics[f"{stage}_action"].update(self.action_decision_logits(out), batch["actions"])
         self.metrics[f"{stage}_explanation"].update(out.explanation_logits, batch["explanations"])
         return out
 

@@ -461,7 +461,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every run (no feature cache)")
     parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
-    parser.add_argument("--report-out", default=None, help="report file (default: reports/ablations-<suite>.md)")
+    parser.add_argument("--report-out", default=None, help="report file (default: outputs/ablations-<suite>.md)")
     parser.add_argument("extra", nargs=argparse.REMAINDER, help="after `--`: appended to every run's command line")
     args = parser.parse_args(argv)
     if args.extra and args.extra[0] == "--":
@@ -517,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_report and not args.dry_run:
         from oia_lightning import report
 
-        out = args.report_out or f"reports/ablations-{suite.suite}.md"
+        out = args.report_out or f"outputs/ablations-{suite.suite}.md"
         report.main(["--experiment", suite.experiment, "--suite", suite.suite, "--out", out])
     return 0 if all(o.ok for o in outcomes) else 1
 

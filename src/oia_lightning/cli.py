@@ -7,7 +7,7 @@
     oia predict --config configs/top10.yaml --ckpt_path best --output preds.jsonl [--render DIR]
         [--data.images DIR] [--thresholds FILE.json] [--feature_maps FILE.png]   # see callbacks.py
     oia data check|stats|synth ...
-    oia detector fit|validate|test|export ...   oia cache ...   oia report ...
+    oia detector fit|validate|test|export ...   oia cache ...   oia ablations ...   oia report ...
 
 Config files may start with ``base: other.yaml`` (a path relative to the file): the base is
 loaded first and the file's keys are merged over it (omegaconf), so an ablation lists only what
@@ -293,6 +293,7 @@ _COMMAND_GROUPS = {
     "detector": "oia_lightning.detector.cli",
     "cache": "oia_lightning.cache",
     "report": "oia_lightning.report",
+    "ablations": "oia_lightning.ablations",
 }
 
 

@@ -149,7 +149,7 @@ class TrackingCallback(Callback):
         name = "config.yaml"
         n = 1
         while name in names:
-            name = f"config_{stage}_{n}.yaml"
+            name = f"config_{getattr(stage, 'value', stage)}_{n}.yaml"  # stage: a TrainerFn (str enum)
             n += 1
         c.log_text(run_id, self.config_yaml, name)
 

@@ -1,0 +1,226 @@
+"""The feature cache: same logits as the detector inline, refusal of another key, resume after an
+interruption, rebuild of a truncated or corrupt shard, and the CLI path (`oia cache`, then train)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
+from torch import nn
+
+from oia_lightning import cache
+from oia_lightning.cli import cli_main, main
+from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
+from oia_lightning.models.global_module import GlobalModule
+from oia_lightning.models.heads import OIAHead
+from oia_lightning.models.oia_module import OIAModule
+from oia_lightning.models.selectors import TopKSelector
+
+
+class CountingBackbone(nn.Module):
+    """A cheap frozen backbone whose outputs follow the image, counting the images it sees.
+
+    Set ``fail_after`` to raise KeyboardInterrupt (as Ctrl-C would) once that many images went through.
+    """
+
+    def __init__(self, max_objects: int = 3, seed: int = 0, weights: str | None = None) -> None:
+        super().__init__()
+        self.max_objects = max_objects
+        self.seed = seed
+        self.weights = weights
+        self.fail_after: int | None = None
+        self.scale = 1.0  # of the feature maps
+        self.images_seen = 0
+        self.frozen = True
+
+    global_channels = object_channels = 4
+
+    def forward(self, images) -> BackboneOutput:
+        if self.fail_after is not None and self.images_seen + len(images) > self.fail_after:
+            raise KeyboardInterrupt
+        self.images_seen += len(images)
+        x = torch.stack([im.float() / 255 for im in images])  # (B, 3, H, W)
+        g = nn.functional.adaptive_avg_pool2d(x, (2, 3)).repeat(1, 2, 1, 1)[:, :4] * self.scale  # (B, 4, 2, 3)
+        n = [1 + int(im.float().mean()) % self.max_objects for im in images]
+        objs = [g[i, :, :1, :1].expand(k, 4, 7, 7) * torch.arange(1, k + 1).view(k, 1, 1, 1) for i, k in enumerate(n)]
+        boxes = [torch.arange(4 * k, dtype=torch.float32).view(k, 4) for k in n]
+        return BackboneOutput(g, objs, boxes, [torch.linspace(1, 0.5, k) for k in n], [torch.ones(k, dtype=torch.long) for k in n])
+
+
+def _dm(root, **kwargs) -> OIADataModule:
+    return OIADataModule(root=str(root), batch_size=2, num_workers=0, **kwargs)
+
+
+def _arrays(folder, split="val") -> dict[str, np.ndarray]:
+    out = {}
+    for shard in sorted((folder / split).glob("shard-*")):
+        for f in sorted(shard.glob("*.npy")):
+            out[f"{shard.name}/{f.name}"] = np.load(f)
+    return out
+
+
+def test_cached_logits_match_the_detector_inline(tiny_root, tmp_path):
+    torch.manual_seed(0)
+    # A random ResNet-50 detector has features of ordinary size, stored in float16 as they are
+    # (a random MobileNet's, ~1e-7, would be rescaled); fewer proposals keep its box head cheap.
+    backbone = FasterRCNNBackbone("fasterrcnn_resnet50_fpn", weights=None, max_objects=12)
+    backbone.detector.rpn._pre_nms_top_n["testing"] = 60
+    backbone.detector.rpn._post_nms_top_n["testing"] = 30
+    model = OIAModule(backbone, OIAHead(dropout=0.0), GlobalModule(), TopKSelector(k=5)).eval()
+    folder = cache.build(tmp_path / "c", backbone, _dm(tiny_root), splits=["val"], progress=False)
+
+    inline, cached = _dm(tiny_root), _dm(tiny_root, features=str(folder))
+    for dm in (inline, cached):
+        dm.setup("validate")
+    logits = []
+    with torch.no_grad():
+        for a, b in zip(inline.val_dataloader(), cached.val_dataloader(), strict=True):
+            assert "image" not in b and b["file_name"] == a["file_name"]
+            assert torch.equal(a["orig_size"], b["orig_size"]) and torch.equal(a["actions"], b["actions"])
+            assert b["features"].global_features.dtype == torch.float16
+            out_a, out_b = model(a), model(b)
+            for x, y in zip(out_a.features.boxes, out_b.features.boxes, strict=True):
+                torch.testing.assert_close(x, y)  # boxes are stored in float32
+            for x, y in zip(out_a.features.classes, out_b.features.classes, strict=True):
+                assert torch.equal(x, y)
+            torch.testing.assert_close(out_b.action_logits, out_a.action_logits, atol=2e-3, rtol=1e-2)
+            torch.testing.assert_close(out_b.explanation_logits, out_a.explanation_logits, atol=2e-3, rtol=1e-2)
+            logits.append(out_a.action_logits)
+    logits = torch.cat(logits)
+    manifest = json.loads((folder / "val" / "shard-00000" / cache.MANIFEST_FILE).read_text())
+    assert manifest["arrays"]["objects"]["dtype"] == "float16" and "exponent" not in manifest["arrays"]["objects"]
+    assert (logits - logits.mean(0)).abs().max() > 0.05  # the logits follow the image: the check has teeth
+
+
+def test_features_outside_float16_range_are_rescaled(tiny_root, tmp_path):
+    backbone = CountingBackbone()
+    for scale in (1e-7, 1e6):  # a random MobileNet's features are ~1e-7; float16 stops at 65504
+        backbone.scale = scale
+        folder = cache.build(tmp_path / f"c{scale}", backbone, _dm(tiny_root), splits=["val"], progress=False)
+        sample = _dm(tiny_root).split_data("val").samples[0]
+        got = cache.FeatureCache(folder).split("val").item(sample.image_path.name)["features"]
+        with torch.no_grad():
+            want = backbone([cache_image(tiny_root, sample)])
+        torch.testing.assert_close(got["global_features"], want.global_features[0], rtol=1e-3, atol=0)
+        torch.testing.assert_close(got["object_features"], want.object_features[0], rtol=1e-3, atol=0)
+    backbone.scale = float("nan")
+    with pytest.raises(cache.CacheError, match="non-finite"):
+        cache.build(tmp_path / "nan", backbone, _dm(tiny_root), splits=["val"], progress=False)
+
+
+def cache_image(root, sample) -> torch.Tensor:
+    from oia_lightning.data.transforms import decode_image, to_tensor
+
+    return to_tensor(decode_image(sample.image_path))
+
+
+def test_another_key_is_refused(tiny_root, tmp_path):
+    folder = cache.build(tmp_path / "c", CountingBackbone(max_objects=3), _dm(tiny_root), splits=["val"], progress=False)
+    other = CountingBackbone(max_objects=4)
+    with pytest.raises(cache.CacheError, match=r"another key.*max_objects: cache 3, config 4"):
+        cache.build(folder, other, _dm(tiny_root), splits=["val"], progress=False)
+    with pytest.raises(cache.CacheError, match=r"another backbone.*max_objects"):
+        cache.FeatureCache(folder).check_backbone(other)
+    with pytest.raises(cache.CacheError, match=r"random_seed: cache 0, config 1"):
+        cache.FeatureCache(folder).check_backbone(CountingBackbone(seed=1))
+    with pytest.raises(cache.CacheError, match="image size"):
+        _dm(tiny_root, features=str(folder), image_size=(32, 56))
+    with pytest.raises(cache.CacheError, match="no test split"):
+        _dm(tiny_root, features=str(folder)).setup("test")
+    cache.FeatureCache(folder).check_backbone(CountingBackbone(max_objects=3))  # the same key is accepted
+    # --overwrite replaces it
+    cache.build(folder, other, _dm(tiny_root), splits=["val"], overwrite=True, progress=False)
+    cache.FeatureCache(folder).check_backbone(other)
+
+
+def test_a_weights_file_is_keyed_by_its_content(tmp_path):
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    a.write_bytes(b"one")
+    b.write_bytes(b"two")
+    key_a = cache.backbone_key(CountingBackbone(weights=str(a)))
+    assert key_a["weights"]["sha256"] != cache.backbone_key(CountingBackbone(weights=str(b)))["weights"]["sha256"]
+    assert "random_seed" not in key_a["weights"]  # the seed does not matter once weights are loaded
+    assert cache.backbone_key(CountingBackbone(weights=str(a), seed=5)) == key_a
+
+
+def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):
+    folder = tmp_path / "c"
+    interrupted = CountingBackbone()
+    interrupted.fail_after = 4
+    with pytest.raises(KeyboardInterrupt):
+        cache.build(folder, interrupted, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    done = sorted(p.name for p in (folder / "val").iterdir() if p.is_dir())
+    assert done == ["shard-00000", "shard-00001"]  # whole shards only, no partial one
+    with pytest.raises(cache.CacheError, match="1 shard"):  # training refuses the incomplete split
+        _dm(tiny_root, features=str(folder)).setup("validate")
+
+    backbone = CountingBackbone()
+    cache.build(folder, backbone, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    assert backbone.images_seen == 2  # only the missing shard
+    again = CountingBackbone()
+    cache.build(folder, again, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    assert again.images_seen == 0
+
+    fresh = cache.build(tmp_path / "fresh", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    resumed, whole = _arrays(folder), _arrays(fresh)
+    assert resumed.keys() == whole.keys()
+    for name in whole:
+        assert np.array_equal(resumed[name], whole[name]), name
+
+
+def test_truncated_or_corrupt_shards_are_rebuilt(tiny_root, tmp_path):
+    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    before = _arrays(folder)
+    truncated = folder / "val" / "shard-00001" / "objects.npy"
+    truncated.write_bytes(truncated.read_bytes()[:-40])
+    with pytest.raises(cache.CacheError, match="shard-00001: objects.npy is .* bytes"):
+        _dm(tiny_root, features=str(folder)).setup("validate")
+    corrupt = folder / "val" / "shard-00002" / "global.npy"
+    data = bytearray(corrupt.read_bytes())
+    data[-1] ^= 0xFF  # same size, other content: only the checksum tells
+    corrupt.write_bytes(bytes(data))
+
+    backbone = CountingBackbone()
+    cache.build(folder, backbone, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    assert backbone.images_seen == 4  # the two damaged shards, nothing else
+    after = _arrays(folder)
+    for name in before:
+        assert np.array_equal(after[name], before[name]), name
+    dm = _dm(tiny_root, features=str(folder))
+    dm.setup("validate")
+    assert len(list(dm.val_dataloader())) == 3
+
+
+def test_cached_split_keeps_few_maps_open(tiny_root, tmp_path, monkeypatch):
+    monkeypatch.setattr(cache, "_OPEN_SHARDS", 2)
+    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=1, progress=False)
+    split = cache.FeatureCache(folder).split("val")
+    for name in split.index:
+        split.item(name)
+    assert len(split._open) == 2
+
+
+def test_features_refuse_augmentation(tiny_root, tmp_path):
+    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], progress=False)
+    with pytest.raises(ValueError, match="hflip"):
+        _dm(tiny_root, features=str(folder), hflip=0.5)
+
+
+def test_cli_cache_then_validate_from_it(tiny_root, mlflow_store, in_tmp_cwd, capsys):
+    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    assert cache.main([*args, "--splits", "val", "--no_progress"]) == 0
+    folder = cache.default_folder(json.loads(next(in_tmp_cwd.glob("data/cache/*/key.json")).read_text())["key"], tiny_root)
+    assert folder.is_dir() and "--data.features" in capsys.readouterr().out
+    assert cache.ensure_cache(args, splits=["val"], progress=False) == folder  # found again, nothing to do
+
+    cli = cli_main(["validate", *args, "--data.features", str(folder)])
+    assert "val/action_mf1" in cli.trainer.callback_metrics
+    with pytest.raises(SystemExit) as exit_info:
+        main(["validate", *args, "--model.backbone.init_args.score_threshold", "0.3", "--data.features", str(folder)])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert "another backbone" in err and "score_threshold: cache 0.4, config 0.3" in err and "Traceback" not in err

@@ -1,0 +1,74 @@
+"""The faster paths give the same results: planar copy and RGB decode, the detector's own
+precision under the trainer's autocast, and the channels-last model."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from oia_lightning.data.transforms import decode_image, to_tensor
+from oia_lightning.models.backbones import FasterRCNNBackbone
+from oia_lightning.models.global_module import GlobalModule
+from oia_lightning.models.heads import OIAHead
+from oia_lightning.models.oia_module import OIAModule
+from oia_lightning.models.selectors import TopKSelector
+
+TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
+
+
+@pytest.mark.parametrize("shape", [(5, 7, 3), (64, 112, 3), (33, 1, 3)])
+def test_to_tensor_is_the_channel_first_copy(shape):
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, shape, dtype=np.uint8)
+    for view in (image, image[:, ::-1], image[::2]):  # also strided inputs (after a flip or crop)
+        out = to_tensor(view)
+        assert out.dtype == torch.uint8 and out.is_contiguous()
+        assert torch.equal(out, torch.from_numpy(view.copy()).permute(2, 0, 1))
+
+
+def test_decode_image_is_rgb(tmp_path):
+    image = np.zeros((8, 12, 3), np.uint8)
+    image[..., 2] = 255  # red in OpenCV's BGR order
+    path = tmp_path / "red.png"
+    cv2.imwrite(str(path), image)
+    rgb = decode_image(path)
+    assert rgb.shape == (8, 12, 3) and (rgb[..., 0] == 255).all() and (rgb[..., 1:] == 0).all()
+
+
+def _images():
+    torch.manual_seed(0)
+    return torch.randint(0, 255, (2, 3, 64, 96), dtype=torch.uint8)
+
+
+def test_detector_keeps_its_precision_under_the_trainers_autocast():
+    det = FasterRCNNBackbone(TINY, weights=None, max_objects=8)
+    images = _images()
+    plain = det(images)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # as under trainer.precision: bf16-mixed
+        inside = det(images)
+    assert inside.global_features.dtype == torch.float32
+    torch.testing.assert_close(inside.global_features, plain.global_features)
+    for a, b in zip(inside.boxes, plain.boxes, strict=True):
+        torch.testing.assert_close(a, b)
+
+    det.precision = "bf16"
+    fast = det(images)
+    assert fast.global_features.dtype == torch.float32 and all(o.dtype == torch.float32 for o in fast.object_features)
+    assert fast.num_objects == plain.num_objects
+
+
+def test_channels_last_model_gives_the_same_logits():
+    def model(channels_last):
+        torch.manual_seed(0)
+        det = FasterRCNNBackbone(TINY, weights=None, max_objects=8)
+        return OIAModule(det, OIAHead(dropout=0.0), GlobalModule(), TopKSelector(k=3), channels_last=channels_last).eval()
+
+    batch = {"image": _images()}
+    fast, plain = model(True), model(False)
+    assert fast.global_module.layers[0].weight.is_contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        a, b = fast(batch), plain(batch)
+    torch.testing.assert_close(a.action_logits, b.action_logits, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(a.explanation_logits, b.explanation_logits, rtol=1e-4, atol=1e-5)

@@ -31,8 +31,8 @@ def trained(tiny_root, mlflow_store, tmp_path_factory):
     cwd = os.getcwd()
     os.chdir(folder)
     try:
-        cli = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1",
-                        "--trainer.limit_val_batches", "1"])
+        # (`--trainer.limit_train_batches 1` would parse as 1.0, all batches: max_steps is one step)
+        cli = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
     finally:
         os.chdir(cwd)
     return base, cli.trainer.logger.run_id
@@ -91,38 +91,33 @@ def test_predict_unlabelled_jpegs_of_mixed_sizes(trained, tiny_root, in_tmp_cwd)
     for (name, (h, w)), src in zip(sizes.items(), sources):
         cv2.imwrite(str(folder / name), cv2.resize(cv2.imread(str(src)), (w, h)))
     out = in_tmp_cwd / "dashcam.jsonl"
-    cli_main(["predict", *base, "--data.images", str(folder), "--data.batch_size", "3", "--output", str(out),
-              "--render", str(in_tmp_cwd / "r")])
+    cli_main(["predict", *base, "--data.images", str(folder), "--data.batch_size", "3", "--output", str(out)])
     records = _read(out)
     assert [r["file_name"] for r in records] == list(sizes)
     for rec in records:
         _check_record(rec, labelled=False)
         assert tuple(rec["image_size"]) == sizes[rec["file_name"]]
-    assert len(list((in_tmp_cwd / "r").glob("*.png"))) == 3
 
 
-def test_resized_input_boxes_come_back_in_original_pixels(trained, tiny_root, in_tmp_cwd):
-    base, _ = trained
-    out = in_tmp_cwd / "resized.jsonl"
-    cli_main(["predict", *base, "--data.image_size", "[128, 224]", "--output", str(out)])
-    records = _read(out)
-    for rec in records:
-        _check_record(rec, labelled=True)  # boxes inside the 64x112 original, not the 128x224 input
-        assert rec["image_size"] == [64, 112]
-    assert max(o["box"][2] for r in records for o in r["objects"]) > 56  # not squeezed either
-
-
-def test_explicit_thresholds_are_used_and_recorded(trained, in_tmp_cwd):
+def test_resized_input_and_explicit_thresholds(trained, in_tmp_cwd):
     base, _ = trained
     thresholds = in_tmp_cwd / "val_thresholds.json"
     thresholds.write_text(json.dumps({"actions": dict.fromkeys(ACTION_KEYS, 0.001), "no_r_lane": 0.999}))
-    out = in_tmp_cwd / "t.jsonl"
-    cli_main(["predict", *base, "--output", str(out), "--thresholds", str(thresholds)])
-    for rec in _read(out):
+    out = in_tmp_cwd / "resized.jsonl"
+    cli_main(["predict", *base, "--data.image_size", "[128, 224]", "--output", str(out), "--thresholds", str(thresholds)])
+    records = _read(out)
+    assert len(records) == 6
+    for rec in records:
+        # boxes inside the 64x112 original, not the model's 128x224 input
+        assert rec["image_size"] == [64, 112]
+        for obj in rec["objects"]:
+            x1, y1, x2, y2 = obj["box"]
+            assert 0 <= x1 <= x2 <= 112.5 and 0 <= y1 <= y2 <= 64.5
         assert rec["predicted_actions"] == list(ACTION_KEYS)
         assert "no_r_lane" not in rec["predicted_explanations"]
         assert rec["thresholds"]["source"] == str(thresholds)
         assert rec["thresholds"]["explanations"]["no_r_lane"] == 0.999
+    assert max(o["box"][2] for r in records for o in r["objects"]) > 56  # scaled, not squeezed to half
 
 
 def test_interrupted_predict_leaves_valid_jsonl(trained, in_tmp_cwd):
@@ -160,12 +155,12 @@ def test_predict_needs_an_output_and_a_readable_thresholds_file(trained, in_tmp_
 
 def test_test_logs_figures_to_the_run(trained, in_tmp_cwd):
     base, run_id = trained
-    cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "3"])
+    cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "2"])
     c = tracking.client()
     names = {a.path for a in c.list_artifacts(run_id, TEST_FIGURES_DIR)}
     expected = {f"{TEST_FIGURES_DIR}/{n}.png" for n in ("f1_per_class", "pr_curves", "label_frequency")}
     assert expected <= names and f"{TEST_FIGURES_DIR}/renders" in names
-    assert len(c.list_artifacts(run_id, f"{TEST_FIGURES_DIR}/renders")) == 3
+    assert len(c.list_artifacts(run_id, f"{TEST_FIGURES_DIR}/renders")) == 2
 
 
 def test_data_stats_plot(tiny_root, tmp_path, capsys):

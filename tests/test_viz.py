@@ -48,9 +48,9 @@ def test_render_boxes_colours_and_file(scene, tmp_path):
     tags = sorted(t.get_text() for t in image_ax.texts)
     assert tags == ["1", "2", "3"]  # the ranks of the selected objects, on the image
     colour_of = {t.get_text().strip(): to_hex(t.get_color()) for t in panel.texts}
-    assert colour_of["the road is clear (0.80)"] == viz.TRUE_POSITIVE
-    assert colour_of["no lane on the right (0.80)"] == viz.FALSE_POSITIVE
-    assert colour_of["a car is in the way (0.10)"] == viz.MISSED
+    assert colour_of["the road is clear (0.800)"] == viz.TRUE_POSITIVE
+    assert colour_of["no lane on the right (0.800)"] == viz.FALSE_POSITIVE
+    assert colour_of["a car is in the way (0.100)"] == viz.MISSED
     assert not any(t.get_text() for t in image_ax.texts if len(t.get_text()) > 2)  # no words over the image
     png = cv2.imread(str(path))
     assert png is not None and png.shape[0] == 560 and png.shape[1] > png.shape[0]

@@ -89,13 +89,13 @@ def _panel_lines(record: dict) -> list[tuple[str, str, dict]]:
     lines: list[tuple[str, str, dict]] = [(record["file_name"], "black", {"fontsize": 9, "family": "monospace"})]
 
     lines.append(("", "black", {}))
-    heading = f"{'Actions':<26} {'p':>4}  " + ("predicted / true" if labelled else "predicted")
+    heading = f"{'Actions':<26} {'p':>5}  " + ("predicted / true" if labelled else "predicted")
     lines.append((heading, "black", {**bold, "family": "monospace"}))
     for key in ACTION_KEYS:
         p = record["actions"][key]
         marks = ("yes" if key in pred_a else "no") + (f" / {'yes' if key in true_a else 'no'}" if labelled else "")
         colour = _outcome_colour(key in pred_a, (key in true_a) if labelled else None) or "#424242"
-        lines.append((f"{_ACTION_NAME[key]:<26} {p:4.2f}  {marks}", colour, {"family": "monospace"}))
+        lines.append((f"{_ACTION_NAME[key]:<26} {p:5.3f}  {marks}", colour, {"family": "monospace"}))
 
     lines.append(("", "black", {}))
     lines.append(("Explanations", "black", bold))
@@ -109,7 +109,7 @@ def _panel_lines(record: dict) -> list[tuple[str, str, dict]]:
             group = e.group
             lines.append((GROUP_HEADINGS[group], "#424242", {"fontstyle": "italic"}))
         colour = _outcome_colour(key in pred_e, (key in true_e) if labelled else None)
-        lines.append((f"  {e.sentence} ({record['explanations'][key]:.2f})", colour, {}))
+        lines.append((f"  {e.sentence} ({record['explanations'][key]:.3f})", colour, {}))
 
     selected = sorted((o for o in record.get("objects", []) if o.get("selected")), key=lambda o: o["rank"] or 0)
     if record.get("objects"):
@@ -230,14 +230,17 @@ def f1_bar_chart(
         colours = [ACTION_COLOURS[ACTION_KEYS.index(k)] if k in ACTION_KEYS else _group_colour(k) for k in keys]
         ax.barh(y, scores, color=colours, height=0.7)
         for yi, s in zip(y, scores):
-            ax.text(min(s + 0.01, 0.93), yi, f"{s:.3f}", va="center", fontsize=7.5)
+            inside = s > 0.88  # no room right of the bar
+            ax.text(s - 0.01 if inside else s + 0.01, yi, f"{s:.3f}", va="center", ha="right" if inside else "left",
+                    fontsize=7.5, color="white" if inside else "black")
         mean = float(np.mean(scores)) if scores else 0.0
         ax.axvline(mean, color="black", linestyle="--", linewidth=1)
         ax.set_yticks(y, [names.get(k, k) for k in keys], fontsize=8, family="monospace")
         ax.invert_yaxis()
         ax.set_xlim(0, 1)
         ax.set_xlabel("F1", fontsize=8)
-        ax.set_title(f"{kind}: mF1 {mean:.3f} (dashed)", fontsize=9.5, loc="left")
+        note = "" if kind == "Actions" else "; colour: the action it speaks for (lighter: against)"
+        ax.set_title(f"{kind}: mF1 {mean:.3f} (dashed){note}", fontsize=9.5, loc="left")
         ax.grid(axis="x", alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)

@@ -55,7 +55,10 @@ LOG_DIR = Path("mlruns") / "ablation-logs"
 # Demo scale: the synthetic scenes that `make demo` uses, small models, few epochs.
 DEMO_DATA = Path("data/synthetic")
 DEMO_SYNTH = {"train": 800, "val": 200, "test": 300, "height": 224, "width": 384, "seed": 0}
-DEMO_EPOCHS = 5
+DEMO_EPOCHS = 3
+DEMO_THREADS = 1  # 2 cores shared by the data workers (and often other work): 1 thread per run is faster
+# The demo's detector, pre-trained on the scenes' boxes (`make demo` makes it); used when present.
+DEMO_DETECTOR_FILE = Path("data/detector/demo.pt")
 DEMO_COMMON = [
     "--trainer.accelerator", "cpu",
     "--data.batch_size", "16",
@@ -459,6 +462,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--epochs", type=int, default=None, help=f"trainer.max_epochs (demo scale default: {DEMO_EPOCHS})")
     parser.add_argument("--detector", default=None, help="detector weights file for every detector backbone")
     parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every run (no feature cache)")
+    parser.add_argument(
+        "--threads", type=int, default=None,
+        help=f"CPU threads per run (OMP_NUM_THREADS; demo scale default: {DEMO_THREADS}, else torch's)",
+    )
     parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     parser.add_argument("--report-out", default=None, help="report file (default: outputs/ablations-<suite>.md)")
@@ -487,7 +494,7 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
         data=data,
         demo=demo,
         epochs=args.epochs if args.epochs is not None else (DEMO_EPOCHS if demo else None),
-        detector=args.detector,
+        detector=args.detector or (str(DEMO_DETECTOR_FILE) if demo and DEMO_DETECTOR_FILE.is_file() else None),
         extra=list(args.extra),
         use_cache=not args.no_cache,
     )
@@ -499,11 +506,21 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    threads = args.threads or (DEMO_THREADS if args.data is None else None)
+    if threads:
+        import torch
+
+        os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(threads)  # the runs' processes
+        torch.set_num_threads(threads)  # this one (the feature cache is built here)
     try:
         suite, jobs = build_suite(args)
         if suite.demo and not args.dry_run:
             ensure_demo_data(suite.data)
         print(f"Suite {suite.suite!r}: {len(jobs)} runs into experiment {suite.experiment!r} of {tracking.tracking_uri()}", flush=True)
+        if suite.demo:
+            print(f"Demo scale on {suite.data}, {suite.epochs} epochs, detector "
+                  f"{suite.detector or 'random (no --detector and no ' + str(DEMO_DETECTOR_FILE) + '): its features carry almost nothing'}",
+                  flush=True)
         start = time.time()
         outcomes = run_suite(suite, jobs, args.dry_run)
     except SuiteError as err:

@@ -78,6 +78,7 @@ class RowResult:
 def _fmt(x: float | None, signed: bool = False) -> str:
     if x is None:
         return "–"
+    x = round(x, 3) + 0.0  # no "-0.000"
     return f"{x:+.3f}" if signed else f"{x:.3f}"
 
 

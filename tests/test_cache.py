@@ -216,6 +216,8 @@ def test_cli_cache_then_validate_from_it(tiny_root, mlflow_store, in_tmp_cwd, ca
     folder = cache.default_folder(json.loads(next(in_tmp_cwd.glob("data/cache/*/key.json")).read_text())["key"], tiny_root)
     assert folder.is_dir() and "--data.features" in capsys.readouterr().out
     assert cache.ensure_cache(args, splits=["val"], progress=False) == folder  # found again, nothing to do
+    # the command line of a run that already reads a cache builds the same one
+    assert cache.ensure_cache([*args, "--data.features", "elsewhere"], splits=["val"], progress=False) == folder
 
     cli = cli_main(["validate", *args, "--data.features", str(folder)])
     assert "val/action_mf1" in cli.trainer.callback_metrics

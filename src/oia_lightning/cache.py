@@ -600,7 +600,8 @@ def ensure_cache(
     size shares the cache. Pass the folder on with ``--data.features FOLDER``. Without ``out``
     the folder is :func:`default_folder` (under ``data/cache/``).
     """
-    model, datamodule = load_components(config_args)
+    # The cache being built is not read meanwhile: a `--data.features` among the arguments is dropped.
+    model, datamodule = load_components([*config_args, "--data.features", "null"])
     key = cache_key(model.backbone, datamodule.hparams.image_size, dtype)
     folder = Path(out) if out is not None else default_folder(key, datamodule.root)
     command = " ".join(["oia cache", *config_args] + (["--out", str(folder)] if out is not None else []))

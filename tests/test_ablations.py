@@ -3,6 +3,7 @@ end-to-end smoke suite of two configs (slow)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import uuid
 from pathlib import Path
@@ -160,13 +161,19 @@ def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
     fit = suite.fit_command("top5", 3)
     assert fit[0] == "fit" and fit[-2:] == ["--trainer.limit_train_batches", "2"]  # EXTRA last: it wins
     tags = json.loads(fit[fit.index("--tags") + 1])
-    assert tags == {"suite": "s", "ablation": "top5", "seed": "3", "checkpoint_monitor": "val/action_mf1", "data": "synthetic"}
+    assert tags == {"suite": "s", "ablation": "top5", "seed": "3", "checkpoint_monitor": "val/action_mf1", "data": "synthetic",
+                    "detector": "det.pt"}
     assert fit[fit.index("--seed_everything") + 1] == "3"
     assert fit[fit.index("--model.backbone.init_args.weights") + 1] == "det.pt"
     assert fit[fit.index("--trainer.max_epochs") + 1] == "2"
     # the ResNet baseline gets the small ResNet, not the detector's arguments
     base = suite.fit_command("baseline_resnet101", 0)
     assert base[base.index("--model.backbone.init_args.architecture") + 1] == "resnet18"
+    assert "detector" not in json.loads(base[base.index("--tags") + 1])
+    detector = tmp_path / "det.pt"
+    detector.write_bytes(b"weights")
+    tagged = Suite(suite="s", experiment="e", data=tmp_path, demo=True, detector=str(detector), configs=CONFIGS).tags("top10", 0)
+    assert tagged["detector"] == "det.pt:" + hashlib.sha256(b"weights").hexdigest()[:12]
     # explanations only: the checkpoint is picked on explanations
     inf = suite.fit_command("lambda_inf", 0)
     assert inf[inf.index("--checkpoint_monitor") + 1] == "val/explanation_f1_all"

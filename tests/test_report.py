@@ -32,14 +32,14 @@ def _metrics(base: float, prefix: str = "test") -> dict[str, float]:
 @pytest.fixture(scope="module")
 def store(mlflow_store, tmp_path_factory):
     exp = f"report-{uuid.uuid4().hex[:8]}"
-    synthetic = {"data": "synthetic"}
+    synthetic = {"data": "synthetic", "detector": "a.pt:1"}
     for seed, base in enumerate((0.50, 0.60, 0.70)):  # top10: 3 seeds
         _run(exp, "top10", seed, {**_metrics(base), **_metrics(base + 0.05, "test_tuned")}, tags=synthetic)
     _run(exp, "top5", 0, _metrics(0.40), tags=synthetic)
     _run(exp, "top5", 1, _metrics(0.42), tags=synthetic)
     _run(exp, "top5", 2, {"val/action_mf1": 0.3}, status="KILLED", tags=synthetic)  # unfinished
     _run(exp, "local_only", 0, _metrics(0.30), tags=synthetic)  # seeds 1 and 2 missing
-    _run(exp, "top10", 0, _metrics(0.99), suite="other")  # another suite: never mixed in
+    _run(exp, "top10", 0, _metrics(0.99), suite="other", tags={"detector": "b.pt:2"})  # another suite: never mixed in
     return exp
 
 
@@ -87,6 +87,7 @@ def test_report_states_protocol_data_and_tuned_thresholds(store):
     tuned = md.split("With thresholds tuned on val")[1]
     assert "| top-10 (full model) (`top10`) | 3 | 0.650 ± 0.100 |" in tuned and "*paper*" not in tuned
     assert "0.990" not in md  # the other suite's run
+    assert "Detector: `a.pt:1`." in md and "Mixed detectors" not in md
 
 
 def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cwd, capsys):

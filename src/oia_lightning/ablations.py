@@ -47,6 +47,7 @@ KIND_TAG = "oia.kind"  # "summary" on the report's run
 FIT_DONE_TAG = "oia.fit_done"
 MONITOR_TAG = "checkpoint_monitor"
 DATA_TAG = "data"  # "synthetic" on runs of the synthetic scenes
+DETECTOR_TAG = "detector"  # the detector weights of a detector config (file name and sha256 prefix)
 DONE_METRIC = "test/action_mf1"
 DEFAULT_EXPERIMENT = "oia-ablations"
 CONFIGS = Path("configs")
@@ -175,6 +176,7 @@ class Suite:
     use_cache: bool = True
     _caches: dict[str, list[str]] = field(default_factory=dict, repr=False)
     _verified: set[str] = field(default_factory=set, repr=False)
+    _detector_id: str | None = field(default=None, repr=False)
 
     def config_path(self, ablation: str) -> Path:
         return self.configs / f"{ablation}.yaml"
@@ -238,8 +240,21 @@ class Suite:
             self._caches[ablation] = ["--data.features", folder] if folder else []
         return self._caches[ablation]
 
+    def detector_id(self) -> str:
+        """What the detector configs' weights are: a file's name and sha256 prefix, or "random"."""
+        if self._detector_id is None:
+            if self.detector and Path(self.detector).is_file():
+                from oia_lightning.models.backbones import file_sha256
+
+                self._detector_id = f"{Path(self.detector).name}:{file_sha256(self.detector)[:12]}"
+            else:
+                self._detector_id = self.detector or ("random" if self.demo else "as configured")
+        return self._detector_id
+
     def tags(self, ablation: str, seed: int) -> dict[str, str]:
         tags = {**run_tags(self.suite, ablation, seed), MONITOR_TAG: self.monitor(ablation)}
+        if self.uses_detector(ablation):
+            tags[DETECTOR_TAG] = self.detector_id()
         if self.demo or is_synthetic(self.data):
             tags[DATA_TAG] = "synthetic"
         return tags

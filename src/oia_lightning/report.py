@@ -29,6 +29,7 @@ from oia_lightning.ablations import (
     ABLATION_TAG,
     DATA_TAG,
     DEFAULT_EXPERIMENT,
+    DETECTOR_TAG,
     KIND_TAG,
     MONITOR_TAG,
     SEED_TAG,
@@ -178,6 +179,7 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
     monitors = sorted({r.data.tags.get(MONITOR_TAG, "val/action_mf1") for r in runs})
     labels_files = sorted({r.data.params.get("data.single_action_labels", "None") for r in runs if r.data.tags.get(ABLATION_TAG) == "single_action"})
     commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:10] for r in runs})
+    detectors = sorted({r.data.tags[DETECTOR_TAG] for r in runs if DETECTOR_TAG in r.data.tags})
     done = [r for r in runs if is_done(r)]
     minutes = sum(((r.info.end_time or r.info.start_time) - r.info.start_time) for r in runs if r.info.start_time) / 6e4
     run_time = f"{minutes:.0f} min" if minutes < 120 else f"{minutes / 60:.1f} h"
@@ -185,7 +187,13 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
     md = [f"# The paper's tables: suite `{suite}`", ""]
     md.append(f"Experiment `{experiment}` in `{tracking.tracking_uri()}`; {len(done)} of {len(runs)} runs finished, "
               f"seeds {', '.join(seeds)}; {run_time} of run time in all; commit(s) {', '.join(commits)}; data {', '.join(roots)}.")
+    if detectors:
+        md[-1] += f" Detector: {', '.join(f'`{d}`' for d in detectors)}."
     md.append("")
+    if len(detectors) > 1:
+        md.append("> **Mixed detectors.** The runs of this suite used different detector weights; their numbers do not "
+                  "compare. Re-run the suite under a new name.")
+        md.append("")
     if synthetic:
         md.append("> **Synthetic data.** These runs are on the project's procedurally drawn scenes, not on BDD-OIA: "
                   "the scenes, their label rules, the image size, the models' scale and the training budget all differ "

@@ -516,7 +516,8 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
     missing = [a for a in ablations if not suite.config_path(a).is_file()]
     if missing:
         raise SuiteError(f"no config for {', '.join(missing)} in {suite.configs}/ (run from the repository root)")
-    return suite, [(a, s) for a in ablations for s in args.seeds]
+    # Seed by seed: a suite stopped early has whole tables for its first seeds.
+    return suite, [(a, s) for s in args.seeds for a in ablations]
 
 
 def main(argv: list[str] | None = None) -> int:

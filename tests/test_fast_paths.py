@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from oia_lightning.data.transforms import decode_image, to_tensor
+from oia_lightning.data.transforms import chw_view, decode_image, stack_images, to_tensor
 from oia_lightning.models.backbones import FasterRCNNBackbone
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import OIAHead
@@ -26,6 +26,35 @@ def test_to_tensor_is_the_channel_first_copy(shape):
         out = to_tensor(view)
         assert out.dtype == torch.uint8 and out.is_contiguous()
         assert torch.equal(out, torch.from_numpy(view.copy()).permute(2, 0, 1))
+
+
+class _Frames(torch.utils.data.Dataset):
+    """Random frames served as chw_view()s, some strided on the way (a flip), as the data module does."""
+
+    def __init__(self, n: int = 4) -> None:
+        rng = np.random.default_rng(1)
+        self.frames = [rng.integers(0, 256, (6, 10, 3), dtype=np.uint8) for _ in range(n)]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i):
+        frame = self.frames[i] if i % 2 else self.frames[i][:, ::-1]
+        return chw_view(frame), torch.from_numpy(frame.copy()).permute(2, 0, 1).contiguous()
+
+
+def _collate(items):
+    return stack_images([v for v, _ in items]), torch.stack([c for _, c in items])
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_stack_images_writes_the_planar_batch(workers):
+    loader = torch.utils.data.DataLoader(_Frames(), batch_size=2, num_workers=workers, collate_fn=_collate)
+    for batch, expected in loader:
+        assert batch.is_contiguous() and batch.dtype == torch.uint8
+        assert torch.equal(batch, expected)
+    view, plain = _Frames()[0]
+    assert view.shape == plain.shape and torch.equal(stack_images([plain, view]), torch.stack([plain, plain]))
 
 
 def test_decode_image_is_rgb(tmp_path):

@@ -220,7 +220,8 @@ class _Parsed:
     duplicates: list[str] = field(default_factory=list)
 
 
-def _load_json(path: Path, object_pairs_hook: Any = None) -> Any:
+def load_json(path: Path, object_pairs_hook: Any = None) -> Any:
+    """The JSON in ``path``; a DatasetError naming the file (and line) when it cannot be read."""
     try:
         text = path.read_bytes().decode("utf-8")
         return json.loads(text, object_pairs_hook=object_pairs_hook)
@@ -275,7 +276,7 @@ _ACTION_LENGTHS = (NUM_ACTIONS, NUM_ACTIONS + 1)
 
 def _parse_actions(path: Path, problems: list[Problem]) -> _Parsed:
     """The COCO-like actions file: ``images`` joined to ``annotations`` by ``id``."""
-    data = _load_json(path)
+    data = load_json(path)
     if not (isinstance(data, dict) and all(isinstance(data.get(k), list) for k in ("images", "annotations"))):
         raise DatasetError(f"{path}: expected a COCO-like object with 'images' and 'annotations' lists.")
     parsed = _Parsed(path)
@@ -324,7 +325,7 @@ def _parse_actions(path: Path, problems: list[Problem]) -> _Parsed:
 
 def _parse_reasons(path: Path, problems: list[Problem]) -> _Parsed:
     """The reasons file: a list of ``{"file_name", "reason"}`` records."""
-    data = _load_json(path)
+    data = load_json(path)
     if not isinstance(data, list):
         raise DatasetError(f"{path}: expected a list of {{'file_name', 'reason'}} records.")
     parsed = _Parsed(path)
@@ -361,7 +362,7 @@ def _parse_gt(path: Path, problems: list[Problem]) -> _Parsed:
                 out[key] = value
         return out
 
-    data = _load_json(path, object_pairs_hook=keep_first)
+    data = load_json(path, object_pairs_hook=keep_first)
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: expected an object keyed by image name.")
     parsed = _Parsed(path)

@@ -40,7 +40,7 @@ from oia_lightning.data.bdd_oia import (
     read_split,
 )
 from oia_lightning.cache import CachedSplit, FeatureCache, collate_features
-from oia_lightning.data.transforms import AugmentConfig, OIATransform, decode_image, seed_worker, to_tensor
+from oia_lightning.data.transforms import AugmentConfig, OIATransform, chw_view, decode_image, seed_worker, stack_images
 from oia_lightning.labels import ACTION_FLIP, ACTIONS, NUM_ACTIONS, NUM_EXPLANATIONS
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -70,7 +70,8 @@ def _load(
             image, actions, explanations = out.image, out.actions, out.explanations
             if out.flipped and single_action is not None and single_action >= 0:
                 single_action = ACTION_FLIP.index(single_action)
-        item = {"image": to_tensor(image), "file_name": path.name, "orig_size": orig_size}
+        # A view of the decoded frame: collate writes it, planar, straight into the batch.
+        item = {"image": chw_view(image), "file_name": path.name, "orig_size": orig_size}
     if single_action is not None:
         item["single_action"] = single_action
     if actions is not None:
@@ -140,7 +141,7 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     if "image" in items[0]:
         images = [item["image"] for item in items]
         same_size = all(im.shape == images[0].shape for im in images)
-        batch["image"] = torch.stack(images) if same_size else images
+        batch["image"] = stack_images(images) if same_size else [im.contiguous() for im in images]
     if "features" in items[0]:
         batch["features"] = collate_features([item["features"] for item in items])
     if "actions" in items[0]:
@@ -170,7 +171,36 @@ def read_single_actions(path: str | os.PathLike[str]) -> dict[str, int]:
     return out
 
 
-class OIADataModule(LightningDataModule):
+class SplitLoaders:
+    """The train/val/test DataLoaders of a data module that has ``dataset(split)`` and the hparams
+    ``batch_size``, ``num_workers`` and ``pin_memory``; ``collate_fn`` makes its batches."""
+
+    collate_fn = staticmethod(collate)
+
+    def _loader(self, split: str, shuffle: bool = False) -> DataLoader:
+        workers = self.hparams.num_workers
+        return DataLoader(
+            self.dataset(split),
+            batch_size=self.hparams.batch_size,
+            shuffle=shuffle,
+            num_workers=workers,
+            collate_fn=self.collate_fn,
+            pin_memory=self.hparams.pin_memory,
+            worker_init_fn=seed_worker,
+            persistent_workers=workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val")
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test")
+
+
+class OIADataModule(SplitLoaders, LightningDataModule):
     """BDD-OIA train/val/test splits, and prediction on a split or a folder of images.
 
     Args:
@@ -288,28 +318,6 @@ class OIADataModule(LightningDataModule):
                 raise ValueError(f"Unknown split {split!r}: expected one of {', '.join(SPLITS)} or {PREDICT!r}")
             self._datasets[split] = ds
         return self._datasets[split]
-
-    def _loader(self, split: str, shuffle: bool = False) -> DataLoader:
-        workers = self.hparams.num_workers
-        return DataLoader(
-            self.dataset(split),
-            batch_size=self.hparams.batch_size,
-            shuffle=shuffle,
-            num_workers=workers,
-            collate_fn=collate,
-            pin_memory=self.hparams.pin_memory,
-            worker_init_fn=seed_worker,
-            persistent_workers=workers > 0,
-        )
-
-    def train_dataloader(self) -> DataLoader:
-        return self._loader("train", shuffle=True)
-
-    def val_dataloader(self) -> DataLoader:
-        return self._loader("val")
-
-    def test_dataloader(self) -> DataLoader:
-        return self._loader("test")
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader(PREDICT)

@@ -32,6 +32,7 @@ the labels following. Use ``hflip`` for the flip: it permutes the labels (``labe
 
 from __future__ import annotations
 
+import ctypes
 import os
 import warnings
 from collections.abc import Mapping, Sequence
@@ -76,6 +77,35 @@ def to_tensor(image: np.ndarray) -> torch.Tensor:
     planes = np.empty((image.shape[2], *image.shape[:2]), dtype=image.dtype)
     cv2.split(np.ascontiguousarray(image), list(planes))
     return torch.from_numpy(planes)
+
+
+def chw_view(image: np.ndarray) -> torch.Tensor:
+    """(H, W, 3) uint8 -> a (3, H, W) view of it, without a copy (the channels stay interleaved
+    in memory); :func:`stack_images` then writes the planar batch in a single copy."""
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
+
+
+def _is_chw_view(image: torch.Tensor) -> bool:
+    c, _, w = image.shape
+    return image.dtype == torch.uint8 and image.stride() == (1, w * c, c)
+
+
+def stack_images(images: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Same-size (3, H, W) images, views of (H, W, 3) frames or not -> a contiguous (B, 3, H, W)
+    batch, each image written once (cv2.split for a view). Inside a DataLoader worker the batch is
+    made in shared memory, so handing it to the training process copies nothing more."""
+    first = images[0]
+    if torch.utils.data.get_worker_info() is not None:
+        storage = first._typed_storage()._new_shared(len(images) * first.numel(), device=first.device)
+        out = first.new(storage).resize_(len(images), *first.shape)
+    else:
+        out = torch.empty((len(images), *first.shape), dtype=first.dtype)
+    for dst, image in zip(out, images):
+        if _is_chw_view(image):
+            cv2.split(image.permute(1, 2, 0).numpy(), list(dst.numpy()))
+        else:
+            dst.copy_(image)
+    return out
 
 
 def flip_labels(actions: np.ndarray, explanations: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -152,7 +182,7 @@ class OIATransform:
             raise ValueError(f"hflip is a probability, got {hflip}")
         steps = []
         if image_size is not None:
-            height, width = _check_size(image_size)
+            height, width = check_size(image_size)
             steps.append(A.Resize(height, width, interpolation=cv2.INTER_AREA))
         steps += build_augmentations(augment)
         if hflip > 0:
@@ -189,10 +219,25 @@ class OIATransform:
         return Transformed(out["image"], actions, explanations, flipped)
 
 
-def _check_size(size: Sequence[int]) -> tuple[int, int]:
+def check_size(size: Sequence[int]) -> tuple[int, int]:
+    """``(height, width)`` in pixels, checked."""
     if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
         raise ValueError(f"image_size is (height, width) in pixels, got {size!r}")
     return int(size[0]), int(size[1])
+
+
+def keep_freed_frames() -> None:
+    """Have glibc keep freed frame-sized buffers for reuse (a DataLoader worker's setting).
+
+    By default each freed buffer above the mmap threshold goes back to the OS and the next frame's
+    is faulted in afresh, page by page: at 720x1280 that costs about a tenth of a worker's time.
+    A no-op where the C library is not glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 64 << 20)  # M_MMAP_THRESHOLD: buffers up to 64 MB come from the heap
+        libc.mallopt(-1, 128 << 20)  # M_TRIM_THRESHOLD: keep up to 128 MB of freed heap
+    except (OSError, AttributeError):
+        pass
 
 
 def seed_worker(worker_id: int) -> None:
@@ -201,7 +246,8 @@ def seed_worker(worker_id: int) -> None:
     Without it every worker starts from the same copy of albumentations' generator and the
     workers repeat each other's augmentations.
     """
+    keep_freed_frames()
     info = torch.utils.data.get_worker_info()
     transform = getattr(info.dataset, "transform", None) if info is not None else None
-    if isinstance(transform, OIATransform):
+    if hasattr(transform, "set_random_seed"):  # OIATransform, or the detector's DetectionTransform
         transform.set_random_seed(info.seed)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import importlib
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -136,12 +137,13 @@ class OIACLI(LightningCLI):
     """The Lightning CLI with MLflow tracking, resume into the same run, and safe checkpoint loading."""
 
     config_names: list[str] = []
+    checkpoint_monitor: str = "val/action_mf1"  # the default of --checkpoint_monitor (set by cli_main)
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--experiment", type=str, default=tracking.DEFAULT_EXPERIMENT, help="MLflow experiment name")
         parser.add_argument("--run_name", type=str | None, default=None, help="MLflow run name")
         parser.add_argument("--tags", type=dict[str, str], default={}, help="extra MLflow run tags")
-        parser.add_argument("--checkpoint_monitor", type=str, default="val/action_mf1", help="metric that picks the best checkpoint")
+        parser.add_argument("--checkpoint_monitor", type=str, default=self.checkpoint_monitor, help="metric that picks the best checkpoint")
 
     def _prepare_subcommand_parser(self, klass: type, subcommand: str, **kwargs: Any):
         parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
@@ -188,6 +190,11 @@ class OIACLI(LightningCLI):
             a, b = _architecture(saved), _architecture(current)
             if a != b:
                 raise UsageError(f"Checkpoint {path} was trained with another model ({_describe_difference(a, b)}).")
+        elif "architecture" in saved and saved["architecture"] != current.get("architecture"):  # a detector's
+            raise UsageError(
+                f"Checkpoint {path} was trained with another model (architecture: checkpoint "
+                f"{saved['architecture']!r}, config {current.get('architecture')!r})."
+            )
         run_id = checkpoint.get(tracking.RUN_ID_KEY)
         if run_id and tracking.run_exists(run_id):
             self.resume_run_id = run_id
@@ -270,13 +277,20 @@ def _launch_rank() -> int:
 
 
 # ------------------------------------------------------------------------- entry point
-def cli_main(args: list[str]) -> OIACLI:
-    """Run a Lightning subcommand in-process (the tests call this)."""
+def cli_main(
+    args: list[str],
+    model_class: type = OIAModule,
+    datamodule_class: type = OIADataModule,
+    checkpoint_monitor: str = "val/action_mf1",
+) -> OIACLI:
+    """Run a Lightning subcommand in-process (the tests call this). ``oia detector`` passes its
+    own module, data module and default ``--checkpoint_monitor``."""
     expanded, names = expand_configs(args)
     OIACLI.config_names = names
+    OIACLI.checkpoint_monitor = checkpoint_monitor
     return OIACLI(
-        OIAModule,
-        OIADataModule,
+        model_class,
+        datamodule_class,
         args=expanded,
         parser_kwargs={"parser_mode": "omegaconf"},
         save_config_callback=None,  # replaced by the tracking callback: Lightning's breaks with MLflow
@@ -303,6 +317,8 @@ def main(argv: list[str] | None = None) -> None:
     if group is not None:
         module = importlib.import_module(group)
         sys.exit(module.main(argv[1:]))
+    # The arguments come from this process's own command line, which is what Lightning warns about.
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended", category=UserWarning)
     try:
         cli_main(argv)
     except _KNOWN_ERRORS as err:

@@ -1,0 +1,35 @@
+# The demo's detector: the architecture `configs/demo.yaml` freezes, pre-trained from scratch
+# (no download) on the boxes of the synthetic scenes, small enough for a 2-core CPU.
+# `make demo` runs it once and keeps the result (data/detector/demo.pt):
+#   oia detector fit --config configs/detector/demo.yaml --out data/detector/demo.pt
+#   python -m oia_lightning.demo -- --model.backbone.init_args.weights data/detector/demo.pt
+base: bdd100k.yaml
+experiment: oia-detector-demo
+trainer:
+  max_epochs: 2
+  accelerator: cpu
+  precision: bf16-mixed
+  log_every_n_steps: 20
+model:
+  architecture: fasterrcnn_mobilenet_v3_large_320_fpn
+  weights_backbone: null
+  min_size: null   # no resize: trained at the scenes' native 224x384, as the OIA backbone sees them
+  max_size: null
+  model_kwargs:    # training-time sampling only (the exported weights are the architecture's own)
+    box_batch_size_per_image: 64
+    rpn_pre_nms_top_n_train: 600
+    rpn_post_nms_top_n_train: 300
+  optimizer:
+    class_path: torch.optim.SGD
+    init_args:
+      lr: 0.02
+  lr_scheduler:
+    class_path: torch.optim.lr_scheduler.CosineAnnealingLR
+    init_args:
+      T_max: 2
+  warmup_steps: 50
+data:
+  root: data/synthetic
+  batch_size: 8
+  num_workers: 1
+  hflip: 0.5

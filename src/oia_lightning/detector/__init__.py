@@ -1,0 +1,1 @@
+"""The detector stage: Faster R-CNN trained on BDD100K-format boxes, exported for the OIA backbone."""

@@ -1,0 +1,279 @@
+"""The detector stage: a torchvision Faster R-CNN trained on BDD100K's 10 box classes, and its export.
+
+The paper trains its detector on BDD100K detection labels, then trains the OIA network with it
+frozen (docs/BDD-OIA-FACTS.md sections 5 and 7). :class:`DetectorModule` is that first stage;
+:func:`export_weights` writes the file the OIA backbone loads
+(``--model.backbone.init_args.weights FILE``)::
+
+    {"architecture": "fasterrcnn_mobilenet_v3_large_320_fpn",
+     "classes": ["pedestrian", ..., "traffic sign"],
+     "state_dict": <the torchvision model's state dict>}
+
+Evaluation is COCO-style mAP (torchmetrics' ``MeanAveragePrecision``, pycocotools), logged as
+``{stage}/map`` (IoU 0.5:0.95), ``{stage}/map_50``, ``{stage}/map_75``, by size, recall, and per
+class ``{stage}/ap_<class>`` (0.5:0.95) and ``{stage}/ap50_<class>`` (classes without a
+ground-truth box in the split are not logged).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from lightning.pytorch import LightningModule
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
+from torch import Tensor, nn
+from torchmetrics.detection import MeanAveragePrecision
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
+
+from oia_lightning.labels import DETECTION_CLASSES
+from oia_lightning.models.backbones import (
+    DetectorArchitecture,
+    WeightsError,
+    _NoResizeTransform,
+    build_torchvision_model,
+    to_float_images,
+)
+from oia_lightning.models.oia_module import NonFiniteLossError
+
+STATE_PREFIX = "detector."
+
+
+def _metric_name(class_name: str) -> str:
+    return class_name.replace(" ", "_")
+
+
+def build_detector(
+    architecture: str,
+    weights: str | None = None,
+    weights_backbone: str | None = None,
+    min_size: int | None = None,
+    max_size: int | None = None,
+    seed: int = 0,
+    **kwargs: Any,
+) -> nn.Module:
+    """A torchvision Faster R-CNN predicting ``DETECTION_CLASSES`` (+ background).
+
+    ``weights``: None (random, seeded), a local file (a detector export or a state dict) or a
+    torchvision weights name; when the loaded classes differ from BDD100K's, the box predictor is
+    replaced by a new one. ``weights_backbone``: ImageNet weights for a random detector's backbone
+    (a torchvision name; downloaded on first use). ``min_size``/``max_size``: torchvision's resize;
+    None for none (the frame is used at its served size, as the OIA backbone uses it).
+    ``kwargs``: other builder arguments (e.g. ``box_batch_size_per_image``).
+    """
+    if (min_size is None) != (max_size is None):
+        raise ValueError(f"min_size and max_size are given together (or both null), got {min_size} and {max_size}")
+    if min_size is not None:
+        kwargs.update(min_size=min_size, max_size=max_size)
+    if weights_backbone is not None:
+        kwargs["weights_backbone"] = weights_backbone
+    classes = list(DETECTION_CLASSES)
+    try:
+        model, loaded = build_torchvision_model(architecture, weights, seed, classes if weights is None else None, **kwargs)
+    except WeightsError:
+        raise
+    except Exception as err:  # noqa: BLE001 - a failed download shows up as many error types
+        if weights_backbone is None:
+            raise
+        raise WeightsError(
+            f"Could not load the backbone weights {weights_backbone!r} for {architecture} ({type(err).__name__}: {err}). "
+            f"torchvision downloads them on first use, which needs a network; use `weights_backbone: null` to train "
+            f"from scratch, or `weights: FILE` to start from a local detector."
+        ) from err
+    predictor = model.roi_heads.box_predictor
+    if weights is not None and (loaded != classes or predictor.cls_score.out_features != len(classes) + 1):
+        # Another label set (e.g. COCO's): keep the features, learn a new BDD100K box predictor.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model.roi_heads.box_predictor = FastRCNNPredictor(predictor.cls_score.in_features, len(classes) + 1)
+    if min_size is None:
+        t = model.transform
+        model.transform = _NoResizeTransform(t.image_mean, t.image_std, t.size_divisible)
+    return model
+
+
+class DetectorModule(LightningModule):
+    """Faster R-CNN on BDD100K-format boxes: the detector the OIA network later uses frozen.
+
+    Batches are the detection data module's (lists of uint8 images, boxes and labels).
+
+    Args:
+        architecture: a torchvision Faster R-CNN builder name (the ones the OIA backbone accepts).
+        weights: where to start: None (random, seeded by ``seed``), a local file (an export of
+            this stage or a state dict), or a torchvision weights name (needs a network once).
+        weights_backbone: ImageNet weights for the backbone of a random detector (a torchvision
+            name such as ``IMAGENET1K_V1``; needs a network once); None trains from scratch.
+        min_size: torchvision's resize (shorter side); None (with ``max_size`` None) keeps the
+            served size, which is what the frozen OIA backbone sees.
+        max_size: torchvision's resize (longer side).
+        model_kwargs: other builder arguments that leave the weights' shapes alone, e.g. the
+            training samplers ``rpn_batch_size_per_image``, ``box_batch_size_per_image``.
+        optimizer: builds the optimiser from the parameters (default SGD, lr 0.01, momentum 0.9,
+            weight decay 1e-4).
+        lr_scheduler: builds the schedule (default: constant), stepped every ``scheduler_interval``.
+        scheduler_interval: ``"epoch"`` or ``"step"`` (then e.g. a cosine's ``T_max`` is in steps).
+        warmup_steps: linear learning-rate warm-up over the first optimiser steps (0 for none),
+            multiplying the schedule's rate (PyTorch's step, multi-step and cosine schedules chain).
+    """
+
+    def __init__(
+        self,
+        architecture: DetectorArchitecture = "fasterrcnn_resnet50_fpn",
+        weights: str | None = None,
+        weights_backbone: str | None = None,
+        min_size: int | None = None,
+        max_size: int | None = None,
+        model_kwargs: dict[str, Any] | None = None,
+        seed: int = 0,
+        optimizer: OptimizerCallable | None = None,
+        lr_scheduler: LRSchedulerCallable | None = None,
+        scheduler_interval: Literal["epoch", "step"] = "epoch",
+        warmup_steps: int = 0,
+    ) -> None:
+        super().__init__()
+        # As in OIAModule: under the CLI the hparams are the parsed config; from Python, the
+        # callables are not hyper-parameters.
+        callables = ["optimizer", "lr_scheduler"]
+        self.save_hyperparameters(ignore=None if _given_hyperparameters.get() is not None else callables, logger=False)
+        self.architecture = architecture
+        self.classes = list(DETECTION_CLASSES)
+        self.detector = build_detector(
+            architecture, weights, weights_backbone, min_size, max_size, seed, **(model_kwargs or {})
+        )
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = lr_scheduler
+        self.scheduler_interval = scheduler_interval
+        self.warmup_steps = warmup_steps
+        self.metrics = nn.ModuleDict(
+            {stage: MeanAveragePrecision(box_format="xyxy", class_metrics=True, extended_summary=True) for stage in ("val", "test")}
+        )
+
+    # ------------------------------------------------------------------- forward
+    def forward(self, images: list[Tensor]) -> list[dict[str, Tensor]]:
+        """Detections per image: ``boxes`` (N, 4) in input pixels, ``scores`` (N,), ``labels`` (N,)."""
+        return self.detector(to_float_images(images))
+
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
+        losses = self.detector(to_float_images(batch["image"]), targets)
+        loss = sum(losses.values())
+        if not torch.isfinite(loss):
+            raise NonFiniteLossError(
+                f"The training loss became {loss.item()} at step {self.global_step} "
+                f"(epoch {self.current_epoch}, batch {batch_idx}); the run stops, earlier checkpoints are kept."
+            )
+        bs = len(batch["image"])
+        # Epoch-level points only, as in OIAModule: resuming never duplicates or loses a point.
+        self.log_dict({f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs)
+        self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=bs)
+        self.log("loss", loss, prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
+        return loss
+
+    def _eval_step(self, batch: dict, stage: str) -> None:
+        # Evaluated in float32 whatever the trainer's precision: the OIA backbone runs it so by default.
+        with torch.autocast(self.device.type, enabled=False):
+            preds = self(batch["image"])
+        targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
+        self.metrics[stage].update(preds, targets)
+
+    def _log_metrics(self, stage: str) -> None:
+        metric = self.metrics[stage]
+        result = metric.compute()
+        metric.reset()
+        values = {
+            f"{stage}/{k}": result[k]
+            for k in ("map", "map_50", "map_75", "map_small", "map_medium", "map_large", "mar_100")
+        }
+        present = [int(c) for c in result["classes"].flatten().tolist()]
+        # precision: (IoU thresholds, recall points, classes present, areas, max detections);
+        # AP@0.5 of a class = the mean precision over recall at the first IoU, all areas, 100 dets.
+        precision = result["precision"]
+        for k, (cls, ap) in enumerate(zip(present, result["map_per_class"].flatten().tolist(), strict=True)):
+            if not 1 <= cls <= len(self.classes) or ap < 0:
+                continue
+            name = _metric_name(self.classes[cls - 1])
+            values[f"{stage}/ap_{name}"] = ap
+            p = precision[0, :, k, 0, -1]
+            values[f"{stage}/ap50_{name}"] = p[p > -1].mean() if (p > -1).any() else p.new_tensor(0.0)
+        self.log_dict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in values.items()})
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> None:
+        self._eval_step(batch, "test")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics("test")
+
+    def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
+        """Per image: ``file_name``, ``boxes``, ``scores``, ``labels`` (tensors on CPU)."""
+        preds = self(batch["image"])
+        return [{"file_name": n, **{k: v.cpu() for k, v in p.items()}} for n, p in zip(batch["file_name"], preds, strict=True)]
+
+    # ----------------------------------------------------------------- optimiser
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        if self.optimizer_factory is None:
+            optimizer = torch.optim.SGD(params, lr=0.01, momentum=0.9, weight_decay=1e-4)
+        else:
+            optimizer = self.optimizer_factory(params)
+        schedulers = []
+        if self.warmup_steps > 0:
+            warmup = torch.optim.lr_scheduler.LinearLR(optimizer, 1.0 / self.warmup_steps, total_iters=self.warmup_steps)
+            schedulers.append({"scheduler": warmup, "interval": "step"})
+        if self.scheduler_factory is not None:
+            schedulers.append({"scheduler": self.scheduler_factory(optimizer), "interval": self.scheduler_interval})
+        return [optimizer], schedulers
+
+    # -------------------------------------------------------------------- export
+    def export_state(self) -> dict[str, Any]:
+        """The export (see the module docstring) of the weights in memory."""
+        return export_state(self.architecture, self.classes, self.detector.state_dict())
+
+
+def export_state(architecture: str, classes: list[str], state_dict: dict[str, Tensor]) -> dict[str, Any]:
+    """The export of a detector's state dict, in the layout of a detector built without
+    pretrained backbone weights (the OIA backbone's): torchvision freezes the batch norm of an
+    ImageNet backbone, which drops their ``num_batches_tracked`` buffers; they are put back."""
+    state = {k: v.detach().cpu().clone() for k, v in state_dict.items()}
+    for key in [k for k in state if k.endswith(".running_mean")]:
+        state.setdefault(key.removesuffix("running_mean") + "num_batches_tracked", torch.tensor(0, dtype=torch.long))
+    return {"architecture": architecture, "classes": list(classes), "state_dict": state}
+
+
+def export_checkpoint(ckpt_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
+    """Write the export of a ``DetectorModule`` checkpoint to ``out``; returns ``out``.
+
+    Raises:
+        WeightsError: the file is not a detector checkpoint.
+    """
+    path = Path(ckpt_path)
+    if not path.is_file():
+        raise WeightsError(f"Checkpoint {path} does not exist.")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
+        raise WeightsError(f"{path} is not a loadable checkpoint ({type(err).__name__}: {err}).") from err
+    hparams = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
+    state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+    if not isinstance(hparams, dict) or "architecture" not in hparams or not isinstance(state, dict):
+        raise WeightsError(f"{path} is not a checkpoint of `oia detector fit` (no detector architecture in it).")
+    detector = {k.removeprefix(STATE_PREFIX): v for k, v in state.items() if k.startswith(STATE_PREFIX)}
+    return save_export(export_state(hparams["architecture"], list(DETECTION_CLASSES), detector), out)
+
+
+def save_export(export: dict[str, Any], out: str | os.PathLike[str]) -> Path:
+    """``torch.save`` to ``out`` through a temporary file, so an interrupted write leaves no file."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    torch.save(export, tmp)
+    os.replace(tmp, out)
+    return out

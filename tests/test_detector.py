@@ -22,7 +22,7 @@ from oia_lightning.detector.cli import main as detector_main
 from oia_lightning.detector.datamodule import DetectionDataModule, DetectionTransform
 from oia_lightning.detector.module import DetectorModule, build_detector, export_checkpoint
 from oia_lightning.labels import DETECTION_CLASSES
-from oia_lightning.models.backbones import FasterRCNNBackbone, WeightsError
+from oia_lightning.models.backbones import FasterRCNNBackbone, WeightsError, set_anchor_sizes
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
 DETECTOR_CONFIGS = sorted((CONFIGS / "detector").glob("*.yaml"))
@@ -208,6 +208,9 @@ def test_fast_dev_run_every_detector_config_and_export_loads_into_the_oia_backbo
     trained = cli.model.detector.state_dict()
     for key, value in backbone.detector.state_dict().items():
         assert torch.equal(value, trained[key]), key
+    # The anchors travel with the weights (the demo's detector has smaller ones than torchvision's).
+    assert backbone.detector.rpn.anchor_generator.sizes == cli.model.detector.rpn.anchor_generator.sizes
+    assert export["anchor_sizes"] == (cli.model.hparams.anchor_sizes or [32, 64, 128, 256, 512])
     with pytest.raises(WeightsError, match="holds a fasterrcnn_mobilenet_v3_large_320_fpn detector"):
         FasterRCNNBackbone("fasterrcnn_resnet50_fpn", weights=str(out))
 
@@ -255,3 +258,14 @@ def test_cli_errors_are_one_line(tmp_path, mlflow_store, in_tmp_cwd, capsys):
     assert detector_main(["frobnicate"]) == 1
     err = capsys.readouterr().err
     assert "does not exist" in err and "unknown command" in err and "Traceback" not in err
+
+
+def test_anchor_sizes_replace_the_architectures_in_order():
+    mobilenet = build_detector(TINY, anchor_sizes=[8, 16, 32, 64, 128])
+    assert mobilenet.rpn.anchor_generator.sizes == ((8, 16, 32, 64, 128),) * 3  # all five on each level
+    resnet = FasterRCNNBackbone("fasterrcnn_resnet50_fpn", weights=None).detector
+    set_anchor_sizes(resnet, [16, 24, 48, 96, 192])
+    assert resnet.rpn.anchor_generator.sizes == ((16,), (24,), (48,), (96,), (192,))  # one per level
+    for bad in ([8, 16, 32], [16, 8, 32, 64, 128]):
+        with pytest.raises(ValueError, match="5 increasing sizes"):
+            set_anchor_sizes(resnet, bad)

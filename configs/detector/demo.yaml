@@ -6,7 +6,7 @@
 base: bdd100k.yaml
 experiment: oia-detector-demo
 trainer:
-  max_epochs: 2
+  max_epochs: 3
   accelerator: cpu
   precision: bf16-mixed
   log_every_n_steps: 20
@@ -15,18 +15,20 @@ model:
   weights_backbone: null
   min_size: null   # no resize: trained at the scenes' native 224x384, as the OIA backbone sees them
   max_size: null
+  anchor_sizes: [8, 16, 32, 64, 128]   # the scenes' objects are 8-100 px (the architecture's: 32-512)
   model_kwargs:    # training-time sampling only (the exported weights are the architecture's own)
     box_batch_size_per_image: 64
     rpn_pre_nms_top_n_train: 600
     rpn_post_nms_top_n_train: 300
-  optimizer:
-    class_path: torch.optim.SGD
+  optimizer:            # from scratch, AdamW gets further than SGD in a few hundred steps
+    class_path: torch.optim.AdamW
     init_args:
-      lr: 0.02
+      lr: 0.001
+      weight_decay: 0.0001
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.CosineAnnealingLR
     init_args:
-      T_max: 2
+      T_max: 3
   warmup_steps: 50
 data:
   root: data/synthetic

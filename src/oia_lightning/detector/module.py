@@ -53,6 +53,7 @@ def build_detector(
     min_size: int | None = None,
     max_size: int | None = None,
     seed: int = 0,
+    anchor_sizes: list[int] | None = None,
     **kwargs: Any,
 ) -> nn.Module:
     """A torchvision Faster R-CNN predicting ``DETECTION_CLASSES`` (+ background).
@@ -62,6 +63,8 @@ def build_detector(
     replaced by a new one. ``weights_backbone``: ImageNet weights for a random detector's backbone
     (a torchvision name; downloaded on first use). ``min_size``/``max_size``: torchvision's resize;
     None for none (the frame is used at its served size, as the OIA backbone uses it).
+    ``anchor_sizes``: the RPN's anchor sizes in pixels (five, smallest first) instead of the
+    architecture's 32-512; the export records them and the OIA backbone uses them.
     ``kwargs``: other builder arguments (e.g. ``box_batch_size_per_image``).
     """
     if (min_size is None) != (max_size is None):
@@ -72,7 +75,9 @@ def build_detector(
         kwargs["weights_backbone"] = weights_backbone
     classes = list(DETECTION_CLASSES)
     try:
-        model, loaded = build_torchvision_model(architecture, weights, seed, classes if weights is None else None, **kwargs)
+        model, loaded = build_torchvision_model(
+            architecture, weights, seed, classes if weights is None else None, anchor_sizes, **kwargs
+        )
     except WeightsError:
         raise
     except Exception as err:  # noqa: BLE001 - a failed download shows up as many error types
@@ -109,6 +114,8 @@ class DetectorModule(LightningModule):
         min_size: torchvision's resize (shorter side); None (with ``max_size`` None) keeps the
             served size, which is what the frozen OIA backbone sees.
         max_size: torchvision's resize (longer side).
+        anchor_sizes: the RPN's five anchor sizes in pixels, smallest first (default the
+            architecture's 32-512); smaller ones suit small objects. Recorded in the export.
         model_kwargs: other builder arguments that leave the weights' shapes alone, e.g. the
             training samplers ``rpn_batch_size_per_image``, ``box_batch_size_per_image``.
         optimizer: builds the optimiser from the parameters (default SGD, lr 0.01, momentum 0.9,
@@ -126,6 +133,7 @@ class DetectorModule(LightningModule):
         weights_backbone: str | None = None,
         min_size: int | None = None,
         max_size: int | None = None,
+        anchor_sizes: list[int] | None = None,
         model_kwargs: dict[str, Any] | None = None,
         seed: int = 0,
         optimizer: OptimizerCallable | None = None,
@@ -141,7 +149,7 @@ class DetectorModule(LightningModule):
         self.architecture = architecture
         self.classes = list(DETECTION_CLASSES)
         self.detector = build_detector(
-            architecture, weights, weights_backbone, min_size, max_size, seed, **(model_kwargs or {})
+            architecture, weights, weights_backbone, min_size, max_size, seed, anchor_sizes, **(model_kwargs or {})
         )
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
@@ -235,17 +243,27 @@ class DetectorModule(LightningModule):
     # -------------------------------------------------------------------- export
     def export_state(self) -> dict[str, Any]:
         """The export (see the module docstring) of the weights in memory."""
-        return export_state(self.architecture, self.classes, self.detector.state_dict())
+        return export_state(self.architecture, self.classes, self.detector.state_dict(), anchor_sizes(self.detector))
 
 
-def export_state(architecture: str, classes: list[str], state_dict: dict[str, Tensor]) -> dict[str, Any]:
+def anchor_sizes(detector: nn.Module) -> list[int]:
+    """A torchvision Faster R-CNN's anchor sizes in pixels, smallest first."""
+    return sorted({int(v) for level in detector.rpn.anchor_generator.sizes for v in level})
+
+
+def export_state(
+    architecture: str, classes: list[str], state_dict: dict[str, Tensor], anchors: list[int] | None = None
+) -> dict[str, Any]:
     """The export of a detector's state dict, in the layout of a detector built without
     pretrained backbone weights (the OIA backbone's): torchvision freezes the batch norm of an
     ImageNet backbone, which drops their ``num_batches_tracked`` buffers; they are put back."""
     state = {k: v.detach().cpu().clone() for k, v in state_dict.items()}
     for key in [k for k in state if k.endswith(".running_mean")]:
         state.setdefault(key.removesuffix("running_mean") + "num_batches_tracked", torch.tensor(0, dtype=torch.long))
-    return {"architecture": architecture, "classes": list(classes), "state_dict": state}
+    export = {"architecture": architecture, "classes": list(classes), "state_dict": state}
+    if anchors is not None:
+        export["anchor_sizes"] = list(anchors)
+    return export
 
 
 def export_checkpoint(ckpt_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
@@ -266,7 +284,18 @@ def export_checkpoint(ckpt_path: str | os.PathLike[str], out: str | os.PathLike[
     if not isinstance(hparams, dict) or "architecture" not in hparams or not isinstance(state, dict):
         raise WeightsError(f"{path} is not a checkpoint of `oia detector fit` (no detector architecture in it).")
     detector = {k.removeprefix(STATE_PREFIX): v for k, v in state.items() if k.startswith(STATE_PREFIX)}
-    return save_export(export_state(hparams["architecture"], list(DETECTION_CLASSES), detector), out)
+    anchors = hparams.get("anchor_sizes")
+    if anchors is None and hparams.get("weights"):  # started from an export: its anchors were used
+        anchors = _file_anchor_sizes(hparams["weights"])
+    return save_export(export_state(hparams["architecture"], list(DETECTION_CLASSES), detector, anchors), out)
+
+
+def _file_anchor_sizes(weights: str) -> list[int] | None:
+    try:
+        obj = torch.load(weights, map_location="cpu", weights_only=True)
+    except Exception:  # noqa: BLE001 - a torchvision name or a file gone: the architecture's anchors
+        return None
+    return obj.get("anchor_sizes") if isinstance(obj, dict) else None
 
 
 def save_export(export: dict[str, Any], out: str | os.PathLike[str]) -> Path:

@@ -17,13 +17,15 @@ paper's image-only baseline (no objects).
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torchvision
 from torch import Tensor, nn
+from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 DetectorArchitecture = Literal[
@@ -70,15 +72,16 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def _load_weights_file(path: Path, architecture: str) -> tuple[dict[str, Tensor], list[str] | None]:
-    """A local weights file: a plain state dict, or the detector export ``{"architecture", "classes", "state_dict"}``."""
+def _load_weights_file(path: Path, architecture: str) -> tuple[dict[str, Tensor], dict[str, Any]]:
+    """A local weights file: a plain state dict, or the detector export ``{"architecture", "classes",
+    "anchor_sizes", "state_dict"}``; returns the state dict and what the export records beside it."""
     if not path.is_file():
         raise WeightsError(f"Detector weights file {path} does not exist.")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a weights file"
         raise WeightsError(f"{path} is not a loadable weights file ({type(err).__name__}: {err}).") from err
-    classes = None
+    meta: dict[str, Any] = {}
     if isinstance(obj, dict) and "state_dict" in obj:
         saved_arch = obj.get("architecture")
         if saved_arch is not None and saved_arch != architecture:
@@ -86,11 +89,28 @@ def _load_weights_file(path: Path, architecture: str) -> tuple[dict[str, Tensor]
                 f"{path} holds a {saved_arch} detector, but the backbone is configured as {architecture}: "
                 f"set `architecture: {saved_arch}` or pass weights for {architecture}."
             )
-        classes = obj.get("classes")
+        meta = {k: v for k, v in obj.items() if k != "state_dict"}
         obj = obj["state_dict"]
     if not isinstance(obj, dict):
         raise WeightsError(f"{path} does not hold a state dict.")
-    return obj, classes
+    return obj, meta
+
+
+def set_anchor_sizes(detector: nn.Module, sizes: Sequence[int]) -> None:
+    """Replace a torchvision Faster R-CNN's anchor sizes, in pixels, smallest first.
+
+    The architectures have five sizes (32 to 512): one per FPN level (ResNet) or all five on each
+    level (MobileNetV3). ``sizes`` replaces them in that order, so the number of anchors per
+    location, and with it every weight's shape, stays the same. Smaller anchors suit small objects.
+    """
+    generator = detector.rpn.anchor_generator
+    old = sorted({v for level in generator.sizes for v in level})
+    if len(sizes) != len(old) or list(sizes) != sorted(sizes) or min(sizes) <= 0:
+        raise ValueError(f"anchor_sizes: {len(old)} increasing sizes in pixels (the architecture's are {old}), got {list(sizes)}")
+    new = dict(zip(old, (int(v) for v in sizes), strict=True))
+    detector.rpn.anchor_generator = AnchorGenerator(
+        tuple(tuple(new[v] for v in level) for level in generator.sizes), generator.aspect_ratios
+    )
 
 
 def _is_path(weights: str) -> bool:
@@ -98,12 +118,19 @@ def _is_path(weights: str) -> bool:
 
 
 def build_torchvision_model(
-    architecture: str, weights: str | None, seed: int = 0, classes: list[str] | None = None, **kwargs
+    architecture: str,
+    weights: str | None,
+    seed: int = 0,
+    classes: list[str] | None = None,
+    anchor_sizes: Sequence[int] | None = None,
+    **kwargs,
 ) -> tuple[nn.Module, list[str] | None]:
     """Build a torchvision model from a weights name, a local file, or ``None`` (random, seeded).
 
     Returns the model and its class names when known. Never downloads a backbone for a random
     model; a failed download of named weights becomes a :class:`WeightsError` saying what to do.
+    ``anchor_sizes`` (detectors, see :func:`set_anchor_sizes`): None keeps the architecture's, or
+    those a detector export records.
     """
     builder = torchvision.models.get_model_builder(architecture)
     detector = architecture.startswith("fasterrcnn")
@@ -114,10 +141,11 @@ def build_torchvision_model(
             kwargs["num_classes"] = len(classes) + 1 if classes else COCO_NUM_CLASSES
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            return builder(weights=None, **kwargs), classes
-    if _is_path(weights):
-        state, saved_classes = _load_weights_file(Path(weights), architecture)
-        classes = saved_classes or classes
+            model = builder(weights=None, **kwargs)
+    elif _is_path(weights):
+        state, meta = _load_weights_file(Path(weights), architecture)
+        classes = meta.get("classes") or classes
+        anchor_sizes = anchor_sizes or meta.get("anchor_sizes")
         if detector:
             cls_key = "roi_heads.box_predictor.cls_score.weight"
             kwargs["num_classes"] = len(classes) + 1 if classes else state[cls_key].shape[0] if cls_key in state else COCO_NUM_CLASSES
@@ -126,7 +154,15 @@ def build_torchvision_model(
             model.load_state_dict(state)
         except RuntimeError as err:
             raise WeightsError(f"{weights} does not fit {architecture}: {str(err).splitlines()[0]}") from err
-        return model, classes
+    else:
+        model, classes = _named_weights(builder, architecture, weights, detector, **kwargs)
+    if detector and anchor_sizes:
+        set_anchor_sizes(model, anchor_sizes)
+    return model, classes
+
+
+def _named_weights(builder, architecture: str, weights: str, detector: bool, **kwargs) -> tuple[nn.Module, list[str] | None]:
+    """A model with torchvision's named weights (downloaded on first use), and its class names."""
     try:
         enum = torchvision.models.get_model_weights(architecture)[weights]
     except KeyError as err:

@@ -24,8 +24,13 @@ $(STAMP): pyproject.toml
 $(DEMO_DATA)/train_25k_images_actions.json: | $(STAMP)
 	$(OIA) data synth --out $(DEMO_DATA) $(SYNTH_ARGS)
 
-demo: $(STAMP) $(DEMO_DATA)/train_25k_images_actions.json
-	$(PY) -m oia_lightning.demo --data $(DEMO_DATA)
+# The demo's detector, pre-trained once on the scenes' boxes (configs/detector/demo.yaml) and kept.
+DEMO_DETECTOR ?= data/detector/demo.pt
+$(DEMO_DETECTOR): | $(DEMO_DATA)/train_25k_images_actions.json
+	$(OIA) detector fit --config configs/detector/demo.yaml --data.root $(DEMO_DATA) --out $@
+
+demo: $(STAMP) $(DEMO_DATA)/train_25k_images_actions.json $(DEMO_DETECTOR)
+	$(PY) -m oia_lightning.demo --data $(DEMO_DATA) -- --model.backbone.init_args.weights $(DEMO_DETECTOR)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
@@ -33,20 +38,28 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(PY) -m pytest -q -m ''
 
+# Where the time goes at 720x1280 (data, cache, training, predict, the suite's detector passes):
+# benchmarks/results/latest.json and a table. BENCH_ARGS=--quick for a smoke run.
+BENCH_ARGS ?=
+bench: $(STAMP)
+	$(PY) benchmarks/bench.py $(BENCH_ARGS)
+
 ui: $(STAMP)
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns
 
 # The paper's Tables 3-6 as MLflow runs, then `oia report` (resumable: run it again to continue).
-#   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [SUITE=name] [EXTRA="cli overrides"] [DETECTOR=FILE]
+#   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [SUITE=name] [EXTRA="cli overrides"] [DETECTOR=FILE] [THREADS=N]
 # Without DATA_ROOT: demo scale on the synthetic scenes. EXTRA is appended to every run's command line.
 SEEDS ?= 0 1 2
 SUITE ?=
 DATA_ROOT ?=
 DETECTOR ?=
+THREADS ?=
 EXTRA ?=
 ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.json)
 	$(PY) -m oia_lightning.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
-	  $(if $(DETECTOR),--detector $(DETECTOR)) -- $(EXTRA)
+	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) -- $(EXTRA)
 
+# The demo's scenes, its pre-trained detector and the detector outputs cached from them.
 clean-demo:
-	rm -rf $(DEMO_DATA)
+	rm -rf $(DEMO_DATA) $(DEMO_DETECTOR) data/cache

@@ -4,7 +4,7 @@
 base: top10.yaml
 experiment: oia-demo
 trainer:
-  max_epochs: 8
+  max_epochs: 12
   accelerator: cpu
   log_every_n_steps: 10
 model:
@@ -12,12 +12,25 @@ model:
     init_args:
       architecture: fasterrcnn_mobilenet_v3_large_320_fpn
       weights: null
+      max_objects: 12   # the scenes hold few objects; bounds the selector's work and the cache
+  # Narrower trainable layers than the paper's, so an epoch takes seconds on a 2-core CPU.
+  global_module:
+    init_args:
+      hidden_channels: 128
+      out_channels: 64
   selector:
     init_args:
       k: 5
+      hidden: [32, 16]
+  head:
+    init_args:
+      dropout: 0.5      # 800 scenes: the head overfits within a few epochs
+  optimizer:
+    init_args:
+      weight_decay: 0.001
   lr_scheduler:
     init_args:
-      step_size: 6
+      step_size: 10
 data:
   root: data/synthetic
   batch_size: 16

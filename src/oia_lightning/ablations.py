@@ -18,9 +18,10 @@ A finished run is never retrained, even if the arguments change: name a new ``--
 
 Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
 if absent), so that it finishes on a 2-core CPU: the shipped configs with the overrides below
-(``DEMO_*``) composed on the command line: a MobileNetV3 detector with at most 20 objects
-(``--detector FILE``: the demo's detector pre-trained on the scenes' boxes; without one a
-random detector, whose features carry almost nothing), a narrower global module and selector,
+(``DEMO_*``) composed on the command line: a MobileNetV3 detector with at most 12 objects, as
+in ``configs/demo.yaml``, so that the suite shares the demo's feature cache (``--detector FILE``:
+the demo's detector pre-trained on the scenes' boxes; without one a random detector, whose
+features carry almost nothing), a narrower global module and selector,
 a ResNet-18 from scratch at 64x112 for the ResNet-101 baseline, batch 16, ``--epochs`` epochs.
 With ``--data`` the shipped configs run as they are (plus ``--detector`` and ``EXTRA``).
 """
@@ -67,7 +68,7 @@ DEMO_COMMON = [
 ]
 DEMO_DETECTOR = [
     "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
-    "--model.backbone.init_args.max_objects", "20",
+    "--model.backbone.init_args.max_objects", "12",
 ]
 # The ResNet-101 baseline at demo scale: a ResNet-18 from scratch (no ImageNet weights offline) on
 # the frame shrunk as the paper shrinks 720x1280 to 224 (about 0.3x): 224x384 -> 64x112.

@@ -286,6 +286,9 @@ def cli_main(
     """Run a Lightning subcommand in-process (the tests call this). ``oia detector`` passes its
     own module, data module and default ``--checkpoint_monitor``."""
     expanded, names = expand_configs(args)
+    # The arguments are this process's own command line (or a wrapper's, e.g. the demo's), expanded:
+    # what Lightning warns about is what is meant.
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended", category=UserWarning)
     OIACLI.config_names = names
     OIACLI.checkpoint_monitor = checkpoint_monitor
     return OIACLI(
@@ -317,8 +320,6 @@ def main(argv: list[str] | None = None) -> None:
     if group is not None:
         module = importlib.import_module(group)
         sys.exit(module.main(argv[1:]))
-    # The arguments come from this process's own command line, which is what Lightning warns about.
-    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended", category=UserWarning)
     try:
         cli_main(argv)
     except _KNOWN_ERRORS as err:

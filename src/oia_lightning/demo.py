@@ -1,5 +1,8 @@
 """``make demo``: train the full model on the synthetic scenes, test its best checkpoint, and
-show how it compares with always predicting each label's training-set majority."""
+show how it compares with always predicting each label's training-set majority.
+
+The detector is frozen, so it runs once over the three splits (``oia cache``, keyed on its
+weights) and every epoch trains from its stored outputs."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import time
 import torch
 
 from oia_lightning import tracking
+from oia_lightning.cache import ensure_cache
 from oia_lightning.cli import cli_main
 from oia_lightning.data.bdd_oia import read_split
 from oia_lightning.labels import ACTION_KEYS
@@ -25,11 +29,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m oia_lightning.demo", description=__doc__)
     parser.add_argument("--data", default="data/synthetic", help="dataset folder (default: %(default)s)")
     parser.add_argument("--config", default="configs/demo.yaml")
+    parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every epoch (no feature cache)")
     parser.add_argument("overrides", nargs="*", help="extra `oia fit` arguments, after `--`")
     args = parser.parse_args(argv)
     common = ["--config", args.config, "--data.root", args.data, *args.overrides]
 
     start = time.time()
+    if not args.no_cache:
+        features = ensure_cache(common)
+        common += ["--data.features", str(features)]
+        print(f"Detector outputs cached in {features} ({(time.time() - start) / 60:.1f} min)", flush=True)
     fit = cli_main(["fit", *common])
     run_id = fit.trainer.logger.run_id
     cli_main(["test", *common, "--ckpt_path", "best"])

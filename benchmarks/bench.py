@@ -1,0 +1,530 @@
+"""``make bench``: where the time goes, at the paper's setting (720x1280 frames, ResNet-50-FPN
+detector, top-10 head), as ratios measured side by side on one machine.
+
+    python benchmarks/bench.py [--quick] [--out benchmarks/results/latest.json]
+
+Each benchmark runs in its own process (peak RSS only grows, so it is measured per process) on
+synthetic frames made for the purpose; timings are medians over repeated steps after warm-up.
+
+* data: decode + transform images/s of one DataLoader worker vs a bare ``cv2.imdecode`` of the same files;
+* cache: images/s of ``oia cache`` (the detector's pass); the detector alone in bf16 + channels_last
+  vs float32, alternating;
+* training: images/s of Lightning training steps with the detector inline; and, alternating round
+  by round in one process, from the feature cache, from the same batches already in memory (the
+  limit), and in memory under bf16-mixed + channels_last; same model, batches of 2;
+* predict: per-frame latency of ``oia predict`` (detector included), batch 1;
+* suite: detector forward passes per image per cache key over a shortened ablation suite, counted by a
+  forward hook in every process the suite starts (``benchmarks/hooks/sitecustomize.py``).
+
+The detector is random (``weights: null``): its cost does not depend on its weights, and it
+needs no download. Absolute times on shared machines are noisy; the ratios are the result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+CONFIGS = ROOT / "configs"
+HOOKS = HERE / "hooks"
+
+# The paper's full model on native frames with a random ResNet-50-FPN detector; no workers, so
+# that every benchmark's work happens in the process it measures.
+MODEL = [
+    "--config", str(CONFIGS / "top10.yaml"),
+    "--model.backbone.init_args.weights", "null",
+    "--data.image_size", "null",
+    "--data.batch_size", "2",
+    "--data.num_workers", "0",
+    "--trainer.accelerator", "cpu",
+]
+FAST = ["--trainer.precision", "bf16-mixed", "--model.channels_last", "true"]
+FAST_DETECTOR = ["--model.backbone.init_args.precision", "bf16", "--model.channels_last", "true"]
+SIZES = {"full": {"train": 6, "val": 2, "test": 4}, "quick": {"train": 4, "val": 2, "test": 3}}
+# The shortened suite: small random detector, tiny frames, one seed, one short epoch per run.
+SUITE_DATA = {"train": 16, "val": 8, "test": 8, "height": 96, "width": 160}
+SUITE_ABLATIONS = ["top10", "top5", "random10", "local_selector", "lambda_0"]
+SUITE_EXTRA = [
+    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "--model.backbone.init_args.weights", "null",
+    "--model.backbone.init_args.max_objects", "12",
+    "--data.batch_size", "4", "--data.num_workers", "0", "--trainer.accelerator", "cpu",
+    "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",
+]
+
+
+# ------------------------------------------------------------------------ measurements
+def rss_mb() -> dict[str, float]:
+    """Resident memory now: total, anonymous (heap) and file-backed (e.g. memory maps), MB."""
+    out = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            key, _, value = line.partition(":")
+            if key in ("VmRSS", "RssAnon", "RssFile"):
+                out[key] = int(value.split()[0]) / 1024
+    return out
+
+
+def peak_rss_mb() -> float:
+    """This process's peak RSS since it started (VmHWM; unlike ru_maxrss it does not carry over
+    the parent's peak through fork and exec)."""
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) / 1024 for line in f if line.startswith("VmHWM:"))
+
+
+def _rate(timer: StepTimer, skip: int) -> tuple[float, list[float]]:
+    """Images/s over the steps after the first ``skip``, and those steps' seconds."""
+    seconds = [b - a for a, b in zip(timer.times, timer.times[1:])][skip:]
+    return sum(timer.images[skip:]) / sum(seconds), seconds
+
+
+try:
+    from lightning.pytorch import Callback
+except ImportError:  # the parent process needs no Lightning
+    Callback = object
+
+
+class StepTimer(Callback):
+    """Times each training or prediction step start to start (data loading included), counts its
+    images and samples RSS."""
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+        self.ends: list[float] = []
+        self.images: list[int] = []
+        self.rss: list[dict[str, float]] = []
+
+    def fetch_seconds(self, skip: int) -> list[float]:
+        """Per step, the time between the previous step's end and this one's start: the loader's share."""
+        return [start - end for start, end in zip(self.times[1:], self.ends)][skip:]
+
+    def _tick(self) -> None:
+        self.times.append(time.perf_counter())
+        self.rss.append(rss_mb())
+
+    def on_train_batch_start(self, trainer, module, batch, *args) -> None:
+        self.images.append(len(batch["file_name"]))
+        self._tick()
+
+    def on_train_batch_end(self, *args) -> None:
+        self.ends.append(time.perf_counter())
+
+    def on_train_end(self, *args) -> None:
+        self._tick()
+
+    def on_predict_batch_start(self, trainer, module, batch, *args) -> None:
+        self.images.append(len(batch["file_name"]))
+        self._tick()
+
+    def on_predict_end(self, *args) -> None:
+        self._tick()
+
+
+def _trainer(steps: int, timer: StepTimer, precision: str | None = None):
+    from lightning.pytorch import Trainer
+
+    return Trainer(
+        accelerator="cpu", devices=1, max_steps=steps, limit_val_batches=0, num_sanity_val_steps=0,
+        logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+        callbacks=[timer], precision=precision or "32-true",
+    )
+
+
+def _components(args: list[str]):
+    from oia_lightning.cache import load_components
+
+    return load_components(args)
+
+
+def _precision(args: list[str]) -> str | None:
+    return args[args.index("--trainer.precision") + 1] if "--trainer.precision" in args else None
+
+
+# ----------------------------------------------------------------------- benchmarks
+def bench_data(work: Path, repeats: int) -> dict:
+    """Images/s of one worker: bare cv2.imdecode vs the data module's decode + transform + collate."""
+    import cv2
+    import numpy as np
+    import torch
+
+    from oia_lightning.data.datamodule import OIADataModule, collate
+    from oia_lightning.data.transforms import keep_freed_frames
+
+    cv2.setNumThreads(1)  # as in a DataLoader worker
+    torch.set_num_threads(1)
+    keep_freed_frames()  # as the data module's worker_init_fn does
+    dm = OIADataModule(root=str(work / "frames"), batch_size=2, num_workers=0)
+    dm.setup(None)
+    datasets = [dm.dataset(s) for s in ("train", "val", "test")]
+    items = [(ds, i) for ds in datasets for i in range(len(ds))]
+    files = [ds.samples[i].image_path for ds, i in items]
+
+    def bare() -> None:
+        for f in files:
+            cv2.imdecode(np.fromfile(f, dtype=np.uint8), cv2.IMREAD_COLOR)
+
+    def pipeline() -> None:
+        batch = []
+        for ds, i in items:
+            batch.append(ds[i])
+            if len(batch) == 2:
+                collate(batch)
+                batch = []
+
+    files, items = files * 4, items * 4  # enough frames per pass for a stable rate
+    rates: dict[str, list[float]] = {"bare": [], "pipeline": []}
+    for _ in range(repeats):  # interleaved, so that both see the same machine load
+        for name, fn in (("bare", bare), ("pipeline", pipeline)):
+            t = time.perf_counter()
+            fn()
+            rates[name].append(len(files) / (time.perf_counter() - t))
+    return {
+        "decode_images_per_s": statistics.median(rates["bare"]),
+        "pipeline_images_per_s": statistics.median(rates["pipeline"]),
+        "images_per_pass": len(files),
+        "frame": list(datasets[0][0]["image"].shape[1:]),
+        "repeats": repeats,
+    }
+
+
+def bench_cache(work: Path, rounds: int) -> dict:
+    """Build the cache of the training and validation splits (images/s of the detector's pass),
+    then time the detector alone in float32 and in bf16 + channels_last, alternating."""
+    import shutil
+
+    import torch
+
+    from oia_lightning import cache
+
+    folder = work / "cache"
+    if folder.exists():
+        shutil.rmtree(folder)
+    model, dm = _components([*MODEL, "--data.root", str(work / "frames")])
+    det = model.backbone
+    splits = ("train", "val")
+    n = sum(len(dm.split_data(s).samples) for s in splits)
+    frame = torch.zeros(1, 3, 720, 1280, dtype=torch.uint8)
+    with torch.inference_mode():
+        det(frame)  # warm-up: oneDNN builds its kernels on the first pass
+    t = time.perf_counter()
+    cache.build(folder, det, dm, splits=splits, progress=False)
+    seconds = time.perf_counter() - t
+
+    image = dm.dataset("train")[0]["image"][None]
+    modes = {"float32": ("32", torch.contiguous_format), "bf16_channels_last": ("bf16", torch.channels_last)}
+    times: dict[str, list[float]] = {m: [] for m in modes}
+    with torch.inference_mode():
+        for r in range(rounds + 1):  # round 0 warms each mode up
+            for mode, (precision, layout) in modes.items():
+                det.precision = precision
+                det.to(memory_format=layout)
+                t = time.perf_counter()
+                det(image)
+                if r:
+                    times[mode].append(time.perf_counter() - t)
+    return {
+        "images_per_s": n / seconds, "images": n, "bytes_per_image": _size(folder) / n,
+        "detector_seconds": times,
+        "bf16_channels_last_speedup": statistics.median(times["float32"]) / statistics.median(times["bf16_channels_last"]),
+    }
+
+
+def _size(folder: Path) -> int:
+    return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+
+
+def bench_train_inline(work: Path, steps: int, skip: int) -> dict:
+    """Lightning training steps with the detector inline (frames decoded in the loop)."""
+    model, dm = _components([*MODEL, "--data.root", str(work / "frames")])
+    timer = StepTimer()
+    _trainer(steps, timer).fit(model, datamodule=dm)
+    rate, seconds = _rate(timer, skip)
+    return {"images_per_s": rate, "step_seconds": seconds, "step_images": timer.images[skip:],
+            "objects_per_image": model.backbone.max_objects}
+
+
+def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> dict:
+    """The same model's training steps, alternating round by round: from the feature cache, from
+    the same batches already in memory (the limit), and in memory under bf16-mixed + channels_last."""
+    import torch
+    from torch.utils.data import DataLoader
+
+    model, dm = _components([*MODEL, "--data.root", str(work / "frames"), "--data.features", str(work / "cache")])
+    dm.setup("fit")
+    in_memory = DataLoader(list(dm.train_dataloader()), batch_size=None, shuffle=False)
+    modes = {
+        "cached": (None, torch.contiguous_format),
+        "in_memory": (None, torch.contiguous_format),
+        "in_memory_bf16_channels_last": ("bf16-mixed", torch.channels_last),
+    }
+    # Memory first (it warms up too): three epochs from the cache, RSS after each step.
+    epoch = len(in_memory)
+    timer = StepTimer()
+    _trainer(3 * epoch, timer).fit(model, datamodule=dm)
+    rss = [r["VmRSS"] for r in timer.rss]
+    memory = {"epochs": 3, "steps_per_epoch": epoch, "rss_mb": rss,
+              "growth_mb_epoch_1_to_3": rss[-1] - rss[epoch]}  # after the first epoch's allocations
+
+    rates: dict[str, list[float]] = {m: [] for m in modes}
+    seconds: dict[str, list[list[float]]] = {m: [] for m in modes}
+    fetch: dict[str, list[float]] = {m: [] for m in modes}
+    for _ in range(rounds):
+        for mode, (precision, layout) in modes.items():
+            model.to(memory_format=layout)
+            timer = StepTimer()
+            trainer = _trainer(steps, timer, precision)
+            if mode == "cached":
+                trainer.fit(model, datamodule=dm)
+            else:
+                trainer.fit(model, train_dataloaders=in_memory)
+            rate, secs = _rate(timer, skip)
+            rates[mode].append(rate)
+            seconds[mode].append(secs)
+            fetch[mode] += timer.fetch_seconds(skip)
+    out = {f"{m}_images_per_s": statistics.median(v) for m, v in rates.items()}
+    step = statistics.median([x for run in seconds["cached"] for x in run])
+    out.update(
+        round_images_per_s=rates,
+        step_seconds=seconds,
+        # The time the cached loader adds to a step (next batch fetched, in the training process),
+        # against the in-memory one: what the cache costs beside the model's own work.
+        fetch_seconds_median={m: statistics.median(v) for m, v in fetch.items()},
+        cached_fetch_share_of_step=statistics.median(fetch["cached"]) / step,
+        objects_per_image=model.backbone.max_objects,
+        cached_memory=memory,
+        cached_rss_growth_mb=memory["growth_mb_epoch_1_to_3"],
+    )
+    return out
+
+
+def bench_predict(work: Path, skip: int) -> dict:
+    """Per-frame latency of `oia predict`, batch 1, detector included (decode and writing too)."""
+    sys.path.insert(0, str(HERE))
+    from oia_lightning.cli import cli_main
+
+    args = [*MODEL, "--data.root", str(work / "frames"), "--data.batch_size", "1", "--data.predict_split", "test",
+            "--output", str(work / "predictions.jsonl"), "--trainer.callbacks+=bench.StepTimer"]
+    cli = cli_main(["predict", *args])
+    timer = next(c for c in cli.trainer.callbacks if type(c).__name__ == "StepTimer")
+    intervals = [b - a for a, b in zip(timer.times, timer.times[1:])][skip:]
+    ms = sorted(1000 * x for x in intervals)
+    return {"latency_ms_p50": statistics.median(ms), "latency_ms_max": ms[-1], "frames": len(ms)}
+
+
+def bench_suite(work: Path, quick: bool) -> dict:
+    """Detector passes over a shortened ablation suite, counted in every process it starts."""
+    import shutil
+
+    from oia_lightning.data.datamodule import OIADataModule
+
+    root = work / "suite-frames"
+    counts = work / "detector-passes.jsonl"
+    counts.unlink(missing_ok=True)
+    shutil.rmtree(work / "data" / "cache", ignore_errors=True)  # the suite builds its cache itself
+    env = {**os.environ, "OIA_COUNT_DETECTOR_PASSES": str(counts), "NO_ALBUMENTATIONS_UPDATE": "1",
+           "PYTHONPATH": os.pathsep.join([str(HOOKS), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+           "MLFLOW_TRACKING_URI": f"sqlite:///{work / 'suite-mlflow.db'}"}
+    ablations = SUITE_ABLATIONS[:3] if quick else SUITE_ABLATIONS
+    cmd = [sys.executable, "-m", "oia_lightning.ablations", "--data", str(root), "--seeds", "0", "--only", *ablations,
+           "--experiment", "bench-suite", "--suite", f"bench-{int(time.time())}", "--no-report", "--", *SUITE_EXTRA]
+    start = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    if proc.returncode != 0:
+        raise RuntimeError(f"the ablation suite failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    passes: dict[str, int] = {}
+    processes, peak = 0, 0.0
+    for line in counts.read_text().splitlines():
+        rec = json.loads(line)
+        processes += 1
+        peak = max(peak, rec["peak_rss_mb"])
+        for key, n in rec["images"].items():
+            passes[key] = passes.get(key, 0) + n
+    dm = OIADataModule(root=str(root), batch_size=1, num_workers=0)
+    images = sum(len(dm.split_data(s).samples) for s in ("train", "val", "test"))
+    total = sum(passes.values())
+    return {
+        "suite_detector_passes_per_image": total / (images * max(len(passes), 1)),
+        "runs": len(ablations),
+        "ablations": ablations,
+        "images": images,
+        "detector_images": total,
+        "cache_keys": len(passes),
+        "processes_counted": processes,
+        "seconds": seconds,
+        "peak_rss_of_its_processes_mb": peak,
+        "source": "oia_lightning.ablations",
+    }
+
+
+# ------------------------------------------------------------------------ the runner
+def run_one(name: str, work: Path, quick: bool) -> dict:
+    rounds = 3
+    benches = {
+        "data": lambda: bench_data(work, 5 if quick else 9),
+        "cache": lambda: bench_cache(work, 2),
+        "train_inline": lambda: bench_train_inline(work, 3 if quick else 4, 1),
+        "train_cached": lambda: bench_train_side_by_side(work, rounds, 3 if quick else 4, 1),
+        "predict": lambda: bench_predict(work, 1),
+        "suite": lambda: bench_suite(work, quick),
+    }
+    result = benches[name]()
+    result["peak_rss_mb"] = max(peak_rss_mb(), result.get("peak_rss_of_its_processes_mb", 0.0))
+    return result
+
+
+def machine() -> dict:
+    import torch
+
+    cpu = platform.processor()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
+        "python": platform.python_version(), "torch": torch.__version__,
+        "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "git_commit": commit, "load_average_start": os.getloadavg(),
+    }
+
+
+def prepare(work: Path, quick: bool) -> None:
+    from oia_lightning.data.synthetic import generate
+
+    frames = work / "frames"
+    sizes = SIZES["quick" if quick else "full"]
+    if not (frames / "train_25k_images_actions.json").is_file():
+        generate(frames, height=720, width=1280, seed=0, progress=False, **sizes)
+    if not (work / "suite-frames" / "train_25k_images_actions.json").is_file():
+        generate(work / "suite-frames", seed=1, progress=False, **SUITE_DATA)
+    if not (work / "configs").exists():  # the suite runs in the work folder and reads configs/ from there
+        (work / "configs").symlink_to(CONFIGS)
+
+
+def table(r: dict) -> str:
+    def f(key, digits=2):
+        v = r.get(key)
+        return "-" if v is None else f"{v:.{digits}f}"
+
+    rows = [
+        ("data: bare cv2.imdecode, images/s per worker", f("decode_images_per_s", 1), ""),
+        ("data: decode + transform + collate, images/s per worker", f("pipeline_images_per_s", 1),
+         f"{r['pipeline_vs_decode']:.2f} x bare decode"),
+        ("cache: detector pass (oia cache), images/s", f("cache_extract_images_per_s", 3), ""),
+        ("detector alone, bf16 + channels_last vs float32 (speed-up)", f("detector_bf16_channels_last_speedup", 2), ""),
+        ("train: detector inline, images/s", f("train_inline_images_per_s", 3), ""),
+        ("train: from the feature cache, images/s", f("train_cached_images_per_s", 3),
+         f"{r['cached_vs_inline']:.2f} x inline"),
+        ("train: batches already in memory (the limit), images/s", f("train_in_memory_images_per_s", 3),
+         f"cached = {r['cached_vs_in_memory']:.2f} x this"),
+        ("train: cached loader's time per step, share of the step", f("cached_fetch_share_of_step", 4), ""),
+        ("train: RSS growth over epochs 2-3 from the cache, MB", f("cached_rss_growth_mb", 0), ""),
+        ("train: in memory, bf16-mixed + channels_last, images/s", f("train_in_memory_bf16_channels_last_images_per_s", 3),
+         f"{r['in_memory_bf16_speedup']:.2f} x float32"),
+        ("predict: per-frame latency, batch 1, detector included, ms (p50)", f("predict_latency_ms_p50", 0), ""),
+        ("suite: detector passes per image per cache key", f("suite_detector_passes_per_image", 2),
+         f"{r['suite']['runs']} runs, {r['suite']['cache_keys']} key(s)" if r.get("suite") else ""),
+    ]
+    width = max(len(a) for a, _, _ in rows)
+    lines = [f"{'benchmark':<{width}}  {'value':>9}  ratio", "-" * (width + 30)]
+    lines += [f"{a:<{width}}  {b:>9}  {c}" for a, b, c in rows]
+    lines.append("peak RSS, MB: " + ", ".join(f"{k} {v:.0f}" for k, v in r["peak_rss_mb"].items()))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default=str(HERE / "results" / "latest.json"))
+    parser.add_argument("--work", default=str(HERE / "results" / "work"), help="frames, caches and stores made for the benchmarks")
+    parser.add_argument("--quick", action="store_true", help="fewer frames and steps (a smoke run)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads per benchmark process (default: torch's, one per core); 1 is steadier on a shared machine")
+    parser.add_argument("--only", nargs="+", help="run only these benchmarks (the JSON then lacks the others)")
+    parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one benchmark in this process
+    args = parser.parse_args(argv)
+    work = Path(args.work).resolve()
+    os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")
+    os.environ.setdefault("MLFLOW_TRACKING_URI", f"sqlite:///{work / 'mlflow.db'}")
+    if args.threads:
+        os.environ["OMP_NUM_THREADS"] = str(args.threads)  # also for the processes the suite starts
+    if args.one:
+        if args.threads:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        print("BENCH-RESULT " + json.dumps(run_one(args.one, work, args.quick)), flush=True)
+        return 0
+
+    work.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    prepare(work, args.quick)
+    order = ["data", "cache", "train_inline", "train_cached", "predict", "suite"]
+    results: dict[str, dict] = {}
+    for name in order:
+        if args.only and name not in args.only:
+            continue
+        t = time.time()
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--work", str(work)] + (["--quick"] if args.quick else [])
+        cmd += ["--threads", str(args.threads)] if args.threads else []
+        proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+        line = next((x for x in proc.stdout.splitlines() if x.startswith("BENCH-RESULT ")), None)
+        if proc.returncode != 0 or line is None:
+            print(f"{name}: FAILED\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}", file=sys.stderr)
+            return 1
+        results[name] = json.loads(line[len("BENCH-RESULT "):])
+        print(f"{name}: {time.time() - t:.0f} s", flush=True)
+
+    flags = " ".join((["--quick"] if args.quick else []) + ([f"--threads {args.threads}"] if args.threads else []))
+    r: dict = {"machine": machine(), "quick": args.quick, "threads": args.threads,
+               "command": "make bench" + (f" BENCH_ARGS='{flags}'" if flags else "")}
+    get = lambda name, key: results.get(name, {}).get(key)  # noqa: E731
+    r.update(
+        decode_images_per_s=get("data", "decode_images_per_s"),
+        pipeline_images_per_s=get("data", "pipeline_images_per_s"),
+        cache_extract_images_per_s=get("cache", "images_per_s"),
+        detector_bf16_channels_last_speedup=get("cache", "bf16_channels_last_speedup"),
+        train_inline_images_per_s=get("train_inline", "images_per_s"),
+        train_cached_images_per_s=get("train_cached", "cached_images_per_s"),
+        train_in_memory_images_per_s=get("train_cached", "in_memory_images_per_s"),
+        train_in_memory_bf16_channels_last_images_per_s=get("train_cached", "in_memory_bf16_channels_last_images_per_s"),
+        cached_fetch_share_of_step=get("train_cached", "cached_fetch_share_of_step"),
+        cached_rss_growth_mb=get("train_cached", "cached_rss_growth_mb"),
+        predict_latency_ms_p50=get("predict", "latency_ms_p50"),
+        suite_detector_passes_per_image=get("suite", "suite_detector_passes_per_image"),
+    )
+    ratio = lambda a, b: (r[a] / r[b]) if r.get(a) and r.get(b) else None  # noqa: E731
+    r.update(
+        pipeline_vs_decode=ratio("pipeline_images_per_s", "decode_images_per_s"),
+        cached_vs_inline=ratio("train_cached_images_per_s", "train_inline_images_per_s"),
+        cached_vs_in_memory=ratio("train_cached_images_per_s", "train_in_memory_images_per_s"),
+        in_memory_bf16_speedup=ratio("train_in_memory_bf16_channels_last_images_per_s", "train_in_memory_images_per_s"),
+    )
+    r["peak_rss_mb"] = {name: res["peak_rss_mb"] for name, res in results.items()}
+    r["suite"] = results.get("suite")
+    r["details"] = results
+    r["machine"]["load_average_end"] = os.getloadavg()
+    r["seconds"] = time.time() - start
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(r, indent=1, default=float))
+    try:
+        print("\n" + table(r))
+    except (KeyError, TypeError):  # a partial run (--only)
+        print(json.dumps({k: v for k, v in r.items() if k != "details"}, indent=1, default=float))
+    print(f"\n{out} written in {r['seconds'] / 60:.1f} min on {r['machine']['cpu']} ({r['machine']['cores']} cores).")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

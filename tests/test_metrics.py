@@ -5,7 +5,7 @@ import pytest
 import torch
 from sklearn.metrics import f1_score
 
-from oia_lightning.metrics import MultilabelF1Scores
+from oia_lightning.metrics import MultilabelF1Scores, all_positive_baseline, majority_baseline
 
 
 def _sklearn(pred: np.ndarray, true: np.ndarray) -> dict:
@@ -76,3 +76,18 @@ def test_threshold_is_strict_and_configurable():
 def test_shape_mismatch_is_an_error():
     with pytest.raises(ValueError, match="expected logits and target"):
         MultilabelF1Scores(4).update(torch.zeros(2, 3), torch.zeros(2, 3))
+
+
+def test_constant_baselines_match_sklearn():
+    rng = np.random.default_rng(3)
+    train = torch.from_numpy(rng.random((50, 5)) < [0.9, 0.6, 0.4, 0.1, 0.5]).float()
+    test = torch.from_numpy(rng.random((40, 5)) < [0.9, 0.6, 0.4, 0.1, 0.5]).float()
+    test[:, 3] = 0  # a label never present: its F1 is 0
+    majority = (train.mean(0) > 0.5).numpy().astype(int)
+    for result, predicted in ((majority_baseline(train, test), majority), (all_positive_baseline(test), np.ones(5, int))):
+        preds = np.tile(predicted, (len(test), 1))
+        expected = f1_score(test.numpy(), preds, average=None, zero_division=0)
+        assert np.allclose(result["per_class"].numpy(), expected, atol=1e-6)
+        assert abs(float(result["mf1"]) - expected.mean()) < 1e-6
+    p = test.mean(0)
+    assert torch.allclose(all_positive_baseline(test)["per_class"], 2 * p / (1 + p), atol=1e-6)

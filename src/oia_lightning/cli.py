@@ -139,6 +139,12 @@ class OIACLI(LightningCLI):
     config_names: list[str] = []
     checkpoint_monitor: str = "val/action_mf1"  # the default of --checkpoint_monitor (set by cli_main)
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        # The arguments are always this process's own command line (or a wrapper's, such as the
+        # demo's or the suite's), expanded: what Lightning warns about here is what is meant.
+        warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended", category=UserWarning)
+        super().__init__(*args, **kwargs)
+
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--experiment", type=str, default=tracking.DEFAULT_EXPERIMENT, help="MLflow experiment name")
         parser.add_argument("--run_name", type=str | None, default=None, help="MLflow run name")
@@ -286,9 +292,6 @@ def cli_main(
     """Run a Lightning subcommand in-process (the tests call this). ``oia detector`` passes its
     own module, data module and default ``--checkpoint_monitor``."""
     expanded, names = expand_configs(args)
-    # The arguments are this process's own command line (or a wrapper's, e.g. the demo's), expanded:
-    # what Lightning warns about is what is meant.
-    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended", category=UserWarning)
     OIACLI.config_names = names
     OIACLI.checkpoint_monitor = checkpoint_monitor
     return OIACLI(

@@ -1,5 +1,6 @@
 """``make demo``: train the full model on the synthetic scenes, test its best checkpoint, and
-show how it compares with always predicting each label's training-set majority.
+show how it compares with two constant predictions: each label's training-set majority, and
+every label always (the better constant for F1 when a label is rare).
 
 The detector is frozen, so it runs once over the three splits (``oia cache``, keyed on its
 weights) and every epoch trains from its stored outputs."""
@@ -17,7 +18,7 @@ from oia_lightning.cache import ensure_cache
 from oia_lightning.cli import cli_main
 from oia_lightning.data.bdd_oia import read_split
 from oia_lightning.labels import ACTION_KEYS
-from oia_lightning.metrics import majority_baseline
+from oia_lightning.metrics import all_positive_baseline, majority_baseline
 
 
 def _targets(root: str, split: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,18 +49,23 @@ def main(argv: list[str] | None = None) -> int:
     train_a, train_e = _targets(args.data, "train")
     test_a, test_e = _targets(args.data, "test")
     base_a, base_e = majority_baseline(train_a, test_a), majority_baseline(train_e, test_e)
+    pos_a, pos_e = all_positive_baseline(test_a), all_positive_baseline(test_e)
 
     rows = [
-        ("action mF1", metrics["test/action_mf1"], base_a["mf1"]),
-        ("action F1_all", metrics["test/action_f1_all"], base_a["f1_all"]),
-        ("explanation mF1", metrics["test/explanation_mf1"], base_e["mf1"]),
-        ("explanation F1_all", metrics["test/explanation_f1_all"], base_e["f1_all"]),
+        ("action mF1", metrics["test/action_mf1"], base_a["mf1"], pos_a["mf1"]),
+        ("action F1_all", metrics["test/action_f1_all"], base_a["f1_all"], pos_a["f1_all"]),
+        ("explanation mF1", metrics["test/explanation_mf1"], base_e["mf1"], pos_e["mf1"]),
+        ("explanation F1_all", metrics["test/explanation_f1_all"], base_e["f1_all"], pos_e["f1_all"]),
     ]
-    rows += [(f"action F1 {k}", metrics[f"test/action_f1_{k}"], base_a["per_class"][i]) for i, k in enumerate(ACTION_KEYS)]
-    print(f"\nDemo finished in {minutes:.1f} min. Test split of {args.data} ({len(test_a)} images), best checkpoint on val:")
-    print(f"  {'metric':<20} {'model':>7} {'majority':>9}")
-    for name, model, base in rows:
-        print(f"  {name:<20} {model:7.3f} {float(base):9.3f}")
+    rows += [
+        (f"action F1 {k}", metrics[f"test/action_f1_{k}"], base_a["per_class"][i], pos_a["per_class"][i])
+        for i, k in enumerate(ACTION_KEYS)
+    ]
+    print(f"\nDemo finished in {minutes:.1f} min. Test split of {args.data} ({len(test_a)} images), best checkpoint on val,")
+    print("beside two constant predictions: each label's training-set majority, and every label always:")
+    print(f"  {'metric':<20} {'model':>7} {'majority':>9} {'all on':>7}")
+    for name, model, base, pos in rows:
+        print(f"  {name:<20} {model:7.3f} {float(base):9.3f} {float(pos):7.3f}")
     print(f"\nMLflow run {run_id} in {tracking.tracking_uri()}. Browse it with:  make ui   (then open http://127.0.0.1:5000)")
     return 0
 

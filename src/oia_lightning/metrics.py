@@ -68,13 +68,23 @@ class MultilabelF1Scores(Metric):
         return {"f1_all": f1_all.float(), "mf1": per_class.mean().float(), "per_class": per_class.float()}
 
 
+def constant_baseline(predicted: Tensor, test_targets: Tensor) -> dict[str, Tensor]:
+    """Scores on ``test_targets`` (N, C) 0/1 of predicting the same (C,) 0/1 vector for every image."""
+    logits = (predicted.float() * 2 - 1).expand_as(test_targets)  # +1 -> predicted, -1 -> not
+    metric = MultilabelF1Scores(test_targets.shape[1])
+    metric.update(logits, test_targets)
+    return metric.compute()
+
+
 def majority_baseline(train_targets: Tensor, test_targets: Tensor) -> dict[str, Tensor]:
     """Scores of always predicting each label's training-set majority value on ``test_targets``.
 
     Both (N, C) 0/1. The bar a model has to clear to show that it looks at the image.
     """
-    majority = (train_targets.float().mean(dim=0) > 0.5).float()
-    logits = (majority * 2 - 1).expand_as(test_targets)  # +1 -> predicted, -1 -> not
-    metric = MultilabelF1Scores(test_targets.shape[1])
-    metric.update(logits, test_targets)
-    return metric.compute()
+    return constant_baseline(train_targets.float().mean(dim=0) > 0.5, test_targets)
+
+
+def all_positive_baseline(test_targets: Tensor) -> dict[str, Tensor]:
+    """Scores of predicting every label for every image: per-class F1 2p/(1+p) for a label of
+    rate p, which is the best constant for a rare label and so the other bar an F1 must clear."""
+    return constant_baseline(torch.ones(test_targets.shape[1]), test_targets)

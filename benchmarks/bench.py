@@ -395,7 +395,7 @@ def machine() -> dict:
         "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
         "python": platform.python_version(), "torch": torch.__version__,
         "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "git_commit": commit, "load_average_start": os.getloadavg(),
+        "git_commit": commit,
     }
 
 
@@ -468,6 +468,7 @@ def main(argv: list[str] | None = None) -> int:
 
     work.mkdir(parents=True, exist_ok=True)
     start = time.time()
+    load_start = os.getloadavg()
     prepare(work, args.quick)
     order = ["data", "cache", "train_inline", "train_cached", "predict", "suite"]
     results: dict[str, dict] = {}
@@ -513,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     r["peak_rss_mb"] = {name: res["peak_rss_mb"] for name, res in results.items()}
     r["suite"] = results.get("suite")
     r["details"] = results
+    r["machine"]["load_average_start"] = load_start
     r["machine"]["load_average_end"] = os.getloadavg()
     r["seconds"] = time.time() - start
     out = Path(args.out)

@@ -178,15 +178,7 @@ class OIATransform:
         hflip: float = 0.0,
         seed: int | None = None,
     ) -> None:
-        if not 0.0 <= hflip <= 1.0:
-            raise ValueError(f"hflip is a probability, got {hflip}")
-        steps = []
-        if image_size is not None:
-            height, width = check_size(image_size)
-            steps.append(A.Resize(height, width, interpolation=cv2.INTER_AREA))
-        steps += build_augmentations(augment)
-        if hflip > 0:
-            steps.append(A.HorizontalFlip(p=hflip))
+        steps = transform_steps(image_size, augment, hflip)
         self.image_size = image_size
         self.hflip = hflip
         self.compose: A.Compose | None = None
@@ -217,6 +209,23 @@ class OIATransform:
         if flipped and actions is not None and explanations is not None:
             actions, explanations = flip_labels(actions, explanations)
         return Transformed(out["image"], actions, explanations, flipped)
+
+
+def transform_steps(
+    image_size: Sequence[int] | None, augment: Sequence[Mapping[str, Any]] | None, hflip: float
+) -> list[A.BasicTransform]:
+    """The albumentations steps of a training or evaluation transform: the resize (if any), the
+    configured augmentations, then the horizontal flip (if ``hflip`` > 0)."""
+    if not 0.0 <= hflip <= 1.0:
+        raise ValueError(f"hflip is a probability, got {hflip}")
+    steps = []
+    if image_size is not None:
+        height, width = check_size(image_size)
+        steps.append(A.Resize(height, width, interpolation=cv2.INTER_AREA))
+    steps += build_augmentations(augment)
+    if hflip > 0:
+        steps.append(A.HorizontalFlip(p=hflip))
+    return steps
 
 
 def check_size(size: Sequence[int]) -> tuple[int, int]:

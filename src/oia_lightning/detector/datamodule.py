@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import albumentations as A
-import cv2
 import numpy as np
 import torch
 from lightning.pytorch import LightningDataModule
@@ -24,7 +23,7 @@ from torch.utils.data import Dataset
 
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import SplitLoaders
-from oia_lightning.data.transforms import AugmentConfig, check_size, build_augmentations, decode_image, to_tensor
+from oia_lightning.data.transforms import AugmentConfig, decode_image, to_tensor, transform_steps
 from oia_lightning.detector.labels import DetectionFrame, DetectionSplit, read_detection_split
 from oia_lightning.labels import DETECTION_CLASSES
 
@@ -51,15 +50,7 @@ class DetectionTransform:
         hflip: float = 0.0,
         seed: int | None = None,
     ) -> None:
-        if not 0.0 <= hflip <= 1.0:
-            raise ValueError(f"hflip is a probability, got {hflip}")
-        steps = []
-        if image_size is not None:
-            height, width = check_size(image_size)
-            steps.append(A.Resize(height, width, interpolation=cv2.INTER_AREA))
-        steps += build_augmentations(augment)
-        if hflip > 0:
-            steps.append(A.HorizontalFlip(p=hflip))
+        steps = transform_steps(image_size, augment, hflip)
         self.compose: A.Compose | None = None
         if steps:
             boxes = A.BboxParams(format="pascal_voc", label_fields=["labels"], clip=True, filter_invalid_bboxes=True)

@@ -40,6 +40,7 @@ from oia_lightning.models.backbones import (
 from oia_lightning.models.oia_module import NonFiniteLossError
 
 STATE_PREFIX = "detector."
+ANCHORS_KEY = "anchor_sizes"  # in a checkpoint of DetectorModule
 
 
 def _metric_name(class_name: str) -> str:
@@ -241,6 +242,10 @@ class DetectorModule(LightningModule):
         return [optimizer], schedulers
 
     # -------------------------------------------------------------------- export
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # The anchors the model runs with (given, or read from a starting export): not a weight.
+        checkpoint[ANCHORS_KEY] = anchor_sizes(self.detector)
+
     def export_state(self) -> dict[str, Any]:
         """The export (see the module docstring) of the weights in memory."""
         return export_state(self.architecture, self.classes, self.detector.state_dict(), anchor_sizes(self.detector))
@@ -284,18 +289,8 @@ def export_checkpoint(ckpt_path: str | os.PathLike[str], out: str | os.PathLike[
     if not isinstance(hparams, dict) or "architecture" not in hparams or not isinstance(state, dict):
         raise WeightsError(f"{path} is not a checkpoint of `oia detector fit` (no detector architecture in it).")
     detector = {k.removeprefix(STATE_PREFIX): v for k, v in state.items() if k.startswith(STATE_PREFIX)}
-    anchors = hparams.get("anchor_sizes")
-    if anchors is None and hparams.get("weights"):  # started from an export: its anchors were used
-        anchors = _file_anchor_sizes(hparams["weights"])
+    anchors = ckpt.get(ANCHORS_KEY, hparams.get("anchor_sizes"))  # the key: those the model used
     return save_export(export_state(hparams["architecture"], list(DETECTION_CLASSES), detector, anchors), out)
-
-
-def _file_anchor_sizes(weights: str) -> list[int] | None:
-    try:
-        obj = torch.load(weights, map_location="cpu", weights_only=True)
-    except Exception:  # noqa: BLE001 - a torchvision name or a file gone: the architecture's anchors
-        return None
-    return obj.get("anchor_sizes") if isinstance(obj, dict) else None
 
 
 def save_export(export: dict[str, Any], out: str | os.PathLike[str]) -> Path:

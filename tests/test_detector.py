@@ -219,7 +219,7 @@ def test_fit_tracks_map_resumes_and_exports(tiny_root, mlflow_store, in_tmp_cwd)
     config = in_tmp_cwd / "det.yaml"
     config.write_text(f"base: {CONFIGS / 'detector' / 'demo.yaml'}\nexperiment: detector-test\n")
     base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_RUN,
-            "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "2"]
+            "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "2", "--trainer.check_val_every_n_epoch", "1"]
     cli, written = fit([*base, "--trainer.max_epochs", "1"])
     run_id = cli.trainer.logger.run_id
     ckpt_dir = tracking.checkpoint_dir(run_id)
@@ -269,3 +269,65 @@ def test_anchor_sizes_replace_the_architectures_in_order():
     for bad in ([8, 16, 32], [16, 8, 32, 64, 128]):
         with pytest.raises(ValueError, match="5 increasing sizes"):
             set_anchor_sizes(resnet, bad)
+
+
+# ------------------------------------------------------------- CPU training kernels
+def _pool_inputs(dtype):
+    """Strides 16 and 32 of a 448x768 frame (and a level not pooled from), boxes of every kind."""
+    g = torch.Generator().manual_seed(0)
+    features = {"0": torch.randn(3, 16, 28, 48, generator=g), "1": torch.randn(3, 16, 14, 24, generator=g),
+                "pool": torch.randn(3, 16, 7, 12, generator=g)}  # "pool" is not pooled from (as torchvision)
+    boxes = []
+    for n in (9, 0, 5):  # an image without boxes
+        xy = torch.rand(n, 2, generator=g) * torch.tensor([768.0, 448.0]) - 20
+        boxes.append(torch.cat([xy, xy + torch.rand(n, 2, generator=g) ** 2 * 500 + 0.3], dim=1))
+    # Wholly outside, over the far edges, thinner than a feature cell, large enough for stride 32.
+    boxes[0][:4] = torch.tensor(
+        [[-90.0, -90.0, -40.0, -40.0], [740.0, 420.0, 900.0, 600.0], [5.0, 5.0, 5.2, 5.1], [10.0, 4.0, 760.0, 446.0]]
+    )
+    return {k: v.to(dtype) for k, v in features.items()}, boxes
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_sparse_backward_roi_align_matches_torchvision(dtype):
+    from torchvision.ops import MultiScaleRoIAlign
+
+    from oia_lightning.detector.cpu_training import SparseBackwardRoIAlign
+
+    features, boxes = _pool_inputs(dtype)
+    results = []
+    for pool in (MultiScaleRoIAlign(["0", "1", "2"], 7, 2), SparseBackwardRoIAlign(["0", "1", "2"], 7, 2)):
+        leaves = {k: v.clone().requires_grad_() for k, v in features.items()}
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype is torch.bfloat16):  # as in training
+            out = pool(leaves, boxes, [(448, 768)] * 3)
+        out.backward(torch.linspace(-1, 1, out.numel()).view(out.shape).to(dtype))
+        results.append((out, leaves["0"].grad, leaves["1"].grad))
+    (ref, *ref_grads), (out, *grads) = results
+    assert out.dtype == ref.dtype and torch.equal(out, ref)  # torchvision's forward
+    assert all(g.abs().sum() > 0 for g in ref_grads)  # both levels pooled from
+    tol = 1e-5 if dtype is torch.float32 else 1e-2
+    for g, r in zip(grads, ref_grads, strict=True):
+        assert g.dtype == r.dtype
+        torch.testing.assert_close(g.float(), r.float(), atol=tol, rtol=tol)
+
+
+def test_cpu_training_kernels_keep_weights_and_detections_and_train():
+    from oia_lightning.detector.cpu_training import Float32DepthwiseConv2d, prepare_for_cpu_training
+
+    plain = build_detector(TINY, seed=3).eval()
+    fast = prepare_for_cpu_training(build_detector(TINY, seed=3)).eval()
+    assert any(isinstance(m, Float32DepthwiseConv2d) for m in fast.modules())
+    state, fast_state = plain.state_dict(), fast.state_dict()
+    assert state.keys() == fast_state.keys() and all(torch.equal(state[k], fast_state[k]) for k in state)
+    images = [torch.rand(3, 96, 160, generator=torch.Generator().manual_seed(1))]
+    with torch.no_grad():
+        (expected,), (got,) = plain(images), fast(images)
+    for key in ("boxes", "scores", "labels"):
+        torch.testing.assert_close(got[key], expected[key])
+    fast.train()
+    targets = [{"boxes": torch.tensor([[10.0, 20.0, 60.0, 70.0]]), "labels": torch.tensor([3])}]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        losses = fast(images, targets)
+    sum(losses.values()).backward()
+    depthwise = next(m for m in fast.modules() if isinstance(m, Float32DepthwiseConv2d))
+    assert depthwise.weight.grad is not None and depthwise.weight.grad.abs().sum() > 0

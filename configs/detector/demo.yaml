@@ -6,7 +6,8 @@
 base: bdd100k.yaml
 experiment: oia-detector-demo
 trainer:
-  max_epochs: 3
+  max_epochs: 7
+  check_val_every_n_epoch: 7   # = max_epochs: validated once, at the end (a pass costs a fifth of an epoch)
   accelerator: cpu
   precision: bf16-mixed
   log_every_n_steps: 20
@@ -28,7 +29,7 @@ model:
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.CosineAnnealingLR
     init_args:
-      T_max: 3
+      T_max: 7   # = max_epochs
   warmup_steps: 50
 data:
   root: data/synthetic

@@ -29,6 +29,7 @@ from torch import Tensor, nn
 from torchmetrics.detection import MeanAveragePrecision
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 
+from oia_lightning.detector.cpu_training import prepare_for_cpu_training
 from oia_lightning.labels import DETECTION_CLASSES
 from oia_lightning.models.backbones import (
     DetectorArchitecture,
@@ -152,6 +153,7 @@ class DetectorModule(LightningModule):
         self.detector = build_detector(
             architecture, weights, weights_backbone, min_size, max_size, seed, anchor_sizes, **(model_kwargs or {})
         )
+        prepare_for_cpu_training(self.detector)  # same weights and detections, about twice as fast to train on CPU
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
         self.scheduler_interval = scheduler_interval

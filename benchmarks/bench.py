@@ -12,6 +12,9 @@ synthetic frames made for the purpose; timings are medians over repeated steps a
 * training: images/s of Lightning training steps with the detector inline; and, alternating round
   by round in one process, from the feature cache, from the same batches already in memory (the
   limit), and in memory under bf16-mixed + channels_last; same model, batches of 2;
+* detector training: seconds per step of the demo's detector (MobileNetV3-FPN, 224x384 frames,
+  batches of 8, bf16 autocast) with torchvision's CPU kernels vs ``prepare_for_cpu_training``,
+  alternating round by round;
 * predict: per-frame latency of ``oia predict`` (detector included), batch 1;
 * suite: detector forward passes per image per cache key over a shortened ablation suite, counted by a
   forward hook in every process the suite starts (``benchmarks/hooks/sitecustomize.py``).
@@ -52,6 +55,7 @@ FAST_DETECTOR = ["--model.backbone.init_args.precision", "bf16", "--model.channe
 SIZES = {"full": {"train": 6, "val": 2, "test": 4}, "quick": {"train": 4, "val": 2, "test": 3}}
 # The shortened suite: small random detector, tiny frames, one seed, one short epoch per run.
 SUITE_DATA = {"train": 16, "val": 8, "test": 8, "height": 96, "width": 160}
+DETECTOR_DATA = {"train": 24, "val": 2, "test": 2, "height": 224, "width": 384}  # the demo's frames
 SUITE_ABLATIONS = ["top10", "top5", "random10", "local_selector", "lambda_0"]
 SUITE_EXTRA = [
     "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
@@ -306,6 +310,45 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
     return out
 
 
+def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
+    """Training steps of the demo's detector, torchvision's CPU kernels vs the faster ones, alternating."""
+    import torch
+
+    from oia_lightning.detector.cpu_training import prepare_for_cpu_training
+    from oia_lightning.detector.datamodule import DetectionDataModule
+    from oia_lightning.detector.module import build_detector
+    from oia_lightning.models.backbones import to_float_images
+
+    dm = DetectionDataModule(root=str(work / "detector-frames"), batch_size=8, num_workers=0)
+    dm.setup("fit")
+    batches = list(dm.train_dataloader())
+    kwargs = {"anchor_sizes": [8, 16, 32, 64, 128], "box_batch_size_per_image": 64,  # configs/detector/demo.yaml
+              "rpn_pre_nms_top_n_train": 600, "rpn_post_nms_top_n_train": 300}
+    models = {
+        "torchvision": build_detector("fasterrcnn_mobilenet_v3_large_320_fpn", **kwargs),
+        "prepared": prepare_for_cpu_training(build_detector("fasterrcnn_mobilenet_v3_large_320_fpn", **kwargs)),
+    }
+    optimizers = {m: torch.optim.AdamW(model.parameters(), lr=1e-4) for m, model in models.items()}
+    times: dict[str, list[float]] = {m: [] for m in models}
+    for r in range(rounds + 1):  # round 0 warms each variant up
+        for name, model in models.items():
+            model.train()
+            for i in range(steps):
+                batch = batches[i % len(batches)]
+                targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
+                t = time.perf_counter()
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    loss = sum(model(to_float_images(batch["image"]), targets).values())
+                optimizers[name].zero_grad()
+                loss.backward()
+                optimizers[name].step()
+                if r:
+                    times[name].append(time.perf_counter() - t)
+    median = {m: statistics.median(v) for m, v in times.items()}
+    return {"step_seconds": times, "median_step_seconds": median, "batch_size": 8,
+            "speedup": median["torchvision"] / median["prepared"]}
+
+
 def bench_predict(work: Path, skip: int) -> dict:
     """Per-frame latency of `oia predict`, batch 1, detector included (decode and writing too)."""
     sys.path.insert(0, str(HERE))
@@ -374,6 +417,7 @@ def run_one(name: str, work: Path, quick: bool) -> dict:
         "cache": lambda: bench_cache(work, 2),
         "train_inline": lambda: bench_train_inline(work, 3 if quick else 4, 1),
         "train_cached": lambda: bench_train_side_by_side(work, rounds, 3 if quick else 4, 1),
+        "detector_train": lambda: bench_detector_train(work, 2 if quick else 3, 3 if quick else 5),
         "predict": lambda: bench_predict(work, 1),
         "suite": lambda: bench_suite(work, quick),
     }
@@ -408,6 +452,8 @@ def prepare(work: Path, quick: bool) -> None:
         generate(frames, height=720, width=1280, seed=0, progress=False, **sizes)
     if not (work / "suite-frames" / "train_25k_images_actions.json").is_file():
         generate(work / "suite-frames", seed=1, progress=False, **SUITE_DATA)
+    if not (work / "detector-frames" / "train_25k_images_actions.json").is_file():
+        generate(work / "detector-frames", seed=2, progress=False, **DETECTOR_DATA)
     if not (work / "configs").exists():  # the suite runs in the work folder and reads configs/ from there
         (work / "configs").symlink_to(CONFIGS)
 
@@ -432,6 +478,9 @@ def table(r: dict) -> str:
         ("train: RSS growth over epochs 2-3 from the cache, MB", f("cached_rss_growth_mb", 0), ""),
         ("train: in memory, bf16-mixed + channels_last, images/s", f("train_in_memory_bf16_channels_last_images_per_s", 3),
          f"{r['in_memory_bf16_speedup']:.2f} x float32"),
+        ("detector training (demo's), s per step of 8, faster CPU kernels",
+         f"{r['detector_train_step_s']['prepared']:.3f}" if r.get("detector_train_step_s") else "-",
+         f"{r['detector_train_speedup']:.2f} x torchvision's" if r.get("detector_train_speedup") else ""),
         ("predict: per-frame latency, batch 1, detector included, ms (p50)", f("predict_latency_ms_p50", 0), ""),
         ("suite: detector passes per image per cache key", f("suite_detector_passes_per_image", 2),
          f"{r['suite']['runs']} runs, {r['suite']['cache_keys']} key(s)" if r.get("suite") else ""),
@@ -470,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     load_start = os.getloadavg()
     prepare(work, args.quick)
-    order = ["data", "cache", "train_inline", "train_cached", "predict", "suite"]
+    order = ["data", "cache", "train_inline", "train_cached", "detector_train", "predict", "suite"]
     results: dict[str, dict] = {}
     for name in order:
         if args.only and name not in args.only:
@@ -501,6 +550,8 @@ def main(argv: list[str] | None = None) -> int:
         train_in_memory_bf16_channels_last_images_per_s=get("train_cached", "in_memory_bf16_channels_last_images_per_s"),
         cached_fetch_share_of_step=get("train_cached", "cached_fetch_share_of_step"),
         cached_rss_growth_mb=get("train_cached", "cached_rss_growth_mb"),
+        detector_train_step_s=get("detector_train", "median_step_seconds"),
+        detector_train_speedup=get("detector_train", "speedup"),
         predict_latency_ms_p50=get("predict", "latency_ms_p50"),
         suite_detector_passes_per_image=get("suite", "suite_detector_passes_per_image"),
     )

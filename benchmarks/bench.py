@@ -313,21 +313,21 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
 def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
     """Training steps of the demo's detector, torchvision's CPU kernels vs the faster ones, alternating."""
     import torch
+    from omegaconf import OmegaConf
 
     from oia_lightning.detector.cpu_training import prepare_for_cpu_training
     from oia_lightning.detector.datamodule import DetectionDataModule
     from oia_lightning.detector.module import build_detector
     from oia_lightning.models.backbones import to_float_images
 
-    dm = DetectionDataModule(root=str(work / "detector-frames"), batch_size=8, num_workers=0)
+    config = OmegaConf.to_container(OmegaConf.load(CONFIGS / "detector" / "demo.yaml"))  # the demo's settings
+    batch_size = config["data"]["batch_size"]
+    dm = DetectionDataModule(root=str(work / "detector-frames"), batch_size=batch_size, num_workers=0)
     dm.setup("fit")
     batches = list(dm.train_dataloader())
-    kwargs = {"anchor_sizes": [8, 16, 32, 64, 128], "box_batch_size_per_image": 64,  # configs/detector/demo.yaml
-              "rpn_pre_nms_top_n_train": 600, "rpn_post_nms_top_n_train": 300}
-    models = {
-        "torchvision": build_detector("fasterrcnn_mobilenet_v3_large_320_fpn", **kwargs),
-        "prepared": prepare_for_cpu_training(build_detector("fasterrcnn_mobilenet_v3_large_320_fpn", **kwargs)),
-    }
+    det = config["model"]
+    build = lambda: build_detector(det["architecture"], anchor_sizes=det["anchor_sizes"], **det["model_kwargs"])  # noqa: E731
+    models = {"torchvision": build(), "prepared": prepare_for_cpu_training(build())}
     optimizers = {m: torch.optim.AdamW(model.parameters(), lr=1e-4) for m, model in models.items()}
     times: dict[str, list[float]] = {m: [] for m in models}
     for r in range(rounds + 1):  # round 0 warms each variant up
@@ -345,7 +345,7 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
                 if r:
                     times[name].append(time.perf_counter() - t)
     median = {m: statistics.median(v) for m, v in times.items()}
-    return {"step_seconds": times, "median_step_seconds": median, "batch_size": 8,
+    return {"step_seconds": times, "median_step_seconds": median, "batch_size": batch_size,
             "speedup": median["torchvision"] / median["prepared"]}
 
 

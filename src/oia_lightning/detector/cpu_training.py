@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 from torchvision.ops import MultiScaleRoIAlign, roi_align
-from torchvision.ops.poolers import _setup_scales
+from torchvision.ops.poolers import _convert_to_roi_format, _filter_input, _setup_scales  # MultiScaleRoIAlign's own steps
 
 __all__ = ["Float32DepthwiseConv2d", "SparseBackwardRoIAlign", "prepare_for_cpu_training", "roi_align_matrix"]
 
@@ -109,12 +109,10 @@ class SparseBackwardRoIAlign(MultiScaleRoIAlign):
     """
 
     def forward(self, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]) -> Tensor:
-        features = [v for k, v in x.items() if k in self.featmap_names]  # as torchvision: absent names skipped
+        features = _filter_input(x, self.featmap_names)
         if self.scales is None or self.map_levels is None:
             self.scales, self.map_levels = _setup_scales(features, image_shapes, self.canonical_scale, self.canonical_level)
-        rois = torch.cat(
-            [torch.cat([b.new_full((len(b), 1), i), b], dim=1) for i, b in enumerate(boxes)], dim=0
-        )
+        rois = _convert_to_roi_format(boxes)
         size = tuple(self.output_size)
         if len(features) == 1:
             return _roi_align(features[0], rois, size, self.scales[0], self.sampling_ratio)

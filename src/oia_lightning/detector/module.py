@@ -153,7 +153,7 @@ class DetectorModule(LightningModule):
         self.detector = build_detector(
             architecture, weights, weights_backbone, min_size, max_size, seed, anchor_sizes, **(model_kwargs or {})
         )
-        prepare_for_cpu_training(self.detector)  # same weights and detections, about twice as fast to train on CPU
+        prepare_for_cpu_training(self.detector)  # same weights and detections, faster to train on CPU
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
         self.scheduler_interval = scheduler_interval

@@ -1,6 +1,10 @@
-# Table 4 "only local branch": no global features; all objects averaged into one.
+# Table 4 "only local branch": no global module; the head sees 10 objects alone. As the
+# authors' only-local predictor, the 10 are drawn at random among the detections (it has no
+# selector, which scores objects against the scene), with the full model's head.
 base: top10.yaml
 model:
   global_module: null
   selector:
-    class_path: oia_lightning.models.selectors.AllObjectsPooled
+    class_path: oia_lightning.models.selectors.RandomSelector
+    init_args:
+      k: 10

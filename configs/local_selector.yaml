@@ -1,7 +1,8 @@
-# Table 5 "local selector" (Wang et al. 2019): objects scored and used without scene context.
+# Table 5 "local selector" (Wang et al. 2019): the selector scores each object's features alone,
+# without the scene; the kept objects and the global features then go to the same head as the
+# full model's (as in the authors' local-selector predictor).
 base: top10.yaml
 model:
-  global_module: null
   selector:
     class_path: oia_lightning.models.selectors.LocalSelector
     init_args:

@@ -39,10 +39,12 @@ def test_topk_keeps_highest_scores_and_learns():
     sel.build(8, 0)
     objs = _objects([6])
     out = sel(objs, None)
-    scores = out.scores[0]
+    scores = out.image_scores(0)
     assert set(out.indices[0].tolist()) == set(scores.topk(2).indices.tolist())
     out.features.sum().backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sel.parameters())
+    # Every weight learns; the last bias cannot: the softmax weighting is shift-invariant.
+    last_bias = sel.score_net[4].bias
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sel.parameters() if p is not last_bias)
 
 
 def test_hard_topk_gives_the_score_net_no_gradient():

@@ -52,11 +52,11 @@ def add_test_arguments(parser) -> None:
 
 # ----------------------------------------------------------------------------- helpers
 def selects_objects(module: LightningModule) -> bool:
-    """Whether the module's selector picks objects (pooling all of them is no choice)."""
-    from oia_lightning.models.selectors import AllObjectsPooled
+    """Whether the module's selector picks objects (pooling or keeping all of them is no choice)."""
+    from oia_lightning.models.selectors import AllObjectsPooled, AllObjectsSelector
 
     selector = getattr(module, "selector", None)
-    return selector is not None and not isinstance(selector, AllObjectsPooled)
+    return selector is not None and not isinstance(selector, (AllObjectsPooled, AllObjectsSelector))
 
 
 def detector_classes(module: LightningModule) -> list[str] | None:

@@ -7,6 +7,14 @@ equals ``configs/top10.yaml``), so its row shows the ``top10`` runs.
 
 The published numbers are the paper's test-split results (facts sheet, section 4), on the real
 BDD-OIA data; ``None`` where the paper prints none.
+
+Beside the paper's Tables 3-6 the report has two of this project's own: *oracle objects* (the
+models with the objects taken from box labels instead of the detector) and *beyond the paper*
+(models that see where objects are). Their rows have no published numbers.
+
+:data:`CHANGES` says, for every ablation, which config it is compared with and the only config
+keys in which it may differ from it (the authors' predictors change one thing per row; a test
+checks every shipped config against this list, so an unequal row cannot creep in).
 """
 
 from __future__ import annotations
@@ -46,10 +54,47 @@ class Table:
     title: str
     rows: tuple[Row, ...]
     note: str = ""
+    in_paper: bool = True  # False: a table of this project's, not the paper's
+
+    @property
+    def heading(self) -> str:
+        return f"Table {self.number}: {self.title}" if self.in_paper else f"{self.title} (not in the paper; `--tables {self.number}`)"
+
+
+#: ablation -> (the config it is compared with, the config keys it may change). A key names a
+#: dotted path of the resolved config; any key under it may differ. As the authors' predictors
+#: (``predictor2_8_3*.py``) define the rows: only-local keeps the full model's head and draws its
+#: 10 objects at random without a global module; only-global averages the scene to one vector
+#: (a 256 -> 128 -> 64 head); the local selector scores objects alone but its head still sees the
+#: global features; random and top-5 change only the selection.
+CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "top10": ("top10", ()),
+    "lambda_1": ("top10", ()),
+    "lambda_0": ("top10", ("model.explanation_weight",)),
+    "lambda_0.01": ("top10", ("model.explanation_weight",)),
+    "lambda_0.1": ("top10", ("model.explanation_weight",)),
+    "lambda_inf": ("top10", ("model.explanation_weight", "model.action_weight")),
+    "local_only": ("top10", ("model.global_module", "model.selector")),
+    "global_only": ("top10", ("model.selector", "model.head")),
+    "random10": ("top10", ("model.selector",)),
+    "top5": ("top10", ("model.selector.init_args.k",)),
+    "local_selector": ("top10", ("model.selector.class_path",)),
+    "baseline_resnet101": ("top10", ("model.backbone", "model.global_module", "model.selector", "model.head")),
+    "single_action": ("top10", ("model.action_loss",)),
+    # oracle objects: only where the objects come from
+    "top10_oracle": ("top10", ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels")),
+    "query_head_oracle": ("query_head", ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels")),
+    # beyond the paper
+    "top10_geometry": ("top10", ("model.geometry",)),
+    "top10_layout": ("top10", ("model.head",)),
+    "top10_layout_geometry": ("top10", ("model.geometry", "model.head")),
+    "query_head": ("top10", ("model.selector", "model.geometry", "model.head")),
+}
 
 
 _ = None
 FULL = _scores(0.829, 0.781, 0.630, 0.634, 0.718, 0.734, 0.208, 0.422)
+NONE = _scores(*[None] * len(COLUMNS))  # a row of this project's: nothing published
 
 TABLES: tuple[Table, ...] = (
     Table(
@@ -95,6 +140,36 @@ TABLES: tuple[Table, ...] = (
         "The paper's Table 6 is on the images with BDD100K IMU labels (11,236 train / 3,249 test), "
         "hence its multiple-action row differs from Table 4's. The single-action prediction (the "
         "softmax's argmax, one action) is scored against the multi-label truth.",
+    ),
+    Table(
+        7,
+        "Oracle objects: the objects from the box labels instead of the detector",
+        (
+            Row("full model (top-10), detected objects", "top10", FULL),
+            Row("full model (top-10), oracle objects", "top10_oracle", NONE),
+            Row("label queries, detected objects", "query_head", NONE),
+            Row("label queries, oracle objects", "query_head_oracle", NONE),
+        ),
+        "Oracle objects: ROI features pooled from the same frozen feature maps at the labelled boxes, class "
+        "from the label, score 1. The gap between a detected row and its oracle row is the detector's share "
+        "of the error; what remains under the oracle row is the selector's and the head's.",
+        in_paper=False,
+    ),
+    Table(
+        8,
+        "Beyond the paper: models that see where objects are",
+        (
+            Row("full model (top-10)", "top10", FULL),
+            Row("ResNet-101 baseline", "baseline_resnet101", _scores(0.755, 0.607, 0.098, 0.108, 0.392, 0.601, 0.180, 0.331)),
+            Row("+ object geometry", "top10_geometry", NONE),
+            Row("+ scene layout", "top10_layout", NONE),
+            Row("+ object geometry + scene layout", "top10_layout_geometry", NONE),
+            Row("label queries (objects with geometry + 49 scene tokens)", "query_head", NONE),
+        ),
+        "Same cache, protocol and budget as the paper's rows. Object geometry: each kept object's box, class and "
+        "score embedded and added to its slot. Scene layout: the head also reads the global module's 7x7 map "
+        "position by position. Label queries: 25 learned queries attend over the objects and the scene.",
+        in_paper=False,
     ),
 )
 

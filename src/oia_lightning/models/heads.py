@@ -1,13 +1,20 @@
 """Heads: from selected objects (or the scene alone) to action and explanation logits.
 
-Both heads return ``(action_logits (B, num_actions), explanation_logits (B, num_explanations))``.
+Every head returns ``(action_logits (B, num_actions), explanation_logits (B, num_explanations))``.
 Channel counts left ``None`` follow the inputs (the OIA module calls ``build``).
+
+* :class:`OIAHead`: the paper's head on the k selected object-scene tensors;
+* :class:`GlobalHead`: scene features only (the paper's only-global branch and its baseline);
+* :class:`LayoutOIAHead` (beyond the paper): the paper's head plus the scene's 7x7 layout;
+* :class:`LabelQueryHead` (beyond the paper): one learned query per label attends over the
+  object tokens and the 49 scene tokens.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
+import torch
 from torch import Tensor, nn
 
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
@@ -47,7 +54,9 @@ class OIAHead(nn.Module):
         if in_channels is not None and num_objects is not None:
             self.build(in_channels, num_objects)
 
-    def build(self, in_channels: int, num_objects: int) -> None:
+    def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
+        """``in_channels`` C and ``num_objects`` k of the slots; the scene's channels C_g and
+        positions h*w (0 without a global module) are for heads that read the scene itself."""
         if self.object_mlp is not None:
             if (in_channels, num_objects) != (self.in_channels, self.num_objects):
                 raise ValueError(
@@ -57,15 +66,133 @@ class OIAHead(nn.Module):
             return
         self.in_channels, self.num_objects = in_channels, num_objects
         self.object_mlp = nn.Sequential(nn.Linear(in_channels, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout))
-        flat = num_objects * self.hidden
+        flat = num_objects * self.hidden + self._build_extra(scene_channels, scene_size)
+        # As released: no non-linearity between the two action layers.
         self.action_branch = nn.Sequential(nn.Linear(flat, self.action_hidden), nn.Linear(self.action_hidden, self.num_actions))
         self.explanation_branch = nn.Linear(flat, self.num_explanations)
 
-    def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
+    def _build_extra(self, scene_channels: int, scene_size: int) -> int:
+        """Layers of a subclass that adds to the flattened slots; returns how many features it adds."""
+        return 0
+
+    def slot_vectors(self, selection: Selection) -> Tensor:
+        """(B, k * hidden): each slot average-pooled, through the shared MLP, flattened."""
         x = selection.features.mean(dim=(-2, -1))  # (B, k, C)
         x = self.object_mlp(x) * selection.mask.unsqueeze(-1)  # (B, k, hidden)
-        x = x.flatten(1)
+        return x.flatten(1)
+
+    def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
+        x = self.slot_vectors(selection)
         return self.action_branch(x), self.explanation_branch(x)
+
+
+class LayoutOIAHead(OIAHead):
+    """Beyond the paper: :class:`OIAHead` that also sees *where* things are in the scene.
+
+    The paper's head averages every 7x7 object-scene tensor to one vector, so the scene's layout
+    (is the left lane line solid? is the thing ahead in the ego lane?) is lost. Here the global
+    module's output (B, C_g, 7, 7) is also read position by position: a 1x1 convolution to
+    ``scene_reduce`` channels, flattened (``scene_reduce`` * 49), linear to ``scene_hidden`` with
+    ReLU and dropout, and concatenated to the flattened slots before both branches. Needs a
+    global module.
+    """
+
+    def __init__(
+        self,
+        hidden: int = 256,
+        action_hidden: int = 64,
+        dropout: float = 0.2,
+        scene_reduce: int = 16,
+        scene_hidden: int = 256,
+        num_actions: int = NUM_ACTIONS,
+        num_explanations: int = NUM_EXPLANATIONS,
+    ) -> None:
+        super().__init__(hidden=hidden, action_hidden=action_hidden, dropout=dropout, num_actions=num_actions, num_explanations=num_explanations)
+        self.scene_reduce = scene_reduce
+        self.scene_hidden = scene_hidden
+
+    def _build_extra(self, scene_channels: int, scene_size: int) -> int:
+        if not scene_channels or not scene_size:
+            raise ValueError("LayoutOIAHead reads the scene's layout: it needs a global module")
+        self.scene_layout = nn.Sequential(
+            nn.Conv2d(scene_channels, self.scene_reduce, 1), nn.ReLU(inplace=True), nn.Flatten(1),
+            nn.Linear(self.scene_reduce * scene_size, self.scene_hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout),
+        )
+        return self.scene_hidden
+
+    def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
+        if selection.scene is None:
+            raise ValueError("LayoutOIAHead needs the scene (a global module)")
+        x = torch.cat([self.slot_vectors(selection), self.scene_layout(selection.scene)], dim=1)
+        return self.action_branch(x), self.explanation_branch(x)
+
+
+class LabelQueryHead(nn.Module):
+    """Beyond the paper: one learned query per label attends over the objects and the scene.
+
+    The idea behind the best published BDD-OIA results (label-specific queries over object and
+    scene tokens), here on the paper's inputs, so it trains from the same feature cache:
+
+    * object tokens: each kept slot (B, k, C, 7, 7) average-pooled, linear C -> ``d_model``
+      (with :class:`~oia_lightning.models.geometry.ObjectGeometry` before the head, the slot's
+      box, class and score are already in it); empty slots are masked out;
+    * scene tokens: the global module's output (B, C_g, h, w) position by position, linear
+      C_g -> ``d_model``, plus a learned embedding of each of the h*w positions;
+    * ``num_actions + num_explanations`` (25) learned queries pass a
+      :class:`torch.nn.TransformerDecoder` (``layers`` layers, ``heads`` heads; self-attention
+      among the labels, cross-attention to the tokens); query i gives label i's logit.
+
+    ``forward(selection)`` -> (B, 4) action and (B, 21) explanation logits. Needs a global module.
+    """
+
+    def __init__(
+        self,
+        d_model: int = 256,
+        heads: int = 8,
+        layers: int = 2,
+        feedforward: int = 512,
+        dropout: float = 0.1,
+        num_actions: int = NUM_ACTIONS,
+        num_explanations: int = NUM_EXPLANATIONS,
+    ) -> None:
+        super().__init__()
+        self.d_model = d_model
+        self.heads = heads
+        self.layers = layers
+        self.feedforward = feedforward
+        self.dropout = dropout
+        self.num_actions = num_actions
+        self.num_explanations = num_explanations
+        self.object_proj: nn.Module | None = None
+
+    def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
+        if self.object_proj is not None:
+            return
+        if not scene_channels or not scene_size:
+            raise ValueError("LabelQueryHead attends over the scene's positions: it needs a global module")
+        d, n_labels = self.d_model, self.num_actions + self.num_explanations
+        self.object_proj = nn.Linear(in_channels, d)
+        self.scene_proj = nn.Linear(scene_channels, d)
+        self.scene_position = nn.Parameter(torch.randn(scene_size, d) * 0.02)
+        self.token_type = nn.Parameter(torch.randn(2, d) * 0.02)  # object, scene
+        self.queries = nn.Parameter(torch.randn(n_labels, d) * 0.02)
+        layer = nn.TransformerDecoderLayer(d, self.heads, self.feedforward, self.dropout, batch_first=True, norm_first=True)
+        self.decoder = nn.TransformerDecoder(layer, self.layers, norm=nn.LayerNorm(d))
+        # One logit per query: a per-label linear read-out (weights (25, d), bias (25,)).
+        self.readout_weight = nn.Parameter(torch.randn(n_labels, d) * d**-0.5)
+        self.readout_bias = nn.Parameter(torch.zeros(n_labels))
+
+    def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
+        if selection.scene is None:
+            raise ValueError("LabelQueryHead needs the scene (a global module)")
+        objects = self.object_proj(selection.features.mean(dim=(-2, -1))) + self.token_type[0]  # (B, k, d)
+        scene = self.scene_proj(selection.scene.flatten(2).transpose(1, 2)) + self.scene_position + self.token_type[1]  # (B, hw, d)
+        memory = torch.cat([objects, scene], dim=1)
+        b = memory.shape[0]
+        padding = torch.cat([~selection.mask, selection.mask.new_zeros(b, scene.shape[1])], dim=1)  # True = ignore
+        out = self.decoder(self.queries.expand(b, -1, -1), memory, memory_key_padding_mask=padding)  # (B, 25, d)
+        logits = (out * self.readout_weight).sum(-1) + self.readout_bias
+        return logits[:, : self.num_actions], logits[:, self.num_actions :]
 
 
 class GlobalHead(nn.Module):
@@ -73,7 +200,9 @@ class GlobalHead(nn.Module):
 
     ``forward(features)``: (B, C, h, w) -> logits. ``pool="avg"`` averages to (B, C);
     ``pool="flatten"`` keeps the layout (B, C*h*w), which lets the head tell left from right.
-    ``hidden=None`` gives the baseline's two plain linear heads.
+    ``hidden=None`` gives the baseline's two plain linear heads. ``action_hidden`` puts one more
+    linear layer (no non-linearity, as released) before the action logits: the authors'
+    only-global predictor is ``hidden=128, action_hidden=64``.
     """
 
     def __init__(
@@ -82,6 +211,7 @@ class GlobalHead(nn.Module):
         hidden: int | None = 256,
         dropout: float = 0.2,
         pool: Literal["avg", "flatten"] = "avg",
+        action_hidden: int | None = None,
         num_actions: int = NUM_ACTIONS,
         num_explanations: int = NUM_EXPLANATIONS,
     ) -> None:
@@ -89,6 +219,7 @@ class GlobalHead(nn.Module):
         self.hidden = hidden
         self.dropout = dropout
         self.pool = pool
+        self.action_hidden = action_hidden
         self.num_actions = num_actions
         self.num_explanations = num_explanations
         self.in_channels = in_channels
@@ -107,7 +238,10 @@ class GlobalHead(nn.Module):
         else:
             self.trunk = nn.Sequential(nn.Linear(width, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout))
             out = self.hidden
-        self.action_branch = nn.Linear(out, self.num_actions)
+        if self.action_hidden is None:
+            self.action_branch = nn.Linear(out, self.num_actions)
+        else:
+            self.action_branch = nn.Sequential(nn.Linear(out, self.action_hidden), nn.Linear(self.action_hidden, self.num_actions))
         self.explanation_branch = nn.Linear(out, self.num_explanations)
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:

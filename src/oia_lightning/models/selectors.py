@@ -8,10 +8,19 @@ a :class:`Selection`:
   has no global branch), so C = C_o + C_g; zero where an image has fewer than k objects;
 * ``mask`` (B, k) bool: which of the k slots hold an object;
 * ``indices`` (B, k) long: the kept objects' indices into the image's N_i detections (-1 = empty);
-* ``scores``: per image (N_i,) selection scores (``None`` for selectors that do not score).
+* ``scores`` (B, N_max): every object's selection score, ``object_mask`` (B, N_max) marking the
+  real ones (N_max = the batch's largest N_i); ``None`` for selectors that do not score;
+* ``scene`` (B, C_g, 7, 7): the global features the slots were built with (``None`` without).
 
 Inputs: ``objects`` a list of B tensors (N_i, C_o, 7, 7) (N_i may be 0), ``global_features``
 (B, C_g, 7, 7) or ``None``.
+
+The batch is processed as one padded (B, N_max, C_o, 7, 7) tensor with a mask: one call of the
+score network for every object of the batch, top-k over masked scores, index gathers; no Python
+loop over images. The score network's first convolution over ``cat(object, scene)`` is computed
+as a convolution of the object part plus one of the scene part (the same for all objects of an
+image), so the (N, C_o + C_g, 7, 7) tensor of every object is never built; only the k kept
+slots are.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
 
 @dataclass
@@ -28,40 +38,59 @@ class Selection:
     features: Tensor
     mask: Tensor
     indices: Tensor
-    scores: list[Tensor] | None = None
+    scores: Tensor | None = None
+    object_mask: Tensor | None = None
+    scene: Tensor | None = None
 
     @property
     def k(self) -> int:
         return self.features.shape[1]
 
-
-def object_scene_tensors(objects: Tensor, global_features: Tensor | None) -> Tensor:
-    """(N, C_o, 7, 7) objects of one image + its (C_g, 7, 7) scene -> (N, C_o + C_g, 7, 7)."""
-    if global_features is None:
-        return objects
-    scene = global_features.unsqueeze(0).expand(objects.shape[0], -1, -1, -1)
-    return torch.cat([objects, scene], dim=1)
+    def image_scores(self, i: int) -> Tensor | None:
+        """(N_i,) selection scores of image ``i``'s objects (``None`` without scores)."""
+        if self.scores is None:
+            return None
+        return self.scores[i][self.object_mask[i]]
 
 
-def _gather(tensors: list[Tensor], indices: list[Tensor], weights: list[Tensor | None] | None, k: int) -> Selection:
-    """Stack each image's chosen rows into k slots, padding with zeros."""
-    b = len(tensors)
-    c, h, w = tensors[0].shape[1:]
-    ref = tensors[0]
-    features = ref.new_zeros(b, k, c, h, w)
-    mask = torch.zeros(b, k, dtype=torch.bool, device=ref.device)
-    index = torch.full((b, k), -1, dtype=torch.long, device=ref.device)
-    for i, (t, idx) in enumerate(zip(tensors, indices)):
-        n = len(idx)
-        if n == 0:
-            continue
-        kept = t[idx]
-        if weights is not None and weights[i] is not None:
-            kept = kept * weights[i].view(-1, 1, 1, 1)
-        features[i, :n] = kept
-        mask[i, :n] = True
-        index[i, :n] = idx
-    return Selection(features=features, mask=mask, indices=index)
+def pad_objects(objects: list[Tensor]) -> tuple[Tensor, Tensor]:
+    """B tensors (N_i, ...) -> (B, N_max, ...) zero-padded, and the (B, N_max) bool mask of real rows.
+
+    One concatenation and one indexed write, whatever B. N_max is at least 1, so an all-empty
+    batch still has a (masked) slot to index."""
+    ref = objects[0]
+    counts = torch.tensor([len(o) for o in objects], device=ref.device)
+    n_max = max(int(counts.max()), 1)
+    mask = torch.arange(n_max, device=ref.device)[None, :] < counts[:, None]
+    padded = ref.new_zeros(len(objects), n_max, *ref.shape[1:])
+    padded[mask] = torch.cat(objects) if len(objects) > 1 else ref
+    return padded, mask
+
+
+def gather_slots(padded: Tensor, indices: Tensor) -> Tensor:
+    """(B, N, ...) rows picked by (B, k) indices (-1 = empty: gives zeros) -> (B, k, ...)."""
+    b, k = indices.shape
+    safe = indices.clamp(min=0)
+    picked = padded[torch.arange(b, device=padded.device)[:, None], safe]
+    keep = (indices >= 0).view(b, k, *([1] * (padded.dim() - 2)))
+    return picked * keep
+
+
+def _slots(objects: Tensor, global_features: Tensor | None, indices: Tensor, weights: Tensor | None) -> Tensor:
+    """The kept object-scene tensors (B, k, C_o + C_g, 7, 7), zero in empty slots."""
+    slots = gather_slots(objects, indices)
+    if global_features is not None:
+        scene = global_features.unsqueeze(1).expand(-1, indices.shape[1], -1, -1, -1)
+        slots = torch.cat([slots, scene * (indices >= 0)[..., None, None, None]], dim=2)
+    # The selection weight scales the whole object-scene tensor of its slot.
+    return slots * weights[..., None, None, None] if weights is not None else slots
+
+
+def _top_k(scores: Tensor, mask: Tensor, k: int) -> Tensor:
+    """(B, k) indices of the k best real objects per image, best first, -1 past the last one."""
+    ranked = scores.masked_fill(~mask, float("-inf")).topk(min(k, scores.shape[1]), dim=1).indices
+    idx = torch.where(torch.gather(mask, 1, ranked), ranked, -1)
+    return F.pad(idx, (0, k - idx.shape[1]), value=-1) if idx.shape[1] < k else idx
 
 
 class _ScoringSelector(nn.Module):
@@ -107,24 +136,40 @@ class _ScoringSelector(nn.Module):
         ]
         if self.hard:
             layers.append(nn.ReLU(inplace=True))
-        layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten(0)]
+        layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten(1)]
         self.score_net = nn.Sequential(*layers)
 
+    def score(self, objects: Tensor, global_features: Tensor | None) -> Tensor:
+        """(B, N, C_o, 7, 7) padded objects (+ (B, C_g, 7, 7) scene) -> (B, N) scores."""
+        b, n, c_o = objects.shape[:3]
+        first, rest = self.score_net[0], self.score_net[1:]
+        scale = 1 / math.sqrt(self.in_channels)
+        x = F.conv2d(objects.flatten(0, 1) * scale, first.weight[:, :c_o], first.bias, padding=1)
+        x = x.view(b, n, *x.shape[1:])
+        if self.uses_global_for_score and global_features is not None:
+            # conv(cat(object, scene)) = conv_o(object) + conv_g(scene): the scene part once per image
+            x = x + F.conv2d(global_features * scale, first.weight[:, c_o:], None, padding=1).unsqueeze(1)
+        return rest(x.flatten(0, 1)).view(b, n)
+
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        tensors, indices, weights, scores = [], [], [], []
-        for i, obj in enumerate(objects):
-            g = None if global_features is None else global_features[i]
-            t = object_scene_tensors(obj, g)
-            score_in = t if self.uses_global_for_score else obj
-            s = self.score_net(score_in / math.sqrt(score_in.shape[1])) if len(obj) else obj.new_zeros(0)
-            idx = s.topk(min(self.k, len(s))).indices
-            tensors.append(t)
-            indices.append(idx)
-            scores.append(s)
-            weights.append(torch.softmax(s[idx], dim=0) * len(idx) if len(idx) else None)
-        sel = _gather(tensors, indices, None if self.hard else weights, self.k)
-        sel.scores = scores
-        return sel
+        padded, mask = pad_objects(objects)
+        scores = self.score(padded, global_features)
+        indices = _top_k(scores.detach(), mask, self.k)
+        weights = None
+        if not self.hard:
+            # Softmax over the kept objects' scores, times how many were kept (mean weight 1). Empty
+            # slots get a large finite negative score, not -inf: an image without objects then has
+            # a finite softmax (times 0 kept), and no NaN reaches the gradients.
+            kept = gather_slots(scores, indices).masked_fill(indices < 0, -1e4)
+            weights = torch.softmax(kept, dim=1) * (indices >= 0).sum(1, keepdim=True)
+        return Selection(
+            features=_slots(padded, global_features, indices, weights),
+            mask=indices >= 0,
+            indices=indices,
+            scores=scores,
+            object_mask=mask,
+            scene=global_features,
+        )
 
 
 class TopKSelector(_ScoringSelector):
@@ -132,13 +177,18 @@ class TopKSelector(_ScoringSelector):
 
 
 class LocalSelector(_ScoringSelector):
-    """Wang et al.'s local selector: scores object features alone, no scene context in the score."""
+    """Wang et al.'s local selector: scores object features alone, no scene context in the score.
+
+    The kept slots still carry the scene (as in the authors' local-selector predictor, whose head
+    sees the global features): only the score is local.
+    """
 
     uses_global_for_score = False
 
 
 class RandomSelector(nn.Module):
-    """Keeps k objects chosen uniformly at random (the paper's "random selection" ablation)."""
+    """Keeps k objects chosen uniformly at random (the paper's "random selection" ablation, and,
+    without a global module, its "only local branch")."""
 
     def __init__(self, k: int = 10) -> None:
         super().__init__()
@@ -148,16 +198,33 @@ class RandomSelector(nn.Module):
         return object_channels + global_channels
 
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        tensors, indices = [], []
-        for i, obj in enumerate(objects):
-            g = None if global_features is None else global_features[i]
-            tensors.append(object_scene_tensors(obj, g))
-            indices.append(torch.randperm(len(obj), device=obj.device)[: self.k])
-        return _gather(tensors, indices, None, self.k)
+        padded, mask = pad_objects(objects)
+        indices = _top_k(torch.rand(mask.shape, device=mask.device), mask, self.k)
+        return Selection(_slots(padded, global_features, indices, None), indices >= 0, indices, scene=global_features)
+
+
+class AllObjectsSelector(nn.Module):
+    """Keeps the first k objects in the backbone's order (the detector's, highest score first):
+    no choice, every object up to k. For heads that attend over all objects themselves."""
+
+    def __init__(self, k: int = 100) -> None:
+        super().__init__()
+        if k < 1:
+            raise ValueError(f"k must be at least 1, got {k}")
+        self.k = k
+
+    def build(self, object_channels: int, global_channels: int) -> int:
+        return object_channels + global_channels
+
+    def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
+        padded, mask = pad_objects(objects)
+        order = torch.arange(mask.shape[1], device=mask.device).expand_as(mask)
+        indices = _top_k(-order.float(), mask, self.k)
+        return Selection(_slots(padded, global_features, indices, None), indices >= 0, indices, scene=global_features)
 
 
 class AllObjectsPooled(nn.Module):
-    """Averages all of an image's objects into one (k = 1): the paper's "only local branch"."""
+    """Averages all of an image's objects into one slot (k = 1)."""
 
     k = 1
 
@@ -165,10 +232,8 @@ class AllObjectsPooled(nn.Module):
         return object_channels + global_channels
 
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        tensors, indices = [], []
-        for i, obj in enumerate(objects):
-            g = None if global_features is None else global_features[i]
-            mean = obj.mean(dim=0, keepdim=True) if len(obj) else obj
-            tensors.append(object_scene_tensors(mean, g))
-            indices.append(torch.zeros(len(mean), dtype=torch.long, device=obj.device))
-        return _gather(tensors, indices, None, 1)
+        padded, mask = pad_objects(objects)
+        counts = mask.sum(1)
+        mean = padded.sum(1) / counts.clamp(min=1).to(padded.dtype)[:, None, None, None]
+        indices = torch.where(counts > 0, 0, -1)[:, None]
+        return Selection(_slots(mean.unsqueeze(1), global_features, indices, None), indices >= 0, indices, scene=global_features)

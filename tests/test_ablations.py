@@ -196,7 +196,10 @@ def test_tables_cover_the_paper_and_configs_exist():
     names = ablations.paper.ablations()
     assert names[:5] == ["lambda_0", "lambda_0.01", "lambda_0.1", "top10", "lambda_inf"]
     assert {"local_only", "global_only", "random10", "top5", "baseline_resnet101", "local_selector", "single_action"} <= set(names)
-    assert len(names) == len(set(names)) == 12  # top10 is trained once for the four tables
+    assert len(names) == len(set(names))  # top10 is trained once for every table it is in
+    paper_rows = ablations.paper.ablations(tuple(t.number for t in ablations.paper.TABLES if t.in_paper))
+    assert len(paper_rows) == 12
+    assert {"top10_oracle", "query_head", "query_head_oracle", "top10_geometry", "top10_layout"} <= set(names)
     assert all((CONFIGS / f"{n}.yaml").is_file() for n in names)
 
 

@@ -39,7 +39,7 @@ class CountingBackbone(nn.Module):
 
     global_channels = object_channels = 4
 
-    def forward(self, images) -> BackboneOutput:
+    def forward(self, images, file_names=None) -> BackboneOutput:
         if self.fail_after is not None and self.images_seen + len(images) > self.fail_after:
             raise KeyboardInterrupt
         self.images_seen += len(images)

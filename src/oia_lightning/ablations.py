@@ -80,6 +80,8 @@ DEMO_RESNET = [
 # Narrower trainable parts (the paper's widths are for 1024-channel maps of 720x1280 frames).
 DEMO_GLOBAL_MODULE = ["--model.global_module.init_args.hidden_channels", "128", "--model.global_module.init_args.out_channels", "64"]
 DEMO_SELECTOR = ["--model.selector.init_args.hidden", "[64, 16]"]
+# A selector that keeps every object keeps the demo detector's at most 12.
+DEMO_ALL_OBJECTS = ["--model.selector.init_args.k", "12"]
 # Every run of the suite: quiet logs (one file per run) instead of progress bars.
 QUIET = ["--trainer.enable_progress_bar", "false"]
 TUNED = ["--trainer.callbacks+=oia_lightning.thresholds.ValTunedThresholds"]
@@ -195,6 +197,11 @@ class Suite:
     def uses_detector(self, ablation: str) -> bool:
         return self._component(ablation, "backbone") == "FasterRCNNBackbone"
 
+    def oracle_objects(self, ablation: str) -> bool:
+        """Whether the ablation takes its objects from the box labels (``objects: labels``)."""
+        backbone = self.model_config(ablation).get("backbone") or {}
+        return (backbone.get("init_args") or {}).get("objects") == "labels"
+
     def monitor(self, ablation: str) -> str:
         """The val metric that picks the checkpoint: action mF1, or explanation F1_all for a
         model trained on explanations only (its action head is untrained)."""
@@ -207,6 +214,8 @@ class Suite:
             args += DEMO_COMMON
             if self.uses_detector(ablation):
                 args += DEMO_DETECTOR + ["--model.backbone.init_args.weights", self.detector or "null"]
+            if self._component(ablation, "selector") == "AllObjectsSelector":
+                args += DEMO_ALL_OBJECTS
             elif self._component(ablation, "backbone") == "ResNetBackbone":
                 args += DEMO_RESNET
             if self._component(ablation, "global_module") == "GlobalModule":
@@ -215,6 +224,8 @@ class Suite:
                 args += DEMO_SELECTOR
         elif self.detector and self.uses_detector(ablation):
             args += ["--model.backbone.init_args.weights", self.detector]
+        if self.demo and self.oracle_objects(ablation):
+            args += ["--model.backbone.init_args.object_labels", str(self.data)]  # the scenes' own boxes
         if self.epochs is not None:
             args += ["--trainer.max_epochs", str(self.epochs)]
         return args

@@ -111,7 +111,11 @@ def backbone_key(backbone: nn.Module) -> dict:
         import torchvision
 
         source = {"torchvision": str(torchvision.models.get_model_weights(backbone.architecture)[weights])}
-    return {"class": name, "settings": settings, "weights": source}
+    key = {"class": name, "settings": settings, "weights": source}
+    digest = getattr(backbone, "labels_digest", lambda: None)()
+    if digest is not None:  # oracle objects: the boxes come from these label files
+        key["object_labels_sha256"] = digest
+    return key
 
 
 def cache_key(backbone: nn.Module, image_size: Sequence[int] | None, dtype: str = "float16") -> dict:
@@ -275,6 +279,9 @@ class CachedSplit:
                 f"`oia cache --config FILE --out {folder} --splits {split}` (the config that trains)."
             )
         plan = json.loads(plan_path.read_text())
+        # The cached images' size (the boxes' frame): the key's image_size, or each original size.
+        key = json.loads((folder / KEY_FILE).read_text()).get("key", {}) if (folder / KEY_FILE).is_file() else {}
+        self.image_size = key.get("image_size")
         self.shard_size = plan["shard_size"]
         self.sizes = {e["file_name"]: e["bytes"] for e in plan["images"]}
         names = [e["file_name"] for e in plan["images"]]
@@ -333,11 +340,10 @@ class CachedSplit:
         """``{"features": {...}, "file_name", "orig_size"}`` for one image (tensors copied out of the maps)."""
         i = self.index[file_name]
         shard, row = self._shard(i // self.shard_size), i % self.shard_size
-        return {
-            "features": shard.item(row),
-            "file_name": file_name,
-            "orig_size": torch.tensor(shard.orig_sizes[row], dtype=torch.long),
-        }
+        orig_size = torch.tensor(shard.orig_sizes[row], dtype=torch.long)
+        features = shard.item(row)
+        features["image_size"] = orig_size if self.image_size is None else torch.tensor(self.image_size, dtype=torch.long)
+        return {"features": features, "file_name": file_name, "orig_size": orig_size}
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -357,6 +363,7 @@ def collate_features(items: list[dict[str, Tensor]]) -> BackboneOutput:
         boxes=[it["boxes"] for it in items] if has_objects else [],
         scores=[it["scores"] for it in items] if has_objects else [],
         classes=[it["classes"] for it in items] if has_objects else [],
+        image_sizes=torch.stack([it["image_size"] for it in items]) if "image_size" in items[0] else None,
     )
 
 
@@ -533,7 +540,7 @@ def build(
             for batch in loader:
                 images_in = batch["image"]
                 images_in = images_in.to(device) if isinstance(images_in, Tensor) else [im.to(device) for im in images_in]
-                buffer += _records(backbone(images_in), batch)
+                buffer += _records(backbone(images_in, file_names=batch["file_name"]), batch)
                 bar.update(len(batch["file_name"]))
                 while shard_index is not None and len(buffer) >= len(shard_samples):
                     n = len(shard_samples)

@@ -1,6 +1,9 @@
 """``oia report``: the paper's Tables 3-6 from the MLflow runs of an ablation suite.
 
-    oia report [--experiment NAME] [--suite NAME] [--tables 3 4 5 6] [--out FILE.md] [--no-log]
+    oia report [--experiment NAME] [--suite NAME] [--tables 3 4 5 6 7 8] [--out FILE.md] [--no-log]
+
+Tables 7 (oracle objects) and 8 (beyond the paper) are this project's own, with no published
+numbers (see :mod:`oia_lightning.paper`).
 
 One row per config: F, S, L, R (per-action F1), action mF1 and F1_all, explanation mF1 and
 F1_all, as mean +- sample standard deviation over the finished seeds, with the number of seeds;
@@ -126,7 +129,7 @@ def markdown_table(results: list[RowResult], with_paper: bool = True) -> str:
     for res in results:
         n = f"{len(res.seeds)}" + (" ⚠" if res.flags else "")
         lines.append(f"| {res.row.label} (`{res.row.ablation}`) | {n} | " + " | ".join(_mean_std(res.cells[c]) for c in paper.COLUMN_NAMES) + " |")
-        if with_paper:
+        if with_paper and any(v is not None for v in res.row.paper.values()):
             lines.append("| *paper* | | " + " | ".join(_fmt(res.cells[c].paper) for c in paper.COLUMN_NAMES) + " |")
             lines.append("| *ours − paper* | | " + " | ".join(_fmt(res.cells[c].delta, signed=True) for c in paper.COLUMN_NAMES) + " |")
     return "\n".join(lines)
@@ -214,7 +217,7 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
         for table in wanted:
             results = [row_result(row, runs, seeds, prefix) for row in table.rows]
             csv_records += csv_rows(table, results, prefix)
-            md.append(f"{'##' if prefix == 'test' else '###'} Table {table.number}: {table.title}")
+            md.append(f"{'##' if prefix == 'test' else '###'} {table.heading}")
             md.append("")
             md.append(markdown_table(results, with_paper=prefix == "test"))
             md.append("")

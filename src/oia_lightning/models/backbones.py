@@ -5,10 +5,12 @@ Every backbone maps a batch of images to a :class:`BackboneOutput`:
 * ``global_features`` (B, C_g, h, w): a feature map of the whole scene;
 * per image ``i``, the N_i detected objects: ``object_features[i]`` (N_i, C_o, 7, 7),
   ``boxes[i]`` (N_i, 4) as x1, y1, x2, y2 in input-image pixels, ``scores[i]`` (N_i,),
-  ``classes[i]`` (N_i,) detector class indices (1 = first of ``classes``; 0 is background).
+  ``classes[i]`` (N_i,) detector class indices (1 = first of ``classes``; 0 is background);
+* ``image_sizes`` (B, 2) long: each input image's (height, width), the frame of the boxes.
 
 Images come in as the data module serves them: a uint8 (B, 3, H, W) tensor, or a list of
-uint8 (3, H_i, W_i) tensors when sizes differ. Floats in [0, 1] are accepted too.
+uint8 (3, H_i, W_i) tensors when sizes differ. Floats in [0, 1] are accepted too. Every backbone
+also takes the images' ``file_names`` (a backbone whose objects come from box labels needs them).
 
 :class:`FasterRCNNBackbone` is the paper's frozen detector; :class:`ResNetBackbone` is the
 paper's image-only baseline (no objects).
@@ -17,6 +19,7 @@ paper's image-only baseline (no objects).
 from __future__ import annotations
 
 import hashlib
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +30,8 @@ import torchvision
 from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
+
+from oia_lightning.labels import DETECTION_CLASSES
 
 DetectorArchitecture = Literal[
     "fasterrcnn_resnet50_fpn",
@@ -50,6 +55,7 @@ class BackboneOutput:
     boxes: list[Tensor] = field(default_factory=list)
     scores: list[Tensor] = field(default_factory=list)
     classes: list[Tensor] = field(default_factory=list)
+    image_sizes: Tensor | None = None
 
     @property
     def num_objects(self) -> list[int]:
@@ -202,6 +208,15 @@ class FasterRCNNBackbone(nn.Module):
             as fast on CPUs with AMX and on recent GPUs, together with the model's ``channels_last``;
             detections change slightly). The detector keeps its own precision whatever the trainer's,
             so that cached and inline features agree; outputs are always float32.
+        objects: ``"detected"``, the detector's detections (the paper), or ``"labels"``: *oracle
+            objects*, the boxes of BDD100K-format detection labels (``object_labels``) instead,
+            their ROI features pooled from the same frozen feature maps, the class from the label,
+            score 1. How far object-induced reasoning gets when detection is perfect. At most
+            ``max_objects`` per image, the largest boxes first; a frame without labels has none.
+            The boxes are in the label file's pixels, scaled to the input image; a mirrored frame
+            would need mirrored boxes, so training with ``hflip`` is refused.
+        object_labels: with ``objects: labels``: a data root holding ``labels/det_20/det_{split}.json``
+            (as ``oia data synth`` writes, and BDD100K's layout), or one such JSON file.
     """
 
     def __init__(
@@ -217,8 +232,15 @@ class FasterRCNNBackbone(nn.Module):
         global_level: str | None = None,
         seed: int = 0,
         precision: Literal["32", "bf16"] = "32",
+        objects: Literal["detected", "labels"] = "detected",
+        object_labels: str | None = None,
     ) -> None:
         super().__init__()
+        if objects == "labels" and not object_labels:
+            raise ValueError("objects: labels needs object_labels (a data root with labels/det_20/, or a label JSON file)")
+        self.objects = objects
+        self.object_labels = object_labels
+        self._oracle: OracleObjects | None = OracleObjects(object_labels) if objects == "labels" else None
         self.architecture = architecture
         self.weights = weights
         self.score_threshold = score_threshold
@@ -278,11 +300,21 @@ class FasterRCNNBackbone(nn.Module):
             return self._global_level
         return min(features, key=lambda k: abs(features[k].shape[-2] * 16 - padded_height))
 
+    @property
+    def num_classes(self) -> int:
+        """Class indices its objects can carry (background included)."""
+        n = self.detector.roi_heads.box_predictor.cls_score.out_features
+        return max(n, len(DETECTION_CLASSES) + 1) if self._oracle is not None else n
+
+    def labels_digest(self) -> str | None:
+        """sha256 of the oracle objects' label files (None for detected objects): part of the cache key."""
+        return None if self._oracle is None else self._oracle.digest
+
     @torch.no_grad()
-    def forward(self, images: Tensor | list[Tensor]) -> BackboneOutput:
+    def forward(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None = None) -> BackboneOutput:
         device = images.device if isinstance(images, Tensor) else images[0].device
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            out = self._detect(images)
+            out = self._detect(images, file_names)
         if self.precision != "32":
             out.global_features = out.global_features.float()
             out.object_features = [o.float() for o in out.object_features]
@@ -290,18 +322,24 @@ class FasterRCNNBackbone(nn.Module):
             out.scores = [s.float() for s in out.scores]
         return out
 
-    def _detect(self, images: Tensor | list[Tensor]) -> BackboneOutput:
+    def _detect(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None) -> BackboneOutput:
         det = self.detector
         image_list, _ = det.transform(to_float_images(images))
         features = det.backbone(image_list.tensors)
-        proposals, _ = det.rpn(image_list, features)
-        detections, _ = det.roi_heads(features, proposals, image_list.image_sizes)
-        boxes, scores, classes = [], [], []
-        for d in detections:
-            idx = self._select(d["boxes"], d["scores"], d["labels"])
-            boxes.append(d["boxes"][idx])
-            scores.append(d["scores"][idx])
-            classes.append(d["labels"][idx])
+        if self._oracle is not None:
+            if file_names is None:
+                raise ValueError("objects: labels looks the boxes up by file name: pass the images' file_names")
+            boxes, classes = self._oracle.lookup(file_names, image_list.image_sizes, self.max_objects, features["0"].device)
+            scores = [torch.ones(len(b), device=b.device) for b in boxes]
+        else:
+            proposals, _ = det.rpn(image_list, features)
+            detections, _ = det.roi_heads(features, proposals, image_list.image_sizes)
+            boxes, scores, classes = [], [], []
+            for d in detections:
+                idx = self._select(d["boxes"], d["scores"], d["labels"])
+                boxes.append(d["boxes"][idx])
+                scores.append(d["scores"][idx])
+                classes.append(d["labels"][idx])
         pooled = det.roi_heads.box_roi_pool(features, boxes, image_list.image_sizes)
         level = self._pick_level(features, image_list.tensors.shape[-2])
         return BackboneOutput(
@@ -310,7 +348,68 @@ class FasterRCNNBackbone(nn.Module):
             boxes=boxes,
             scores=scores,
             classes=classes,
+            image_sizes=torch.tensor(image_list.image_sizes, dtype=torch.long),
         )
+
+
+class OracleObjects:
+    """Box labels by file name, for :class:`FasterRCNNBackbone` ``objects: labels``.
+
+    Reads every ``labels/det_20/det_{split}.json`` under a data root (or one JSON file) with the
+    detector stage's reader (both class-name sets, boxes clipped to the image, unknown categories
+    dropped). ``lookup`` gives each image's boxes scaled to its input size, largest first.
+    """
+
+    def __init__(self, source: str) -> None:
+        from oia_lightning.detector.labels import find_label_file, read_detection_labels, find_image_dir
+        from oia_lightning.data.bdd_oia import SPLITS, DatasetError
+
+        path = Path(source).expanduser()
+        files: list[tuple[Path, Path]] = []
+        if path.is_file():
+            files.append((path, path.parent.parent.parent if path.parent.name == "det_20" else path.parent))
+        elif path.is_dir():
+            files += [(f, path) for f in (find_label_file(path, s) for s in SPLITS) if f is not None]
+        if not files:
+            raise DatasetError(
+                f"object_labels {source}: no detection labels there (expected a data root with "
+                f"labels/det_20/det_{{split}}.json, or a label JSON file)"
+            )
+        self.frames: dict[str, tuple[tuple[int, int], Tensor, Tensor]] = {}
+        h = hashlib.sha256()
+        for file, root in files:
+            h.update(file.read_bytes())
+            split = file.stem.removeprefix("det_")
+            try:
+                image_dir = find_image_dir(root, split)
+            except DatasetError:
+                image_dir = root
+            for f in read_detection_labels(file, image_dir, split).frames:
+                boxes = torch.tensor(f.boxes, dtype=torch.float32).reshape(-1, 4)
+                order = ((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])).argsort(descending=True, stable=True)
+                self.frames[f.name] = ((f.height, f.width), boxes[order], torch.tensor(f.classes, dtype=torch.long)[order])
+        self.digest = h.hexdigest()
+        self.source = str(source)
+        self._missing: set[str] = set()
+
+    def lookup(self, file_names: Sequence[str], image_sizes: Sequence[tuple[int, int]], limit: int, device) -> tuple[list[Tensor], list[Tensor]]:
+        """Per image: boxes (N_i, 4) in the input image's pixels and classes (N_i,), N_i <= ``limit``."""
+        boxes, classes = [], []
+        for name, (h, w) in zip(file_names, image_sizes, strict=True):
+            frame = self.frames.get(name)
+            if frame is None:
+                if name not in self._missing:
+                    self._missing.add(name)
+                    if len(self._missing) <= 3:
+                        print(f"oracle objects: {name} has no box labels in {self.source}: no objects", file=sys.stderr)
+                boxes.append(torch.zeros(0, 4, device=device))
+                classes.append(torch.zeros(0, dtype=torch.long, device=device))
+                continue
+            (fh, fw), b, c = frame
+            scale = torch.tensor([w / fw, h / fh, w / fw, h / fh])
+            boxes.append((b[:limit] * scale).to(device))
+            classes.append(c[:limit].to(device))
+        return boxes, classes
 
 
 class _NoResizeTransform(GeneralizedRCNNTransform):
@@ -383,11 +482,15 @@ class ResNetBackbone(nn.Module):
     def train(self, mode: bool = True) -> ResNetBackbone:
         return super().train(mode and not self._frozen)
 
-    def forward(self, images: Tensor | list[Tensor]) -> BackboneOutput:
-        x = torch.stack(
-            [nn.functional.interpolate(i[None], size=self.input_size, mode="bilinear", antialias=True)[0]
-             for i in to_float_images(images)]
-        )
+    def forward(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None = None) -> BackboneOutput:
+        if isinstance(images, Tensor):  # one resize for the whole batch
+            x = images.float().div_(255) if images.dtype == torch.uint8 else images.float()
+            x = nn.functional.interpolate(x, size=self.input_size, mode="bilinear", antialias=True)
+        else:
+            x = torch.stack(
+                [nn.functional.interpolate(i[None], size=self.input_size, mode="bilinear", antialias=True)[0]
+                 for i in to_float_images(images)]
+            )
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self._frozen):
             feats = self.body((x - self.mean) / self.std)
         return BackboneOutput(global_features=feats)

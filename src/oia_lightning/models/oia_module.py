@@ -54,6 +54,8 @@ class OIAModule(LightningModule):
         global_module: scene context for the object tensors; ``None`` for none.
         selector: a :mod:`~oia_lightning.models.selectors` module; ``None`` predicts from
             the (global-module or backbone) scene features alone.
+        geometry: :class:`~oia_lightning.models.geometry.ObjectGeometry` to add each kept
+            object's box, class and score to its slot before the head; ``None`` (the paper) for none.
         explanation_weight: lambda, the weight of the explanation loss.
         action_weight: weight of the action loss (0 = explanations only).
         action_pos_weight: BCE positive-class weight per action (F, S, L, R).
@@ -76,6 +78,7 @@ class OIAModule(LightningModule):
         head: nn.Module,
         global_module: nn.Module | None = None,
         selector: nn.Module | None = None,
+        geometry: nn.Module | None = None,
         explanation_weight: float = 1.0,
         action_weight: float = 1.0,
         action_pos_weight: list[float] = [1.0, 1.0, 2.0, 2.0],  # noqa: B006 - read only; jsonargparse needs a literal
@@ -88,11 +91,12 @@ class OIAModule(LightningModule):
         # Under the Lightning CLI the hparams are the parsed config (class paths and plain values),
         # kept whole so a checkpoint records its architecture; built from Python, modules and
         # callables are not hyper-parameters. Parameters are logged by the tracking callback.
-        components = ["backbone", "head", "global_module", "selector", "optimizer", "lr_scheduler"]
+        components = ["backbone", "head", "global_module", "selector", "geometry", "optimizer", "lr_scheduler"]
         self.save_hyperparameters(ignore=None if _given_hyperparameters.get() is not None else components, logger=False)
         self.backbone = backbone
         self.global_module = global_module
         self.selector = selector
+        self.geometry = geometry
         self.head = head
         self.explanation_weight = explanation_weight
         self.action_weight = action_weight
@@ -130,8 +134,13 @@ class OIAModule(LightningModule):
             return
         if bb.object_channels == 0:
             raise ValueError(f"{type(bb).__name__} detects no objects: use `selector: null` with a GlobalHead")
-        channels = self.selector.build(bb.object_channels, scene_channels if self.global_module is not None else 0)
-        self.head.build(channels, self.selector.k)
+        if isinstance(self.head, GlobalHead):
+            raise ValueError("a GlobalHead reads the scene alone: use `selector: null` with it")
+        scene = (scene_channels, scene_size) if self.global_module is not None else (0, 0)
+        channels = self.selector.build(bb.object_channels, scene[0])
+        if self.geometry is not None:
+            self.geometry.build(channels, bb.num_classes)
+        self.head.build(channels, self.selector.k, *scene)
 
     # ----------------------------------------------------------------- forward
     def encode(self, batch: dict) -> BackboneOutput:
@@ -140,15 +149,21 @@ class OIAModule(LightningModule):
         if "features" in batch:
             f = batch["features"]  # stored in float16: compute in the model's own dtype
             return BackboneOutput(
-                f.global_features.to(self.dtype), [o.to(self.dtype) for o in f.object_features], f.boxes, f.scores, f.classes
+                f.global_features.to(self.dtype), [o.to(self.dtype) for o in f.object_features], f.boxes, f.scores, f.classes,
+                f.image_sizes,
             )
-        return self.backbone(batch["image"])
+        return self.backbone(batch["image"], file_names=batch.get("file_name"))
 
     def setup(self, stage: str) -> None:
         # Features cached by another backbone than this one are refused, never silently used.
-        cache = getattr(getattr(self.trainer, "datamodule", None), "feature_cache", None)
+        datamodule = getattr(self.trainer, "datamodule", None)
+        cache = getattr(datamodule, "feature_cache", None)
         if cache is not None:
             cache.check_backbone(self.backbone)
+        # Oracle objects come from box labels of the unmirrored frame.
+        if getattr(self.backbone, "objects", None) == "labels" and stage == "fit":
+            if (getattr(getattr(datamodule, "hparams", None), "hflip", 0) or 0) > 0:
+                raise ValueError("objects: labels (oracle objects) cannot train with data.hflip: the label boxes are not mirrored")
 
     def forward(self, batch: dict) -> OIAOutput:
         feats = self.encode(batch)
@@ -157,6 +172,8 @@ class OIAModule(LightningModule):
             actions, explanations = self.head(scene if scene is not None else feats.global_features)
             return OIAOutput(actions, explanations, feats)
         selection = self.selector(feats.object_features, scene)
+        if self.geometry is not None:
+            selection = self.geometry(selection, feats)
         actions, explanations = self.head(selection)
         return OIAOutput(actions, explanations, feats, selection)
 
@@ -251,7 +268,7 @@ class OIAModule(LightningModule):
                 sel = out.selection
                 row["selected"] = sel.indices[i][sel.mask[i]].cpu()
                 if sel.scores is not None:
-                    row["selection_scores"] = sel.scores[i].detach().cpu()
+                    row["selection_scores"] = sel.image_scores(i).detach().cpu()
             if "orig_size" in batch:
                 row["orig_size"] = batch["orig_size"][i].cpu()
             if "image" in batch:

@@ -17,6 +17,10 @@ def _tiny(config: str, root) -> list[str]:
     if config.startswith("baseline"):
         return args + ["--model.backbone.init_args.architecture", "resnet18", "--model.backbone.init_args.weights", "null",
                        "--model.backbone.init_args.input_size", "[64, 64]"]
+    if "oracle" in config:  # oracle objects: the tiny scenes' own boxes
+        args += ["--model.backbone.init_args.object_labels", str(root)]
+    if config.startswith("query_head"):  # every object: the tiny detector keeps at most 12
+        args += ["--model.selector.init_args.k", "12"]
     return args + TINY_DETECTOR
 
 

@@ -34,6 +34,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -57,7 +58,7 @@ LOG_DIR = Path("mlruns") / "ablation-logs"
 # Demo scale: the synthetic scenes that `make demo` uses, small models, few epochs.
 DEMO_DATA = Path("data/synthetic")
 DEMO_SYNTH = {"train": 800, "val": 200, "test": 300, "height": 224, "width": 384, "seed": 0}
-DEMO_EPOCHS = 3
+DEMO_EPOCHS = 10  # from the val curves of the full model, the global branch, the new heads (README)
 DEMO_THREADS = 1  # 2 cores shared by the data workers (and often other work): 1 thread per run is faster
 # The demo's detector, pre-trained on the scenes' boxes (`make demo` makes it); used when present.
 DEMO_DETECTOR_FILE = Path("data/detector/demo.pt")
@@ -316,6 +317,12 @@ def run_cli(args: list[str], log: Path) -> int:
             [sys.executable, "-m", "oia_lightning.cli", *args],
             stdout=out, stderr=subprocess.STDOUT, env=env, pass_fds=() if _lock_fd is None else (_lock_fd,),
         )
+        if threading.current_thread() is not threading.main_thread():  # run_suite's SIGTERM handler stops it
+            _live.add(proc)
+            try:
+                return proc.wait()
+            finally:
+                _live.discard(proc)
         previous = signal.signal(signal.SIGTERM, lambda *_: (proc.terminate(), _raise_interrupt()))
         try:
             return proc.wait()
@@ -327,6 +334,16 @@ def run_cli(args: list[str], log: Path) -> int:
             raise
         finally:
             signal.signal(signal.SIGTERM, previous)
+
+
+# The runs' processes started by run_suite's worker threads (parallel > 1).
+_live: set[subprocess.Popen] = set()
+
+
+def _terminate_live(*_) -> None:
+    for proc in list(_live):
+        proc.terminate()  # each saves its last.ckpt and marks its run KILLED
+    _raise_interrupt()
 
 
 def _raise_interrupt() -> None:
@@ -449,21 +466,41 @@ def ensure_demo_data(root: Path) -> None:
     generate(root, **DEMO_SYNTH)
 
 
-def run_suite(suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli) -> list[Outcome]:
-    outcomes = []
+def run_suite(suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli, parallel: int = 1) -> list[Outcome]:
+    """Bring every (ablation, seed) of ``jobs`` to finished; ``parallel`` runs at a time (in order of
+    ``jobs``; the feature caches are built first, one at a time)."""
+    def one(i: int, ablation: str, seed: int) -> Outcome:
+        print(f"[{i}/{len(jobs)}] {ablation} seed {seed} ...", flush=True)
+        try:
+            out = execute(suite, ablation, seed, dry_run, runner)
+        except Exception as err:  # noqa: BLE001 - one broken run must not stop the suite
+            out = Outcome(ablation, seed, "error", False, detail=f"{type(err).__name__}: {err}")
+        state = "ok" if out.ok else "FAILED"
+        print(f"[{i}/{len(jobs)}] {ablation} seed {seed} {out.action}: {state} ({out.seconds / 60:.1f} min) "
+              f"run {out.run_id or '-'} {out.detail}", flush=True)
+        if not out.ok and out.detail and "log " in out.detail:
+            print(tail(suite.log_file(ablation, seed)), flush=True)
+        return out
+
     with suite_lock(suite.experiment, suite.suite):
-        for i, (ablation, seed) in enumerate(jobs, 1):
-            print(f"[{i}/{len(jobs)}] {ablation} seed {seed} ...", flush=True)
-            try:
-                out = execute(suite, ablation, seed, dry_run, runner)
-            except Exception as err:  # noqa: BLE001 - one broken run must not stop the suite
-                out = Outcome(ablation, seed, "error", False, detail=f"{type(err).__name__}: {err}")
-            outcomes.append(out)
-            state = "ok" if out.ok else "FAILED"
-            print(f"      {out.action}: {state} ({out.seconds / 60:.1f} min) run {out.run_id or '-'} {out.detail}", flush=True)
-            if not out.ok and out.detail and "log " in out.detail:
-                print(tail(suite.log_file(ablation, seed)), flush=True)
-    return outcomes
+        if parallel <= 1 or dry_run:
+            return [one(i, a, s) for i, (a, s) in enumerate(jobs, 1)]
+        from concurrent.futures import ThreadPoolExecutor
+
+        for ablation in dict.fromkeys(a for a, _ in jobs):
+            suite.feature_args(ablation)  # every cache built before the runs share the cores
+        previous = signal.signal(signal.SIGTERM, _terminate_live)
+        try:
+            with ThreadPoolExecutor(max_workers=parallel) as pool:
+                futures = [pool.submit(one, i, a, s) for i, (a, s) in enumerate(jobs, 1)]
+                try:
+                    return [f.result() for f in futures]
+                except KeyboardInterrupt:
+                    for f in futures:  # the running ones finish saving (their processes got the signal too)
+                        f.cancel()
+                    raise
+        finally:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def summary(outcomes: list[Outcome], minutes: float) -> str:
@@ -492,6 +529,10 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument(
         "--threads", type=int, default=None,
         help=f"CPU threads per run (OMP_NUM_THREADS; demo scale default: {DEMO_THREADS}, else torch's)",
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=1,
+        help="runs at a time (each its own process; with --threads 1 on a 2-core CPU, 2 jobs finish a suite sooner)",
     )
     parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
@@ -550,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{suite.detector or 'random (no --detector and no ' + str(DEMO_DETECTOR_FILE) + '): its features carry almost nothing'}",
                   flush=True)
         start = time.time()
-        outcomes = run_suite(suite, jobs, args.dry_run)
+        outcomes = run_suite(suite, jobs, args.dry_run, parallel=args.jobs)
     except SuiteError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

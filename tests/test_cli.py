@@ -54,7 +54,7 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     # Resuming again with a larger budget continues the same run once more.
     cli_main(["fit", *base, "--trainer.max_epochs", "4", "--ckpt_path", "last"])
     run = tracking.client().get_run(run_id)
-    assert run.info.status == "FINISHED"
+    assert run.info.status == "FINISHED" and run.info.run_name == "resume-s0"  # a resumed run keeps its name
     assert tracking.newest_run("resume-test", str(config)).info.run_id == run_id
     for key in ("val/action_mf1", "train/loss", "val/explanation_f1_all"):
         steps = [s for s, _ in _history(run_id, key)]

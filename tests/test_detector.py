@@ -231,6 +231,7 @@ def test_fit_tracks_map_resumes_and_exports(tiny_root, mlflow_store, in_tmp_cwd)
     # Resume into the same run, then test its best checkpoint there.
     cli, _ = fit([*base, "--trainer.max_epochs", "2", "--ckpt_path", "last"])
     assert cli.trainer.logger.run_id == run_id and cli.trainer.current_epoch == 2
+    assert tracking.client().get_run(run_id).info.run_name == "detector-det-s0"  # named for what it is, kept on resume
     detector_cli(["test", *base, "--ckpt_path", "best"])
     assert "test/map_50" in tracking.client().get_run(run_id).data.metrics
 

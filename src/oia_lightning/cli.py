@@ -147,7 +147,7 @@ class OIACLI(LightningCLI):
 
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--experiment", type=str, default=tracking.DEFAULT_EXPERIMENT, help="MLflow experiment name")
-        parser.add_argument("--run_name", type=str | None, default=None, help="MLflow run name")
+        parser.add_argument("--run_name", type=str | None, default=None, help="MLflow run name (default: <config stem>-s<seed>)")
         parser.add_argument("--tags", type=dict[str, str], default={}, help="extra MLflow run tags")
         parser.add_argument("--checkpoint_monitor", type=str, default=self.checkpoint_monitor, help="metric that picks the best checkpoint")
 
@@ -208,6 +208,19 @@ class OIACLI(LightningCLI):
     def _config_name(self) -> str | None:
         return self.config_names[-1] if self.config_names else None
 
+    def _run_name(self) -> str:
+        """A new run's name when ``--run_name`` is not given: ``top10-s0``, ``detector-demo-s0``,
+        with the subcommand for a run that does not train (``top10-test-s0``)."""
+        sub = self.subcommand
+        kind = "" if isinstance(self.model, OIAModule) else "detector"
+        config = self._config_name()
+        if sub != "fit":
+            config = f"{Path(config).stem if config else 'oia'}-{sub}"
+        return tracking.default_run_name(config, self.config[sub].get("seed_everything"), kind)
+
+    def _command(self) -> str:
+        return "oia " + ("" if isinstance(self.model, OIAModule) else "detector ") + self.subcommand
+
     def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
         kwargs = super()._prepare_subcommand_kwargs(subcommand)
         kwargs["weights_only"] = True  # a downloaded checkpoint must not be able to run code
@@ -243,7 +256,7 @@ class OIACLI(LightningCLI):
         run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or self.resume_run_id
         if run_id is None and rank == 0:
             tags = {tracking.CONFIG_TAG: self._config_name() or "", "oia.subcommand": sub, **cfg.tags}
-            run_id = tracking.create_run(cfg.experiment, cfg.run_name, tags)
+            run_id = tracking.create_run(cfg.experiment, cfg.run_name or self._run_name(), tags, source=self._command())
         if run_id is not None:
             os.environ[tracking.RUN_ID_ENV] = run_id
         logger = tracking.OIAMLFlowLogger(
@@ -251,10 +264,10 @@ class OIACLI(LightningCLI):
         )
         ckpt_dir = tracking.checkpoint_dir(run_id) if run_id is not None else None
         config_yaml = self._parser(sub).dump(cfg, skip_none=False)
-        params = tracking.flatten_config(
-            {k: v for k, v in yaml.safe_load(config_yaml).items() if k in ("model", "data", "trainer", "seed_everything")}
-        )
+        resolved = yaml.safe_load(config_yaml)
+        params = tracking.flatten_config({k: v for k, v in resolved.items() if k in ("model", "data", "trainer", "seed_everything")})
         params = {k: v for k, v in params.items() if v != "None" or not k.startswith("trainer.")}
+        params.update(tracking.row_params(resolved.get("model") or {}))
         callbacks = [tracking.TrackingCallback(logger, config_yaml, params, ckpt_dir)]
         if sub == "fit":
             callbacks.append(

@@ -6,12 +6,22 @@ run's checkpoints are written into the run's own artifact folder (``.../artifact
 when that folder is local, so the MLflow UI lists them and a new process finds them again;
 for a remote artifact store they are kept in ``mlruns/checkpoints/<run id>`` and uploaded.
 Every checkpoint records its MLflow run id, so resuming continues the same run.
+
+What a person reads in the MLflow UI is set here too: each run's name (:func:`default_run_name`,
+never MLflow's random one), experiments created as model-training experiments (the UI opens them
+on the training runs), the data set as the run's dataset input (:func:`log_dataset`), the source
+(command and git commit) and, for every OIA run, the few parameters a row of the paper's tables
+varies under short names (:func:`row_params`), so runs compare side by side.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import math
 import os
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
@@ -26,6 +36,10 @@ CONFIG_TAG = "oia.config"
 RUN_ID_KEY = "mlflow_run_id"
 # Set by the process that created the run, so DDP worker processes join it instead of making their own.
 RUN_ID_ENV = "OIA_MLFLOW_RUN_ID"
+# The experiment tag by which MLflow 3's UI tells model training ("custom_model_development")
+# from GenAI work; an experiment without it may open on the GenAI view.
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+MODEL_TRAINING = "custom_model_development"
 
 
 def tracking_uri() -> str:
@@ -56,8 +70,11 @@ def checkpoint_dir(run_id: str) -> Path:
 
 
 def git_commit() -> str | None:
+    """The commit of the code that runs (its checkout, whatever the working folder), or None."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True, cwd=Path(__file__).parent
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None
@@ -69,21 +86,43 @@ def get_or_create_experiment(name: str) -> str:
     if exp is not None:
         if exp.lifecycle_stage == "deleted":
             c.restore_experiment(exp.experiment_id)
+        if EXPERIMENT_KIND_TAG not in exp.tags:  # made before the tag existed, or by another tool
+            c.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING)
         return exp.experiment_id
-    return c.create_experiment(name)
+    return c.create_experiment(name, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING})
 
 
-def create_run(experiment: str, run_name: str | None, tags: dict[str, str]) -> str:
+def create_run(experiment: str, run_name: str | None, tags: dict[str, str], source: str | None = None) -> str:
+    """A new run of ``experiment`` named ``run_name``; ``source`` is the command that made it
+    (``"oia fit"``), shown in the UI's Source column with the git commit."""
     from mlflow.utils.mlflow_tags import MLFLOW_RUN_NAME
 
-    tags = dict(tags)
+    tags = {**source_tags(source), **tags}
     if run_name:
         tags[MLFLOW_RUN_NAME] = run_name
+    run = client().create_run(get_or_create_experiment(experiment), tags=tags, run_name=run_name)
+    return run.info.run_id
+
+
+def source_tags(source: str | None = None) -> dict[str, str]:
+    """MLflow's source tags: the command as entry point and source name, and the git commit."""
+    from mlflow.utils.mlflow_tags import MLFLOW_GIT_COMMIT, MLFLOW_PROJECT_ENTRY_POINT, MLFLOW_SOURCE_NAME, MLFLOW_SOURCE_TYPE
+
+    tags = {MLFLOW_SOURCE_TYPE: "LOCAL"}
+    if source:
+        tags.update({MLFLOW_SOURCE_NAME: source, MLFLOW_PROJECT_ENTRY_POINT: source})
     commit = git_commit()
     if commit:
-        tags.setdefault("mlflow.source.git.commit", commit)
-    run = client().create_run(get_or_create_experiment(experiment), tags=tags)
-    return run.info.run_id
+        tags[MLFLOW_GIT_COMMIT] = commit
+    return tags
+
+
+def default_run_name(config: str | None, seed: object, kind: str = "") -> str:
+    """``<config stem>-s<seed>`` (``top10-s0``), with ``kind`` in front for another model
+    (``detector-demo-s0``); set on every new run so that no random generator names it."""
+    stem = Path(config).stem if config else "oia"
+    name = f"{kind}-{stem}" if kind else stem
+    return f"{name}-s{seed}" if seed is not None and not isinstance(seed, bool) else name
 
 
 def newest_run(experiment: str, config: str):
@@ -125,7 +164,7 @@ class OIAMLFlowLogger(MLFlowLogger):
 
 
 class TrackingCallback(Callback):
-    """Logs the resolved config, flat parameters and tags; stamps checkpoints with the run id;
+    """Logs the resolved config, flat parameters, tags and the dataset; stamps checkpoints with the run id;
     on Ctrl-C or SIGTERM leaves a resumable ``last.ckpt`` and marks the run KILLED."""
 
     def __init__(self, logger: OIAMLFlowLogger, config_yaml: str, params: dict[str, str], checkpoint_dir: Path | None) -> None:
@@ -152,6 +191,7 @@ class TrackingCallback(Callback):
             name = f"config_{getattr(stage, 'value', stage)}_{n}.yaml"  # stage: a TrainerFn (str enum)
             n += 1
         c.log_text(run_id, self.config_yaml, name)
+        log_dataset(run_id, describe_dataset(trainer.datamodule), stage)
 
     def on_save_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict) -> None:
         checkpoint[RUN_ID_KEY] = self.logger.run_id
@@ -181,3 +221,130 @@ def flatten_config(config: dict, prefix: str = "") -> dict[str, str]:
         else:
             flat[name] = str(value)
     return flat
+
+
+# ------------------------------------------------------------------ what the UI shows
+_SUFFIXES = ("Selector", "Backbone", "Head")
+
+
+def _component(model: dict, part: str) -> tuple[str, dict]:
+    """(short class name, init_args) of a resolved config's component; ("none", {}) when null."""
+    value = model.get(part)
+    if not isinstance(value, dict):
+        return "none", {}
+    name = str(value.get("class_path", "")).rsplit(".", 1)[-1]
+    for suffix in _SUFFIXES:
+        if name.endswith(suffix) and name != suffix:
+            name = name[: -len(suffix)]
+    return name, value.get("init_args") or {}
+
+
+def row_params(model: dict) -> dict[str, str]:
+    """The few parameters that tell the rows of the paper's tables apart, under short names that
+    stay the same for every config, from a resolved model config (``model:`` of ``--print_config``).
+
+    ``row.backbone`` (its architecture), ``row.objects`` (where the objects the head sees come
+    from: ``detector``, ``none`` without a selector, else the backbone's class), ``row.global``
+    (the global module, yes/no), ``row.selector`` and ``row.k``, ``row.head``, ``row.actions``
+    (``multi-label`` sigmoids or one ``softmax`` action) and ``row.lambda`` (the explanation
+    loss weight over the action loss weight; ``inf`` when actions are not trained). A config of
+    another kind of model (the detector's, with no ``backbone``) has none: ``{}``.
+    """
+    if "backbone" not in model:
+        return {}
+    backbone, backbone_args = _component(model, "backbone")
+    selector, selector_args = _component(model, "selector")
+    head, _ = _component(model, "head")
+    action_weight = float(model.get("action_weight", 1.0))
+    explanation_weight = float(model.get("explanation_weight", 1.0))
+    lam = math.inf if action_weight == 0 else explanation_weight / action_weight
+    if selector == "none":
+        objects = "none"
+    else:
+        objects = "detector" if backbone == "FasterRCNN" else backbone
+    return {
+        "row.backbone": str(backbone_args.get("architecture", backbone)),
+        "row.objects": objects,
+        "row.global": "yes" if isinstance(model.get("global_module"), dict) else "no",
+        "row.selector": selector,
+        "row.k": str(selector_args["k"]) if "k" in selector_args else "-",
+        "row.head": head,
+        "row.actions": "softmax" if model.get("action_loss") == "softmax" else "multi-label",
+        "row.lambda": "inf" if math.isinf(lam) else f"{lam:g}",
+    }
+
+
+@dataclass(frozen=True)
+class DatasetRecord:
+    """What a run was trained or tested on, as the UI's Dataset column shows it.
+
+    ``name`` is the data folder's name, ``sizes`` the usable samples (or frames) per split and
+    ``label_files`` every split's label files, whose content makes the :attr:`digest`: the same
+    labels give the same digest wherever the folder is.
+    """
+
+    name: str
+    root: Path
+    sizes: dict[str, int]
+    label_files: tuple[Path, ...]
+
+    @property
+    def digest(self) -> str:
+        h = hashlib.sha256()
+        for path in sorted(self.label_files, key=lambda p: p.name):
+            h.update(path.name.encode() + b"\0")
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+        return h.hexdigest()[:10]
+
+
+def describe_dataset(datamodule, splits: tuple[str, ...] = ("train", "val", "test")) -> DatasetRecord | None:
+    """The :class:`DatasetRecord` of a data module with a ``root`` and a ``split_data(split)``
+    whose result holds ``samples`` (or ``frames``) and ``label_files`` (or one ``label_file``),
+    as the OIA and the detector data modules do; None for any other. A split that cannot be
+    read is left out (the run itself reports it when it needs the split)."""
+    root, read = getattr(datamodule, "root", None), getattr(datamodule, "split_data", None)
+    if root is None or read is None:
+        return None
+    sizes, files = {}, []
+    for split in splits:
+        try:
+            data = read(split)
+        except Exception:  # noqa: BLE001 - no label file for this split, or a broken one
+            continue
+        items = getattr(data, "samples", None)
+        sizes[split] = len(items if items is not None else getattr(data, "frames", ()))
+        files += list(getattr(data, "label_files", None) or [data.label_file])
+    if not sizes:
+        return None
+    return DatasetRecord(Path(root).name, Path(root).resolve(), sizes, tuple(files))
+
+
+# The dataset context of each Lightning stage (MLflow's convention: "training", "evaluation", ...).
+_CONTEXTS = {"fit": "training", "validate": "validation", "test": "test"}
+
+
+def log_dataset(run_id: str, record: DatasetRecord | None, stage: str) -> None:
+    """Log ``record`` as the run's dataset input (once: a resumed or tested run keeps its first)."""
+    from mlflow.entities import Dataset, DatasetInput, InputTag
+    from mlflow.utils.mlflow_tags import MLFLOW_DATASET_CONTEXT
+
+    if record is None:
+        return
+    c = client()
+    try:
+        digest = record.digest
+    except OSError:  # a label file gone since it was read: the run goes on without its dataset
+        return
+    if any(d.dataset.name == record.name and d.dataset.digest == digest for d in c.get_run(run_id).inputs.dataset_inputs):
+        return
+    dataset = Dataset(
+        name=record.name,
+        digest=digest,
+        source_type="local",
+        source=json.dumps({"uri": str(record.root)}),
+        profile=json.dumps({f"{split} samples": n for split, n in record.sizes.items()}),
+    )
+    context = _CONTEXTS.get(str(getattr(stage, "value", stage)), str(stage))
+    c.log_inputs(run_id, datasets=[DatasetInput(dataset, tags=[InputTag(MLFLOW_DATASET_CONTEXT, context)])])

@@ -1,0 +1,111 @@
+"""What a person reads in the MLflow UI: run names, the experiment's kind, the dataset input, the
+source, and the short `row.*` parameters that tell the rows of the paper's tables apart."""
+
+from __future__ import annotations
+
+import json
+import uuid
+
+import pytest
+import torch
+from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
+
+from oia_lightning import paper, tracking
+from oia_lightning.cli import cli_main, load_config
+
+
+def _rows() -> dict[str, dict[str, str]]:
+    return {a: tracking.row_params(load_config(CONFIGS / f"{a}.yaml")["model"]) for a in paper.ablations()}
+
+
+def test_row_params_tell_every_row_apart():
+    rows = _rows()
+    # Every ablation differs from every other in its row.* parameters...
+    seen: dict[tuple, str] = {}
+    for ablation, params in rows.items():
+        key = tuple(sorted(params.items()))
+        assert key not in seen, f"{ablation} and {seen.get(key)} log the same row parameters {params}"
+        seen[key] = ablation
+    # ... by what the paper's row names.
+    assert rows["top10"] == {
+        "row.backbone": "fasterrcnn_resnet50_fpn", "row.objects": "detector", "row.global": "yes", "row.selector": "TopK",
+        "row.k": "10", "row.head": "OIA", "row.actions": "multi-label", "row.lambda": "1",
+    }
+    assert rows["top5"]["row.k"] == "5" and rows["random10"]["row.selector"] == "Random"
+    assert [rows[f"lambda_{x}"]["row.lambda"] for x in ("0", "0.01", "0.1", "inf")] == ["0", "0.01", "0.1", "inf"]
+    assert rows["local_only"]["row.global"] == "no" and rows["local_only"]["row.selector"] == "AllObjectsPooled"
+    assert rows["global_only"]["row.objects"] == "none" and rows["global_only"]["row.head"] == "Global"
+    assert rows["baseline_resnet101"]["row.backbone"] == "resnet101" and rows["baseline_resnet101"]["row.selector"] == "none"
+    assert rows["local_selector"]["row.selector"] == "Local" and rows["single_action"]["row.actions"] == "softmax"
+    # The same names for every config, so the compare view lines them up.
+    assert len({tuple(p) for p in rows.values()}) == 1
+    # A detector config has no table row.
+    assert tracking.row_params(load_config(CONFIGS / "detector" / "demo.yaml")["model"]) == {}
+
+
+def test_dataset_digest_follows_the_label_files(tiny_root, tmp_path):
+    import shutil
+
+    from oia_lightning.data.datamodule import OIADataModule
+
+    record = tracking.describe_dataset(OIADataModule(str(tiny_root)))
+    assert record.name == tiny_root.name and record.sizes == {"train": 11, "val": 6, "test": 6}  # one confused train sample dropped
+    assert len(record.label_files) == 6  # actions and reasons of three splits
+    copy = tmp_path / tiny_root.name
+    shutil.copytree(tiny_root, copy)
+    assert tracking.describe_dataset(OIADataModule(str(copy))).digest == record.digest  # content, not place
+    reasons = copy / "test_25k_images_reasons.json"
+    reasons.write_text(reasons.read_text().replace("1", "0", 1))
+    assert tracking.describe_dataset(OIADataModule(str(copy))).digest != record.digest
+
+
+def test_an_existing_experiment_becomes_a_training_experiment(mlflow_store):
+    c = tracking.client()
+    name = f"old-{uuid.uuid4().hex[:8]}"
+    exp_id = c.create_experiment(name)  # as an earlier version, or another tool, made it
+    assert tracking.EXPERIMENT_KIND_TAG not in c.get_experiment(exp_id).tags
+    assert tracking.get_or_create_experiment(name) == exp_id
+    assert c.get_experiment(exp_id).tags[tracking.EXPERIMENT_KIND_TAG] == tracking.MODEL_TRAINING
+
+
+def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_store, in_tmp_cwd):
+    experiment = f"ui-{uuid.uuid4().hex[:8]}"
+    config = in_tmp_cwd / "named.yaml"
+    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: {experiment}\n")
+    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR, "--seed_everything", "3"]
+    fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
+    run_id = fit.trainer.logger.run_id
+    c = tracking.client()
+    run = c.get_run(run_id)
+    assert run.info.run_name == "named-s3"
+    assert c.get_experiment(run.info.experiment_id).tags[tracking.EXPERIMENT_KIND_TAG] == tracking.MODEL_TRAINING
+    tags = run.data.tags
+    assert tags["mlflow.source.name"] == "oia fit" and tags["mlflow.source.type"] == "LOCAL"
+    assert len(tags.get("mlflow.source.git.commit", "")) == 40  # the code's checkout, from any folder
+    assert run.data.params["row.k"] == "5" and run.data.params["row.selector"] == "TopK"  # demo.yaml: top-5
+
+    (dataset,) = run.inputs.dataset_inputs
+    assert dataset.dataset.name == tiny_root.name
+    assert json.loads(dataset.dataset.profile) == {"train samples": 11, "val samples": 6, "test samples": 6}
+    assert json.loads(dataset.dataset.source) == {"uri": str(tiny_root.resolve())}
+    assert {t.key: t.value for t in dataset.tags} == {"mlflow.data.context": "training"}
+
+    # Testing the run's checkpoint logs into it: same name, the dataset not logged twice.
+    cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "0"])
+    run = c.get_run(run_id)
+    assert run.info.run_name == "named-s3" and "test/action_mf1" in run.data.metrics
+    assert len(run.inputs.dataset_inputs) == 1
+    # A test of a checkpoint that belongs to no run of this store is a run of its own, named so.
+    ckpt = torch.load(tracking.checkpoint_dir(run_id) / "last.ckpt", map_location="cpu", weights_only=True)
+    del ckpt[tracking.RUN_ID_KEY]
+    torch.save(ckpt, in_tmp_cwd / "downloaded.ckpt")
+    tested = cli_main(["test", *base, "--ckpt_path", str(in_tmp_cwd / "downloaded.ckpt"), "--num_renders", "0"])
+    new = c.get_run(tested.trainer.logger.run_id)
+    assert new.info.run_id != run_id and new.info.run_name == "named-test-s3"
+    assert {t.key: t.value for t in new.inputs.dataset_inputs[0].tags} == {"mlflow.data.context": "test"}
+
+
+@pytest.mark.parametrize("seed, expected", [(0, "top10-s0"), (True, "top10"), (None, "top10")])
+def test_default_run_name(seed, expected):
+    assert tracking.default_run_name("configs/top10.yaml", seed) == expected
+    assert tracking.default_run_name("configs/detector/demo.yaml", 1, "detector") == "detector-demo-s1"

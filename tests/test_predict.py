@@ -1,5 +1,6 @@
 """`oia predict` end to end: the JSONL schema, renders, unlabelled JPEGs of mixed sizes, explicit
-thresholds, an interrupted run; the figures `oia test` logs to MLflow; `oia data stats --plot`."""
+thresholds, an interrupted run; the figures `oia test` logs to MLflow; `oia data stats --plot`;
+a folder of every kind of file people have (and what `fit` does with an unreadable frame)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import json
 import os
 
 import cv2
+import numpy as np
 import pytest
 from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
 
@@ -14,6 +16,7 @@ from oia_lightning import tracking
 from oia_lightning.callbacks import TEST_FIGURES_DIR, PredictionWriter
 from oia_lightning.cli import cli_main, main
 from oia_lightning.data.bdd_oia import read_split
+from oia_lightning.data.transforms import decode_image
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 
 RECORD_KEYS = {"file_name", "image_size", "actions", "explanations", "predicted_actions", "predicted_explanations",
@@ -169,3 +172,138 @@ def test_data_stats_plot(tiny_root, tmp_path, capsys):
     path = tmp_path / "labels.png"
     assert data_main(["stats", "--root", str(tiny_root), "--plot", str(path)]) == 0
     assert cv2.imread(str(path)) is not None and str(path) in capsys.readouterr().out
+
+
+# ------------------------------------------------------------- the images people have
+def _landscape(h: int = 64, w: int = 112) -> np.ndarray:
+    """An RGB frame with a red band along its top edge (to tell which way up it is)."""
+    image = np.full((h, w, 3), 90, np.uint8)
+    image[: h // 5, :, 0] = 255
+    return image
+
+
+def _write_exif_rotated(path, image: np.ndarray, orientation: int = 6) -> None:
+    """A JPEG stored as ``image`` with an EXIF orientation tag, as phones write them (6: the
+    viewer turns it 90 degrees clockwise)."""
+    from PIL import Image
+
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    Image.fromarray(image).save(path, quality=95, exif=exif.tobytes())
+
+
+def test_decode_image_takes_every_kind_of_image(tmp_path):
+    _write_exif_rotated(tmp_path / "phone.jpg", _landscape())
+    upright = decode_image(tmp_path / "phone.jpg")
+    assert upright.shape == (112, 64, 3)  # turned upright: portrait
+    assert upright[:, -8:, 0].mean() > 200 and upright[:, :8, 0].mean() < 150  # the top edge is now on the right
+    deep = np.full((20, 30, 3), 32768, np.uint16)
+    cv2.imwrite(str(tmp_path / "deep.png"), deep)
+    cv2.imwrite(str(tmp_path / "gray.png"), np.full((20, 30), 200, np.uint8))
+    cv2.imwrite(str(tmp_path / "rgba.png"), np.dstack([_landscape(20, 30)[..., ::-1], np.full((20, 30), 7, np.uint8)]))
+    for name in ("deep.png", "gray.png", "rgba.png"):
+        image = decode_image(tmp_path / name)
+        assert image.shape == (20, 30, 3) and image.dtype == np.uint8, name
+    assert decode_image(tmp_path / "deep.png").max() == 128  # 16 bits scaled to 8, not clipped
+    assert tuple(decode_image(tmp_path / "rgba.png")[0, 0]) == (255, 90, 90)  # RGB, alpha dropped
+
+
+def _dashcam_folder(folder, tiny_root):
+    """Every kind of file a person's folder holds; returns the names that are images, in order."""
+    folder.mkdir()
+    frame = cv2.imread(str(sorted((tiny_root / "data").glob("*.jpg"))[0]))  # BGR 64x112
+    cv2.imwrite(str(folder / "a_frame.jpg"), frame)
+    cv2.imwrite(str(folder / "b_UPPER.JPG"), frame)
+    (folder / "c_empty.jpg").write_bytes(b"")
+    whole = (folder / "a_frame.jpg").read_bytes()
+    (folder / "d_truncated.jpg").write_bytes(whole[: len(whole) // 2])
+    (folder / "e_notes.jpg").write_text("not an image at all\n")
+    _write_exif_rotated(folder / "f_phone.jpg", np.ascontiguousarray(frame[..., ::-1]))
+    cv2.imwrite(str(folder / "g_gray.png"), cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+    cv2.imwrite(str(folder / "h_rgba.png"), np.dstack([frame, np.full(frame.shape[:2], 128, np.uint8)]))
+    cv2.imwrite(str(folder / "i_deep.png"), frame.astype(np.uint16) * 257)
+    cv2.imwrite(str(folder / "j_tiny.png"), cv2.resize(frame, (8, 8)))
+    cv2.imwrite(str(folder / "k_portrait.jpg"), cv2.resize(frame, (50, 100)))
+    png = (folder / "g_gray.png").read_bytes()
+    (folder / "l_scrambled.png").write_bytes(png[:8] + bytes(200) + png[-12:])  # whole ends, garbage inside
+    (folder / "m_readme.txt").write_text("frames from the dashcam\n")
+    (folder / ".DS_Store").write_bytes(b"\0")
+    (folder / "sub").mkdir()
+    return ["a_frame.jpg", "b_UPPER.JPG", "f_phone.jpg", "g_gray.png", "h_rgba.png", "i_deep.png", "j_tiny.png",
+            "k_portrait.jpg"]
+
+
+def test_predict_a_folder_of_every_kind_of_file(trained, tiny_root, in_tmp_cwd, capsys, caplog):
+    base, _ = trained
+    good = _dashcam_folder(in_tmp_cwd / "dashcam", tiny_root)
+    out, renders = in_tmp_cwd / "dashcam.jsonl", in_tmp_cwd / "renders"
+    # Batches of 2: c_empty and d_truncated make a batch with no image at all.
+    main(["predict", *base, "--data.images", str(in_tmp_cwd / "dashcam"), "--data.batch_size", "2",
+          "--output", str(out), "--render", str(renders)])  # returns: no SystemExit
+    err = capsys.readouterr().err
+    records = _read(out)
+    assert [r["file_name"] for r in records] == good
+    sizes = {r["file_name"]: tuple(r["image_size"]) for r in records}
+    assert sizes["f_phone.jpg"] == (112, 64)  # upright, as a viewer shows it
+    assert sizes["j_tiny.png"] == (8, 8) and sizes["k_portrait.jpg"] == (100, 50)
+    assert all(sizes[n] == (64, 112) for n in ("a_frame.jpg", "b_UPPER.JPG", "g_gray.png", "h_rgba.png", "i_deep.png"))
+    for rec in records:
+        h, w = rec["image_size"]
+        assert all(0 <= o["box"][0] <= o["box"][2] <= w + 0.5 and 0 <= o["box"][1] <= o["box"][3] <= h + 0.5 for o in rec["objects"])
+    assert sorted(p.name for p in renders.glob("*.png")) == sorted(f"{n.rsplit('.', 1)[0]}.png" for n in good)
+    assert cv2.imread(str(renders / "f_phone.png")) is not None
+
+    skipped = {
+        "c_empty.jpg": "empty file",
+        "d_truncated.jpg": "truncated JPEG",
+        "e_notes.jpg": "cannot be decoded as an image",
+        "l_scrambled.png": "cannot be decoded as an image",
+        "m_readme.txt": "not a .jpg, .jpeg, .png file",
+    }
+    lines = [line for line in err.splitlines() if "skipped " in line and ": " in line and "oia predict: 8" not in line]
+    assert len(lines) == len(skipped), lines
+    for name, reason in skipped.items():
+        assert sum(f"skipped {name}: {reason}" in line for line in lines) == 1, (name, lines)
+    assert ".DS_Store" not in err and "sub" not in "".join(lines) and "IHDR" not in err  # nor OpenCV's own line
+    assert ("8 images, 5 skipped (2 cannot be decoded as an image, 1 not a .jpg, .jpeg, .png file, 1 empty file, "
+            "1 truncated JPEG)") in caplog.text  # the summary, logged as Lightning logs
+    assert "Traceback" not in err
+
+
+def test_predict_fails_only_when_nothing_could_be_read(trained, in_tmp_cwd, capsys):
+    base, _ = trained
+    folder = in_tmp_cwd / "broken"
+    folder.mkdir()
+    (folder / "a.jpg").write_bytes(b"")
+    (folder / "b.png").write_text("no")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["predict", *base, "--data.images", str(folder), "--output", str(in_tmp_cwd / "none.jpl")])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 1 and "Traceback" not in err
+    assert "skipped a.jpg: empty file" in err and "skipped b.png: cannot be decoded" in err
+    assert "none of the 2 files could be read" in err
+    (folder / "a.jpg").unlink()
+    (folder / "b.png").rename(folder / "b.txt")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["predict", *base, "--data.images", str(folder), "--output", str(in_tmp_cwd / "none.jpl")])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 1 and "holds no .jpg, .jpeg, .png files (1 other files)" in err
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_fit_stops_at_an_unreadable_frame_naming_it(workers, tiny_root, mlflow_store, in_tmp_cwd, capsys):
+    import shutil
+
+    root = in_tmp_cwd / "data"
+    shutil.copytree(tiny_root, root)
+    victim = read_split(root, "train").samples[5]
+    whole = victim.image_path.read_bytes()
+    victim.image_path.write_bytes(whole[: len(whole) // 3])  # cut short on disk after `oia data check` passed
+    config = in_tmp_cwd / "bad.yaml"
+    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: bad-frame\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", str(config), "--data.root", str(root), *TINY_DATA, *TINY_DETECTOR,
+              "--data.num_workers", str(workers), "--trainer.max_epochs", "1"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 1 and "Traceback" not in err
+    assert f"error: {victim.file_name}: truncated JPEG" in err and f"oia data check --root {root}" in err

@@ -456,7 +456,7 @@ def build(
     from tqdm.auto import tqdm
 
     from oia_lightning.data.bdd_oia import available_splits
-    from oia_lightning.data.datamodule import OIADataset, collate
+    from oia_lightning.data.datamodule import OIADataset, check_readable, collate
 
     folder = Path(folder).expanduser()
     key = cache_key(backbone, datamodule.hparams.image_size, dtype)
@@ -531,6 +531,7 @@ def build(
         bar = tqdm(total=len(flat), desc=f"cache {split}", unit="img", disable=not progress)
         with torch.inference_mode():
             for batch in loader:
+                check_readable(batch, datamodule.root)
                 images_in = batch["image"]
                 images_in = images_in.to(device) if isinstance(images_in, Tensor) else [im.to(device) for im in images_in]
                 buffer += _records(backbone(images_in), batch)

@@ -14,7 +14,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import tempfile
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +24,9 @@ import numpy as np
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+from tqdm import tqdm
 
+from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.explain import Thresholds, prediction_record
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 
@@ -122,6 +126,10 @@ class PredictionWriter(Callback):
         render_dir: folder for one PNG per image (:func:`oia_lightning.viz.render_prediction`).
         thresholds: JSON file of per-label thresholds (see :meth:`Thresholds.load`); None = 0.5.
         feature_maps: PNG path of the feature-map figure of the first ``FEATURE_MAP_IMAGES`` images.
+
+    A file that cannot be read (another extension in the folder, empty, cut short, not an image)
+    is skipped with one line naming it and the reason, and counted in the summary at the end;
+    when no image at all could be read, predicting fails (:class:`DatasetError`) after the summary.
     """
 
     def __init__(
@@ -138,6 +146,7 @@ class PredictionWriter(Callback):
         self._fd: int | None = None
         self._written = 0
         self.count = 0
+        self.skipped: list[tuple[str, str]] = []  # (file name, reason)
         self._maps: list = []
 
     # --- the JSONL file ----------------------------------------------------------
@@ -164,8 +173,16 @@ class PredictionWriter(Callback):
         self._fd = None
 
     # --- hooks -------------------------------------------------------------------
+    def _skip(self, trainer: Trainer, skipped: list[tuple[str, str]]) -> None:
+        self.skipped += skipped
+        if trainer.is_global_zero:
+            for name, reason in skipped:
+                tqdm.write(f"oia predict: skipped {name}: {reason}", file=sys.stderr)
+
     def on_predict_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        self.count, self._written, self._maps = 0, 0, []
+        self.count, self._written, self._maps, self.skipped = 0, 0, [], []
+        dataset = getattr(getattr(trainer, "datamodule", None), "dataset", lambda _: None)("predict")
+        self._skip(trainer, list(getattr(dataset, "skipped", [])))  # files of other kinds in the folder
         self._classes = detector_classes(pl_module)
         self._selects = selects_objects(pl_module)
         self._paths = _image_paths(trainer, "predict") if self.render_dir else {}
@@ -179,6 +196,7 @@ class PredictionWriter(Callback):
     def on_predict_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs: Any, batch: Any, batch_idx: int, dataloader_idx: int = 0
     ) -> None:
+        self._skip(trainer, batch.get("unreadable", []))
         records = [prediction_record(row, self.thresholds, self._classes, self._selects) for row in outputs]
         if self._fd is not None:
             self._write("".join(json.dumps(r, allow_nan=False) + "\n" for r in records).encode("utf-8"))
@@ -202,6 +220,9 @@ class PredictionWriter(Callback):
 
             feature_map_figure(self._maps, self.feature_maps)
         done = [f"{self.count} images"]
+        if self.skipped:
+            reasons = Counter(reason.split(" (")[0] for _, reason in self.skipped)
+            done[0] += f", {len(self.skipped)} skipped ({', '.join(f'{n} {why}' for why, n in reasons.most_common())})"
         if self.output is not None:
             done.append(f"predictions in {self._path(trainer)}")
         if self.render_dir is not None:
@@ -210,6 +231,8 @@ class PredictionWriter(Callback):
             done.append(f"feature maps in {self.feature_maps}")
         threshold = "0.5" if self.thresholds.source == "default" else f"thresholds of {self.thresholds.source}"
         rank_zero_info(f"oia predict: {', '.join(done)} (labels predicted above {threshold}).")
+        if self.count == 0 and self.skipped:
+            raise DatasetError(f"oia predict: none of the {len(self.skipped)} files could be read (each is named above).")
 
     def on_exception(self, trainer: Trainer, pl_module: LightningModule, exception: BaseException) -> None:
         self._close(cut=True)

@@ -9,7 +9,10 @@ A batch is a dict:
 * ``"single_action"``: (B,) long, one action index per frame (-1 where unknown), only when the
   data module has a ``single_action_labels`` file;
 * ``"file_name"``: list of B str;
-* ``"orig_size"``: (B, 2) long, (height, width) of the image file before any resize.
+* ``"orig_size"``: (B, 2) long, (height, width) of the image file before any resize;
+* ``"unreadable"``: list of (file name, reason) of the batch's frames that could not be decoded
+  (left out of the batch; only when there are some). Predicting skips them, and says so;
+  training, validating and testing stop with an error naming the file (:func:`check_readable`).
 
 With ``features`` (a folder made by ``oia cache``) the splits' batches carry ``"features"``, the
 frozen backbone's cached :class:`~oia_lightning.models.backbones.BackboneOutput` (float16), in
@@ -40,7 +43,15 @@ from oia_lightning.data.bdd_oia import (
     read_split,
 )
 from oia_lightning.cache import CachedSplit, FeatureCache, collate_features
-from oia_lightning.data.transforms import AugmentConfig, OIATransform, chw_view, decode_image, seed_worker, stack_images
+from oia_lightning.data.transforms import (
+    AugmentConfig,
+    OIATransform,
+    UnreadableImage,
+    chw_view,
+    decode_image,
+    seed_worker,
+    stack_images,
+)
 from oia_lightning.labels import ACTION_FLIP, ACTIONS, NUM_ACTIONS, NUM_EXPLANATIONS
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -63,7 +74,10 @@ def _load(
     if features is not None:
         item: dict[str, Any] = features.item(path.name)
     else:
-        image = decode_image(path)
+        try:
+            image = decode_image(path)
+        except UnreadableImage as err:  # reported in the main process: see collate
+            return {"file_name": path.name, "unreadable": err.reason}
         orig_size = torch.tensor(image.shape[:2], dtype=torch.long)
         if transform is not None:
             out = transform(image, actions, explanations)
@@ -111,18 +125,25 @@ class OIADataset(Dataset):
 
 
 class ImageFolderDataset(Dataset):
-    """The images (JPEG or PNG, any size) directly in ``folder``, sorted by name; no labels.
+    """The images (JPEG or PNG, any size, any case of extension) directly in ``folder``, sorted
+    by name; no labels. Other files are listed in ``skipped`` as (name, reason); hidden files and
+    sub-folders are passed over.
 
-    Item: ``image`` (3, H, W) uint8, ``file_name`` str, ``orig_size`` (2,) long.
+    Item: ``image`` (3, H, W) uint8, ``file_name`` str, ``orig_size`` (2,) long; for a file that
+    cannot be decoded, ``file_name`` and ``unreadable`` (the reason) instead.
     """
 
     def __init__(self, folder: str | os.PathLike[str], transform: OIATransform | None = None) -> None:
         folder = Path(folder).expanduser()
         if not folder.is_dir():
             raise DatasetError(f"Image folder {folder} does not exist.")
-        self.paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        files = sorted(p for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))
+        self.paths = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES]
+        other = f"not a {', '.join(IMAGE_SUFFIXES)} file"
+        self.skipped = [(p.name, other) for p in files if p.suffix.lower() not in IMAGE_SUFFIXES]
         if not self.paths:
-            raise DatasetError(f"Image folder {folder} holds no {', '.join(IMAGE_SUFFIXES)} files.")
+            listed = f" ({len(self.skipped)} other files)" if self.skipped else ""
+            raise DatasetError(f"Image folder {folder} holds no {', '.join(IMAGE_SUFFIXES)} files{listed}.")
         self.transform = transform
 
     def __len__(self) -> int:
@@ -133,11 +154,18 @@ class ImageFolderDataset(Dataset):
 
 
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
-    """Items -> a batch (see the module docstring): images stacked when they share a size."""
+    """Items -> a batch (see the module docstring): images stacked when they share a size;
+    frames that could not be decoded are left out and listed under ``unreadable``."""
+    unreadable = [(item["file_name"], item["unreadable"]) for item in items if "unreadable" in item]
+    items = [item for item in items if "unreadable" not in item]
     batch: dict[str, Any] = {
         "file_name": [item["file_name"] for item in items],
-        "orig_size": torch.stack([item["orig_size"] for item in items]),
+        "orig_size": torch.stack([item["orig_size"] for item in items]) if items else torch.empty((0, 2), dtype=torch.long),
     }
+    if unreadable:
+        batch["unreadable"] = unreadable
+    if not items:
+        return batch
     if "image" in items[0]:
         images = [item["image"] for item in items]
         same_size = all(im.shape == images[0].shape for im in images)
@@ -150,6 +178,22 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     if "single_action" in items[0]:
         batch["single_action"] = torch.tensor([item["single_action"] for item in items], dtype=torch.long)
     return batch
+
+
+def check_readable(batch: dict[str, Any], root: str | os.PathLike[str]) -> None:
+    """Refuse a batch of a labelled split with a frame that could not be decoded: a split is
+    trained and scored whole, so one silently left out would change what the numbers mean.
+
+    Raises:
+        DatasetError: naming the file, the reason and the command that lists every such file.
+    """
+    if batch.get("unreadable"):
+        name, reason = batch["unreadable"][0]
+        more = len(batch["unreadable"]) - 1
+        raise DatasetError(
+            f"{name}: {reason}{f' (and {more} more in the same batch)' if more else ''}. Run "
+            f"`oia data check --root {root}` to list every such image, then replace or remove them."
+        )
 
 
 def read_single_actions(path: str | os.PathLike[str]) -> dict[str, int]:
@@ -321,3 +365,9 @@ class OIADataModule(SplitLoaders, LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader(PREDICT)
+
+    def on_before_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        # In the main process: an unreadable frame raises here, not as a worker's traceback.
+        if not self.trainer.predicting:
+            check_readable(batch, self.root)
+        return batch

@@ -28,11 +28,12 @@ from oia_lightning.data.bdd_oia import (
     read_split,
     require_root,
 )
+from oia_lightning.data.transforms import damage
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS
 
 # --- Reading image headers cheaply -----------------------------------------------------
 
-_SOI, _EOI = b"\xff\xd8", b"\xff\xd9"
+_SOI = b"\xff\xd8"
 # Start-of-frame markers carry the image size (C4, C8 and CC are other segments).
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 _HEAD_BYTES = 64 * 1024  # the SOF segment comes after EXIF/APP segments, well inside this
@@ -77,8 +78,8 @@ def _read_ends(path: Path, whole: bool) -> tuple[bytes, bytes, bytes | None]:
 def probe_image(path: Path, decode: bool = True) -> tuple[tuple[int, int] | None, str | None]:
     """``((height, width), None)`` for a readable image, ``(None, why)`` otherwise.
 
-    A JPEG must end with its end-of-image marker (FF D9): depending on the version, OpenCV
-    decodes a truncated JPEG without an error (the missing part comes out grey). With
+    A JPEG or PNG must end with its end marker (:func:`~oia_lightning.data.transforms.damage`:
+    OpenCV may decode a truncated JPEG without an error, the missing part grey). With
     ``decode`` the whole image is then decoded (about 3 ms for a 720p frame), which also
     catches damage inside the file; without it a JPEG's size is read from its frame header.
     """
@@ -86,12 +87,10 @@ def probe_image(path: Path, decode: bool = True) -> tuple[tuple[int, int] | None
         head, tail, data = _read_ends(path, whole=decode)
     except OSError as e:
         return None, f"cannot be read ({e.strerror or e})"
-    if not head:
-        return None, "empty file"
+    problem = damage(head, tail)
+    if problem is not None:
+        return None, problem
     if head[:2] == _SOI:
-        # Some encoders pad the file with NUL bytes after the marker.
-        if not tail.rstrip(b"\0").endswith(_EOI):
-            return None, "truncated JPEG (the file does not end with the end-of-image marker FF D9)"
         hw = None if decode else jpeg_size(head) or jpeg_size(path.read_bytes())
         if hw is not None and min(hw) > 0:
             return hw, None

@@ -37,6 +37,7 @@ import os
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import albumentations as A
@@ -55,19 +56,60 @@ _FLIP = "HorizontalFlip"
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
+class UnreadableImage(ValueError):
+    """An image file that cannot be read, cut short or not decodable; ``reason`` says which."""
+
+    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+        super().__init__(f"{path}: {reason}")
+        self.path, self.reason = Path(path), reason
+
+
+_JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
+_PNG_START, _PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
+
+
+def damage(head: bytes, tail: bytes) -> str | None:
+    """Why a file starting with ``head`` and ending with ``tail`` (its last 64 bytes) is not a
+    whole image, seen from those bytes alone: empty, or a JPEG or PNG cut short. None otherwise.
+
+    Depending on the version, OpenCV decodes a truncated JPEG without an error (the missing part
+    comes out grey), so the end marker is what tells.
+    """
+    if not head:
+        return "empty file"
+    if head.startswith(_JPEG_START) and not tail.rstrip(b"\0").endswith(_JPEG_END):  # some encoders pad with NULs
+        return "truncated JPEG (the file does not end with the end-of-image marker FF D9)"
+    if head.startswith(_PNG_START) and not tail.endswith(_PNG_END):
+        return "truncated PNG (the file does not end with its IEND chunk)"
+    return None
+
+
 def decode_image(path: str | os.PathLike[str]) -> np.ndarray:
-    """Decode an image file with OpenCV into an (H, W, 3) uint8 RGB array.
+    """Decode an image file with OpenCV into an (H, W, 3) uint8 RGB array, upright.
+
+    Any file OpenCV reads: grayscale and RGBA images come out RGB (alpha dropped), 16-bit ones
+    scaled to 8 bits, and a JPEG's EXIF orientation is applied, so that the array (and every box
+    predicted on it) is the frame as a viewer shows it.
 
     Raises:
-        ValueError: the file cannot be read or decoded.
+        UnreadableImage: the file cannot be read, is empty or cut short, or cannot be decoded.
     """
     try:
         data = np.fromfile(path, dtype=np.uint8)  # imdecode, unlike imread, copes with any path
     except OSError as e:
-        raise ValueError(f"{path}: cannot be read ({e.strerror or e})") from None
-    image = cv2.imdecode(data, _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR)
+        raise UnreadableImage(path, f"cannot be read ({e.strerror or e})") from None
+    problem = damage(data[:16].tobytes(), data[-64:].tobytes())
+    if problem is not None:
+        raise UnreadableImage(path, problem)
+    # OpenCV's own log line about a broken file is hushed: the error raised here names the file.
+    log_level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    try:
+        image = cv2.imdecode(data, _IMREAD_RGB if _IMREAD_RGB is not None else cv2.IMREAD_COLOR)
+    finally:
+        cv2.utils.logging.setLogLevel(log_level)
     if image is None:
-        raise ValueError(f"{path}: cannot be decoded as an image")
+        raise UnreadableImage(path, "cannot be decoded as an image")
     return image if _IMREAD_RGB is not None else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 

@@ -234,6 +234,8 @@ class OIAModule(LightningModule):
 
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
         """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""
+        if not batch["file_name"]:  # every image of the batch was unreadable (the writer says which)
+            return []
         return self.prediction_rows(self(batch), batch)
 
     def prediction_rows(self, out: OIAOutput, batch: dict) -> list[dict]:

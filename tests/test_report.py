@@ -7,6 +7,8 @@ import io
 import statistics
 import uuid
 
+import cv2
+import numpy as np
 import pytest
 
 from oia_lightning import ablations, paper, report, tracking
@@ -101,6 +103,10 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     assert len(summaries) == 1 and summaries[0].data.tags["suite"] == "known"
     names = {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id)}
     assert {"report.md", "report.csv"} <= names
+    figures = {f"figures/table{n}.png" for n in (3, 4, 5, 6)}
+    assert {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id, "figures")} == figures
+    for n in (3, 4, 5, 6):  # beside the Markdown too
+        assert cv2.imread(str(out.parent / f"tables-table{n}.png")) is not None
     # the summary run is not a suite run: it never shows up as one
     assert all(r.data.tags.get(ablations.KIND_TAG) != "summary" for r in ablations.find_runs(store, "known"))
 
@@ -109,3 +115,19 @@ def test_report_errors_say_what_exists(store, capsys):
     assert report.main(["--experiment", store, "--suite", "nope", "--no-log"]) == 1
     assert "suites there: " in capsys.readouterr().err
     assert report.main(["--experiment", "no-such-experiment", "--no-log"]) == 1
+
+
+def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
+    from oia_lightning.viz import table_chart
+
+    rep = report.build_report(store, "known")
+    assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{n}.png" for n in (3, 4, 5, 6)]
+    table, results = next((t, r) for t, r in rep.tables if t.number == 3)  # rows with no published numbers
+    assert [r.row.ablation for r in results] == [r.ablation for r in table.rows]
+    # The bars are the numbers: each row's mean, then the paper's (NaN: no bar) per column.
+    columns = ("F", "act mF1", "expl mF1")
+    rows = [("ours and paper", {"F": (0.6, 0.1), "act mF1": (0.64, None), "expl mF1": None}, {"F": 0.829, "act mF1": None}, 3)]
+    ax = table_chart("t", columns, rows).axes[0]
+    heights = [b.get_height() for b in ax.patches]
+    assert heights == pytest.approx([0.6, 0.64, np.nan, 0.829, np.nan, np.nan], nan_ok=True)
+    assert ax.get_xticklabels()[1].get_text() == "act mF1"

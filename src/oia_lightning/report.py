@@ -8,9 +8,10 @@ under it the paper's published number and the difference (ours - paper). Runs th
 finished (no test metrics) and seeds missing from a config are flagged. A second set of tables
 shows the same runs with per-class thresholds tuned on val (``test_tuned/...``).
 
-The Markdown goes to stdout and to ``--out`` (with a ``.csv`` of the same numbers beside it); it
-is also logged as ``report.md`` / ``report.csv`` of one summary run per suite (tagged
-``oia.kind = summary``), which is reused each time the report is made again.
+The Markdown goes to stdout and to ``--out`` (with a ``.csv`` of the same numbers beside it, and
+one figure per table, ``<out>-table<N>.png``: every row's scores as bars beside the paper's); it
+is also logged as ``report.md`` / ``report.csv`` / ``figures/table<N>.png`` of one summary run per
+suite (tagged ``oia.kind = summary``), which is reused each time the report is made again.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import csv
 import io
 import statistics
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -166,6 +168,21 @@ def find_all(experiment: str) -> list:
 class Report:
     markdown: str
     csv: str
+    tables: list[tuple[paper.Table, list[RowResult]]] = field(default_factory=list)  # at threshold 0.5
+
+
+def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
+    """One :func:`oia_lightning.viz.table_chart` per table into ``folder`` (``<prefix>table<N>.png``)."""
+    from oia_lightning.viz import table_chart
+
+    paths = []
+    for table, results in report.tables:
+        rows = [(res.row.label, {c: (cell.mean, cell.std) if cell.mean is not None else None for c, cell in res.cells.items()},
+                 res.row.paper, len(res.seeds)) for res in results]
+        path = folder / f"{prefix}table{table.number}.png"
+        table_chart(f"Table {table.number}: {table.title} (test split, threshold 0.5)", paper.COLUMN_NAMES, rows, path)
+        paths.append(path)
+    return paths
 
 
 def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = None) -> Report:
@@ -207,6 +224,7 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
               f"(real BDD-OIA, CVPR 2020), and *ours − paper*. ⚠: some seeds unfinished or missing (listed under the table).")
     md.append("")
     csv_records: list[dict] = []
+    charted: list[tuple[paper.Table, list[RowResult]]] = []
     wanted = [t for t in paper.TABLES if tables is None or t.number in tables]
     for prefix, what in METRIC_SETS.items():
         if prefix != "test":
@@ -214,6 +232,8 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
         for table in wanted:
             results = [row_result(row, runs, seeds, prefix) for row in table.rows]
             csv_records += csv_rows(table, results, prefix)
+            if prefix == "test":
+                charted.append((table, results))
             md.append(f"{'##' if prefix == 'test' else '###'} Table {table.number}: {table.title}")
             md.append("")
             md.append(markdown_table(results, with_paper=prefix == "test"))
@@ -233,7 +253,7 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
         writer = csv.DictWriter(buf, fieldnames=list(csv_records[0]))
         writer.writeheader()
         writer.writerows(csv_records)
-    return Report("\n".join(md).rstrip() + "\n", buf.getvalue())
+    return Report("\n".join(md).rstrip() + "\n", buf.getvalue(), charted)
 
 
 def summary_run(experiment: str, suite: str) -> str:
@@ -252,6 +272,9 @@ def log_report(experiment: str, suite: str, report: Report) -> str:
     run_id = summary_run(experiment, suite)
     c.log_text(run_id, report.markdown, "report.md")
     c.log_text(run_id, report.csv, "report.csv")
+    with tempfile.TemporaryDirectory(prefix="oia-report-") as folder:
+        write_figures(report, Path(folder))
+        c.log_artifacts(run_id, folder, "figures")
     c.set_tag(run_id, "report.updated", time.strftime("%Y-%m-%d %H:%M:%S"))
     c.set_terminated(run_id, "FINISHED")
     return run_id
@@ -284,7 +307,8 @@ def main(argv: list[str] | None = None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(report.markdown)
         out.with_suffix(".csv").write_text(report.csv)
-        print(f"Written {out} and {out.with_suffix('.csv')}", file=sys.stderr)
+        figures = write_figures(report, out.parent, f"{out.stem}-")
+        print(f"Written {out}, {out.with_suffix('.csv')} and {len(figures)} figures ({out.stem}-table<N>.png)", file=sys.stderr)
     if not args.no_log:
         run_id = log_report(args.experiment, suite, report)
         print(f"Logged as report.md of run {run_id} (suite {suite!r}, experiment {args.experiment!r})", file=sys.stderr)

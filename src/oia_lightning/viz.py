@@ -9,6 +9,7 @@ global state, no display needed) and writes it as PNG when given a ``path``.
   green (true positive), red (false positive) or grey (missed).
 * :func:`feature_map_figure`: input, mean backbone feature map, mean global-module output.
 * :func:`f1_bar_chart`, :func:`pr_curves`, :func:`label_frequency_chart`: evaluation plots.
+* :func:`table_chart`: one of the paper's tables as bars, each row's score beside the paper's.
 """
 
 from __future__ import annotations
@@ -369,4 +370,58 @@ def label_frequency_chart(
     ax_e.set_title("Explanations (index as stored in the label files)", fontsize=9.5, loc="left")
     ax_a.legend(fontsize=8, loc="lower right")
     fig.suptitle(title or "Label frequency", fontsize=10)
+    return save(fig, path)
+
+
+# ----------------------------------------------------------------------- the paper's tables
+ROW_COLOURS = ("#1565c0", "#ef6c00", "#2e7d32", "#6a1b9a", "#00838f", "#c62828", "#5d4037", "#455a64")
+
+
+def table_chart(
+    title: str,
+    columns: Sequence[str],
+    rows: Sequence[tuple[str, Mapping[str, tuple[float, float | None] | None], Mapping[str, float | None], int]],
+    path: str | os.PathLike[str] | None = None,
+) -> Figure:
+    """One table of the report: per column (F, S, L, R, mF1, ...) a group of bars, one per row,
+    each row's own score (solid, mean with a +- std whisker) with the paper's beside it (hatched,
+    same colour). A cell without a number (no finished run, or none published) has no bar; the
+    paper's missing ones are marked "–" on the axis line.
+
+    Args:
+        columns: the column headings, in order.
+        rows: per row ``(label, ours {column: (mean, std or None) or None},
+            paper {column: value or None}, finished seeds)``.
+    """
+    n_rows, n_cols = max(len(rows), 1), len(columns)
+    group = 0.84  # width of a column's group of bars
+    pair = group / n_rows
+    bar = pair / 2
+    fig = Figure(figsize=(max(8.0, 0.7 * n_cols * (1 + n_rows / 2)), 5.2), facecolor="white", layout="constrained")
+    ax = fig.subplots()
+    x = np.arange(n_cols)
+    for r, (label, ours, published, seeds) in enumerate(rows):
+        colour = ROW_COLOURS[r % len(ROW_COLOURS)]
+        left = x - group / 2 + r * pair
+        means = [ours[c][0] if ours.get(c) else np.nan for c in columns]
+        stds = [ours[c][1] if ours.get(c) and ours[c][1] is not None else np.nan for c in columns]  # one seed: none
+        paper_values = [published.get(c) if published.get(c) is not None else np.nan for c in columns]
+        ax.bar(left + bar / 2, means, bar, yerr=stds, color=colour, ecolor="black", capsize=1.5,
+               error_kw={"linewidth": 0.7}, label=f"{label} (n = {seeds})")
+        ax.bar(left + 1.5 * bar, paper_values, bar, color=colour, alpha=0.35, hatch="////", edgecolor=colour, linewidth=0)
+        for xi, v in zip(left + 1.5 * bar, paper_values):
+            if np.isnan(v):
+                ax.text(xi, 0.005, "–", ha="center", va="bottom", fontsize=7, color=MISSED)
+    ax.set_xticks(x, columns, fontsize=8.5)
+    for sep in x[1:] - 0.5:
+        ax.axvline(sep, color="#e0e0e0", linewidth=0.8)
+    ax.set_xlim(-0.5, n_cols - 0.5)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("test F1", fontsize=8.5)
+    ax.grid(axis="y", alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    handles.append(Patch(facecolor="#bdbdbd", hatch="////", edgecolor="#9e9e9e", alpha=0.6))
+    labels.append("the paper's (hatched; – none published)")
+    fig.legend(handles, labels, fontsize=7.5, loc="outside lower center", ncol=min(len(labels), 4), frameon=False)
+    ax.set_title(title, fontsize=9.5, loc="left")
     return save(fig, path)

@@ -264,7 +264,7 @@ def summary_run(experiment: str, suite: str) -> str:
                           order_by=["attributes.start_time ASC"])
     if found:
         return found[0].info.run_id
-    return tracking.create_run(experiment, f"report-{suite}", {SUITE_TAG: suite, KIND_TAG: "summary"})
+    return tracking.create_run(experiment, f"report-{suite}", {SUITE_TAG: suite, KIND_TAG: "summary"}, source="oia report")
 
 
 def log_report(experiment: str, suite: str, report: Report) -> str:

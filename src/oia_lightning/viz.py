@@ -385,8 +385,8 @@ def table_chart(
 ) -> Figure:
     """One table of the report: per column (F, S, L, R, mF1, ...) a group of bars, one per row,
     each row's own score (solid, mean with a +- std whisker) with the paper's beside it (hatched,
-    same colour). A cell without a number (no finished run, or none published) has no bar; the
-    paper's missing ones are marked "–" on the axis line.
+    same colour). A cell without a number (no finished run, or none published) has no bar and a
+    "–" on the axis line, so that it differs from a score of 0.
 
     Args:
         columns: the column headings, in order.
@@ -409,8 +409,8 @@ def table_chart(
         ax.bar(left + bar / 2, means, bar, yerr=stds, color=colour, ecolor="black", capsize=1.5,
                error_kw={"linewidth": 0.7}, label=f"{label} (n = {seeds})")
         ax.bar(left + 1.5 * bar, paper_values, bar, color=colour, alpha=0.35, hatch="////", edgecolor=colour, linewidth=0)
-        for xi, v in zip(left + 1.5 * bar, paper_values):
-            if np.isnan(v):
+        for xi, v in zip(np.r_[left + bar / 2, left + 1.5 * bar], means + paper_values):
+            if np.isnan(v):  # no number, unlike a bar of height 0
                 ax.text(xi, 0.005, "–", ha="center", va="bottom", fontsize=7, color=MISSED)
     ax.set_xticks(x, columns, fontsize=8.5)
     for sep in x[1:] - 0.5:
@@ -421,7 +421,7 @@ def table_chart(
     ax.grid(axis="y", alpha=0.3)
     handles, labels = ax.get_legend_handles_labels()
     handles.append(Patch(facecolor="#bdbdbd", hatch="////", edgecolor="#9e9e9e", alpha=0.6))
-    labels.append("the paper's (hatched; – none published)")
+    labels.append("the paper's (hatched); –: no number (no finished run, or none published)")
     fig.legend(handles, labels, fontsize=7.5, loc="outside lower center", ncol=min(len(labels), 4), frameon=False)
     ax.set_title(title, fontsize=9.5, loc="left")
     return save(fig, path)

@@ -45,6 +45,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench.py $(BENCH_ARGS)
 
 ui: $(STAMP)
+	@echo "MLflow UI on http://127.0.0.1:5000 (it starts on its GenAI view: switch the toggle at the top left of an experiment to Model training once)"
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns
 
 # The paper's Tables 3-6 as MLflow runs, then `oia report` (resumable: run it again to continue).

@@ -308,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
         out.write_text(report.markdown)
         out.with_suffix(".csv").write_text(report.csv)
         figures = write_figures(report, out.parent, f"{out.stem}-")
-        print(f"Written {out}, {out.with_suffix('.csv')} and {len(figures)} figures ({out.stem}-table<N>.png)", file=sys.stderr)
+        names = ", ".join(f.name for f in figures)
+        print(f"Written {out}, {out.with_suffix('.csv')} and one figure per table beside them ({names})", file=sys.stderr)
     if not args.no_log:
         run_id = log_report(args.experiment, suite, report)
         print(f"Logged as report.md of run {run_id} (suite {suite!r}, experiment {args.experiment!r})", file=sys.stderr)

@@ -142,6 +142,34 @@ def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
     assert all(len(ablations.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
 
 
+def test_parallel_suite_runs_two_at_a_time_and_finishes_each_once(mlflow_store, in_tmp_cwd):
+    import threading
+    import time
+
+    exp = _experiment()
+    inner = FakeCLI(exp)
+    active, peak, lock = [0], [0], threading.Lock()
+
+    def cli(args, log):
+        with lock:
+            active[0] += 1
+            peak[0] = max(peak[0], active[0])
+        time.sleep(0.3)  # long enough for the other worker to start its run meanwhile
+        try:
+            with lock:  # the fake's MLflow bookkeeping one at a time
+                return inner(args, log)
+        finally:
+            with lock:
+                active[0] -= 1
+
+    jobs = [(a, s) for s in (0, 1) for a in ("top10", "top5")]
+    outcomes = run_suite(_suite(exp, in_tmp_cwd), jobs, runner=cli, parallel=2)
+    assert peak[0] == 2
+    assert [(o.ablation, o.seed) for o in outcomes] == jobs and all(o.ok for o in outcomes)
+    assert all(len(ablations.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
+    assert sorted(c[:2] for c in inner.calls) == sorted((sub, f"{a}-s{s}") for a, s in jobs for sub in ("fit", "test"))
+
+
 def test_fit_done_is_marked_and_test_failure_reported(mlflow_store, in_tmp_cwd):
     exp = _experiment()
     cli = FakeCLI(exp, fail={("test", "top10-s0")})

@@ -103,9 +103,9 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     assert len(summaries) == 1 and summaries[0].data.tags["suite"] == "known"
     names = {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id)}
     assert {"report.md", "report.csv"} <= names
-    figures = {f"figures/table{n}.png" for n in (3, 4, 5, 6)}
+    figures = {f"figures/table{t.number}.png" for t in paper.TABLES}
     assert {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id, "figures")} == figures
-    for n in (3, 4, 5, 6):  # beside the Markdown too
+    for n in (t.number for t in paper.TABLES):  # beside the Markdown too
         assert cv2.imread(str(out.parent / f"tables-table{n}.png")) is not None
     # the summary run is not a suite run: it never shows up as one
     assert all(r.data.tags.get(ablations.KIND_TAG) != "summary" for r in ablations.find_runs(store, "known"))
@@ -121,7 +121,7 @@ def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
     from oia_lightning.viz import table_chart
 
     rep = report.build_report(store, "known")
-    assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{n}.png" for n in (3, 4, 5, 6)]
+    assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{t.number}.png" for t in paper.TABLES]
     table, results = next((t, r) for t, r in rep.tables if t.number == 3)  # rows with no published numbers
     assert [r.row.ablation for r in results] == [r.ablation for r in table.rows]
     # The bars are the numbers: each row's mean, then the paper's (NaN: no bar) per column.

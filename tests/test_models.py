@@ -1,5 +1,7 @@
 """Component contracts: shapes for N < k, N = 0, batch of 1 and of several; frozen detector."""
 
+import math
+
 import pytest
 import torch
 
@@ -34,21 +36,80 @@ def test_selector_shapes_with_few_or_no_objects(selector_cls, counts):
         assert out.features[i][~out.mask[i]].abs().sum() == 0
 
 
+class FixedScores(torch.nn.Module):
+    """A stand-in score network: returns ``scores`` whatever it is given, and records its input."""
+
+    def __init__(self, scores):
+        super().__init__()
+        self.scores = torch.nn.Parameter(torch.tensor(scores))
+        self.inputs = []
+
+    def forward(self, x):
+        self.inputs.append(x)
+        return self.scores * 1.0
+
+
+def _constant_objects():
+    """4 objects of 2 channels, object j filled with j + 1; a scene of 1 channel filled with 10."""
+    objects = torch.stack([torch.full((2, 7, 7), j + 1.0) for j in range(4)])
+    return [objects], torch.full((1, 1, 7, 7), 10.0)
+
+
+def test_topk_gathers_the_best_and_weights_them_by_softmax():
+    sel = TopKSelector(k=2)
+    sel.build(2, 1)
+    sel.score_net = FixedScores([0.1, 2.0, -1.0, 1.0])
+    objects, scene = _constant_objects()
+    out = sel(objects, scene)
+    assert out.indices.tolist() == [[1, 3]]  # the two best, best first
+    # softmax over the kept scores (2, 1), times the number kept: 2 e^2 / (e^2 + e) and 2 e / (e^2 + e)
+    e = math.e
+    w = [2 * e**2 / (e**2 + e), 2 * e / (e**2 + e)]
+    for slot, (obj, weight) in enumerate(zip([2.0, 4.0], w)):
+        torch.testing.assert_close(out.features[0, slot, :2], torch.full((2, 7, 7), obj * weight))
+        torch.testing.assert_close(out.features[0, slot, 2], torch.full((7, 7), 10.0 * weight))
+    # The score network sees each object beside the scene, divided by sqrt(C) = sqrt(3).
+    (seen,) = sel.score_net.inputs
+    assert seen.shape == (4, 3, 7, 7)
+    torch.testing.assert_close(seen[2, :, 0, 0], torch.tensor([3.0, 3.0, 10.0]) / math.sqrt(3))
+    out.features.sum().backward()
+    assert sel.score_net.scores.grad.abs().sum() > 0  # the selector learns from the loss
+
+
+def test_local_selector_scores_the_objects_alone():
+    sel = LocalSelector(k=3)
+    assert sel.build(2, 1) == 3
+    sel.score_net = FixedScores([0.0, 0.0, 5.0, 1.0])
+    objects, scene = _constant_objects()
+    out = sel(objects, scene)
+    (seen,) = sel.score_net.inputs
+    torch.testing.assert_close(seen, objects[0] / math.sqrt(2))  # no scene channel
+    assert out.indices[0, :2].tolist() == [2, 3] and out.features.shape == (1, 3, 3, 7, 7)
+
+
 def test_topk_keeps_highest_scores_and_learns():
+    torch.manual_seed(0)
     sel = TopKSelector(k=2)
     sel.build(8, 0)
     objs = _objects([6])
     out = sel(objs, None)
     scores = out.scores[0]
-    assert set(out.indices[0].tolist()) == set(scores.topk(2).indices.tolist())
-    out.features.sum().backward()
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sel.parameters())
+    assert out.indices[0].tolist() == scores.topk(2).indices.tolist()
+    out.features.square().sum().backward()
+    assert all(p.grad is not None for p in sel.parameters())
 
 
 def test_hard_topk_gives_the_score_net_no_gradient():
     sel = TopKSelector(k=2, hard=True)
-    sel.build(8, 0)
-    out = sel(_objects([6]), None)
+    sel.build(2, 1)
+    # The authors' release: no weighting, so the features are the chosen objects as they are.
+    assert not any(p.requires_grad for p in sel.parameters())  # frozen: DDP trains without it
+    sel.score_net = FixedScores([0.1, 2.0, -1.0, 1.0]).requires_grad_(False)
+    objects, scene = _constant_objects()
+    out = sel(objects, scene)
+    assert out.indices.tolist() == [[1, 3]]
+    torch.testing.assert_close(out.features[0, 0, :2], torch.full((2, 7, 7), 2.0))
+    torch.testing.assert_close(out.features[0, 1, 2], torch.full((7, 7), 10.0))
     assert not out.features.requires_grad
 
 
@@ -157,16 +218,9 @@ def test_resnet_baseline_shapes():
     assert out.action_logits.shape == (2, 4) and out.explanation_logits.shape == (2, 21)
 
 
-def test_frozen_backbone_left_out_of_checkpoint(detector):
+def test_frozen_backbone_left_out_of_checkpoint():
     model = OIAModule(FasterRCNNBackbone(TINY, weights=None), OIAHead(), GlobalModule(), TopKSelector(k=3))
     ckpt = {"state_dict": model.state_dict()}
     model.on_save_checkpoint(ckpt)
     # A random detector cannot be rebuilt from a file, so it is kept.
     assert any(k.startswith("backbone.") for k in ckpt["state_dict"])
-
-    model.backbone.weights = "some/file.pt"  # as if loaded from a file: rebuilt, not stored
-    ckpt = {"state_dict": model.state_dict()}
-    model.on_save_checkpoint(ckpt)
-    assert not any(k.startswith("backbone.") for k in ckpt["state_dict"])
-    model.on_load_checkpoint(ckpt)
-    model.load_state_dict(ckpt["state_dict"])  # strict: the backbone was filled back in

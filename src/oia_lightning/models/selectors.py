@@ -109,6 +109,10 @@ class _ScoringSelector(nn.Module):
             layers.append(nn.ReLU(inplace=True))
         layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten(0)]
         self.score_net = nn.Sequential(*layers)
+        if self.hard:
+            # No loss reaches it: frozen, so DDP (which refuses parameters without gradients)
+            # trains the rest, and the optimiser holds no parameters it never updates.
+            self.score_net.requires_grad_(False)
 
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
         tensors, indices, weights, scores = [], [], [], []

@@ -16,13 +16,15 @@ class InterruptAt(Callback):
 
 
 class PoisonLossAt(Callback):
-    """Makes the model's output NaN from ``step`` on, to exercise the non-finite loss stop."""
+    """Makes the loss NaN from ``step`` on (on rank ``rank`` only, when given), to exercise the
+    non-finite loss stop."""
 
-    def __init__(self, step: int = 2) -> None:
+    def __init__(self, step: int = 2, rank: int | None = None) -> None:
         self.step = step
+        self.rank = rank
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
-        if trainer.global_step >= self.step:
+        if trainer.global_step >= self.step and self.rank in (None, trainer.global_rank):
             batch["actions"][:] = float("nan")
 
 
@@ -33,5 +35,16 @@ class InterruptPredictAt(Callback):
         self.batch = batch
 
     def on_predict_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0) -> None:
+        if batch_idx == self.batch:
+            raise KeyboardInterrupt
+
+
+class InterruptTestAt(Callback):
+    """Raises KeyboardInterrupt (as Ctrl-C would) when test batch ``batch`` starts."""
+
+    def __init__(self, batch: int = 1) -> None:
+        self.batch = batch
+
+    def on_test_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0) -> None:
         if batch_idx == self.batch:
             raise KeyboardInterrupt

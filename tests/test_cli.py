@@ -44,7 +44,7 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
                           "--trainer.callbacks.epoch", "1", "--trainer.callbacks.batch", "2"]
     with pytest.raises(SystemExit):
         cli_main(["fit", *interrupted])
-    run = tracking.newest_run("resume-test", str(config))
+    (run,) = tracking.matching_runs("resume-test", tracking.run_identity([str(config)], str(tiny_root), 0))
     run_id = run.info.run_id
     assert run.info.status == "KILLED"
     assert [s for s, _ in _history(run_id, "val/action_mf1")] == [5]  # epoch 0 only (6 batches/epoch)
@@ -55,10 +55,14 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     cli_main(["fit", *base, "--trainer.max_epochs", "4", "--ckpt_path", "last"])
     run = tracking.client().get_run(run_id)
     assert run.info.status == "FINISHED"
-    assert tracking.newest_run("resume-test", str(config)).info.run_id == run_id
+    assert [r.info.run_id for r in tracking.matching_runs("resume-test", tracking.run_identity([str(config)], str(tiny_root), 0))] == [run_id]
     for key in ("val/action_mf1", "train/loss", "val/explanation_f1_all"):
         steps = [s for s, _ in _history(run_id, key)]
         assert steps == [5, 11, 17, 23], (key, steps)  # one point per epoch, none lost or repeated
+
+    # The second resume changed max_epochs (3 -> 4): MLflow keeps the first value, a tag the new.
+    run = tracking.client().get_run(run_id)
+    assert run.data.params["trainer.max_epochs"] == "3" and run.data.tags[f"{tracking.RESUMED_WITH_TAG}trainer.max_epochs"] == "4"
 
     # test on the best checkpoint of that run logs into the same run
     cli_main(["test", *base, "--ckpt_path", "best"])
@@ -75,6 +79,61 @@ def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert "another model" in err and "selector.k" in err and "Traceback" not in err
+
+    # Another detector (here: a random one of another seed) is refused before any run is made,
+    # both named; --allow_other_detector true says the user means it.
+    runs_before = len(_runs("mismatch-test"))
+    with pytest.raises(SystemExit) as exit_info:
+        main(["test", *base, "--model.backbone.init_args.seed", "5", "--ckpt_path", "last"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 1 and "Traceback" not in err
+    assert "trained on" in err and "seed 0" in err and "seed 5" in err and "--allow_other_detector" in err
+    assert len(_runs("mismatch-test")) == runs_before
+    cli = cli_main(["test", *base, "--model.backbone.init_args.seed", "5", "--ckpt_path", "last", "--allow_other_detector", "true"])
+    assert "test/action_mf1" in cli.trainer.callback_metrics
+
+
+def _runs(experiment: str) -> list:
+    exp = tracking.client().get_experiment_by_name(experiment)
+    return tracking.client().search_runs([exp.experiment_id], order_by=["attributes.start_time ASC"])
+
+
+def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store, in_tmp_cwd, capsys):
+    (in_tmp_cwd / "alias.yaml").write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: alias-test\n")
+    common = ["--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    cli = cli_main(["fit", "--config", "alias.yaml", *common, "--trainer.max_epochs", "1"])
+    fit_id = cli.trainer.logger.run_id
+    history = _history(fit_id, "val/action_mf1")
+    assert tracking.client().get_run(fit_id).info.status == "FINISHED" and len(history) == 1
+
+    # `./alias.yaml` is the same file: validate finds the run, and scores into a run of its own.
+    cli = cli_main(["validate", "--config", "./alias.yaml", *common, "--ckpt_path", "best"])
+    validate_run = tracking.client().get_run(cli.trainer.logger.run_id)
+    assert validate_run.info.run_id != fit_id and validate_run.data.tags["oia.checkpoint_run"] == fit_id
+    assert "val/action_mf1" in validate_run.data.metrics
+    # test logs into the training run; interrupted, it leaves that run's status as it was.
+    with pytest.raises(SystemExit):
+        cli_main(["test", "--config", "./alias.yaml", *common, "--ckpt_path", "best",
+                  "--trainer.callbacks+=cli_helpers.InterruptTestAt", "--trainer.callbacks.batch", "1"])
+    fit_run = tracking.client().get_run(fit_id)
+    assert fit_run.info.status == "FINISHED" and _history(fit_id, "val/action_mf1") == history
+
+    # Another seed is another experiment: nothing to resume, and the message says how to pick.
+    with pytest.raises(SystemExit):
+        main(["test", "--config", "alias.yaml", *common, "--seed_everything", "1", "--ckpt_path", "last"])
+    err = capsys.readouterr().err
+    assert "no training run of config" in err and "seed 1" in err and "run:<run id>" in err
+
+    # A second training run of the same experiment: `best` is ambiguous, `run:<id>` picks one.
+    second = cli_main(["fit", "--config", "alias.yaml", *common, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
+    with pytest.raises(SystemExit):
+        main(["test", "--config", "alias.yaml", *common, "--ckpt_path", "best"])
+    err = capsys.readouterr().err
+    assert "2 runs" in err and fit_id in err and second.trainer.logger.run_id in err and "--ckpt_path run:" in err
+    cli_main(["test", "--config", "alias.yaml", *common, "--ckpt_path", f"run:{fit_id}"])
+    fit_run = tracking.client().get_run(fit_id)
+    assert "test/action_mf1" in fit_run.data.metrics and fit_run.info.status == "FINISHED"
+    assert _history(fit_id, "val/action_mf1") == history
 
 
 def test_nan_loss_stops_with_the_step(tiny_root, mlflow_store, in_tmp_cwd, capsys):

@@ -272,9 +272,12 @@ class TestFigures(Callback):
     ) -> None:
         if not trainer.is_global_zero or outputs is None or not hasattr(outputs, "action_logits"):
             return
-        self._probs.append(torch.sigmoid(outputs.action_logits.detach().float()).cpu())
-        self._targets.append(batch["actions"].detach().cpu())
-        self._explanations.append(batch["explanations"].detach().cpu())
+        probabilities = getattr(pl_module, "action_probabilities", None)  # the softmax head's are a softmax
+        probs = probabilities(outputs) if probabilities is not None else torch.sigmoid(outputs.action_logits.float())
+        keep = ~batch["padding"] if "padding" in batch else slice(None)  # DDP's padding: counted once
+        self._probs.append(probs.detach()[keep].cpu())
+        self._targets.append(batch["actions"].detach()[keep].cpu())
+        self._explanations.append(batch["explanations"].detach()[keep].cpu())
         if self._rendered >= self.num_renders:
             return
         from oia_lightning.viz import render_prediction

@@ -4,6 +4,8 @@
     oia fit --config configs/top10.yaml --ckpt_path last     # resume into the same MLflow run
     oia test --config configs/top10.yaml --ckpt_path best    # test the best checkpoint, same run
                                                              # (figures logged: see callbacks.TestFigures)
+    # `last`/`best`: of the one training run of the same config files, data root and seed;
+    # `--ckpt_path run:<id>[/last|/best]` picks a run, a file path a checkpoint.
     oia predict --config configs/top10.yaml --ckpt_path best --output preds.jsonl [--render DIR]
         [--data.images DIR] [--thresholds FILE.json] [--feature_maps FILE.png]   # see callbacks.py
     oia data check|stats|synth ...
@@ -33,12 +35,15 @@ from oia_lightning.callbacks import PredictionWriter, TestFigures, add_predict_a
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.backbones import WeightsError
-from oia_lightning.models.oia_module import NonFiniteLossError, OIAModule
+from oia_lightning.models.oia_module import DETECTOR_KEY, DetectorMismatchError, NonFiniteLossError, OIAModule
 
 BASE_KEY = "base"
 CHECKPOINT_ALIASES = ("last", "best")
+RUN_PREFIX = "run:"  # --ckpt_path run:<id>[/last|/best]
+CHECKPOINT_RUN_TAG = "oia.checkpoint_run"  # on a validate run: the training run whose checkpoint it scored
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
-_NON_ARCHITECTURE_KEYS = {"weights", "precision"}
+# (The frozen detector's weights and seed are checked by the model: see OIAModule.check_detector.)
+_NON_ARCHITECTURE_KEYS = {"weights", "precision", "seed"}
 
 
 class UsageError(Exception):
@@ -150,6 +155,10 @@ class OIACLI(LightningCLI):
         parser.add_argument("--run_name", type=str | None, default=None, help="MLflow run name")
         parser.add_argument("--tags", type=dict[str, str], default={}, help="extra MLflow run tags")
         parser.add_argument("--checkpoint_monitor", type=str, default=self.checkpoint_monitor, help="metric that picks the best checkpoint")
+        parser.add_argument(
+            "--allow_other_detector", type=bool, default=False,
+            help="load a checkpoint with another frozen detector than the one it was trained on (refused otherwise)",
+        )
 
     def _prepare_subcommand_parser(self, klass: type, subcommand: str, **kwargs: Any):
         parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
@@ -165,6 +174,7 @@ class OIACLI(LightningCLI):
         Unlike Lightning's default, the checkpoint's saved hyper-parameters do not override the
         config: the config (and command line) is what runs."""
         self.resume_run_id = None
+        self.checkpoint_detector = None
         sub = self.config.get("subcommand")
         if not sub:
             return
@@ -172,18 +182,8 @@ class OIACLI(LightningCLI):
         ckpt = cfg.get("ckpt_path")
         if not ckpt:
             return
-        if ckpt in CHECKPOINT_ALIASES:
-            config_name = self._config_name()
-            run = tracking.newest_run(cfg.experiment, config_name) if config_name else None
-            if run is None:
-                raise UsageError(
-                    f"--ckpt_path {ckpt}: no earlier run of {config_name or 'this config'} in experiment "
-                    f"{cfg.experiment!r} of {tracking.tracking_uri()}; pass a checkpoint file instead."
-                )
-            path = tracking.checkpoint_dir(run.info.run_id) / f"{ckpt}.ckpt"
-            if not path.is_file():
-                raise UsageError(f"--ckpt_path {ckpt}: run {run.info.run_id} has no {path.name} (looked in {path.parent}).")
-            cfg.ckpt_path = str(path)
+        if ckpt in CHECKPOINT_ALIASES or ckpt.startswith(RUN_PREFIX):
+            cfg.ckpt_path = str(self._resolve_checkpoint(ckpt, sub, cfg))
         path = Path(cfg.ckpt_path)
         if not path.is_file():
             raise UsageError(f"Checkpoint {path} does not exist.")
@@ -204,9 +204,60 @@ class OIACLI(LightningCLI):
         run_id = checkpoint.get(tracking.RUN_ID_KEY)
         if run_id and tracking.run_exists(run_id):
             self.resume_run_id = run_id
+        if DETECTOR_KEY in checkpoint:
+            self.checkpoint_detector = {k: checkpoint.get(k) for k in (DETECTOR_KEY, "oia_backbone_omitted")}
 
-    def _config_name(self) -> str | None:
-        return self.config_names[-1] if self.config_names else None
+    def _resolve_checkpoint(self, ckpt: str, sub: str, cfg) -> Path:
+        """``last``/``best`` of the one training run of this experiment (same config files,
+        data root and seed), or of the run ``run:<id>`` names (``/last`` or ``/best``; by default
+        ``last`` to resume, ``best`` to evaluate)."""
+        how = (
+            f"Pick one with --ckpt_path {RUN_PREFIX}<run id> (its {'last' if sub == 'fit' else 'best'}.ckpt; "
+            f"or {RUN_PREFIX}<run id>/best, /last), or pass a checkpoint file."
+        )
+        if ckpt.startswith(RUN_PREFIX):
+            run_id, _, alias = ckpt[len(RUN_PREFIX) :].partition("/")
+            alias = alias or ("last" if sub == "fit" else "best")
+            if alias not in CHECKPOINT_ALIASES:
+                raise UsageError(f"--ckpt_path {ckpt}: expected {RUN_PREFIX}<run id>, {RUN_PREFIX}<run id>/last or /best.")
+            if not tracking.run_exists(run_id):
+                raise UsageError(f"--ckpt_path {ckpt}: there is no run {run_id} in {tracking.tracking_uri()}.")
+        else:
+            alias = ckpt
+            identity = self._run_identity(cfg)
+            runs = tracking.matching_runs(cfg.experiment, identity)
+            what = (
+                f"training run of config {identity[tracking.CONFIG_TAG] or '(none)'} on data "
+                f"{identity[tracking.DATA_ROOT_TAG] or '(none)'} with seed {identity[tracking.SEED_TAG]} "
+                f"in experiment {cfg.experiment!r} of {tracking.tracking_uri()}"
+            )
+            if not runs:
+                raise UsageError(f"--ckpt_path {ckpt}: no {what}. {how}")
+            if len(runs) > 1:
+                found = "; ".join(tracking.describe_run(r) for r in runs[:5]) + ("; ..." if len(runs) > 5 else "")
+                raise UsageError(f"--ckpt_path {ckpt}: {len(runs)} runs are the {what}: {found}. {how}")
+            run_id = runs[0].info.run_id
+        path = tracking.checkpoint_dir(run_id) / f"{alias}.ckpt"
+        if not path.is_file():
+            raise UsageError(f"--ckpt_path {ckpt}: run {run_id} has no {path.name} (looked in {path.parent}).")
+        return path
+
+    def _run_identity(self, cfg) -> dict[str, str]:
+        data = cfg.get("data")
+        root = data.get("root") if data is not None and hasattr(data, "get") else None
+        return tracking.run_identity(self.config_names, root, cfg.get("seed_everything"))
+
+    def after_instantiate_classes(self) -> None:
+        super().after_instantiate_classes()
+        if self.subcommand is None or not isinstance(self.model, OIAModule):
+            return
+        self.model.allow_other_detector = bool(self.config[self.subcommand].get("allow_other_detector"))
+        # Refused now, before a run is made: a checkpoint trained on another detector.
+        if getattr(self, "checkpoint_detector", None) is not None:
+            try:
+                self.model.check_detector(self.checkpoint_detector)
+            except DetectorMismatchError as err:
+                raise UsageError(f"Checkpoint {self.config[self.subcommand].ckpt_path}: {err}") from err
 
     def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
         kwargs = super()._prepare_subcommand_kwargs(subcommand)
@@ -240,14 +291,21 @@ class OIACLI(LightningCLI):
         # run id and needs none, since only rank 0 writes to MLflow and ModelCheckpoint takes
         # rank 0's folder.
         rank = _launch_rank()
-        run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or self.resume_run_id
+        # fit resumes into the checkpoint's run; test logs its test/ metrics there too, leaving the
+        # run's status alone; validate gets a run of its own, so that a training run's val history
+        # is the training's only.
+        joined = self.resume_run_id if sub in ("fit", "test") else None
+        run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or joined
         if run_id is None and rank == 0:
-            tags = {tracking.CONFIG_TAG: self._config_name() or "", "oia.subcommand": sub, **cfg.tags}
+            tags = {**self._run_identity(cfg), tracking.SUBCOMMAND_TAG: sub, **cfg.tags}
+            if self.resume_run_id is not None:
+                tags[CHECKPOINT_RUN_TAG] = self.resume_run_id
             run_id = tracking.create_run(cfg.experiment, cfg.run_name, tags)
         if run_id is not None:
             os.environ[tracking.RUN_ID_ENV] = run_id
         logger = tracking.OIAMLFlowLogger(
-            experiment_name=cfg.experiment, tracking_uri=tracking.tracking_uri(), run_id=run_id, log_model=False
+            experiment_name=cfg.experiment, tracking_uri=tracking.tracking_uri(), run_id=run_id, log_model=False,
+            keep_status=sub != "fit" and run_id == self.resume_run_id,
         )
         ckpt_dir = tracking.checkpoint_dir(run_id) if run_id is not None else None
         config_yaml = self._parser(sub).dump(cfg, skip_none=False)
@@ -305,7 +363,7 @@ def cli_main(
     )
 
 
-_KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, NonFiniteLossError)
+_KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, NonFiniteLossError, DetectorMismatchError)
 
 # `oia <group> ...` commands beside the Lightning subcommands; each module has `main(argv) -> int`.
 _COMMAND_GROUPS = {

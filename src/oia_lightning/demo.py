@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Detector outputs cached in {features} ({(time.time() - start) / 60:.1f} min)", flush=True)
     fit = cli_main(["fit", *common])
     run_id = fit.trainer.logger.run_id
-    cli_main(["test", *common, "--ckpt_path", "best"])
+    cli_main(["test", *common, "--ckpt_path", f"run:{run_id}/best"])  # this run's, whatever ran before
     minutes = (time.time() - start) / 60
 
     metrics = tracking.client().get_run(run_id).data.metrics

@@ -142,6 +142,18 @@ def class_name(index: int, classes: Sequence[str] | None) -> str:
     return str(index)
 
 
+def _predicted(row: dict, thresholds: Thresholds, kind: str) -> list[str]:
+    """The predicted keys of ``kind``: the model's own decisions (``row["action_decisions"]``,
+    what the metrics score) at the default thresholds and always for the softmax head's actions
+    (its argmax: one action, whatever a thresholds file says), else the thresholds' cut."""
+    keys = ACTION_KEYS if kind == "actions" else EXPLANATION_KEYS
+    decisions = row.get(f"{kind[:-1]}_decisions")
+    argmax = kind == "actions" and row.get("action_rule") == "argmax"
+    if decisions is not None and (argmax or thresholds.source == "default"):
+        return keys_of([bool(v) for v in decisions.tolist()], keys)
+    return thresholds.predicted(row[kind], kind)
+
+
 def prediction_record(
     row: dict,
     thresholds: Thresholds | None = None,
@@ -151,7 +163,10 @@ def prediction_record(
     """One image's prediction as a JSON-ready dict.
 
     ``row`` is one element of ``OIAModule.predict_step``'s list (tensors: ``actions`` (4,),
-    ``explanations`` (21,) probabilities; optional ``boxes`` (N, 4) in the model's input
+    ``explanations`` (21,) probabilities (the softmax head's actions: its softmax); optional
+    ``action_decisions`` (4,) / ``explanation_decisions`` (21,) bool, the predictions the metrics
+    score, with ``action_rule`` ``"threshold"`` or ``"argmax"`` (used at the default thresholds,
+    and always for argmax actions); optional ``boxes`` (N, 4) in the model's input
     pixels, ``scores``/``classes`` (N,), ``selected`` (n <= k,) indices in rank order,
     ``selection_scores`` (N,), ``orig_size``/``input_size`` (2,) as (height, width),
     ``true_actions``/``true_explanations`` 0/1). ``selects_objects=False`` for a selector whose
@@ -170,8 +185,8 @@ def prediction_record(
     thresholds = thresholds or Thresholds()
     actions = _floats(row["actions"])
     explanations = _floats(row["explanations"])
-    predicted_actions = thresholds.predicted(row["actions"], "actions")
-    predicted_explanations = thresholds.predicted(row["explanations"], "explanations")
+    predicted_actions = _predicted(row, thresholds, "actions")
+    predicted_explanations = _predicted(row, thresholds, "explanations")
 
     orig = [int(v) for v in row["orig_size"]] if row.get("orig_size") is not None else None
     inp = [int(v) for v in row["input_size"]] if row.get("input_size") is not None else None

@@ -17,6 +17,13 @@ from torch import Tensor
 from torchmetrics import Metric
 
 
+def predicted_labels(logits: Tensor, logit_threshold: float | Tensor = 0.0) -> Tensor:
+    """(B, C) bool: the labels a model predicts, ``logit > logit_threshold`` (0: probability above
+    0.5), compared in float64 so that the cut is exact. The one rule the metrics and the
+    predictions written for a person share."""
+    return logits.double() > torch.as_tensor(logit_threshold, dtype=torch.float64, device=logits.device)
+
+
 class MultilabelF1Scores(Metric):
     """Accumulates predictions of ``num_labels`` binary labels and returns all three F1 metrics.
 
@@ -47,7 +54,7 @@ class MultilabelF1Scores(Metric):
                 f"expected logits and target of shape (B, {self.num_labels}), "
                 f"got {tuple(logits.shape)} and {tuple(target.shape)}"
             )
-        pred = logits.double() > self.logit_threshold.to(logits.device)
+        pred = predicted_labels(logits, self.logit_threshold)
         true = target > 0.5
         tp = (pred & true).sum(dim=0)
         self.tp += tp

@@ -76,7 +76,9 @@ class ValTunedThresholds(Callback):
         pl_module.eval()
         logits: dict[str, list[Tensor]] = {"action": [], "explanation": []}
         targets: dict[str, list[Tensor]] = {"action": [], "explanation": []}
-        for i, batch in enumerate(dm.val_dataloader()):
+        # The whole split on every rank (not the rank's share a DDP evaluation gets).
+        loader = dm.split_loader("val") if hasattr(dm, "split_loader") else dm.val_dataloader()
+        for i, batch in enumerate(loader):
             batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
             a, e = self._scores(pl_module, pl_module(batch))
             logits["action"].append(a.float().cpu())
@@ -103,8 +105,9 @@ class ValTunedThresholds(Callback):
         if outputs is None or not hasattr(outputs, "explanation_logits"):
             raise RuntimeError("ValTunedThresholds needs test_step to return the model's OIAOutput")
         a, e = self._scores(pl_module, outputs)
-        self.metrics["action"].update(a, batch["actions"])
-        self.metrics["explanation"].update(e, batch["explanations"])
+        keep = ~batch["padding"] if "padding" in batch else slice(None)  # DDP's padding: counted once
+        self.metrics["action"].update(a[keep], batch["actions"][keep])
+        self.metrics["explanation"].update(e[keep], batch["explanations"][keep])
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not self.metrics:

@@ -22,7 +22,15 @@ from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 DEFAULT_TRACKING_URI = "sqlite:///mlruns/mlflow.db"
 DEFAULT_EXPERIMENT = "oia"
-CONFIG_TAG = "oia.config"
+CONFIG_TAG = "oia.config"  # the config file(s), as resolved paths
+DATA_ROOT_TAG = "oia.data_root"  # the dataset folder, as a resolved path
+SEED_TAG = "oia.seed"
+SUBCOMMAND_TAG = "oia.subcommand"
+# What makes two runs the same experiment, for `--ckpt_path last|best` (see matching_runs).
+IDENTITY_TAGS = (CONFIG_TAG, DATA_ROOT_TAG, SEED_TAG)
+# A parameter a resumed run was given with another value than the run logged (MLflow parameters
+# cannot change): ``oia.resumed_with.<param>`` = the new value.
+RESUMED_WITH_TAG = "oia.resumed_with."
 RUN_ID_KEY = "mlflow_run_id"
 # Set by the process that created the run, so DDP worker processes join it instead of making their own.
 RUN_ID_ENV = "OIA_MLFLOW_RUN_ID"
@@ -86,16 +94,42 @@ def create_run(experiment: str, run_name: str | None, tags: dict[str, str]) -> s
     return run.info.run_id
 
 
-def newest_run(experiment: str, config: str):
-    """The most recently started run of ``config`` in ``experiment``, or ``None``."""
+def run_identity(config_files: list[str], data_root: str | None, seed: object) -> dict[str, str]:
+    """The tags that make runs the same experiment: the config files and the data root as resolved
+    paths (``./configs/x.yaml`` and ``configs/x.yaml`` are one file), and the seed."""
+    return {
+        CONFIG_TAG: "; ".join(str(Path(f).expanduser().resolve()) for f in config_files),
+        DATA_ROOT_TAG: str(Path(data_root).expanduser().resolve()) if data_root is not None else "",
+        SEED_TAG: str(seed),
+    }
+
+
+def matching_runs(experiment: str, identity: dict[str, str], subcommand: str = "fit") -> list:
+    """The runs of ``subcommand`` in ``experiment`` whose tags equal ``identity`` (see
+    :func:`run_identity`), newest first. (Compared here, not in a filter string, so that a path
+    may hold any character.)"""
     c = client()
     exp = c.get_experiment_by_name(experiment)
     if exp is None:
-        return None
-    runs = c.search_runs(
-        [exp.experiment_id], filter_string=f"tags.`{CONFIG_TAG}` = '{config}'", order_by=["attributes.start_time DESC"], max_results=1
-    )
-    return runs[0] if runs else None
+        return []
+    runs, token = [], None
+    while True:
+        page = c.search_runs(
+            [exp.experiment_id], filter_string=f"tags.`{SUBCOMMAND_TAG}` = '{subcommand}'",
+            order_by=["attributes.start_time DESC"], max_results=1000, page_token=token,
+        )
+        runs += [r for r in page if all(r.data.tags.get(k) == v for k, v in identity.items())]
+        token = page.token
+        if not token:
+            return runs
+
+
+def describe_run(run) -> str:
+    """``<id> (<name>, started <time>, <status>)`` for a message that asks to pick a run."""
+    import datetime
+
+    started = datetime.datetime.fromtimestamp(run.info.start_time / 1000).strftime("%Y-%m-%d %H:%M")
+    return f"{run.info.run_id} ({run.info.run_name}, started {started}, {run.info.status})"
 
 
 def run_exists(run_id: str) -> bool:
@@ -114,13 +148,22 @@ def checkpoint_run_id(path: str | Path) -> str | None:
 
 
 class OIAMLFlowLogger(MLFlowLogger):
-    """MLflow logger that marks interrupted runs KILLED (not FAILED, never left RUNNING)."""
+    """MLflow logger that marks interrupted runs KILLED (not FAILED, never left RUNNING).
+
+    ``keep_status``: the run is another command's (``oia test`` of a training run's checkpoint):
+    whatever happens, its status stays what that command left."""
 
     killed = False
+
+    def __init__(self, *args, keep_status: bool = False, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.keep_status = keep_status
 
     def finalize(self, status: str = "success") -> None:
         if status == "failed" and self.killed:
             status = "KILLED"
+        if self.keep_status:
+            return
         super().finalize(status)
 
 
@@ -145,6 +188,12 @@ class TrackingCallback(Callback):
         new = [Param(k, v[:6000]) for k, v in self.params.items() if k not in existing]
         for i in range(0, len(new), 100):
             c.log_batch(run_id, params=new[i : i + 100])
+        if stage == "fit":
+            # A resumed run with changed values: MLflow keeps a parameter's first value, so the
+            # new one is a tag beside it rather than silently dropped.
+            for k, v in self.params.items():
+                if k in existing and existing[k] != v[:6000]:
+                    c.set_tag(run_id, f"{RESUMED_WITH_TAG}{k}", v[:5000])
         names = {a.path for a in c.list_artifacts(run_id)}
         name = "config.yaml"
         n = 1

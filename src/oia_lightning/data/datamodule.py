@@ -9,7 +9,10 @@ A batch is a dict:
 * ``"single_action"``: (B,) long, one action index per frame (-1 where unknown), only when the
   data module has a ``single_action_labels`` file;
 * ``"file_name"``: list of B str;
-* ``"orig_size"``: (B, 2) long, (height, width) of the image file before any resize.
+* ``"orig_size"``: (B, 2) long, (height, width) of the image file before any resize;
+* ``"padding"``: (B,) bool, only in val/test batches under DDP: set for the samples that pad a
+  rank's share to the others' size, which the metrics and the loss leave out (see
+  :class:`EvalShardSampler`).
 
 With ``features`` (a folder made by ``oia cache``) the splits' batches carry ``"features"``, the
 frozen backbone's cached :class:`~oia_lightning.models.backbones.BackboneOutput` (float16), in
@@ -28,7 +31,7 @@ import numpy as np
 import torch
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.utilities import rank_zero_info
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from oia_lightning.data.bdd_oia import (
     SPLITS,
@@ -132,6 +135,42 @@ class ImageFolderDataset(Dataset):
         return _load(self.paths[index], self.transform)
 
 
+class EvalShardSampler(DistributedSampler):
+    """One DDP rank's share of an evaluation split, in which every sample counts exactly once.
+
+    Like :class:`~torch.utils.data.DistributedSampler` (no shuffling), the split is dealt round
+    the ranks, sample ``i`` to rank ``i % world size``, and padded with the first samples again so
+    that every rank runs the same number of batches (DDP's forward is a collective). A padding
+    sample's index is given as ``index + len(dataset)``: :class:`PaddingMarked` serves it with
+    ``padding=True``, which the model's metrics and loss skip. Lightning keeps a sampler that is a
+    ``DistributedSampler`` as it is.
+    """
+
+    def __init__(self, dataset: Dataset, num_replicas: int, rank: int) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False, drop_last=False)
+
+    def __iter__(self):
+        n = len(self.dataset)
+        positions = range(self.rank, self.total_size, self.num_replicas)
+        return iter(p if p < n else p % n + n for p in positions)
+
+
+class PaddingMarked(Dataset):
+    """``dataset`` read through an :class:`EvalShardSampler`: items carry ``padding`` (bool)."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        n = len(self.dataset)
+        item = dict(self.dataset[index % n])
+        item["padding"] = index >= n
+        return item
+
+
 def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     """Items -> a batch (see the module docstring): images stacked when they share a size."""
     batch: dict[str, Any] = {
@@ -149,6 +188,8 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
         batch["explanations"] = torch.stack([item["explanations"] for item in items])
     if "single_action" in items[0]:
         batch["single_action"] = torch.tensor([item["single_action"] for item in items], dtype=torch.long)
+    if "padding" in items[0]:
+        batch["padding"] = torch.tensor([item["padding"] for item in items], dtype=torch.bool)
     return batch
 
 
@@ -177,12 +218,14 @@ class SplitLoaders:
 
     collate_fn = staticmethod(collate)
 
-    def _loader(self, split: str, shuffle: bool = False) -> DataLoader:
+    def _loader(self, split: str, shuffle: bool = False, sampler: DistributedSampler | None = None) -> DataLoader:
         workers = self.hparams.num_workers
+        dataset = self.dataset(split)
         return DataLoader(
-            self.dataset(split),
+            dataset if sampler is None else PaddingMarked(dataset),
             batch_size=self.hparams.batch_size,
             shuffle=shuffle,
+            sampler=sampler,
             num_workers=workers,
             collate_fn=self.collate_fn,
             pin_memory=self.hparams.pin_memory,
@@ -321,3 +364,21 @@ class OIADataModule(SplitLoaders, LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader(PREDICT)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", sampler=self._eval_sampler("val"))
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", sampler=self._eval_sampler("test"))
+
+    def split_loader(self, split: str) -> DataLoader:
+        """The whole of ``split`` in order, in every process (not a DDP rank's share)."""
+        return self._loader(split)
+
+    def _eval_sampler(self, split: str) -> EvalShardSampler | None:
+        """Under DDP, this rank's share of ``split``, every sample counted once; else ``None``
+        (Lightning's own sampler would repeat samples to even out the shares)."""
+        trainer = self.trainer
+        if trainer is None or trainer.world_size == 1:
+            return None
+        return EvalShardSampler(self.dataset(split), trainer.world_size, trainer.global_rank)

@@ -21,19 +21,55 @@ import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
+from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
-from oia_lightning.metrics import MultilabelF1Scores
+from oia_lightning.metrics import MultilabelF1Scores, predicted_labels
 from oia_lightning.models.backbones import BackboneOutput
 from oia_lightning.models.heads import GlobalHead
 from oia_lightning.models.selectors import Selection
 
 
 
+# Training steps between the checks for a non-finite loss. Each check is one collective over the
+# DDP ranks (and one host sync); between checks the steps queue on the device undisturbed.
+NON_FINITE_CHECK_EVERY = 8
+_NO_STEP = float("inf")
+# Where a checkpoint records the frozen detector its heads were trained on (see detector_record).
+DETECTOR_KEY = "oia_detector"
+
+
 class NonFiniteLossError(RuntimeError):
     """Training produced a NaN or infinite loss; the message names the step."""
+
+
+class DetectorMismatchError(RuntimeError):
+    """A checkpoint is loaded with another detector than the one it was trained on."""
+
+
+def detector_record(backbone: nn.Module) -> dict | None:
+    """What identifies a frozen backbone's outputs, for a checkpoint: class, architecture and
+    weights (``{"file", "sha256"}``, ``{"torchvision": name}`` or ``{"random_seed": seed}``).
+    ``None`` for a backbone that trains with the model (its weights are in the checkpoint)."""
+    from oia_lightning.cache import backbone_key
+
+    if not getattr(backbone, "frozen", False):
+        return None
+    key = backbone_key(backbone)
+    return {"class": key["class"], "architecture": key["settings"].get("architecture"), "weights": key["weights"]}
+
+
+def _describe_detector(record: dict) -> str:
+    weights = record["weights"]
+    if "sha256" in weights:
+        source = f"weights {weights['file']} (sha256 {weights['sha256'][:12]})"
+    elif "torchvision" in weights:
+        source = f"torchvision weights {weights['torchvision']}"
+    else:
+        source = f"random weights of seed {weights.get('random_seed')}"
+    return f"{record['architecture'] or record['class'].rsplit('.', 1)[-1]} with {source}"
 
 
 @dataclass
@@ -100,6 +136,11 @@ class OIAModule(LightningModule):
         self.register_buffer("action_pos_weight", torch.tensor(action_pos_weight, dtype=torch.float32), persistent=False)
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
+        # Set (by `oia ... --allow_other_detector true`) to load a checkpoint whose detector differs.
+        self.allow_other_detector = False
+        # The first training step whose loss was not finite, as (step, epoch, batch, loss); kept on
+        # the device, so that no step waits for the host (checked every NON_FINITE_CHECK_EVERY steps).
+        self._first_bad: Tensor | None = None
         self._wire()
         self.metrics = nn.ModuleDict(
             {
@@ -160,14 +201,23 @@ class OIAModule(LightningModule):
         actions, explanations = self.head(selection)
         return OIAOutput(actions, explanations, feats, selection)
 
-    def losses(self, out: OIAOutput, batch: dict) -> dict[str, Tensor]:
+    def losses(self, out: OIAOutput, batch: dict, keep: Tensor | None = None) -> dict[str, Tensor]:
+        """The loss terms, means over the images of ``batch`` (only those where ``keep`` (B,) bool
+        is set: an evaluation batch's padding under DDP is left out). Masked, not indexed, so that
+        no step waits for the host; an empty selection gives 0."""
+        rows = torch.ones(len(out.action_logits), dtype=torch.bool, device=out.action_logits.device) if keep is None else keep
         if self.action_loss == "softmax":
             target = self.single_action_targets(batch)
-            known = target >= 0  # -1: a frame the single-action label file does not name
-            action = F.cross_entropy(out.action_logits[known], target[known]) if known.any() else out.action_logits.sum() * 0
+            known = rows & (target >= 0)  # -1: a frame the single-action label file does not name
+            per_image = F.cross_entropy(out.action_logits, target.clamp(min=0), reduction="none")
+            action = _masked_mean(per_image, known)
         else:
-            action = F.binary_cross_entropy_with_logits(out.action_logits, batch["actions"], pos_weight=self.action_pos_weight)
-        explanation = F.binary_cross_entropy_with_logits(out.explanation_logits, batch["explanations"])
+            per_label = F.binary_cross_entropy_with_logits(
+                out.action_logits, batch["actions"], pos_weight=self.action_pos_weight, reduction="none"
+            )
+            action = _masked_mean(per_label, rows[:, None].expand_as(per_label))
+        per_label = F.binary_cross_entropy_with_logits(out.explanation_logits, batch["explanations"], reduction="none")
+        explanation = _masked_mean(per_label, rows[:, None].expand_as(per_label))
         total = self.action_weight * action + self.explanation_weight * explanation
         return {"loss": total, "action_loss": action, "explanation_loss": explanation}
 
@@ -177,6 +227,12 @@ class OIAModule(LightningModule):
             return batch["single_action"]
         rows = zip(batch["actions"].tolist(), batch["explanations"].tolist(), strict=True)
         return torch.tensor([single_action(a, e) for a, e in rows], device=batch["actions"].device)
+
+    def action_probabilities(self, out: OIAOutput) -> Tensor:
+        """(B, 4) action probabilities: one sigmoid per action, or the softmax head's softmax."""
+        if self.action_loss == "softmax":
+            return torch.softmax(out.action_logits.float(), dim=1)
+        return torch.sigmoid(out.action_logits.float())
 
     def action_decision_logits(self, out: OIAOutput) -> Tensor:
         """(B, 4) scores the action metrics threshold at 0: the logits, or for the softmax head its
@@ -189,11 +245,9 @@ class OIAModule(LightningModule):
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         out = self(batch)
         losses = self.losses(out, batch)
-        if not torch.isfinite(losses["loss"]):
-            raise NonFiniteLossError(
-                f"The training loss became {losses['loss'].item()} at step {self.global_step} "
-                f"(epoch {self.current_epoch}, batch {batch_idx}); the run stops, earlier checkpoints are kept."
-            )
+        self._note_non_finite(losses["loss"].detach(), batch_idx)
+        if (batch_idx + 1) % NON_FINITE_CHECK_EVERY == 0:
+            self._raise_if_non_finite()
         bs = len(batch["file_name"])
         # Epoch-level points only: an interrupted epoch then leaves no partial points behind,
         # so resuming never duplicates or loses a logged value.
@@ -201,12 +255,55 @@ class OIAModule(LightningModule):
         self.log("loss", losses["loss"], prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
         return losses["loss"]
 
+    def _note_non_finite(self, loss: Tensor, batch_idx: int) -> None:
+        """Remember the first step whose ``loss`` is NaN or infinite, without a host sync."""
+        if self._first_bad is None or self._first_bad.device != loss.device:
+            self._first_bad = torch.tensor([_NO_STEP, 0, 0, 0], dtype=torch.float64, device=loss.device)
+        here = loss.double().expand(4).clone()  # (step, epoch, batch, loss)
+        here[0], here[1], here[2] = self.global_step, self.current_epoch, batch_idx  # scalar fills: no host copy
+        first_here = ~torch.isfinite(loss) & (self._first_bad[0] == _NO_STEP)
+        self._first_bad = torch.where(first_here, here, self._first_bad)
+
+    def _raise_if_non_finite(self) -> None:
+        """Raise :class:`NonFiniteLossError` on every rank when the loss of any rank went non-finite.
+
+        A collective: every rank must call it at the same point (every ``NON_FINITE_CHECK_EVERY``
+        batches, before validation, at the end of the epoch), so no rank is left waiting."""
+        if self._first_bad is None:
+            return
+        gathered = self.all_gather(self._first_bad).view(-1, 4).cpu()  # (world size, 4)
+        rank = int(gathered[:, 0].argmin())
+        step, epoch, batch_idx, loss = gathered[rank].tolist()
+        if step == _NO_STEP:
+            return
+        where = f" on rank {rank}" if len(gathered) > 1 else ""
+        raise NonFiniteLossError(
+            f"The training loss became {loss} at step {int(step)}{where} (epoch {int(epoch)}, batch {int(batch_idx)}); "
+            f"the run stops, earlier checkpoints are kept."
+        )
+
+    def on_validation_start(self) -> None:
+        # Before validation, and so before the checkpoints it triggers: never save diverged weights.
+        if self.trainer.state.fn == "fit":
+            self._raise_if_non_finite()
+
+    def on_train_epoch_end(self) -> None:
+        self._raise_if_non_finite()
+
     def _eval_step(self, batch: dict, stage: str) -> OIAOutput:
         out = self(batch)
-        losses = self.losses(out, batch)
-        self.log(f"{stage}/loss", losses["loss"], on_epoch=True, batch_size=len(batch["file_name"]), sync_dist=True)
-        self.metrics[f"{stage}_action"].update(self.action_decision_logits(out), batch["actions"])
-        self.metrics[f"{stage}_explanation"].update(out.explanation_logits, batch["explanations"])
+        # Under DDP an evaluation split is padded to equal shares; padding counts nowhere.
+        keep = ~batch["padding"] if "padding" in batch else None
+        losses = self.losses(out, batch, keep)
+        n = len(batch["file_name"]) if keep is None else int(keep.sum())
+        self.log(f"{stage}/loss", losses["loss"], on_epoch=True, batch_size=n, sync_dist=True)
+        actions, explanations = self.action_decision_logits(out), out.explanation_logits
+        if keep is not None:
+            actions, explanations = actions[keep], explanations[keep]
+        self.metrics[f"{stage}_action"].update(actions, batch["actions"] if keep is None else batch["actions"][keep])
+        self.metrics[f"{stage}_explanation"].update(
+            explanations, batch["explanations"] if keep is None else batch["explanations"][keep]
+        )
         return out
 
     def _log_metrics(self, stage: str) -> None:
@@ -238,11 +335,17 @@ class OIAModule(LightningModule):
 
     def prediction_rows(self, out: OIAOutput, batch: dict) -> list[dict]:
         """``out`` of ``batch`` as one dict per image (see :meth:`predict_step`)."""
-        a = torch.sigmoid(out.action_logits).cpu()
-        e = torch.sigmoid(out.explanation_logits).cpu()
+        a = self.action_probabilities(out).cpu()
+        e = torch.sigmoid(out.explanation_logits.float()).cpu()
+        # The decisions the metrics score (logit > 0, or the softmax head's argmax), beside the
+        # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
+        decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
+        decided_e = predicted_labels(out.explanation_logits).cpu()
         rows = []
         for i, name in enumerate(batch["file_name"]):
-            row = {"file_name": name, "actions": a[i], "explanations": e[i]}
+            row = {"file_name": name, "actions": a[i], "explanations": e[i],
+                   "action_decisions": decided_a[i], "explanation_decisions": decided_e[i],
+                   "action_rule": "argmax" if self.action_loss == "softmax" else "threshold"}
             if out.features.boxes:
                 row.update(
                     boxes=out.features.boxes[i].cpu(), scores=out.features.scores[i].cpu(), classes=out.features.classes[i].cpu()
@@ -285,8 +388,48 @@ class OIAModule(LightningModule):
                 del state[key]
             checkpoint["oia_backbone_omitted"] = True
 
+        record = detector_record(self.backbone)
+        if record is not None:
+            checkpoint[DETECTOR_KEY] = record
+
     def on_load_checkpoint(self, checkpoint: dict) -> None:
+        self.check_detector(checkpoint)
         if checkpoint.get("oia_backbone_omitted"):
             state = checkpoint["state_dict"]
             for key, value in self.backbone.state_dict().items():
                 state.setdefault(f"backbone.{key}", value)
+
+    def check_detector(self, checkpoint: dict) -> None:
+        """Refuse ``checkpoint`` when it was trained on another frozen detector than this model's
+        (architecture or weights), unless ``allow_other_detector``; a checkpoint that records
+        none (an older one) is loaded with a warning."""
+        saved, current = checkpoint.get(DETECTOR_KEY), detector_record(self.backbone)
+        if current is None:
+            return
+        if saved is None:
+            if checkpoint.get("oia_backbone_omitted"):
+                rank_zero_warn(
+                    f"The checkpoint does not record its detector: it is used with {_describe_detector(current)}, "
+                    f"which nothing checks is the one it was trained on."
+                )
+            return
+        if (saved["class"], saved["architecture"], saved["weights"]) == (current["class"], current["architecture"], current["weights"]):
+            return
+        if self.allow_other_detector:
+            rank_zero_warn(
+                f"The checkpoint was trained on {_describe_detector(saved)}; it runs with {_describe_detector(current)} "
+                f"as --allow_other_detector asks."
+            )
+            return
+        raise DetectorMismatchError(
+            f"The checkpoint was trained on {_describe_detector(saved)}, but the model is configured with "
+            f"{_describe_detector(current)}: its heads were trained on that detector's outputs. Pass the detector it "
+            f"was trained on (model.backbone.init_args.weights / architecture / seed), or --allow_other_detector true "
+            f"to use it with this one anyway."
+        )
+
+
+def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """The mean of ``values`` where ``mask`` (same shape, bool) is set; 0 (with a gradient) when none is."""
+    weights = mask.to(values.dtype)
+    return (values * weights).sum() / weights.sum().clamp(min=1)

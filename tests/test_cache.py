@@ -4,6 +4,7 @@ interruption, rebuild of a truncated or corrupt shard, and the CLI path (`oia ca
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -226,3 +227,62 @@ def test_cli_cache_then_validate_from_it(tiny_root, mlflow_store, in_tmp_cwd, ca
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert "another backbone" in err and "score_threshold: cache 0.4, config 0.3" in err and "Traceback" not in err
+
+
+def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_path, capsys):
+    import threading
+    import time
+
+    from filelock import FileLock
+
+    folder = tmp_path / "shared"
+    # A live builder: holds the folder's lock and is writing a shard into its temporary folder.
+    held = FileLock(cache.lock_path(folder))
+    held.acquire()
+    folder.mkdir()
+    cache._write_json(folder / cache.KEY_FILE, {"key": cache.cache_key(CountingBackbone(), None), "command": None})
+    live = folder / "val" / ".shard-00000.tmp-424242"
+    live.mkdir(parents=True)
+    (live / "global.npy").write_bytes(b"half written")
+    errors: list[BaseException] = []
+
+    def second() -> None:
+        try:
+            cache.build(folder, CountingBackbone(), _dm(tiny_root), splits=["val"], progress=False)
+        except BaseException as err:  # noqa: BLE001 - reported below
+            errors.append(err)
+
+    thread = threading.Thread(target=second)
+    thread.start()
+    said = ""
+    for _ in range(200):
+        said += capsys.readouterr().err
+        if "waiting for the build" in said:
+            break
+        time.sleep(0.05)
+    assert f"waiting for the build of {folder}" in said and str(cache.lock_path(folder)) in said
+    time.sleep(0.5)
+    assert thread.is_alive() and live.is_dir() and not (folder / "val" / cache.PLAN_FILE).exists()  # it waits, touching nothing
+    held.release()  # the first builder is gone: its leftovers are stale now
+    thread.join(60)
+    assert not thread.is_alive() and not errors
+    assert len(cache.FeatureCache(folder).split("val")) == len(_dm(tiny_root).split_data("val").samples)
+    assert not live.exists()
+
+
+def test_shards_reach_the_disk_before_their_rename(tiny_root, tmp_path, monkeypatch):
+    import os
+
+    events: list[tuple[str, str]] = []
+    sync, replace = cache._fsync, os.replace
+    monkeypatch.setattr(cache, "_fsync", lambda p: (events.append(("fsync", str(p))), sync(p))[1])
+    monkeypatch.setattr(cache.os, "replace", lambda a, b: (events.append(("replace", f"{a} -> {b}")), replace(a, b))[1])
+    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    renames = [i for i, (kind, what) in enumerate(events) if kind == "replace" and "/.shard-" in what]
+    assert len(renames) == len(list((folder / "val").glob("shard-*"))) >= 2
+    for i in renames:
+        tmp, shard = events[i][1].split(" -> ")
+        synced = {what for kind, what in events[:i] if kind == "fsync"}
+        files = {str(Path(tmp) / p.name) for p in Path(shard).iterdir()}
+        assert files <= synced and tmp in synced, (files - synced, tmp)
+        assert events[i + 1] == ("fsync", str(Path(shard).parent))  # the rename itself

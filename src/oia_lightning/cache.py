@@ -21,8 +21,11 @@ Layout of a cache folder::
         offsets.npy         (n + 1,) int64: image i's objects are rows offsets[i]:offsets[i+1]
         manifest.json       file names, original sizes, and each array's shape, byte size, sha256
 
-A shard is written into a temporary folder and renamed into place, so an interrupted build
-leaves only whole shards and the next build resumes after them. Every build checks the shards
+A shard is written into a temporary folder, its files synced to disk, and renamed into place,
+so an interrupted build (or a power cut) leaves only whole shards and the next build resumes
+after them. A build holds a lock on its folder (``.<folder name>.lock`` beside it, the
+``filelock`` package): a second builder of the same folder waits, saying for whom, and nothing
+a live builder is writing is ever deleted. Every build checks the shards
 it finds (byte sizes and sha256) and rebuilds a truncated or corrupt one; training checks that
 every shard is there at its recorded size and refuses the cache otherwise.
 
@@ -36,12 +39,14 @@ refused with the differences named, never used.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import inspect
 import json
 import math
 import os
 import shutil
+import socket
 import sys
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -196,8 +201,17 @@ def _encode(array: np.ndarray, dtype: str, where: Path) -> tuple[np.ndarray, int
     raise CacheError(f"Backbone outputs do not fit {dtype} in {where.parent.parent}: build the cache with --dtype float32.")
 
 
+def _fsync(path: Path) -> None:
+    """Flush a file's (or a folder's entries') data to disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
-    """Write one shard atomically: into a temporary folder, then renamed to ``path``."""
+    """Write one shard atomically: into a temporary folder, synced, then renamed to ``path``."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -225,9 +239,14 @@ def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
             info[name]["exponent"] = exponents[name]  # stored values are value / 2**exponent
     manifest = {"file_names": [r["file_name"] for r in records], "orig_sizes": [r["orig_size"] for r in records], "arrays": info}
     (tmp / MANIFEST_FILE).write_text(json.dumps(manifest))
+    # On disk before the rename: after a crash a shard in place is whole, never a name on empty files.
+    for file in tmp.iterdir():
+        _fsync(file)
+    _fsync(tmp)
     if path.exists():
         shutil.rmtree(path)
     os.replace(tmp, path)
+    _fsync(path.parent)
 
 
 class _Shard:
@@ -426,7 +445,39 @@ def _records(out: BackboneOutput, batch: dict) -> list[dict]:
 def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=1))
+    _fsync(tmp)
     os.replace(tmp, path)
+    _fsync(path.parent)
+
+
+def lock_path(folder: Path) -> Path:
+    """The lock file of a cache folder: beside it, so that replacing the folder keeps the lock."""
+    return folder.with_name(f".{folder.name}.lock")
+
+
+@contextlib.contextmanager
+def _build_lock(folder: Path, command: str | None):
+    """Hold the build lock of ``folder``; a builder that finds it held says whose and waits."""
+    from filelock import FileLock, Timeout
+
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    path = lock_path(folder)
+    owner = path.with_name(path.name + ".owner")  # who holds it (the lock file itself is truncated by each try)
+    lock = FileLock(path)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        try:
+            holder = owner.read_text().strip()
+        except OSError:
+            holder = "another process"
+        print(f"cache: waiting for the build of {folder} by {holder} to finish (lock {path})", file=sys.stderr, flush=True)
+        lock.acquire()
+    try:
+        owner.write_text(f"process {os.getpid()} on {socket.gethostname()}" + (f" ({command})" if command else ""))
+        yield
+    finally:
+        lock.release()
 
 
 def build(
@@ -451,15 +502,25 @@ def build(
     Raises:
         CacheError: ``folder`` holds a cache with another key, or of other images (unless
             ``overwrite``, which deletes it first).
+
+    One build at a time per folder: another build of it waits for the first to finish (and then
+    finds its shards done).
     """
+    folder = Path(folder).expanduser()
+    key = cache_key(backbone, datamodule.hparams.image_size, dtype)
+    with _build_lock(folder, command):
+        _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, device, verify, overwrite, progress, command)
+    return folder
+
+
+def _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, device, verify, overwrite, progress, command) -> None:
+    """:func:`build`, with the folder's lock held: whatever else is in the folder, no live builder writes it."""
     from torch.utils.data import DataLoader
     from tqdm.auto import tqdm
 
     from oia_lightning.data.bdd_oia import available_splits
     from oia_lightning.data.datamodule import OIADataset, collate
 
-    folder = Path(folder).expanduser()
-    key = cache_key(backbone, datamodule.hparams.image_size, dtype)
     key_path = folder / KEY_FILE
     if key_path.is_file():
         stored = json.loads(key_path.read_text())
@@ -505,7 +566,7 @@ def build(
             plan = {"shard_size": shard_size, "images": images}
             _write_json(plan_path, plan)
         size = plan["shard_size"]
-        for stale in split_dir.glob(".shard-*.tmp-*"):  # left by an interrupted build
+        for stale in split_dir.glob(".shard-*.tmp-*"):  # left by an interrupted build (the lock is ours)
             shutil.rmtree(stale, ignore_errors=True)
 
         todo: list[tuple[int, list[Sample]]] = []
@@ -541,7 +602,6 @@ def build(
                     buffer = buffer[n:]
                     shard_index, shard_samples = next(pending, (None, None))
         bar.close()
-    return folder
 
 
 # ------------------------------------------------------------------ from a training config

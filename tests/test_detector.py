@@ -324,6 +324,14 @@ def test_cpu_training_kernels_keep_weights_and_detections_and_train():
         (expected,), (got,) = plain(images), fast(images)
     for key in ("boxes", "scores", "labels"):
         torch.testing.assert_close(got[key], expected[key])
+    # The kernels act on the features, which a random detector keeps at ~1e-7, where its
+    # detections (mostly biases) cannot tell: compare the feature maps, relatively.
+    with torch.no_grad():
+        x = plain.transform(images)[0].tensors
+        maps, fast_maps = plain.backbone(x), fast.backbone(x)
+    for level, m in maps.items():
+        assert m.std() > 0
+        torch.testing.assert_close(fast_maps[level], m, rtol=1e-4, atol=1e-4 * float(m.abs().max()))
     fast.train()
     targets = [{"boxes": torch.tensor([[10.0, 20.0, 60.0, 70.0]]), "labels": torch.tensor([3])}]
     with torch.autocast("cpu", dtype=torch.bfloat16):

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from oia_lightning.data.transforms import chw_view, decode_image, stack_images, to_tensor
-from oia_lightning.models.backbones import FasterRCNNBackbone
+from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import OIAHead
 from oia_lightning.models.oia_module import OIAModule
@@ -78,7 +78,11 @@ def test_detector_keeps_its_precision_under_the_trainers_autocast():
     with torch.autocast("cpu", dtype=torch.bfloat16):  # as under trainer.precision: bf16-mixed
         inside = det(images)
     assert inside.global_features.dtype == torch.float32
-    torch.testing.assert_close(inside.global_features, plain.global_features)
+    # Relative tolerances only: a random detector's features are ~1e-7, below any absolute one.
+    assert plain.global_features.abs().max() > 0
+    torch.testing.assert_close(inside.global_features, plain.global_features, rtol=1e-5, atol=0)
+    for a, b in zip(inside.object_features, plain.object_features, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=0)
     for a, b in zip(inside.boxes, plain.boxes, strict=True):
         torch.testing.assert_close(a, b)
 
@@ -88,16 +92,33 @@ def test_detector_keeps_its_precision_under_the_trainers_autocast():
     assert fast.num_objects == plain.num_objects
 
 
-def test_channels_last_model_gives_the_same_logits():
+def _relative_close(a: torch.Tensor, b: torch.Tensor, rtol: float) -> None:
+    """``a`` equals ``b`` to ``rtol`` of ``b``'s largest magnitude (whatever its scale)."""
+    torch.testing.assert_close(a, b, rtol=rtol, atol=rtol * float(b.abs().max()))
+
+
+def test_channels_last_model_gives_the_same_outputs():
     def model(channels_last):
         torch.manual_seed(0)
         det = FasterRCNNBackbone(TINY, weights=None, max_objects=8)
         return OIAModule(det, OIAHead(dropout=0.0), GlobalModule(), TopKSelector(k=3), channels_last=channels_last).eval()
 
-    batch = {"image": _images()}
     fast, plain = model(True), model(False)
     assert fast.global_module.layers[0].weight.is_contiguous(memory_format=torch.channels_last)
     with torch.no_grad():
-        a, b = fast(batch), plain(batch)
-    torch.testing.assert_close(a.action_logits, b.action_logits, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(a.explanation_logits, b.explanation_logits, rtol=1e-4, atol=1e-5)
+        a, b = fast({"image": _images()}), plain({"image": _images()})
+    _relative_close(a.features.global_features, b.features.global_features, 1e-4)  # the detector's, ~1e-7
+    # The trainable part on features of ordinary scale (as a trained detector's), served as the
+    # cache serves them: the logits then follow the features, and a layout slip shows.
+    g = torch.Generator().manual_seed(0)
+    feats = BackboneOutput(
+        torch.randn(2, 256, 4, 6, generator=g),
+        [torch.randn(n, 256, 7, 7, generator=g) for n in (5, 3)],
+        [torch.rand(n, 4) for n in (5, 3)], [torch.rand(n) for n in (5, 3)], [torch.ones(n, dtype=torch.long) for n in (5, 3)],
+    )
+    with torch.no_grad():
+        a, b = fast({"features": feats}), plain({"features": feats})
+    assert (b.action_logits - b.action_logits.mean(0)).abs().max() > 5e-3  # the logits follow the image, well beyond the tolerance
+    _relative_close(a.action_logits, b.action_logits, 1e-4)
+    _relative_close(a.explanation_logits, b.explanation_logits, 1e-4)
+    _relative_close(a.selection.features, b.selection.features, 1e-4)

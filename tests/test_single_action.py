@@ -106,3 +106,49 @@ def test_tuned_thresholds_maximise_f1_per_class():
     assert thr.tolist() == pytest.approx([0.30, 0.50])
     # nothing to find (no positives, no predictions at any t >= max prob): keeps 0.5
     assert tune_thresholds(torch.tensor([[0.01]]), torch.tensor([[0]])).tolist() == pytest.approx([0.5])
+
+
+def _rows(action_loss: str, action_logits: list[float]):
+    from oia_lightning.models.backbones import BackboneOutput, ResNetBackbone
+    from oia_lightning.models.heads import GlobalHead
+    from oia_lightning.models.oia_module import OIAModule, OIAOutput
+
+    model = OIAModule(ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), action_loss=action_loss)
+    out = OIAOutput(torch.tensor([action_logits]), torch.tensor([[1e-9] + [-3.0] * 20]), BackboneOutput(torch.zeros(1, 512, 1, 1)))
+    (row,) = model.prediction_rows(out, {"file_name": ["a.jpg"]})
+    return model, out, row
+
+
+def _scored(model, out) -> tuple[list[str], list[str]]:
+    """The actions and explanations the test metrics count as predicted (true positives against all-ones)."""
+    from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
+    from oia_lightning.metrics import MultilabelF1Scores
+
+    found = []
+    for keys, logits in ((ACTION_KEYS, model.action_decision_logits(out)), (EXPLANATION_KEYS, out.explanation_logits)):
+        metric = MultilabelF1Scores(len(keys))
+        metric.update(logits, torch.ones_like(logits))
+        found.append([k for k, tp in zip(keys, metric.tp.tolist()) if tp])
+    return found[0], found[1]
+
+
+def test_predict_writes_the_softmax_heads_argmax_and_softmax():
+    from oia_lightning.explain import prediction_record
+
+    model, out, row = _rows("softmax", [2.0, 1.0, 3.0, -1.0])  # every sigmoid but R's is above 0.5
+    record = prediction_record(row)
+    torch.testing.assert_close(torch.tensor(list(record["actions"].values())), torch.softmax(torch.tensor([2.0, 1.0, 3.0, -1.0]), 0), atol=1e-6, rtol=0)
+    assert record["predicted_actions"] == ["left"] == _scored(model, out)[0]
+    assert record["text"].startswith("Turn or change lane left") and "Move forward" not in record["text"]
+
+
+def test_predict_writes_what_the_metrics_score_at_the_edge():
+    from oia_lightning.explain import prediction_record
+
+    # A logit of 1e-9 is a prediction for the metrics (logit > 0); its float32 sigmoid is exactly 0.5.
+    model, out, row = _rows("bce", [1e-9, -1e-9, 0.0, 5.0])
+    assert float(row["actions"][0]) == 0.5
+    record = prediction_record(row)
+    actions, explanations = _scored(model, out)
+    assert record["predicted_actions"] == actions == ["forward", "right"]
+    assert record["predicted_explanations"] == explanations == ["f_follow_traffic"]

@@ -39,12 +39,8 @@ class InterruptPredictAt(Callback):
             raise KeyboardInterrupt
 
 
-class InterruptTestAt(Callback):
+class InterruptTestAt(InterruptPredictAt):
     """Raises KeyboardInterrupt (as Ctrl-C would) when test batch ``batch`` starts."""
 
-    def __init__(self, batch: int = 1) -> None:
-        self.batch = batch
-
     def on_test_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0) -> None:
-        if batch_idx == self.batch:
-            raise KeyboardInterrupt
+        self.on_predict_batch_start(trainer, pl_module, batch, batch_idx, dataloader_idx)

@@ -20,14 +20,18 @@ TINY_DETECTOR = [
 TINY_DATA = ["--data.batch_size", "2", "--data.num_workers", "0", "--trainer.accelerator", "cpu"]
 
 
+def synthetic_root(root: Path, train: int, val: int, test: int) -> Path:
+    """Synthetic scenes of these split sizes at 64x112 (seed 0) in ``root``."""
+    from oia_lightning.data.synthetic import generate
+
+    generate(root, train=train, val=val, test=test, height=64, width=112, seed=0, progress=False)
+    return root
+
+
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory) -> Path:
     """A 12/6/6-image synthetic dataset at 64x112, made once per test session."""
-    from oia_lightning.data.synthetic import generate
-
-    root = tmp_path_factory.mktemp("synthetic")
-    generate(root, train=12, val=6, test=6, height=64, width=112, seed=0, progress=False)
-    return root
+    return synthetic_root(tmp_path_factory.mktemp("synthetic"), 12, 6, 6)
 
 
 @pytest.fixture(scope="session")

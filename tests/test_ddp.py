@@ -1,29 +1,44 @@
 """Lightning's DDP on CPU (gloo): two processes train into one MLflow run, both read the feature
-cache, and validate/test give the same metrics as one process on the same checkpoint and data."""
+cache, validate/test score every sample exactly once (the same metrics as one process on the same
+checkpoint, on splits of odd size), ``hard: true`` trains, and a non-finite loss on one rank stops
+every rank with the step named."""
 
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
-from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
+from conftest import CONFIGS, TINY_DATA, synthetic_root
 
 from oia_lightning import cache, tracking
 from oia_lightning.cli import cli_main
 
-pytestmark = pytest.mark.slow  # ~1-2 minutes: every command starts three Python processes
+pytestmark = pytest.mark.slow  # a few minutes: every command starts three Python processes
 
 DDP = ["--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.accelerator", "cpu"]
+# A random ResNet-50 detector: features of ordinary size that follow the image (a random
+# MobileNet's are ~1e-7 and nearly the same for every image, so they cannot show a sample paired
+# with another's labels).
+IMAGE_DEPENDENT_DETECTOR = [
+    "--model.backbone.init_args.architecture", "fasterrcnn_resnet50_fpn",
+    "--model.backbone.init_args.weights", "null",
+    "--model.backbone.init_args.max_objects", "12",
+]
+TESTS = Path(__file__).resolve().parent
 
 
-def _oia(args: list[str], cwd) -> None:
+def _oia(args: list[str], cwd, expect_ok: bool = True, timeout: int = 900) -> subprocess.CompletedProcess:
     """`python -m oia_lightning.cli ARGS` in a fresh process (DDP relaunches that command per rank)."""
     env = {k: v for k, v in os.environ.items() if k not in (tracking.RUN_ID_ENV, "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE")}
-    proc = subprocess.run([sys.executable, "-m", "oia_lightning.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(TESTS), env.get("PYTHONPATH")]))  # cli_helpers
+    proc = subprocess.run([sys.executable, "-m", "oia_lightning.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    if expect_ok:
+        assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
+    return proc
 
 
 def _runs(experiment: str) -> list:
@@ -36,15 +51,36 @@ def _stage_metrics(metrics: dict, stage: str) -> dict[str, float]:
     return {k: float(v) for k, v in metrics.items() if k.startswith(f"{stage}/")}
 
 
-def test_two_processes_one_run_same_metrics(tiny_root, mlflow_store, in_tmp_cwd):
-    experiment = "ddp-test"
-    # keep_confused: 12/6/6 samples, so every split divides evenly between the two ranks
-    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR,
-            "--data.keep_confused", "true", "--experiment", experiment]
-    folder = cache.ensure_cache(args, progress=False)
-    args += ["--data.features", str(folder)]
+@pytest.fixture(scope="module")
+def odd_root(tmp_path_factory) -> Path:
+    """12 train, 7 val and 9 test images (with the confused ones kept): no split divides by 2."""
+    return synthetic_root(tmp_path_factory.mktemp("odd"), 12, 7, 9)
 
-    # Training on two processes: one run, finished, with the epoch's validation metrics.
+
+@pytest.fixture(scope="module")
+def ddp_args(odd_root, mlflow_store, tmp_path_factory) -> list[str]:
+    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(odd_root), *TINY_DATA, *IMAGE_DEPENDENT_DETECTOR,
+            "--data.keep_confused", "true", "--model.selector.init_args.hard", "true"]
+    cwd = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("cache"))
+    try:
+        folder = cache.ensure_cache(args, out=str(tmp_path_factory.mktemp("features") / "c"), progress=False)
+    finally:
+        os.chdir(cwd)
+    # The features follow the image: two val images' global maps differ well beyond float16's precision.
+    split = cache.FeatureCache(folder).split("val")
+    assert len(split) == 7
+    a, b = (split.item(name)["features"]["global_features"].float() for name in list(split.index)[:2])
+    assert (a - b).abs().max() > 0.05 * a.abs().max()
+    return [*args, "--data.features", str(folder)]
+
+
+def test_two_processes_score_every_sample_once(ddp_args, in_tmp_cwd):
+    experiment = "ddp-test"
+    args = [*ddp_args, "--experiment", experiment]
+
+    # Training on two processes (the hard selector, whose score network no loss reaches): one run,
+    # finished, with the epoch's validation metrics.
     _oia(["fit", *args, *DDP, "--trainer.max_epochs", "1"], in_tmp_cwd)
     runs = _runs(experiment)
     assert len(runs) == 1, [r.info.run_id for r in runs]
@@ -73,3 +109,13 @@ def test_two_processes_one_run_same_metrics(tiny_root, mlflow_store, in_tmp_cwd)
     assert len(runs) == before + 1  # one run for the two processes
     ddp_test = _stage_metrics(runs[-1].data.metrics, "test")
     assert ddp_test == pytest.approx(one_test, abs=1e-5)
+
+
+def test_a_non_finite_loss_on_one_rank_stops_both(ddp_args, in_tmp_cwd):
+    args = [*ddp_args, "--experiment", "ddp-nan", *DDP, "--trainer.max_epochs", "2",
+            "--trainer.callbacks+=cli_helpers.PoisonLossAt", "--trainer.callbacks.step", "2", "--trainer.callbacks.rank", "1"]
+    proc = _oia(["fit", *args], in_tmp_cwd, expect_ok=False, timeout=600)  # a hang would time out
+    assert proc.returncode == 1, proc.stderr[-4000:]
+    assert "error: The training loss became nan at step 2 on rank 1" in proc.stderr, proc.stderr[-4000:]
+    (run,) = _runs("ddp-nan")
+    assert run.info.status == "FAILED"

@@ -24,6 +24,7 @@ from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch.nn import functional as F
+from torchmetrics import MeanMetric
 
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, predicted_labels
@@ -149,6 +150,9 @@ class OIAModule(LightningModule):
                 for kind, n in (("action", NUM_ACTIONS), ("explanation", NUM_EXPLANATIONS))
             }
         )
+        # The evaluation loss as a metric, its sums synced across ranks: Lightning's own epoch mean
+        # divides by an integer mean of the ranks' sample counts, short when the shares differ.
+        self.eval_losses = nn.ModuleDict({stage: MeanMetric(nan_strategy="disable") for stage in ("val", "test")})
         if channels_last:
             self.to(memory_format=torch.channels_last)
 
@@ -246,7 +250,7 @@ class OIAModule(LightningModule):
         out = self(batch)
         losses = self.losses(out, batch)
         self._note_non_finite(losses["loss"].detach(), batch_idx)
-        if (batch_idx + 1) % NON_FINITE_CHECK_EVERY == 0:
+        if (batch_idx + 1) % NON_FINITE_CHECK_EVERY == 0 or batch_idx + 1 == self.trainer.num_training_batches:
             self._raise_if_non_finite()
         bs = len(batch["file_name"])
         # Epoch-level points only: an interrupted epoch then leaves no partial points behind,
@@ -267,8 +271,10 @@ class OIAModule(LightningModule):
     def _raise_if_non_finite(self) -> None:
         """Raise :class:`NonFiniteLossError` on every rank when the loss of any rank went non-finite.
 
-        A collective: every rank must call it at the same point (every ``NON_FINITE_CHECK_EVERY``
-        batches, before validation, at the end of the epoch), so no rank is left waiting."""
+        A collective: every rank calls it at the same point (every ``NON_FINITE_CHECK_EVERY``
+        batches, at an epoch's last batch, before validation), so no rank is left waiting. Not in
+        an epoch-end hook: there rank 0's progress bar syncs the logged metrics first, and a
+        collective of ours would meet the others' in another order."""
         if self._first_bad is None:
             return
         gathered = self.all_gather(self._first_bad).view(-1, 4).cpu()  # (world size, 4)
@@ -287,16 +293,13 @@ class OIAModule(LightningModule):
         if self.trainer.state.fn == "fit":
             self._raise_if_non_finite()
 
-    def on_train_epoch_end(self) -> None:
-        self._raise_if_non_finite()
-
     def _eval_step(self, batch: dict, stage: str) -> OIAOutput:
         out = self(batch)
         # Under DDP an evaluation split is padded to equal shares; padding counts nowhere.
         keep = ~batch["padding"] if "padding" in batch else None
         losses = self.losses(out, batch, keep)
-        n = len(batch["file_name"]) if keep is None else int(keep.sum())
-        self.log(f"{stage}/loss", losses["loss"], on_epoch=True, batch_size=n, sync_dist=True)
+        self.eval_losses[stage].update(losses["loss"], weight=len(batch["file_name"]) if keep is None else keep.sum())
+        self.log(f"{stage}/loss", self.eval_losses[stage], on_epoch=True, batch_size=len(batch["file_name"]))
         actions, explanations = self.action_decision_logits(out), out.explanation_logits
         if keep is not None:
             actions, explanations = actions[keep], explanations[keep]

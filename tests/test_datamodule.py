@@ -203,3 +203,24 @@ def test_built_from_yaml_like_the_lightning_cli(tmp_path):
     assert dm.hparams.image_size == (16, 24) and dm.hparams.augment[0]["name"] == "OneOf"
     batch = collate([dm.dataset("train")[i] for i in range(2)])
     assert batch["image"].shape == (2, 3, 16, 24)
+
+
+@pytest.mark.parametrize(("n", "world"), [(7, 2), (9, 2), (6, 2), (5, 3), (1, 2)])
+def test_eval_shards_count_every_sample_once(n, world):
+    from oia_lightning.data.datamodule import EvalShardSampler, PaddingMarked
+
+    class Items(torch.utils.data.Dataset):
+        def __len__(self):
+            return n
+
+        def __getitem__(self, i):
+            return {"index": i}
+
+    shares = []
+    for rank in range(world):
+        sampler = EvalShardSampler(Items(), world, rank)
+        shares.append([PaddingMarked(Items())[i] for i in sampler])
+    assert len({len(s) for s in shares}) == 1  # equal shares: every rank runs as many batches
+    counted = sorted(item["index"] for share in shares for item in share if not item["padding"])
+    assert counted == list(range(n))  # every sample once, the padding apart
+    assert sum(item["padding"] for share in shares for item in share) == -n % world

@@ -299,7 +299,6 @@ class OIAModule(LightningModule):
         keep = ~batch["padding"] if "padding" in batch else None
         losses = self.losses(out, batch, keep)
         self.eval_losses[stage].update(losses["loss"], weight=len(batch["file_name"]) if keep is None else keep.sum())
-        self.log(f"{stage}/loss", self.eval_losses[stage], on_epoch=True, batch_size=len(batch["file_name"]))
         actions, explanations = self.action_decision_logits(out), out.explanation_logits
         if keep is not None:
             actions, explanations = actions[keep], explanations[keep]
@@ -310,6 +309,9 @@ class OIAModule(LightningModule):
         return out
 
     def _log_metrics(self, stage: str) -> None:
+        # Computed and reset here, as the F1s: the sanity check's batches never count.
+        self.log(f"{stage}/loss", self.eval_losses[stage].compute(), sync_dist=True)
+        self.eval_losses[stage].reset()
         for kind, keys in (("action", ACTION_KEYS), ("explanation", EXPLANATION_KEYS)):
             metric = self.metrics[f"{stage}_{kind}"]
             result = metric.compute()

@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         common = ["--config", config, *data]
         fit = cli_main(["fit", *common])
         runs[config] = fit.trainer.logger.run_id
-        cli_main(["test", *common, "--ckpt_path", "best"])
+        cli_main(["test", *common, "--ckpt_path", f"run:{runs[config]}/best"])  # this run's, whatever ran before
     minutes = (time.time() - start) / 60
 
     metrics = {c: tracking.client().get_run(r).data.metrics for c, r in runs.items()}

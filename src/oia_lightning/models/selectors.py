@@ -138,6 +138,10 @@ class _ScoringSelector(nn.Module):
             layers.append(nn.ReLU(inplace=True))
         layers += [nn.AdaptiveAvgPool2d(1), nn.Flatten(1)]
         self.score_net = nn.Sequential(*layers)
+        if self.hard:
+            # No loss reaches it: frozen, so DDP (which refuses parameters without gradients)
+            # trains the rest, and the optimiser holds no parameters it never updates.
+            self.score_net.requires_grad_(False)
 
     def score(self, objects: Tensor, global_features: Tensor | None) -> Tensor:
         """(B, N, C_o, 7, 7) padded objects (+ (B, C_g, 7, 7) scene) -> (B, N) scores."""

@@ -47,6 +47,13 @@ class FixedScores(torch.nn.Module):
         return self.scores[None] * 1.0
 
 
+def _fix_scores(sel, scores) -> FixedScores:
+    """Make ``sel`` score its objects ``scores`` (set on the instance: it shadows the method)."""
+    fixed = FixedScores(scores)
+    sel.__dict__["score"] = fixed
+    return fixed
+
+
 def _constant_objects():
     """4 objects of 2 channels, object j filled with j + 1; a scene of 1 channel filled with 10."""
     objects = torch.stack([torch.full((2, 7, 7), j + 1.0) for j in range(4)])
@@ -60,7 +67,7 @@ def test_topk_gathers_the_best_and_weights_them_by_softmax():
     # The score network sees each object beside the scene, divided by sqrt(C) = sqrt(3).
     by_hand = torch.cat([objects[0], scene.expand(4, -1, -1, -1)], dim=1) / math.sqrt(3)
     torch.testing.assert_close(sel.score(objects[0][None], scene), sel.score_net(by_hand).view(1, 4))
-    sel.score = FixedScores([0.1, 2.0, -1.0, 1.0])
+    fixed = _fix_scores(sel, [0.1, 2.0, -1.0, 1.0])
     out = sel(objects, scene)
     assert out.indices.tolist() == [[1, 3]]  # the two best, best first
     # softmax over the kept scores (2, 1), times the number kept: 2 e^2 / (e^2 + e) and 2 e / (e^2 + e)
@@ -70,7 +77,7 @@ def test_topk_gathers_the_best_and_weights_them_by_softmax():
         torch.testing.assert_close(out.features[0, slot, :2], torch.full((2, 7, 7), obj * weight))
         torch.testing.assert_close(out.features[0, slot, 2], torch.full((7, 7), 10.0 * weight))
     out.features.sum().backward()
-    assert sel.score.scores.grad.abs().sum() > 0  # the selector learns from the loss
+    assert fixed.scores.grad.abs().sum() > 0  # the selector learns from the loss
 
 
 def test_local_selector_scores_the_objects_alone():
@@ -79,7 +86,7 @@ def test_local_selector_scores_the_objects_alone():
     objects, scene = _constant_objects()
     by_hand = objects[0] / math.sqrt(2)  # no scene channel
     torch.testing.assert_close(sel.score(objects[0][None], scene), sel.score_net(by_hand).view(1, 4))
-    sel.score = FixedScores([0.0, 0.0, 5.0, 1.0])
+    _fix_scores(sel, [0.0, 0.0, 5.0, 1.0])
     out = sel(objects, scene)
     assert out.indices[0, :2].tolist() == [2, 3] and out.features.shape == (1, 3, 3, 7, 7)
 
@@ -103,7 +110,7 @@ def test_hard_topk_gives_the_score_net_no_gradient():
     sel.build(2, 1)
     # The authors' release: no weighting, so the features are the chosen objects as they are.
     assert not any(p.requires_grad for p in sel.parameters())  # frozen: DDP trains without it
-    sel.score = FixedScores([0.1, 2.0, -1.0, 1.0]).requires_grad_(False)
+    _fix_scores(sel, [0.1, 2.0, -1.0, 1.0]).requires_grad_(False)
     objects, scene = _constant_objects()
     out = sel(objects, scene)
     assert out.indices.tolist() == [[1, 3]]

@@ -13,8 +13,8 @@ from oia_lightning import paper
 from oia_lightning.cli import load_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-# Not ablations: the demo's scale-down of the full model.
-NOT_ABLATIONS = {"demo"}
+# Not ablations: the demo's scale-down of the full model and of the model beyond the paper.
+NOT_ABLATIONS = {"demo", "demo_beyond"}
 
 
 def _with_defaults(value):

@@ -259,6 +259,9 @@ class OIACLI(LightningCLI):
             except DetectorMismatchError as err:
                 raise UsageError(f"Checkpoint {self.config[self.subcommand].ckpt_path}: {err}") from err
 
+    def _config_name(self) -> str | None:
+        return self.config_names[-1] if self.config_names else None
+
     def _run_name(self) -> str:
         """A new run's name when ``--run_name`` is not given: ``top10-s0``, ``detector-demo-s0``,
         with the subcommand for a run that does not train (``top10-test-s0``)."""

@@ -49,17 +49,18 @@ ui: $(STAMP)
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns
 
 # The paper's Tables 3-6 as MLflow runs, then `oia report` (resumable: run it again to continue).
-#   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [SUITE=name] [EXTRA="cli overrides"] [DETECTOR=FILE] [THREADS=N]
+#   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [SUITE=name] [EXTRA="cli overrides"] [DETECTOR=FILE] [THREADS=N] [JOBS=N]
 # Without DATA_ROOT: demo scale on the synthetic scenes. EXTRA is appended to every run's command line.
 SEEDS ?= 0 1 2
 SUITE ?=
 DATA_ROOT ?=
 DETECTOR ?=
 THREADS ?=
+JOBS ?=
 EXTRA ?=
 ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.json)
 	$(PY) -m oia_lightning.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
-	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) -- $(EXTRA)
+	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) $(if $(JOBS),--jobs $(JOBS)) -- $(EXTRA)
 
 # The demo's scenes, its pre-trained detector and the detector outputs cached from them.
 clean-demo:

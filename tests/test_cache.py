@@ -88,6 +88,7 @@ def test_cached_logits_match_the_detector_inline(tiny_root, tmp_path):
                 torch.testing.assert_close(x, y)  # boxes are stored in float32
             for x, y in zip(out_a.features.classes, out_b.features.classes, strict=True):
                 assert torch.equal(x, y)
+            assert torch.equal(out_b.features.image_sizes, out_a.features.image_sizes)  # the boxes' frame (geometry)
             torch.testing.assert_close(out_b.action_logits, out_a.action_logits, atol=2e-3, rtol=1e-2)
             torch.testing.assert_close(out_b.explanation_logits, out_a.explanation_logits, atol=2e-3, rtol=1e-2)
             logits.append(out_a.action_logits)

@@ -288,9 +288,11 @@ class CachedSplit:
     memory-mapped when first read; at most a few are kept open per process.
     """
 
-    def __init__(self, folder: Path, split: str) -> None:
+    def __init__(self, folder: Path, split: str, image_size: Sequence[int] | None = None) -> None:
         self.folder = folder
         self.split = split
+        # The cached images' size (the boxes' frame): the key's image_size, or else each original size.
+        self.image_size = None if image_size is None else torch.tensor(list(image_size), dtype=torch.long)
         plan_path = _split_dir(folder, split) / PLAN_FILE
         if not plan_path.is_file():
             raise CacheError(
@@ -298,9 +300,6 @@ class CachedSplit:
                 f"`oia cache --config FILE --out {folder} --splits {split}` (the config that trains)."
             )
         plan = json.loads(plan_path.read_text())
-        # The cached images' size (the boxes' frame): the key's image_size, or each original size.
-        key = json.loads((folder / KEY_FILE).read_text()).get("key", {}) if (folder / KEY_FILE).is_file() else {}
-        self.image_size = key.get("image_size")
         self.shard_size = plan["shard_size"]
         self.sizes = {e["file_name"]: e["bytes"] for e in plan["images"]}
         names = [e["file_name"] for e in plan["images"]]
@@ -361,7 +360,7 @@ class CachedSplit:
         shard, row = self._shard(i // self.shard_size), i % self.shard_size
         orig_size = torch.tensor(shard.orig_sizes[row], dtype=torch.long)
         features = shard.item(row)
-        features["image_size"] = orig_size if self.image_size is None else torch.tensor(self.image_size, dtype=torch.long)
+        features["image_size"] = orig_size if self.image_size is None else self.image_size
         return {"features": features, "file_name": file_name, "orig_size": orig_size}
 
     def __getstate__(self) -> dict:
@@ -406,7 +405,7 @@ class FeatureCache:
 
     def split(self, name: str) -> CachedSplit:
         if name not in self._splits:
-            self._splits[name] = CachedSplit(self.folder, name)
+            self._splits[name] = CachedSplit(self.folder, name, self.key["image_size"])
         return self._splits[name]
 
     def _refuse(self, what: str, diffs: list[str]) -> None:

@@ -11,8 +11,9 @@ from pathlib import Path
 import pytest
 from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
 
-from oia_lightning import ablations, tracking
-from oia_lightning.ablations import FIT_DONE_TAG, Suite, execute, plan_run, run_suite, suite_lock
+from oia_lightning import ablations, runs, tracking
+from oia_lightning.ablations import Suite, execute, plan_run, run_suite, suite_lock
+from oia_lightning.runs import FIT_DONE_TAG
 
 
 def _experiment() -> str:
@@ -22,7 +23,7 @@ def _experiment() -> str:
 def _run(experiment, ablation, seed, status="FINISHED", metrics=(), checkpoints=(), tags=None, suite="s"):
     """A hand-made run of the suite, with empty checkpoint files where asked."""
     c = tracking.client()
-    run_id = tracking.create_run(experiment, None, {**ablations.run_tags(suite, ablation, seed), **(tags or {})})
+    run_id = tracking.create_run(experiment, None, {**runs.run_tags(suite, ablation, seed), **(tags or {})})
     for key in metrics:
         c.log_metric(run_id, key, 0.5)
     folder = tracking.checkpoint_dir(run_id)
@@ -63,12 +64,12 @@ class FakeCLI:
                 (folder / f).write_bytes(b"")
         else:
             run_id = self._run_of(ckpt)
-            c.log_metric(run_id, ablations.DONE_METRIC, 0.7)
+            c.log_metric(run_id, runs.DONE_METRIC, 0.7)
         c.set_terminated(run_id, "FINISHED")
         return 0
 
     def _run_of(self, ckpt):
-        for r in ablations.search(self.experiment):
+        for r in runs.search(self.experiment):
             if Path(ckpt).parent == tracking.checkpoint_dir(r.info.run_id):
                 return r.info.run_id
         raise AssertionError(f"no run owns {ckpt}")
@@ -80,34 +81,34 @@ def _suite(experiment, tmp_path):
 
 def test_plan_from_hand_made_runs(mlflow_store, in_tmp_cwd):
     exp = _experiment()
-    done = _run(exp, "top10", 0, metrics=[ablations.DONE_METRIC])
-    assert plan_run(ablations.find_runs(exp, "s", "top10", 0)) .action == "skip"
+    done = _run(exp, "top10", 0, metrics=[runs.DONE_METRIC])
+    assert plan_run(runs.find_runs(exp, "s", "top10", 0)) .action == "skip"
 
     fitted = _run(exp, "top10", 1, checkpoints=["best.ckpt", "last.ckpt"], tags={FIT_DONE_TAG: "true"})
-    plan = plan_run(ablations.find_runs(exp, "s", "top10", 1))
+    plan = plan_run(runs.find_runs(exp, "s", "top10", 1))
     assert (plan.action, plan.run_id, plan.checkpoint.name) == ("test", fitted, "best.ckpt")
 
     killed = _run(exp, "top10", 2, status="KILLED", checkpoints=["last.ckpt"])
     dead = _run(exp, "top10", 2, status="RUNNING")  # newer, died before any checkpoint
-    plan = plan_run(ablations.find_runs(exp, "s", "top10", 2))
+    plan = plan_run(runs.find_runs(exp, "s", "top10", 2))
     assert (plan.action, plan.run_id, plan.checkpoint.name, plan.stale) == ("resume", killed, "last.ckpt", [dead])
 
     # A FINISHED run without test metrics and without the fit-done mark was cut off between fit
     # and test: continue it from last.ckpt (a no-op fit) rather than trusting it.
     cut = _run(exp, "top5", 0, checkpoints=["best.ckpt", "last.ckpt"])
-    assert plan_run(ablations.find_runs(exp, "s", "top5", 0)).action == "resume"
+    assert plan_run(runs.find_runs(exp, "s", "top5", 0)).action == "resume"
 
     failed = _run(exp, "top5", 1, status="FAILED")
-    plan = plan_run(ablations.find_runs(exp, "s", "top5", 1))
+    plan = plan_run(runs.find_runs(exp, "s", "top5", 1))
     assert (plan.action, plan.stale) == ("new", [failed])
     assert plan_run([]).action == "new"
     # another suite's runs are not this one's
-    assert ablations.find_runs(exp, "other") == [] and {done, cut} <= {r.info.run_id for r in ablations.find_runs(exp, "s")}
+    assert runs.find_runs(exp, "other") == [] and {done, cut} <= {r.info.run_id for r in runs.find_runs(exp, "s")}
 
 
 def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
     exp = _experiment()
-    done = _run(exp, "top10", 0, metrics=[ablations.DONE_METRIC])
+    done = _run(exp, "top10", 0, metrics=[runs.DONE_METRIC])
     fitted = _run(exp, "top10", 1, checkpoints=["best.ckpt", "last.ckpt"], tags={FIT_DONE_TAG: "true"})
     killed = _run(exp, "top5", 0, status="KILLED", checkpoints=["last.ckpt"])
     dead = _run(exp, "top5", 1, status="RUNNING")
@@ -129,17 +130,17 @@ def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
     assert not by_job["lambda_0", 0].ok and "fit failed" in by_job["lambda_0", 0].detail
     assert by_job["lambda_0", 1].ok and cli.calls[-1][:2] == ("test", "lambda_0-s1")
     # the dead run without a checkpoint was replaced, not duplicated
-    assert dead not in {r.info.run_id for r in ablations.search(exp)}
+    assert dead not in {r.info.run_id for r in runs.search(exp)}
     for ablation, seed in [("top10", 0), ("top10", 1), ("top5", 0), ("top5", 1), ("lambda_0", 1)]:
-        runs = ablations.find_runs(exp, "s", ablation, seed)
-        assert len(runs) == 1 and ablations.is_done(runs[0]), (ablation, seed)
+        found = runs.find_runs(exp, "s", ablation, seed)
+        assert len(found) == 1 and runs.is_done(found[0]), (ablation, seed)
 
     # Re-running: everything finished is skipped; only the failed one is retried (its dead run replaced).
     cli2 = FakeCLI(exp)
     again = run_suite(suite, jobs, runner=cli2)
     assert [o.action for o in again] == ["skip"] * 4 + ["new", "skip"]
     assert [c[:2] for c in cli2.calls] == [("fit", "lambda_0-s0"), ("test", "lambda_0-s0")]
-    assert all(len(ablations.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
+    assert all(len(runs.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
 
 
 def test_parallel_suite_runs_two_at_a_time_and_finishes_each_once(mlflow_store, in_tmp_cwd):
@@ -166,7 +167,7 @@ def test_parallel_suite_runs_two_at_a_time_and_finishes_each_once(mlflow_store, 
     outcomes = run_suite(_suite(exp, in_tmp_cwd), jobs, runner=cli, parallel=2)
     assert peak[0] == 2
     assert [(o.ablation, o.seed) for o in outcomes] == jobs and all(o.ok for o in outcomes)
-    assert all(len(ablations.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
+    assert all(len(runs.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
     assert sorted(c[:2] for c in inner.calls) == sorted((sub, f"{a}-s{s}") for a, s in jobs for sub in ("fit", "test"))
 
 

@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from oia_lightning import ablations, paper, report, tracking
+from oia_lightning import paper, report, runs, tracking
 from oia_lightning.paper import COLUMNS
 
 
 def _run(exp, ablation, seed, values=None, status="FINISHED", suite="known", tags=None):
     c = tracking.client()
-    run_id = tracking.create_run(exp, f"{ablation}-s{seed}", {**ablations.run_tags(suite, ablation, seed), **(tags or {})})
+    run_id = tracking.create_run(exp, f"{ablation}-s{seed}", {**runs.run_tags(suite, ablation, seed), **(tags or {})})
     for key, value in (values or {}).items():
         c.log_metric(run_id, key, value)
     c.log_param(run_id, "data.root", "data/synthetic")
@@ -99,7 +99,7 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     assert out.read_text().startswith("# The paper's tables: suite `known`")
     assert out.with_suffix(".csv").read_text().startswith("metrics,table,row,ablation")
     assert "## Table 3:" in capsys.readouterr().out
-    summaries = [r for r in ablations.search(store) if r.data.tags.get(ablations.KIND_TAG) == "summary"]
+    summaries = [r for r in runs.search(store) if r.data.tags.get(runs.KIND_TAG) == "summary"]
     assert len(summaries) == 1 and summaries[0].data.tags["suite"] == "known"
     names = {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id)}
     assert {"report.md", "report.csv"} <= names
@@ -108,7 +108,7 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     for n in (t.number for t in paper.TABLES):  # beside the Markdown too
         assert cv2.imread(str(out.parent / f"tables-table{n}.png")) is not None
     # the summary run is not a suite run: it never shows up as one
-    assert all(r.data.tags.get(ablations.KIND_TAG) != "summary" for r in ablations.find_runs(store, "known"))
+    assert all(r.data.tags.get(runs.KIND_TAG) != "summary" for r in runs.find_runs(store, "known"))
 
 
 def test_report_errors_say_what_exists(store, capsys):

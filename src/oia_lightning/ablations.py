@@ -41,17 +41,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from oia_lightning import paper, tracking
+from oia_lightning.runs import (
+    DATA_TAG,
+    DEFAULT_EXPERIMENT,
+    DETECTOR_TAG,
+    DONE_METRIC,
+    FIT_DONE_TAG,
+    MONITOR_TAG,
+    find_runs,
+    is_done,
+    run_tags,
+)
 
-SUITE_TAG = "suite"
-ABLATION_TAG = "ablation"
-SEED_TAG = "seed"
-KIND_TAG = "oia.kind"  # "summary" on the report's run
-FIT_DONE_TAG = "oia.fit_done"
-MONITOR_TAG = "checkpoint_monitor"
-DATA_TAG = "data"  # "synthetic" on runs of the synthetic scenes
-DETECTOR_TAG = "detector"  # the detector weights of a detector config (file name and sha256 prefix)
-DONE_METRIC = "test/action_mf1"
-DEFAULT_EXPERIMENT = "oia-ablations"
 CONFIGS = Path("configs")
 LOG_DIR = Path("mlruns") / "ablation-logs"
 
@@ -90,42 +91,6 @@ TUNED = ["--trainer.callbacks+=oia_lightning.thresholds.ValTunedThresholds"]
 
 class SuiteError(Exception):
     """The suite cannot start (bad arguments, another runner holds the suite); the message says why."""
-
-
-# ------------------------------------------------------------------------ run lookup
-def run_tags(suite: str, ablation: str, seed: int) -> dict[str, str]:
-    return {SUITE_TAG: suite, ABLATION_TAG: ablation, SEED_TAG: str(seed)}
-
-
-def search(experiment: str, filter_string: str = "") -> list:
-    """All active runs of ``experiment`` matching ``filter_string``, newest first ([] if no experiment)."""
-    c = tracking.client()
-    exp = c.get_experiment_by_name(experiment)
-    if exp is None:
-        return []
-    runs, token = [], None
-    while True:
-        page = c.search_runs(
-            [exp.experiment_id], filter_string, order_by=["attributes.start_time DESC"], max_results=1000, page_token=token
-        )
-        runs += list(page)
-        token = page.token
-        if not token:
-            return runs
-
-
-def find_runs(experiment: str, suite: str, ablation: str | None = None, seed: int | None = None) -> list:
-    """The active training runs of ``suite`` (optionally one ablation / seed), newest first."""
-    clauses = [f"tags.{SUITE_TAG} = '{suite}'"]
-    if ablation is not None:
-        clauses.append(f"tags.{ABLATION_TAG} = '{ablation}'")
-    if seed is not None:
-        clauses.append(f"tags.{SEED_TAG} = '{seed}'")
-    return [r for r in search(experiment, " and ".join(clauses)) if r.data.tags.get(KIND_TAG) != "summary"]
-
-
-def is_done(run) -> bool:
-    return run.info.status == "FINISHED" and DONE_METRIC in run.data.metrics
 
 
 @dataclass

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from oia_lightning import paper, tracking
-from oia_lightning.ablations import (
+from oia_lightning.runs import (
     ABLATION_TAG,
     DATA_TAG,
     DEFAULT_EXPERIMENT,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from oia_lightning.cache import backbone_key
+from oia_lightning.models.backbones import backbone_key
 from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
 from oia_lightning.models.geometry import ObjectGeometry, box_geometry
 from oia_lightning.models.global_module import GlobalModule

@@ -4,6 +4,8 @@ interruption, rebuild of a truncated or corrupt shard, and the CLI path (`oia ca
 from __future__ import annotations
 
 import json
+import os
+import resource
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,7 @@ from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
 from torch import nn
 
 from oia_lightning import cache
+from oia_lightning.data import features
 from oia_lightning.cli import cli_main, main
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
@@ -93,7 +96,7 @@ def test_cached_logits_match_the_detector_inline(tiny_root, tmp_path):
             torch.testing.assert_close(out_b.explanation_logits, out_a.explanation_logits, atol=2e-3, rtol=1e-2)
             logits.append(out_a.action_logits)
     logits = torch.cat(logits)
-    manifest = json.loads((folder / "val" / "shard-00000" / cache.MANIFEST_FILE).read_text())
+    manifest = json.loads((folder / "val" / "shard-00000" / features.MANIFEST_FILE).read_text())
     assert manifest["arrays"]["objects"]["dtype"] == "float16" and "exponent" not in manifest["arrays"]["objects"]
     assert (logits - logits.mean(0)).abs().max() > 0.05  # the logits follow the image: the check has teeth
 
@@ -104,13 +107,13 @@ def test_features_outside_float16_range_are_rescaled(tiny_root, tmp_path):
         backbone.scale = scale
         folder = cache.build(tmp_path / f"c{scale}", backbone, _dm(tiny_root), splits=["val"], progress=False)
         sample = _dm(tiny_root).split_data("val").samples[0]
-        got = cache.FeatureCache(folder).split("val").item(sample.image_path.name)["features"]
+        got = features.FeatureCache(folder).split("val").item(sample.image_path.name)["features"]
         with torch.no_grad():
             want = backbone([cache_image(tiny_root, sample)])
         torch.testing.assert_close(got["global_features"], want.global_features[0], rtol=1e-3, atol=0)
         torch.testing.assert_close(got["object_features"], want.object_features[0], rtol=1e-3, atol=0)
     backbone.scale = float("nan")
-    with pytest.raises(cache.CacheError, match="non-finite"):
+    with pytest.raises(features.CacheError, match="non-finite"):
         cache.build(tmp_path / "nan", backbone, _dm(tiny_root), splits=["val"], progress=False)
 
 
@@ -123,30 +126,30 @@ def cache_image(root, sample) -> torch.Tensor:
 def test_another_key_is_refused(tiny_root, tmp_path):
     folder = cache.build(tmp_path / "c", CountingBackbone(max_objects=3), _dm(tiny_root), splits=["val"], progress=False)
     other = CountingBackbone(max_objects=4)
-    with pytest.raises(cache.CacheError, match=r"another key.*max_objects: cache 3, config 4"):
+    with pytest.raises(features.CacheError, match=r"another key.*max_objects: cache 3, config 4"):
         cache.build(folder, other, _dm(tiny_root), splits=["val"], progress=False)
-    with pytest.raises(cache.CacheError, match=r"another backbone.*max_objects"):
-        cache.FeatureCache(folder).check_backbone(other)
-    with pytest.raises(cache.CacheError, match=r"random_seed: cache 0, config 1"):
-        cache.FeatureCache(folder).check_backbone(CountingBackbone(seed=1))
-    with pytest.raises(cache.CacheError, match="image size"):
+    with pytest.raises(features.CacheError, match=r"another backbone.*max_objects"):
+        features.FeatureCache(folder).check_backbone(other)
+    with pytest.raises(features.CacheError, match=r"random_seed: cache 0, config 1"):
+        features.FeatureCache(folder).check_backbone(CountingBackbone(seed=1))
+    with pytest.raises(features.CacheError, match="image size"):
         _dm(tiny_root, features=str(folder), image_size=(32, 56))
-    with pytest.raises(cache.CacheError, match="no test split"):
+    with pytest.raises(features.CacheError, match="no test split"):
         _dm(tiny_root, features=str(folder)).setup("test")
-    cache.FeatureCache(folder).check_backbone(CountingBackbone(max_objects=3))  # the same key is accepted
+    features.FeatureCache(folder).check_backbone(CountingBackbone(max_objects=3))  # the same key is accepted
     # --overwrite replaces it
     cache.build(folder, other, _dm(tiny_root), splits=["val"], overwrite=True, progress=False)
-    cache.FeatureCache(folder).check_backbone(other)
+    features.FeatureCache(folder).check_backbone(other)
 
 
 def test_a_weights_file_is_keyed_by_its_content(tmp_path):
     a, b = tmp_path / "a.pt", tmp_path / "b.pt"
     a.write_bytes(b"one")
     b.write_bytes(b"two")
-    key_a = cache.backbone_key(CountingBackbone(weights=str(a)))
-    assert key_a["weights"]["sha256"] != cache.backbone_key(CountingBackbone(weights=str(b)))["weights"]["sha256"]
+    key_a = features.backbone_key(CountingBackbone(weights=str(a)))
+    assert key_a["weights"]["sha256"] != features.backbone_key(CountingBackbone(weights=str(b)))["weights"]["sha256"]
     assert "random_seed" not in key_a["weights"]  # the seed does not matter once weights are loaded
-    assert cache.backbone_key(CountingBackbone(weights=str(a), seed=5)) == key_a
+    assert features.backbone_key(CountingBackbone(weights=str(a), seed=5)) == key_a
 
 
 def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):
@@ -157,7 +160,7 @@ def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):
         cache.build(folder, interrupted, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
     done = sorted(p.name for p in (folder / "val").iterdir() if p.is_dir())
     assert done == ["shard-00000", "shard-00001"]  # whole shards only, no partial one
-    with pytest.raises(cache.CacheError, match="1 shard"):  # training refuses the incomplete split
+    with pytest.raises(features.CacheError, match="1 shard"):  # training refuses the incomplete split
         _dm(tiny_root, features=str(folder)).setup("validate")
 
     backbone = CountingBackbone()
@@ -179,7 +182,7 @@ def test_truncated_or_corrupt_shards_are_rebuilt(tiny_root, tmp_path):
     before = _arrays(folder)
     truncated = folder / "val" / "shard-00001" / "objects.npy"
     truncated.write_bytes(truncated.read_bytes()[:-40])
-    with pytest.raises(cache.CacheError, match="shard-00001: objects.npy is .* bytes"):
+    with pytest.raises(features.CacheError, match="shard-00001: objects.npy is .* bytes"):
         _dm(tiny_root, features=str(folder)).setup("validate")
     corrupt = folder / "val" / "shard-00002" / "global.npy"
     data = bytearray(corrupt.read_bytes())
@@ -197,13 +200,31 @@ def test_truncated_or_corrupt_shards_are_rebuilt(tiny_root, tmp_path):
     assert len(list(dm.val_dataloader())) == 3
 
 
-def test_cached_split_keeps_few_maps_open(tiny_root, tmp_path, monkeypatch):
-    monkeypatch.setattr(cache, "_OPEN_SHARDS", 2)
+def test_every_shard_is_opened_once_per_process(tiny_root, tmp_path, monkeypatch):
     folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=1, progress=False)
-    split = cache.FeatureCache(folder).split("val")
-    for name in split.index:
-        split.item(name)
-    assert len(split._open) == 2
+    opened = []
+    real = features._Shard.__init__
+    monkeypatch.setattr(features._Shard, "__init__", lambda self, path: (opened.append(path.name), real(self, path))[1])
+    split = features.FeatureCache(folder).split("val")
+    names = list(split.index)
+    for epoch in range(3):  # shuffled reads, epoch after epoch
+        for name in np.random.default_rng(epoch).permutation(names):
+            split.item(name)
+    assert sorted(opened) == [f"shard-{i:05d}" for i in range(len(names))]
+
+
+def test_opening_every_shard_raises_the_open_file_limit(monkeypatch):
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    in_use = len(os.listdir("/proc/self/fd"))
+    try:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (in_use + 300, hard))
+        features._allow_open_files(1000)
+        assert resource.getrlimit(resource.RLIMIT_NOFILE)[0] >= in_use + 1000
+        if hard != resource.RLIM_INFINITY:
+            with pytest.raises(features.CacheError, match=f"at most {hard} files.*--shard-size"):
+                features._allow_open_files(hard + 1)
+    finally:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
 
 
 def test_features_refuse_augmentation(tiny_root, tmp_path):
@@ -241,7 +262,7 @@ def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_
     held = FileLock(cache.lock_path(folder))
     held.acquire()
     folder.mkdir()
-    cache._write_json(folder / cache.KEY_FILE, {"key": cache.cache_key(CountingBackbone(), None), "command": None})
+    cache._write_json(folder / features.KEY_FILE, {"key": features.cache_key(CountingBackbone(), None), "command": None})
     live = folder / "val" / ".shard-00000.tmp-424242"
     live.mkdir(parents=True)
     (live / "global.npy").write_bytes(b"half written")
@@ -263,11 +284,11 @@ def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_
         time.sleep(0.05)
     assert f"waiting for the build of {folder}" in said and str(cache.lock_path(folder)) in said
     time.sleep(0.5)
-    assert thread.is_alive() and live.is_dir() and not (folder / "val" / cache.PLAN_FILE).exists()  # it waits, touching nothing
+    assert thread.is_alive() and live.is_dir() and not (folder / "val" / features.PLAN_FILE).exists()  # it waits, touching nothing
     held.release()  # the first builder is gone: its leftovers are stale now
     thread.join(60)
     assert not thread.is_alive() and not errors
-    assert len(cache.FeatureCache(folder).split("val")) == len(_dm(tiny_root).split_data("val").samples)
+    assert len(features.FeatureCache(folder).split("val")) == len(_dm(tiny_root).split_data("val").samples)
     assert not live.exists()
 
 

@@ -15,6 +15,7 @@ import torch
 from conftest import CONFIGS, TINY_DATA, synthetic_root
 
 from oia_lightning import cache, tracking
+from oia_lightning.data import features
 from oia_lightning.cli import cli_main
 
 pytestmark = pytest.mark.slow  # a few minutes: every command starts three Python processes
@@ -76,7 +77,7 @@ def ddp_args(odd_root, mlflow_store, tmp_path_factory) -> list[str]:
     finally:
         os.chdir(cwd)
     # The features follow the image: two val images' global maps differ well beyond float16's precision.
-    split = cache.FeatureCache(folder).split("val")
+    split = features.FeatureCache(folder).split("val")
     assert len(split) == 7
     a, b = (split.item(name)["features"]["global_features"].float() for name in list(split.index)[:2])
     assert (a - b).abs().max() > 0.05 * a.abs().max()

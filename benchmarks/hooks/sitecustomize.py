@@ -26,9 +26,9 @@ if _OUT:
             return
         key = getattr(module, "_bench_cache_key", None)
         if key is None:
-            from oia_lightning import cache
+            from oia_lightning.data import features
 
-            key = module._bench_cache_key = cache.key_digest(cache.backbone_key(module))[:12]
+            key = module._bench_cache_key = features.key_digest(features.backbone_key(module))[:12]
         _images[key] = _images.get(key, 0) + len(args[0])
 
     torch.nn.modules.module.register_module_forward_pre_hook(_count)

@@ -6,7 +6,8 @@
 The same config (and command-line overrides) that trains builds the cache. Per image it holds
 what the trainable part needs, the :class:`~oia_lightning.models.backbones.BackboneOutput`:
 the global feature map and the N detected objects' ROI features (float16 by default), boxes,
-scores and classes. Reads are memory-mapped, so memory does not grow with the dataset.
+scores and classes. Reads are memory-mapped, so memory does not grow with the dataset. This module
+builds a cache; :mod:`oia_lightning.data.features` reads it.
 
 Layout of a cache folder::
 
@@ -41,151 +42,39 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
-import inspect
 import json
 import math
 import os
 import shutil
 import socket
 import sys
-from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from oia_lightning.data.bdd_oia import SPLITS, DatasetError, Sample
-from oia_lightning.models.backbones import BackboneOutput, _is_path, file_sha256
+from oia_lightning.data.bdd_oia import SPLITS, Sample
+from oia_lightning.data.features import (
+    DTYPES,
+    KEY_FILE,
+    MANIFEST_FILE,
+    PLAN_FILE,
+    CacheError,
+    cache_key,
+    check_shard,
+    describe_difference,
+    key_digest,
+    shard_dir,
+    split_dir,
+)
+from oia_lightning.models.backbones import BackboneOutput, file_sha256
 
-FORMAT_VERSION = 1
-DTYPES = ("float16", "float32")
 DEFAULT_SHARD_SIZE = 32
 DEFAULT_ROOT = Path("data") / "cache"
-KEY_FILE = "key.json"
-PLAN_FILE = "plan.json"
-MANIFEST_FILE = "manifest.json"
-ARRAYS = ("global", "objects", "boxes", "scores", "classes", "offsets")
-# Open shards kept per process: each holds a few memory maps (and their file descriptors).
-_OPEN_SHARDS = 16
-
-
-class CacheError(DatasetError):
-    """A feature cache is missing, incomplete, or was built from something else; the message says what to do."""
-
-
-# ------------------------------------------------------------------------------- the key
-def _plain(value: Any) -> Any:
-    """JSON's view of a value (tuples become lists), so a stored key compares equal to a fresh one."""
-    return json.loads(json.dumps(value))
-
-
-def backbone_key(backbone: nn.Module) -> dict:
-    """What about ``backbone`` decides its outputs: class, settings and weights.
-
-    Settings are the constructor's arguments as the built module holds them (``name`` or
-    ``_name``). Weights: ``{"sha256": ...}`` of a weights file, ``{"torchvision": ...}`` for a
-    torchvision weights name, ``{"random_seed": ...}`` for a random backbone.
-
-    Raises:
-        CacheError: the backbone trains (its outputs change as it learns), or a setting
-            cannot be read from it.
-    """
-    cls = type(backbone)
-    name = f"{cls.__module__}.{cls.__qualname__}"
-    if not getattr(backbone, "frozen", False):
-        raise CacheError(f"{cls.__name__} is not frozen (it trains with the model): its outputs cannot be cached.")
-    settings = {}
-    for arg, param in inspect.signature(cls.__init__).parameters.items():
-        if arg in ("self", "weights", "seed") or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
-            continue
-        for attr in (arg, f"_{arg}"):
-            if hasattr(backbone, attr):
-                settings[arg] = _plain(getattr(backbone, attr))
-                break
-        else:
-            raise CacheError(f"Cannot key a feature cache on {cls.__name__}: the built module does not hold its `{arg}`.")
-    weights = getattr(backbone, "weights", None)
-    if weights is None:
-        source: dict[str, Any] = {"random_seed": getattr(backbone, "seed", None)}
-    elif _is_path(weights):
-        source = {"file": Path(weights).name, "sha256": file_sha256(weights)}
-    else:
-        import torchvision
-
-        source = {"torchvision": str(torchvision.models.get_model_weights(backbone.architecture)[weights])}
-    key = {"class": name, "settings": settings, "weights": source}
-    digest = getattr(backbone, "labels_digest", lambda: None)()
-    if digest is not None:  # oracle objects: the boxes come from these label files
-        key["object_labels_sha256"] = digest
-    return key
-
-
-def cache_key(backbone: nn.Module, image_size: Sequence[int] | None, dtype: str = "float16") -> dict:
-    """The key of the cache ``backbone`` makes of images resized to ``image_size`` (None: native)."""
-    if dtype not in DTYPES:
-        raise CacheError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
-    return {
-        "format": FORMAT_VERSION,
-        "backbone": backbone_key(backbone),
-        "image_size": _plain(list(image_size)) if image_size is not None else None,
-        "dtype": dtype,
-    }
-
-
-def key_digest(key: dict) -> str:
-    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
-
-
-def describe_difference(stored: Any, current: Any, prefix: str = "") -> list[str]:
-    """The leaves where two keys differ, as ``path: cache X, config Y``."""
-    if isinstance(stored, dict) and isinstance(current, dict):
-        out = []
-        for k in sorted(set(stored) | set(current), key=str):
-            out += describe_difference(stored.get(k), current.get(k), f"{prefix}{k}.")
-        return out
-    if stored != current:
-        return [f"{prefix.rstrip('.')}: cache {stored!r}, config {current!r}"]
-    return []
-
 
 # ---------------------------------------------------------------------------- the shards
-def _split_dir(folder: Path, split: str) -> Path:
-    return folder / split
-
-
-def _shard_dir(folder: Path, split: str, index: int) -> Path:
-    return _split_dir(folder, split) / f"shard-{index:05d}"
-
-
-def _sha256(path: Path) -> str:
-    return file_sha256(path)
-
-
-def _check_shard(path: Path, names: list[str], full: bool) -> str | None:
-    """Why the shard at ``path`` cannot be used (``None``: it can). ``full`` also checks sha256."""
-    if not path.is_dir():
-        return "missing"
-    try:
-        manifest = json.loads((path / MANIFEST_FILE).read_text())
-    except (OSError, ValueError):
-        return "no readable manifest"
-    if manifest.get("file_names") != names:
-        return "holds other images than the plan"
-    for name, info in manifest["arrays"].items():
-        file = path / f"{name}.npy"
-        if not file.is_file():
-            return f"{file.name} missing"
-        size = file.stat().st_size
-        if size != info["bytes"]:
-            return f"{file.name} is {size} bytes, {info['bytes']} expected (truncated?)"
-        if full and _sha256(file) != info["sha256"]:
-            return f"{file.name} does not match its checksum (corrupt)"
-    return None
-
-
 def _encode(array: np.ndarray, dtype: str, where: Path) -> tuple[np.ndarray, int]:
     """``array`` in ``dtype``, and the power of two it was divided by first (0 unless needed).
 
@@ -238,7 +127,7 @@ def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
     for name, array in arrays.items():
         file = tmp / f"{name}.npy"
         np.save(file, array)
-        info[name] = {"shape": list(array.shape), "dtype": str(array.dtype), "bytes": file.stat().st_size, "sha256": _sha256(file)}
+        info[name] = {"shape": list(array.shape), "dtype": str(array.dtype), "bytes": file.stat().st_size, "sha256": file_sha256(file)}
         if exponents.get(name):
             info[name]["exponent"] = exponents[name]  # stored values are value / 2**exponent
     manifest = {"file_names": [r["file_name"] for r in records], "orig_sizes": [r["orig_size"] for r in records], "arrays": info}
@@ -251,181 +140,6 @@ def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
         shutil.rmtree(path)
     os.replace(tmp, path)
     _fsync(path.parent)
-
-
-class _Shard:
-    """One shard's arrays, memory-mapped read-only."""
-
-    def __init__(self, path: Path) -> None:
-        manifest = json.loads((path / MANIFEST_FILE).read_text())
-        self.orig_sizes = manifest["orig_sizes"]
-        self.arrays = {name: np.load(path / f"{name}.npy", mmap_mode="r") for name in manifest["arrays"]}
-        self.exponents = {name: info.get("exponent", 0) for name, info in manifest["arrays"].items()}
-        self.offsets = np.asarray(self.arrays["offsets"])
-
-    def _read(self, name: str, index) -> Tensor:
-        t = torch.from_numpy(np.array(self.arrays[name][index]))  # a copy: the map stays untouched
-        k = self.exponents[name]
-        return t.float() * 2.0**k if k else t
-
-    def item(self, row: int) -> dict[str, Tensor]:
-        a, b = int(self.offsets[row]), int(self.offsets[row + 1])
-        out = {
-            "global_features": self._read("global", row),
-            "boxes": self._read("boxes", slice(a, b)),
-            "scores": self._read("scores", slice(a, b)),
-            "classes": self._read("classes", slice(a, b)),
-        }
-        if "objects" in self.arrays:
-            out["object_features"] = self._read("objects", slice(a, b))
-        return out
-
-
-class CachedSplit:
-    """The cached backbone outputs of one split, looked up by image file name.
-
-    Opening checks that every shard of the plan is there at its recorded size. Shards are
-    memory-mapped when first read; at most a few are kept open per process.
-    """
-
-    def __init__(self, folder: Path, split: str, image_size: Sequence[int] | None = None) -> None:
-        self.folder = folder
-        self.split = split
-        # The cached images' size (the boxes' frame): the key's image_size, or else each original size.
-        self.image_size = None if image_size is None else torch.tensor(list(image_size), dtype=torch.long)
-        plan_path = _split_dir(folder, split) / PLAN_FILE
-        if not plan_path.is_file():
-            raise CacheError(
-                f"Feature cache {folder} has no {split} split. Build it with "
-                f"`oia cache --config FILE --out {folder} --splits {split}` (the config that trains)."
-            )
-        plan = json.loads(plan_path.read_text())
-        self.shard_size = plan["shard_size"]
-        self.sizes = {e["file_name"]: e["bytes"] for e in plan["images"]}
-        names = [e["file_name"] for e in plan["images"]]
-        self.index = {name: i for i, name in enumerate(names)}
-        bad = []
-        for s in range(math.ceil(len(names) / self.shard_size)):
-            why = _check_shard(_shard_dir(folder, split, s), names[s * self.shard_size : (s + 1) * self.shard_size], full=False)
-            if why is not None:
-                bad.append(f"shard-{s:05d}: {why}")
-        if bad:
-            shown = "; ".join(bad[:3]) + (f"; and {len(bad) - 3} more" if len(bad) > 3 else "")
-            raise CacheError(
-                f"Feature cache {folder}, {split} split: {len(bad)} shard(s) unusable ({shown}). Run `oia cache` "
-                f"with the same config and --out {folder} to finish or repair it."
-            )
-        self._open: OrderedDict[int, _Shard] = OrderedDict()
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def __contains__(self, file_name: str) -> bool:
-        return file_name in self.index
-
-    def check_samples(self, samples: Sequence[Sample]) -> None:
-        """Every sample must be cached, from an image file of the same byte size."""
-        missing = [s.file_name for s in samples if s.image_path.name not in self.index]
-        changed = [s.file_name for s in samples if s.image_path.name in self.index and self._changed(s)]
-        if missing or changed:
-            what = []
-            if missing:
-                what.append(f"{len(missing)} image(s) not cached (e.g. {missing[0]})")
-            if changed:
-                what.append(f"{len(changed)} image file(s) changed since caching (e.g. {changed[0]})")
-            raise CacheError(
-                f"Feature cache {self.folder}, {self.split} split: {' and '.join(what)}. Rebuild it with "
-                f"`oia cache --config FILE --out {self.folder} --overwrite`, or point data.features at the cache of this data."
-            )
-
-    def _changed(self, sample: Sample) -> bool:
-        try:
-            return sample.image_path.stat().st_size != self.sizes[sample.image_path.name]
-        except OSError:
-            return False  # the image is not needed: its features are cached
-
-    def _shard(self, index: int) -> _Shard:
-        shard = self._open.get(index)
-        if shard is None:
-            shard = self._open[index] = _Shard(_shard_dir(self.folder, self.split, index))
-            if len(self._open) > _OPEN_SHARDS:
-                self._open.popitem(last=False)
-        else:
-            self._open.move_to_end(index)
-        return shard
-
-    def item(self, file_name: str) -> dict[str, Any]:
-        """``{"features": {...}, "file_name", "orig_size"}`` for one image (tensors copied out of the maps)."""
-        i = self.index[file_name]
-        shard, row = self._shard(i // self.shard_size), i % self.shard_size
-        orig_size = torch.tensor(shard.orig_sizes[row], dtype=torch.long)
-        features = shard.item(row)
-        features["image_size"] = orig_size if self.image_size is None else self.image_size
-        return {"features": features, "file_name": file_name, "orig_size": orig_size}
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_open"] = OrderedDict()  # memory maps are reopened in each DataLoader worker
-        return state
-
-
-def collate_features(items: list[dict[str, Tensor]]) -> BackboneOutput:
-    """Cached items (``CachedSplit.item(...)["features"]``) -> a batch's BackboneOutput (as stored:
-    float16, or float32 for a float32 cache or a rescaled shard)."""
-    has_objects = "object_features" in items[0]
-    dtypes = {it["global_features"].dtype for it in items}
-    dtype = dtypes.pop() if len(dtypes) == 1 else torch.float32
-    return BackboneOutput(
-        global_features=torch.stack([it["global_features"].to(dtype) for it in items]),
-        object_features=[it["object_features"] for it in items] if has_objects else [],
-        boxes=[it["boxes"] for it in items] if has_objects else [],
-        scores=[it["scores"] for it in items] if has_objects else [],
-        classes=[it["classes"] for it in items] if has_objects else [],
-        image_sizes=torch.stack([it["image_size"] for it in items]) if "image_size" in items[0] else None,
-    )
-
-
-class FeatureCache:
-    """A cache folder, for reading: its key and its splits."""
-
-    def __init__(self, folder: str | os.PathLike[str]) -> None:
-        self.folder = Path(folder).expanduser()
-        key_path = self.folder / KEY_FILE
-        if not key_path.is_file():
-            raise CacheError(
-                f"{self.folder} is not a feature cache (no {KEY_FILE}). Build one with "
-                f"`oia cache --config FILE --out {self.folder}`."
-            )
-        stored = json.loads(key_path.read_text())
-        self.key: dict = stored["key"]
-        self.command: str | None = stored.get("command")
-        if self.key.get("format") != FORMAT_VERSION:
-            raise CacheError(f"Feature cache {self.folder} has format {self.key.get('format')}; this version reads {FORMAT_VERSION}: rebuild it.")
-        self._splits: dict[str, CachedSplit] = {}
-
-    def split(self, name: str) -> CachedSplit:
-        if name not in self._splits:
-            self._splits[name] = CachedSplit(self.folder, name, self.key["image_size"])
-        return self._splits[name]
-
-    def _refuse(self, what: str, diffs: list[str]) -> None:
-        built = f" It was built with: {self.command}." if self.command else ""
-        raise CacheError(
-            f"Feature cache {self.folder} was built with another {what} ({'; '.join(diffs)}).{built} "
-            f"Build the cache of this config with `oia cache --config FILE` (it prints the folder), "
-            f"or point data.features at the matching cache."
-        )
-
-    def check_image_size(self, image_size: Sequence[int] | None) -> None:
-        current = _plain(list(image_size)) if image_size is not None else None
-        if current != self.key["image_size"]:
-            self._refuse("image size", [f"image_size: cache {self.key['image_size']}, config {current}"])
-
-    def check_backbone(self, backbone: nn.Module) -> None:
-        """Refuse the cache unless ``backbone`` would produce its content."""
-        diffs = describe_difference(self.key["backbone"], backbone_key(backbone), "backbone.")
-        if diffs:
-            self._refuse("backbone", diffs)
 
 
 # --------------------------------------------------------------------------------- build
@@ -553,8 +267,8 @@ def _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, 
             raise CacheError(f"Unknown split {split!r}: expected some of {', '.join(SPLITS)}")
         samples = datamodule.split_data(split).samples
         images = [{"file_name": s.image_path.name, "bytes": s.image_path.stat().st_size} for s in samples]
-        split_dir = _split_dir(folder, split)
-        plan_path = split_dir / PLAN_FILE
+        split_folder = split_dir(folder, split)
+        plan_path = split_folder / PLAN_FILE
         if plan_path.is_file():
             plan = json.loads(plan_path.read_text())
             if plan["images"] != images:
@@ -563,22 +277,22 @@ def _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, 
                         f"{folder}, {split} split: cached from other images than {datamodule.root} holds now. "
                         f"Use another --out, or --overwrite to rebuild it."
                     )
-                shutil.rmtree(split_dir)
+                shutil.rmtree(split_folder)
                 plan = None
         else:
             plan = None
         if plan is None:
-            split_dir.mkdir(parents=True, exist_ok=True)
+            split_folder.mkdir(parents=True, exist_ok=True)
             plan = {"shard_size": shard_size, "images": images}
             _write_json(plan_path, plan)
         size = plan["shard_size"]
-        for stale in split_dir.glob(".shard-*.tmp-*"):  # left by an interrupted build (the lock is ours)
+        for stale in split_folder.glob(".shard-*.tmp-*"):  # left by an interrupted build (the lock is ours)
             shutil.rmtree(stale, ignore_errors=True)
 
         todo: list[tuple[int, list[Sample]]] = []
         for s in range(math.ceil(len(samples) / size)):
             part = samples[s * size : (s + 1) * size]
-            why = _check_shard(_shard_dir(folder, split, s), [p.image_path.name for p in part], full=verify)
+            why = check_shard(shard_dir(folder, split, s), [p.image_path.name for p in part], full=verify)
             if why is not None:
                 if why != "missing":
                     print(f"cache: {split} shard-{s:05d} {why}; rebuilding it", file=sys.stderr)
@@ -605,7 +319,7 @@ def _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, 
                 bar.update(len(batch["file_name"]))
                 while shard_index is not None and len(buffer) >= len(shard_samples):
                     n = len(shard_samples)
-                    _write_shard(_shard_dir(folder, split, shard_index), buffer[:n], dtype)
+                    _write_shard(shard_dir(folder, split, shard_index), buffer[:n], dtype)
                     buffer = buffer[n:]
                     shard_index, shard_samples = next(pending, (None, None))
         bar.close()

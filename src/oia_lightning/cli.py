@@ -34,7 +34,7 @@ from oia_lightning import tracking
 from oia_lightning.callbacks import PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
-from oia_lightning.models.backbones import WeightsError
+from oia_lightning.models.backbones import UncacheableBackbone, WeightsError
 from oia_lightning.models.oia_module import DETECTOR_KEY, DetectorMismatchError, NonFiniteLossError, OIAModule
 
 BASE_KEY = "base"
@@ -379,7 +379,7 @@ def cli_main(
     )
 
 
-_KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, NonFiniteLossError, DetectorMismatchError)
+_KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, UncacheableBackbone, NonFiniteLossError, DetectorMismatchError)
 
 # `oia <group> ...` commands beside the Lightning subcommands; each module has `main(argv) -> int`.
 _COMMAND_GROUPS = {

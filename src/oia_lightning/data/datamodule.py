@@ -45,7 +45,7 @@ from oia_lightning.data.bdd_oia import (
     no_label_files_message,
     read_split,
 )
-from oia_lightning.cache import CachedSplit, FeatureCache, collate_features
+from oia_lightning.data.features import CachedSplit, FeatureCache, ResidentLoader, ResidentSplit, collate_features
 from oia_lightning.data.transforms import (
     AugmentConfig,
     OIATransform,
@@ -272,10 +272,17 @@ class SplitLoaders:
             sampler=sampler,
             num_workers=workers,
             collate_fn=self.collate_fn,
-            pin_memory=self.hparams.pin_memory,
+            pin_memory=self._pin_memory(),
             worker_init_fn=seed_worker,
             persistent_workers=workers > 0,
         )
+
+    def _pin_memory(self) -> bool:
+        """``pin_memory`` as given, or (None) whether batches go to a GPU."""
+        if self.hparams.pin_memory is not None:
+            return self.hparams.pin_memory
+        trainer = getattr(self, "trainer", None)
+        return trainer is not None and trainer.strategy.root_device.type == "cuda"
 
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
@@ -304,10 +311,15 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             instead of dropping those records.
         predict_split: the split served by ``predict_dataloader`` when ``images`` is not given.
         images: a folder of unlabelled images (any size) to predict on instead of a split.
-        pin_memory: pin batches in page-locked memory (for faster copies to a GPU).
+        pin_memory: pin batches in page-locked memory (for faster copies to a GPU); None (the
+            default): when the trainer runs on a GPU.
         features: a feature cache folder (``oia cache``) to serve the splits from instead of
             the frames; it must hold every sample, at this ``image_size``, from the model's
             backbone (checked). Augmentations and ``hflip`` act on frames, so they are refused.
+        features_device: with ``features``, hold each split's cached features whole on this
+            device (``cuda``: the trainer's GPU; ``cpu``) and serve shuffled batches by index there,
+            without worker processes; refused, with the sizes, when a split does not fit. None
+            (the default): read them from the memory-mapped cache.
         single_action_labels: a JSON file ``{file_name: action}`` of one action per frame (the
             paper's Table 6; see :func:`read_single_actions`); batches then carry ``single_action``
             (-1 for a frame the file does not name). Without it, a softmax action head derives the
@@ -326,9 +338,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         strict: bool = False,
         predict_split: str = "test",
         images: str | None = None,
-        pin_memory: bool = False,
+        pin_memory: bool | None = None,
         single_action_labels: str | None = None,
         features: str | None = None,
+        features_device: str | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)  # logged as flat `data.*` params by the tracking callback
@@ -345,7 +358,12 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         self._single_actions = None if single_action_labels is None else read_single_actions(single_action_labels)
         if features is not None and (augment or hflip > 0):
             raise ValueError("data.features serves cached features of unaugmented frames: set augment: null and hflip: 0")
+        if features_device is not None and features is None:
+            raise ValueError("data.features_device holds a feature cache in memory: set data.features to the cache folder too")
+        if features_device is not None and torch.device(features_device).type not in ("cuda", "cpu"):
+            raise ValueError(f"data.features_device must be cuda or cpu, got {features_device!r}")
         self.feature_cache = FeatureCache(features) if features is not None else None
+        self._resident: dict[str, ResidentSplit] = {}
         if self.feature_cache is not None:
             self.feature_cache.check_image_size(image_size)
 
@@ -415,10 +433,19 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             check_readable(batch, self.root)
         return batch
 
-    def val_dataloader(self) -> DataLoader:
+    def train_dataloader(self) -> DataLoader | ResidentLoader:
+        if self.hparams.features_device is not None:
+            return self._resident_loader("train", shuffle=True)
+        return super().train_dataloader()
+
+    def val_dataloader(self) -> DataLoader | ResidentLoader:
+        if self.hparams.features_device is not None:
+            return self._resident_loader("val")
         return self._loader("val", sampler=self._eval_sampler("val"))
 
-    def test_dataloader(self) -> DataLoader:
+    def test_dataloader(self) -> DataLoader | ResidentLoader:
+        if self.hparams.features_device is not None:
+            return self._resident_loader("test")
         return self._loader("test", sampler=self._eval_sampler("test"))
 
     def split_loader(self, split: str) -> DataLoader:
@@ -432,3 +459,26 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         if trainer is None or trainer.world_size == 1:
             return None
         return EvalShardSampler(self.dataset(split), trainer.world_size, trainer.global_rank)
+
+    def resident_split(self, split: str) -> ResidentSplit:
+        """``split``'s cached features held on ``features_device`` (loaded once, size reported)."""
+        if split not in self._resident:
+            device = torch.device(self.hparams.features_device)
+            trainer = getattr(self, "trainer", None)
+            if device.type == "cuda" and device.index is None and trainer is not None and trainer.strategy.root_device.type == "cuda":
+                device = trainer.strategy.root_device  # this rank's GPU
+            if device.type == "cuda" and not torch.cuda.is_available():
+                raise DatasetError("data.features_device: cuda, but no GPU is available: use cpu, or leave it unset")
+            cached = self.feature_cache.split(split)
+            samples = self.split_data(split).samples
+            cached.check_samples(samples)
+            self._resident[split] = resident = ResidentSplit(cached, samples, device, self._single_actions)
+            rank_zero_info(f"Feature cache, {split} split: {len(resident)} images held on {device} ({resident.nbytes / 1e9:.2f} GB)")
+        return self._resident[split]
+
+    def _resident_loader(self, split: str, shuffle: bool = False) -> ResidentLoader:
+        trainer = getattr(self, "trainer", None)
+        world, rank = (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
+        seed = int(os.environ.get("PL_GLOBAL_SEED", 0))
+        epoch = (lambda: trainer.current_epoch) if trainer is not None else None
+        return ResidentLoader(self.resident_split(split), self.hparams.batch_size, shuffle, seed, rank, world, epoch)

@@ -19,6 +19,8 @@ paper's image-only baseline (no objects).
 from __future__ import annotations
 
 import hashlib
+import inspect
+import json
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -48,6 +50,13 @@ class WeightsError(RuntimeError):
     """Weights could not be had or do not fit the architecture; the message says what to do."""
 
 
+class UncacheableBackbone(ValueError):
+    """A backbone whose outputs cannot be keyed (it trains, or does not hold its settings)."""
+
+
+_OBJECT_FIELDS = ("object_features", "boxes", "scores", "classes")
+
+
 @dataclass
 class BackboneOutput:
     global_features: Tensor
@@ -56,10 +65,42 @@ class BackboneOutput:
     scores: list[Tensor] = field(default_factory=list)
     classes: list[Tensor] = field(default_factory=list)
     image_sizes: Tensor | None = None
+    # Set by :meth:`packed`: each object field as one tensor, the lists being views of it.
+    flat: dict[str, Tensor] | None = field(default=None, repr=False, compare=False)
 
     @property
     def num_objects(self) -> list[int]:
         return [len(b) for b in self.boxes]
+
+    @classmethod
+    def packed(cls, global_features: Tensor, flat: dict[str, Tensor], counts: Sequence[int], image_sizes: Tensor | None = None) -> BackboneOutput:
+        """A batch whose per-image lists are views of one tensor per field (``flat[name]``: the
+        objects of image 0, then of image 1, ...; ``counts`` per image). It is moved, pinned and
+        cast one tensor per field rather than one per image."""
+        counts = list(counts)
+        lists = {name: list(torch.split(t, counts)) for name, t in flat.items()}
+        return cls(global_features, **lists, image_sizes=image_sizes, flat=flat)
+
+    def apply(self, fn, features_fn=None) -> BackboneOutput:
+        """``fn`` applied to every tensor (``features_fn``, when given, to the two feature fields
+        instead): one call per field when packed, else one per image."""
+        feat = features_fn or fn
+        sizes = None if self.image_sizes is None else fn(self.image_sizes)
+        if self.flat is not None:
+            flat = {k: (feat if k == "object_features" else fn)(v) for k, v in self.flat.items()}
+            return BackboneOutput.packed(feat(self.global_features), flat, self.num_objects, sizes)
+        lists = {k: [(feat if k == "object_features" else fn)(t) for t in getattr(self, k)] for k in _OBJECT_FIELDS}
+        return BackboneOutput(feat(self.global_features), **lists, image_sizes=sizes)
+
+    def to(self, device: torch.device | str, non_blocking: bool | None = None) -> BackboneOutput:
+        """On ``device``; copies from pinned memory do not block (Lightning moves a batch with this)."""
+        if non_blocking is None:
+            non_blocking = self.global_features.is_pinned()
+        return self.apply(lambda t: t.to(device, non_blocking=non_blocking))
+
+    def pin_memory(self) -> BackboneOutput:
+        """In page-locked memory (the DataLoader's ``pin_memory`` calls this in its pinning thread)."""
+        return self.apply(lambda t: t.pin_memory())
 
 
 def to_float_images(images: Tensor | list[Tensor]) -> list[Tensor]:
@@ -121,6 +162,50 @@ def set_anchor_sizes(detector: nn.Module, sizes: Sequence[int]) -> None:
 
 def _is_path(weights: str) -> bool:
     return bool(Path(weights).suffix) or Path(weights).exists() or "/" in weights
+
+
+def _plain(value: Any) -> Any:
+    """JSON's view of a value (tuples become lists), so a stored key compares equal to a fresh one."""
+    return json.loads(json.dumps(value))
+
+
+def backbone_key(backbone: nn.Module) -> dict:
+    """What about ``backbone`` decides its outputs: class, settings and weights.
+
+    Settings are the constructor's arguments as the built module holds them (``name`` or
+    ``_name``). Weights: ``{"sha256": ...}`` of a weights file, ``{"torchvision": ...}`` for a
+    torchvision weights name, ``{"random_seed": ...}`` for a random backbone.
+
+    Raises:
+        UncacheableBackbone: the backbone trains (its outputs change as it learns), or a
+            setting cannot be read from it.
+    """
+    cls = type(backbone)
+    name = f"{cls.__module__}.{cls.__qualname__}"
+    if not getattr(backbone, "frozen", False):
+        raise UncacheableBackbone(f"{cls.__name__} is not frozen (it trains with the model): its outputs cannot be cached.")
+    settings = {}
+    for arg, param in inspect.signature(cls.__init__).parameters.items():
+        if arg in ("self", "weights", "seed") or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
+            continue
+        for attr in (arg, f"_{arg}"):
+            if hasattr(backbone, attr):
+                settings[arg] = _plain(getattr(backbone, attr))
+                break
+        else:
+            raise UncacheableBackbone(f"Cannot key a feature cache on {cls.__name__}: the built module does not hold its `{arg}`.")
+    weights = getattr(backbone, "weights", None)
+    if weights is None:
+        source: dict[str, Any] = {"random_seed": getattr(backbone, "seed", None)}
+    elif _is_path(weights):
+        source = {"file": Path(weights).name, "sha256": file_sha256(weights)}
+    else:
+        source = {"torchvision": str(torchvision.models.get_model_weights(backbone.architecture)[weights])}
+    key = {"class": name, "settings": settings, "weights": source}
+    digest = getattr(backbone, "labels_digest", lambda: None)()
+    if digest is not None:  # oracle objects: the boxes come from these label files
+        key["object_labels_sha256"] = digest
+    return key
 
 
 def build_torchvision_model(

@@ -28,7 +28,7 @@ from torchmetrics import MeanMetric
 
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, predicted_labels
-from oia_lightning.models.backbones import BackboneOutput
+from oia_lightning.models.backbones import BackboneOutput, backbone_key
 from oia_lightning.models.heads import GlobalHead
 from oia_lightning.models.selectors import Selection
 
@@ -54,8 +54,6 @@ def detector_record(backbone: nn.Module) -> dict | None:
     """What identifies a frozen backbone's outputs, for a checkpoint: class, architecture and
     weights (``{"file", "sha256"}``, ``{"torchvision": name}`` or ``{"random_seed": seed}``).
     ``None`` for a backbone that trains with the model (its weights are in the checkpoint)."""
-    from oia_lightning.cache import backbone_key
-
     if not getattr(backbone, "frozen", False):
         return None
     key = backbone_key(backbone)
@@ -192,11 +190,8 @@ class OIAModule(LightningModule):
         """Backbone outputs for a batch: ``batch["features"]`` when the data module serves the
         feature cache (the frozen backbone does not run), else the backbone run on ``image``."""
         if "features" in batch:
-            f = batch["features"]  # stored in float16: compute in the model's own dtype
-            return BackboneOutput(
-                f.global_features.to(self.dtype), [o.to(self.dtype) for o in f.object_features], f.boxes, f.scores, f.classes,
-                f.image_sizes,
-            )
+            # Stored in float16: the feature maps in the model's own dtype (one cast per field when packed).
+            return batch["features"].apply(lambda t: t, features_fn=lambda t: t.to(self.dtype))
         return self.backbone(batch["image"], file_names=batch.get("file_name"))
 
     def setup(self, stage: str) -> None:

@@ -59,8 +59,9 @@ def pad_objects(objects: list[Tensor]) -> tuple[Tensor, Tensor]:
     One concatenation and one indexed write, whatever B. N_max is at least 1, so an all-empty
     batch still has a (masked) slot to index."""
     ref = objects[0]
-    counts = torch.tensor([len(o) for o in objects], device=ref.device)
-    n_max = max(int(counts.max()), 1)
+    lengths = [len(o) for o in objects]
+    counts = torch.tensor(lengths, device=ref.device)
+    n_max = max(max(lengths), 1)  # from the host's lengths: no wait for the device
     mask = torch.arange(n_max, device=ref.device)[None, :] < counts[:, None]
     padded = ref.new_zeros(len(objects), n_max, *ref.shape[1:])
     padded[mask] = torch.cat(objects) if len(objects) > 1 else ref

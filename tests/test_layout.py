@@ -1,0 +1,68 @@
+"""The package's imports form layers: no module imports one that (directly or not) imports it back,
+and the data and model layers never import a command."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import oia_lightning
+
+PACKAGE = Path(oia_lightning.__file__).parent
+# Modules that are commands (they parse arguments, start runs): nothing below them imports one.
+COMMANDS = {"cli", "cache", "ablations", "report", "demo", "data.commands", "detector.cli"}
+
+
+def _imports() -> dict[str, set[str]]:
+    """{module: package modules it imports anywhere in it (also inside functions)}."""
+    files = {".".join(f.relative_to(PACKAGE).with_suffix("").parts).removesuffix(".__init__"): f for f in PACKAGE.rglob("*.py")}
+    graph: dict[str, set[str]] = {m: set() for m in files}
+    for module, file in files.items():
+        for node in ast.walk(ast.parse(file.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("oia_lightning"):
+                base = node.module.removeprefix("oia_lightning").lstrip(".")
+                names = [base] + [f"{base}.{a.name}".lstrip(".") for a in node.names]
+            elif isinstance(node, ast.Import):
+                names = [a.name.removeprefix("oia_lightning").lstrip(".") for a in node.names if a.name.startswith("oia_lightning")]
+            else:
+                continue
+            graph[module] |= {n for n in names if n in files and n not in (module, "__init__", "")}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    state: dict[str, str] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(u: str) -> None:
+        state[u] = "open"
+        stack.append(u)
+        for v in sorted(graph[u]):
+            if state.get(v) == "open":
+                found.append(stack[stack.index(v) :] + [v])
+            elif v not in state:
+                visit(v)
+        stack.pop()
+        state[u] = "done"
+
+    for u in sorted(graph):
+        if u not in state:
+            visit(u)
+    return found
+
+
+def test_no_import_circles():
+    graph = _imports()
+    assert {"cache", "data.features", "runs", "report", "ablations"} <= set(graph)  # the scan sees the package
+    assert _cycles(graph) == []
+
+
+def test_data_and_models_never_import_a_command():
+    graph = _imports()
+    below = [m for m in graph if m.startswith(("data.", "models.")) and m not in COMMANDS]
+    assert {m: sorted(graph[m] & COMMANDS) for m in below if graph[m] & COMMANDS} == {}
+
+
+def test_the_finders_cycle_check_finds_a_circle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == [["a", "b", "c", "a"]]

@@ -9,7 +9,7 @@ from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, W
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
 from oia_lightning.models.oia_module import OIAModule
-from oia_lightning.models.selectors import AllObjectsPooled, LocalSelector, RandomSelector, TopKSelector
+from oia_lightning.models.selectors import AllObjectsPooled, BatchObjects, LocalSelector, RandomSelector, TopKSelector
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
 
@@ -37,14 +37,14 @@ def test_selector_shapes_with_few_or_no_objects(selector_cls, counts):
 
 
 class FixedScores(torch.nn.Module):
-    """A stand-in for a selector's ``score``: returns ``scores`` (one image) whatever it is given."""
+    """A stand-in for a selector's ``score``: returns ``scores`` (one per object row) whatever it is given."""
 
     def __init__(self, scores):
         super().__init__()
         self.scores = torch.nn.Parameter(torch.tensor(scores))
 
     def forward(self, objects, scene):
-        return self.scores[None] * 1.0
+        return self.scores * 1.0
 
 
 def _fix_scores(sel, scores) -> FixedScores:
@@ -66,7 +66,7 @@ def test_topk_gathers_the_best_and_weights_them_by_softmax():
     objects, scene = _constant_objects()
     # The score network sees each object beside the scene, divided by sqrt(C) = sqrt(3).
     by_hand = torch.cat([objects[0], scene.expand(4, -1, -1, -1)], dim=1) / math.sqrt(3)
-    torch.testing.assert_close(sel.score(objects[0][None], scene), sel.score_net(by_hand).view(1, 4))
+    torch.testing.assert_close(sel.score(BatchObjects.of(objects), scene), sel.score_net(by_hand).flatten())
     fixed = _fix_scores(sel, [0.1, 2.0, -1.0, 1.0])
     out = sel(objects, scene)
     assert out.indices.tolist() == [[1, 3]]  # the two best, best first
@@ -85,7 +85,7 @@ def test_local_selector_scores_the_objects_alone():
     assert sel.build(2, 1) == 3
     objects, scene = _constant_objects()
     by_hand = objects[0] / math.sqrt(2)  # no scene channel
-    torch.testing.assert_close(sel.score(objects[0][None], scene), sel.score_net(by_hand).view(1, 4))
+    torch.testing.assert_close(sel.score(BatchObjects.of(objects), scene), sel.score_net(by_hand).flatten())
     _fix_scores(sel, [0.0, 0.0, 5.0, 1.0])
     out = sel(objects, scene)
     assert out.indices[0, :2].tolist() == [2, 3] and out.features.shape == (1, 3, 3, 7, 7)
@@ -230,3 +230,15 @@ def test_frozen_backbone_left_out_of_checkpoint():
     model.on_save_checkpoint(ckpt)
     # A random detector cannot be rebuilt from a file, so it is kept.
     assert any(k.startswith("backbone.") for k in ckpt["state_dict"])
+
+
+def test_batch_objects_are_rows_image_after_image():
+    objects = [torch.full((2, 1), 1.0), torch.zeros(0, 1), torch.tensor([[3.0], [4.0], [5.0]]), torch.zeros(0, 1)]
+    rows = BatchObjects.of(objects)
+    assert rows.rows.flatten().tolist() == [1.0, 1.0, 3.0, 4.0, 5.0]
+    assert rows.starts.tolist() == [0, 2, 2, 5] and rows.image.tolist() == [0, 0, 2, 2, 2]
+    assert rows.mask.tolist() == [[True, True, False], [False] * 3, [True] * 3, [False] * 3]
+    picked = rows.gather(torch.tensor([[1, -1], [-1, -1], [2, 0], [-1, -1]]))
+    assert picked.squeeze(-1).tolist() == [[1.0, 0.0], [0.0, 0.0], [5.0, 3.0], [0.0, 0.0]]
+    assert rows.padded(torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])).tolist() == [[1, 2, 0], [0, 0, 0], [3, 4, 5], [0, 0, 0]]
+    assert BatchObjects.of([torch.zeros(0, 1)] * 2).gather(torch.tensor([[-1], [-1]])).shape == (2, 1, 1)

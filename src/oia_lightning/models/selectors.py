@@ -15,12 +15,13 @@ a :class:`Selection`:
 Inputs: ``objects`` a list of B tensors (N_i, C_o, 7, 7) (N_i may be 0), ``global_features``
 (B, C_g, 7, 7) or ``None``.
 
-The batch is processed as one padded (B, N_max, C_o, 7, 7) tensor with a mask: one call of the
-score network for every object of the batch, top-k over masked scores, index gathers; no Python
-loop over images. The score network's first convolution over ``cat(object, scene)`` is computed
-as a convolution of the object part plus one of the scene part (the same for all objects of an
-image), so the (N, C_o + C_g, 7, 7) tensor of every object is never built; only the k kept
-slots are.
+A batch's objects are processed as one tensor of rows (every image's objects, one after the
+other) with each image's first row and a (B, N_max) mask: one call of the score network over the
+real objects of the whole batch (no padding rows), top-k over the masked (B, N_max) scores, index
+gathers of the kept rows; no Python loop over images. The score network's first convolution over
+``cat(object, scene)`` is computed as a convolution of the object part plus one of the scene part
+(once per image, added to each of its rows), so the (N, C_o + C_g, 7, 7) tensor of every object is
+never built; only the k kept slots are.
 """
 
 from __future__ import annotations
@@ -77,14 +78,56 @@ def gather_slots(padded: Tensor, indices: Tensor) -> Tensor:
     return picked * keep
 
 
-def _slots(objects: Tensor, global_features: Tensor | None, indices: Tensor, weights: Tensor | None) -> Tensor:
-    """The kept object-scene tensors (B, k, C_o + C_g, 7, 7), zero in empty slots."""
-    slots = gather_slots(objects, indices)
+@dataclass
+class BatchObjects:
+    """A batch's objects as rows: ``rows`` (R, ...) holds image 0's objects, then image 1's, ...;
+    ``starts`` (B,) each image's first row, ``mask`` (B, N_max) its real object slots, ``image``
+    (R,) the image of each row."""
+
+    rows: Tensor
+    starts: Tensor
+    mask: Tensor
+    image: Tensor
+
+    @classmethod
+    def of(cls, objects: list[Tensor]) -> BatchObjects:
+        """From B tensors (N_i, ...). Shapes come from the host's lengths: nothing waits for the device."""
+        lengths = [len(o) for o in objects]
+        device = objects[0].device
+        counts = torch.tensor(lengths, device=device)
+        n_max = max(max(lengths), 1)  # an all-empty batch still has a (masked) slot to index
+        rows = torch.cat(objects) if len(objects) > 1 else objects[0]
+        image = torch.repeat_interleave(torch.arange(len(objects), device=device), counts, output_size=sum(lengths))
+        return cls(rows, torch.cumsum(counts, 0) - counts, torch.arange(n_max, device=device)[None, :] < counts[:, None], image)
+
+    def gather(self, indices: Tensor, zero_empty: bool = True) -> Tensor:
+        """The rows of (B, k) per-image indices (-1 = empty: zeros, or, with ``zero_empty=False``,
+        any row, for a caller that zeroes the slot itself) -> (B, k, ...)."""
+        b, k = indices.shape
+        if len(self.rows) == 0:
+            return self.rows.new_zeros(b, k, *self.rows.shape[1:])
+        # An empty slot reads some real row (the last one at most).
+        picked = self.rows[(self.starts[:, None] + indices.clamp(min=0)).clamp(max=len(self.rows) - 1)]
+        return picked * (indices >= 0).view(b, k, *([1] * (self.rows.dim() - 1))) if zero_empty else picked
+
+    def padded(self, values: Tensor) -> Tensor:
+        """(R,) per-row values -> (B, N_max), zero where there is no object."""
+        out = values.new_zeros(self.mask.shape)
+        out[self.mask] = values
+        return out
+
+
+def _slots(objects: BatchObjects, global_features: Tensor | None, indices: Tensor, weights: Tensor | None) -> Tensor:
+    """The kept object-scene tensors (B, k, C_o + C_g, 7, 7), zero in empty slots: each slot
+    times its selection weight (1 without), the whole object-scene tensor, in one product."""
+    slots = objects.gather(indices, zero_empty=False)
     if global_features is not None:
         scene = global_features.unsqueeze(1).expand(-1, indices.shape[1], -1, -1, -1)
-        slots = torch.cat([slots, scene * (indices >= 0)[..., None, None, None]], dim=2)
-    # The selection weight scales the whole object-scene tensor of its slot.
-    return slots * weights[..., None, None, None] if weights is not None else slots
+        slots = torch.cat([slots, scene], dim=2)
+    factor = (indices >= 0).to(slots.dtype)
+    if weights is not None:
+        factor = factor * weights
+    return slots * factor[..., None, None, None]
 
 
 def _top_k(scores: Tensor, mask: Tensor, k: int) -> Tensor:
@@ -144,22 +187,21 @@ class _ScoringSelector(nn.Module):
             # trains the rest, and the optimiser holds no parameters it never updates.
             self.score_net.requires_grad_(False)
 
-    def score(self, objects: Tensor, global_features: Tensor | None) -> Tensor:
-        """(B, N, C_o, 7, 7) padded objects (+ (B, C_g, 7, 7) scene) -> (B, N) scores."""
-        b, n, c_o = objects.shape[:3]
+    def score(self, objects: BatchObjects, global_features: Tensor | None) -> Tensor:
+        """The batch's objects (+ (B, C_g, 7, 7) scene) -> (R,) scores, one per object row."""
+        c_o = objects.rows.shape[1]
         first, rest = self.score_net[0], self.score_net[1:]
-        scale = 1 / math.sqrt(self.in_channels)
-        x = F.conv2d(objects.flatten(0, 1) * scale, first.weight[:, :c_o], first.bias, padding=1)
-        x = x.view(b, n, *x.shape[1:])
+        scale = 1 / math.sqrt(self.in_channels)  # of the input, folded into the (small) weights
+        x = F.conv2d(objects.rows, first.weight[:, :c_o] * scale, first.bias, padding=1)
         if self.uses_global_for_score and global_features is not None:
             # conv(cat(object, scene)) = conv_o(object) + conv_g(scene): the scene part once per image
-            x = x + F.conv2d(global_features * scale, first.weight[:, c_o:], None, padding=1).unsqueeze(1)
-        return rest(x.flatten(0, 1)).view(b, n)
+            x = x + F.conv2d(global_features, first.weight[:, c_o:] * scale, None, padding=1)[objects.image]
+        return rest(x).flatten()
 
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        padded, mask = pad_objects(objects)
-        scores = self.score(padded, global_features)
-        indices = _top_k(scores.detach(), mask, self.k)
+        rows = BatchObjects.of(objects)
+        scores = rows.padded(self.score(rows, global_features))
+        indices = _top_k(scores.detach(), rows.mask, self.k)
         weights = None
         if not self.hard:
             # Softmax over the kept objects' scores, times how many were kept (mean weight 1). Empty
@@ -168,11 +210,11 @@ class _ScoringSelector(nn.Module):
             kept = gather_slots(scores, indices).masked_fill(indices < 0, -1e4)
             weights = torch.softmax(kept, dim=1) * (indices >= 0).sum(1, keepdim=True)
         return Selection(
-            features=_slots(padded, global_features, indices, weights),
+            features=_slots(rows, global_features, indices, weights),
             mask=indices >= 0,
             indices=indices,
             scores=scores,
-            object_mask=mask,
+            object_mask=rows.mask,
             scene=global_features,
         )
 
@@ -203,9 +245,9 @@ class RandomSelector(nn.Module):
         return object_channels + global_channels
 
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        padded, mask = pad_objects(objects)
-        indices = _top_k(torch.rand(mask.shape, device=mask.device), mask, self.k)
-        return Selection(_slots(padded, global_features, indices, None), indices >= 0, indices, scene=global_features)
+        rows = BatchObjects.of(objects)
+        indices = _top_k(torch.rand(rows.mask.shape, device=rows.mask.device), rows.mask, self.k)
+        return Selection(_slots(rows, global_features, indices, None), indices >= 0, indices, scene=global_features)
 
 
 class AllObjectsSelector(nn.Module):
@@ -222,10 +264,10 @@ class AllObjectsSelector(nn.Module):
         return object_channels + global_channels
 
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        padded, mask = pad_objects(objects)
-        order = torch.arange(mask.shape[1], device=mask.device).expand_as(mask)
-        indices = _top_k(-order.float(), mask, self.k)
-        return Selection(_slots(padded, global_features, indices, None), indices >= 0, indices, scene=global_features)
+        rows = BatchObjects.of(objects)
+        order = torch.arange(rows.mask.shape[1], device=rows.mask.device).expand_as(rows.mask)
+        indices = _top_k(-order.float(), rows.mask, self.k)
+        return Selection(_slots(rows, global_features, indices, None), indices >= 0, indices, scene=global_features)
 
 
 class AllObjectsPooled(nn.Module):
@@ -237,8 +279,10 @@ class AllObjectsPooled(nn.Module):
         return object_channels + global_channels
 
     def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        padded, mask = pad_objects(objects)
-        counts = mask.sum(1)
-        mean = padded.sum(1) / counts.clamp(min=1).to(padded.dtype)[:, None, None, None]
+        rows = BatchObjects.of(objects)
+        counts = rows.mask.sum(1)
+        sums = rows.rows.new_zeros(len(objects), *rows.rows.shape[1:]).index_add_(0, rows.image, rows.rows)
+        mean = sums / counts.clamp(min=1).to(sums.dtype)[:, None, None, None]
         indices = torch.where(counts > 0, 0, -1)[:, None]
-        return Selection(_slots(mean.unsqueeze(1), global_features, indices, None), indices >= 0, indices, scene=global_features)
+        pooled = BatchObjects(mean, torch.arange(len(objects), device=mean.device), indices >= 0, torch.arange(len(objects), device=mean.device))
+        return Selection(_slots(pooled, global_features, indices, None), indices >= 0, indices, scene=global_features)

@@ -30,7 +30,7 @@ from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
-from oia_lightning import tracking
+from oia_lightning import threads, tracking
 from oia_lightning.callbacks import PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
@@ -249,6 +249,9 @@ class OIACLI(LightningCLI):
 
     def after_instantiate_classes(self) -> None:
         super().after_instantiate_classes()
+        hparams = getattr(self.datamodule, "hparams", {})
+        # Workers that decode frames take cores; workers that read the feature cache hardly do.
+        threads.configure(0 if hparams.get("features") else hparams.get("num_workers", 0))
         if self.subcommand is None or not isinstance(self.model, OIAModule):
             return
         self.model.allow_other_detector = bool(self.config[self.subcommand].get("allow_other_detector"))

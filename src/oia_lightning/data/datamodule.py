@@ -56,6 +56,7 @@ from oia_lightning.data.transforms import (
     stack_images,
 )
 from oia_lightning.labels import ACTION_FLIP, ACTIONS, NUM_ACTIONS, NUM_EXPLANATIONS
+from oia_lightning.threads import single_threaded_workers
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 PREDICT = "predict"
@@ -265,6 +266,7 @@ class SplitLoaders:
     def _loader(self, split: str, shuffle: bool = False, sampler: DistributedSampler | None = None) -> DataLoader:
         workers = self.hparams.num_workers
         dataset = self.dataset(split)
+        single_threaded_workers(workers)
         return DataLoader(
             dataset if sampler is None else PaddingMarked(dataset),
             batch_size=self.hparams.batch_size,

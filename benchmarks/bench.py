@@ -310,6 +310,146 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
     return out
 
 
+DEMO = ["--config", str(CONFIGS / "demo.yaml"), "--model.backbone.init_args.weights", "null", "--trainer.accelerator", "cpu"]
+
+
+def _demo_batches(work: Path, batch: int, count: int):
+    """The demo's model (random detector) and ``count`` in-memory batches of ``batch`` cached
+    images at its widths: scene maps and object features of the detector's shapes (its output on a
+    224x384 frame), 0 to ``max_objects`` objects per image, random labels."""
+    import torch
+
+    from oia_lightning.models.backbones import BackboneOutput
+
+    model, _ = _components([*DEMO, "--data.root", str(work / "detector-frames")])
+    bb = model.backbone
+    with torch.no_grad():
+        probe = bb(torch.zeros(1, 3, 224, 384, dtype=torch.uint8))
+    g = torch.Generator().manual_seed(0)
+    scale = float(probe.global_features.abs().mean()) or 1.0
+    batches = []
+    for _ in range(count):
+        counts = torch.randint(0, bb.max_objects + 1, (batch,), generator=g).tolist()
+        obj = [torch.randn(n, bb.object_channels, 7, 7, generator=g) * scale for n in counts]
+        features = BackboneOutput(
+            torch.randn(batch, *probe.global_features.shape[1:], generator=g) * scale, obj,
+            [torch.rand(n, 4, generator=g) * 200 for n in counts], [torch.rand(n, generator=g) for n in counts],
+            [torch.randint(1, 10, (n,), generator=g) for n in counts], torch.tensor([[224, 384]] * batch),
+        )
+        batches.append({
+            "features": features, "file_name": [f"{i}.jpg" for i in range(batch)],
+            "actions": torch.randint(0, 2, (batch, 4), generator=g).float(),
+            "explanations": torch.randint(0, 2, (batch, 21), generator=g).float(),
+        })
+    return model, batches
+
+
+def _per_image_forward(selector):
+    """``selector.forward`` the earlier way, image by image (tests/per_image_selection.py)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from per_image_selection import per_image_select
+
+    from oia_lightning.models.selectors import Selection
+
+    def forward(objects, global_features):
+        features, mask, indices, _ = per_image_select(selector, objects, global_features)
+        return Selection(features, mask.to(features.device), indices.to(features.device), scene=global_features)
+
+    return forward
+
+
+def bench_trainable(work: Path, rounds: int, steps: int, batch: int = 128) -> dict:
+    """The trainable part at the demo's widths (global module, top-k selector, head; forward,
+    loss, backward, optimizer step) on in-memory cached batches of ``batch``: the per-image
+    selection path against the batched one, alternating round by round; same model, same outputs."""
+    import torch
+
+    model, batches = _demo_batches(work, batch, steps + 1)
+    model.train()
+    optimizer = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=1e-4)
+    batched, per_image = model.selector.forward, _per_image_forward(model.selector)
+    with torch.no_grad():  # the same outputs both ways (dropout off for the check)
+        model.eval()
+        want = model(batches[0]).action_logits
+        model.selector.forward = per_image
+        got = model(batches[0]).action_logits
+        model.selector.forward = batched
+        model.train()
+    max_diff = float((got - want).abs().max())
+    torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
+
+    def run(forward) -> float:
+        model.selector.forward = forward
+        times = []
+        for b in batches:
+            start = time.perf_counter()
+            loss = model.losses(model(b), b)["loss"]
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            times.append(time.perf_counter() - start)
+        model.selector.forward = batched
+        return statistics.median(times[1:])  # the first step warms up
+
+    seconds: dict[str, list[float]] = {"per_image": [], "batched": []}
+    for _ in range(rounds):
+        seconds["per_image"].append(run(per_image))
+        seconds["batched"].append(run(batched))
+    step = {k: statistics.median(v) for k, v in seconds.items()}
+    return {
+        "batch": batch, "objects_per_image_max": model.backbone.max_objects, "k": model.selector.k,
+        "per_image_images_per_s": batch / step["per_image"], "batched_images_per_s": batch / step["batched"],
+        "speedup": step["per_image"] / step["batched"],
+        "per_image_overhead_ms_per_image": 1000 * (step["per_image"] - step["batched"]) / batch,
+        "round_step_seconds": seconds, "outputs_max_abs_difference": max_diff,
+    }
+
+
+def _fit_rate(work: Path, steps: int) -> float:
+    """Images/s of the demo config's training (Lightning, DataLoader workers as configured) from
+    its feature cache, over the steps after the first epoch's."""
+    model, dm = _components([*DEMO, "--data.root", str(work / "detector-frames"), "--data.features", str(work / "demo-cache")])
+    from oia_lightning import threads
+
+    threads.configure(0)  # as `oia fit` sets it for a cached run
+    timer = StepTimer()
+    _trainer(steps, timer).fit(model, datamodule=dm)
+    return _rate(timer, 2)[0]
+
+
+def bench_two_at_once(work: Path, steps: int) -> dict:
+    """Two trainings at once on this machine, each one's images/s over one alone: the demo config
+    from its cache, each in its own process, started together; the solo figure measured before
+    and after them (its median is the reference)."""
+    from oia_lightning import cache
+
+    folder = work / "demo-cache"
+    model, dm = _components([*DEMO, "--data.root", str(work / "detector-frames")])
+    cache.build(folder, model.backbone, dm, splits=["train", "val"], progress=False)  # once: later builds find it whole
+
+    def launch(n: int) -> list[float]:
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", "fit_rate", "--work", str(work), "--steps", str(steps)]
+        procs = [subprocess.Popen(cmd, cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(n)]
+        rates = []
+        for proc in procs:
+            out, err = proc.communicate()
+            line = next((x for x in out.splitlines() if x.startswith("BENCH-RESULT ")), None)
+            if proc.returncode != 0 or line is None:
+                raise RuntimeError(f"fit_rate failed:\n{err[-3000:]}")
+            rates.append(json.loads(line[len("BENCH-RESULT "):])["images_per_s"])
+        return rates
+
+    solo = launch(1)
+    pair = launch(2)
+    solo += launch(1)
+    reference = statistics.median(solo)
+    return {
+        "solo_images_per_s": solo, "pair_images_per_s": pair, "ratios": [r / reference for r in pair],
+        "two_at_once_ratio": min(pair) / reference, "steps": steps,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+    }
+
+
 def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
     """Training steps of the demo's detector, torchvision's CPU kernels vs the faster ones, alternating."""
     import torch
@@ -410,7 +550,7 @@ def bench_suite(work: Path, quick: bool) -> dict:
 
 
 # ------------------------------------------------------------------------ the runner
-def run_one(name: str, work: Path, quick: bool) -> dict:
+def run_one(name: str, work: Path, quick: bool, steps: int | None = None) -> dict:
     rounds = 3
     benches = {
         "data": lambda: bench_data(work, 5 if quick else 9),
@@ -418,6 +558,9 @@ def run_one(name: str, work: Path, quick: bool) -> dict:
         "train_inline": lambda: bench_train_inline(work, 3 if quick else 4, 1),
         "train_cached": lambda: bench_train_side_by_side(work, rounds, 3 if quick else 4, 1),
         "detector_train": lambda: bench_detector_train(work, 2 if quick else 3, 3 if quick else 5),
+        "trainable": lambda: bench_trainable(work, 2 if quick else 3, 3 if quick else 6, 32 if quick else 128),
+        "two_at_once": lambda: bench_two_at_once(work, 8 if quick else 40),
+        "fit_rate": lambda: {"images_per_s": _fit_rate(work, steps or (8 if quick else 40))},
         "predict": lambda: bench_predict(work, 1),
         "suite": lambda: bench_suite(work, quick),
     }
@@ -475,6 +618,12 @@ def table(r: dict) -> str:
         ("train: batches already in memory (the limit), images/s", f("train_in_memory_images_per_s", 3),
          f"cached = {r['cached_vs_in_memory']:.2f} x this"),
         ("train: cached loader's time per step, share of the step", f("cached_fetch_share_of_step", 4), ""),
+        (f"trainable part, demo widths, batch {r['details'].get('trainable', {}).get('batch', '-')}: per-image selection, images/s",
+         f("train_per_image_images_per_s", 1), ""),
+        ("trainable part, batched selection, images/s", f("train_batched_images_per_s", 1),
+         f"{r['train_batched_vs_per_image']:.2f} x per-image" if r.get("train_batched_vs_per_image") else ""),
+        ("trainable part, per-image path's Python overhead, ms per image", f("train_per_image_overhead_ms_per_image", 3), ""),
+        ("two demo trainings at once, each one's images/s over one alone (min)", f("train_two_at_once_ratio", 2), ""),
         ("train: RSS growth over epochs 2-3 from the cache, MB", f("cached_rss_growth_mb", 0), ""),
         ("train: in memory, bf16-mixed + channels_last, images/s", f("train_in_memory_bf16_channels_last_images_per_s", 3),
          f"{r['in_memory_bf16_speedup']:.2f} x float32"),
@@ -501,6 +650,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="torch threads per benchmark process (default: torch's, one per core); 1 is steadier on a shared machine")
     parser.add_argument("--only", nargs="+", help="run only these benchmarks (the JSON then lacks the others)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one benchmark in this process
+    parser.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)  # internal: fit_rate's steps
     args = parser.parse_args(argv)
     work = Path(args.work).resolve()
     os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")
@@ -512,14 +662,14 @@ def main(argv: list[str] | None = None) -> int:
             import torch
 
             torch.set_num_threads(args.threads)
-        print("BENCH-RESULT " + json.dumps(run_one(args.one, work, args.quick)), flush=True)
+        print("BENCH-RESULT " + json.dumps(run_one(args.one, work, args.quick, args.steps)), flush=True)
         return 0
 
     work.mkdir(parents=True, exist_ok=True)
     start = time.time()
     load_start = os.getloadavg()
     prepare(work, args.quick)
-    order = ["data", "cache", "train_inline", "train_cached", "detector_train", "predict", "suite"]
+    order = ["data", "cache", "train_inline", "train_cached", "trainable", "two_at_once", "detector_train", "predict", "suite"]
     results: dict[str, dict] = {}
     for name in order:
         if args.only and name not in args.only:
@@ -550,6 +700,11 @@ def main(argv: list[str] | None = None) -> int:
         train_in_memory_bf16_channels_last_images_per_s=get("train_cached", "in_memory_bf16_channels_last_images_per_s"),
         cached_fetch_share_of_step=get("train_cached", "cached_fetch_share_of_step"),
         cached_rss_growth_mb=get("train_cached", "cached_rss_growth_mb"),
+        train_per_image_images_per_s=get("trainable", "per_image_images_per_s"),
+        train_batched_images_per_s=get("trainable", "batched_images_per_s"),
+        train_batched_vs_per_image=get("trainable", "speedup"),
+        train_per_image_overhead_ms_per_image=get("trainable", "per_image_overhead_ms_per_image"),
+        train_two_at_once_ratio=get("two_at_once", "two_at_once_ratio"),
         detector_train_step_s=get("detector_train", "median_step_seconds"),
         detector_train_speedup=get("detector_train", "speedup"),
         predict_latency_ms_p50=get("predict", "latency_ms_p50"),

@@ -1,10 +1,12 @@
-"""Component contracts: shapes for N < k, N = 0, batch of 1 and of several; frozen detector."""
+"""Component contracts: shapes for N < k, N = 0, batch of 1 and of several; frozen detector; the
+evaluation loss of a split whatever its batches and DDP shares."""
 
 import math
 
 import pytest
 import torch
 
+from oia_lightning.data.datamodule import EvalShardSampler
 from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, WeightsError
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
@@ -222,6 +224,46 @@ def test_resnet_baseline_shapes():
     model = OIAModule(bb, GlobalHead(hidden=None))
     out = model({"image": torch.randint(0, 255, (2, 3, 72, 128), dtype=torch.uint8)})
     assert out.action_logits.shape == (2, 4) and out.explanation_logits.shape == (2, 21)
+
+
+def _eval_batches(split: dict, world: int, batch_size: int) -> list[dict]:
+    """``split``'s evaluation batches on every rank (in turn), dealt and padded as under DDP."""
+    n = len(split["file_name"])
+    shares = [list(range(n))] if world == 1 else [list(EvalShardSampler(range(n), world, rank)) for rank in range(world)]
+    batches = []
+    for positions in shares:
+        for start in range(0, len(positions), batch_size):
+            chunk = positions[start : start + batch_size]
+            index = torch.tensor([p % n for p in chunk])
+            batch = {k: v[index] if torch.is_tensor(v) else [v[i] for i in index] for k, v in split.items()}
+            if world > 1:
+                batch["padding"] = torch.tensor([p >= n for p in chunk])
+            batches.append(batch)
+    return batches
+
+
+@pytest.mark.parametrize("action_loss", ["bce", "softmax"])
+@pytest.mark.parametrize("world, batch_size", [(1, 2), (1, 3), (2, 2), (2, 3), (4, 1)])
+def test_evaluation_loss_is_the_split_objective_whatever_the_batches(action_loss, world, batch_size):
+    # 7 images: short last batches, a padded batch and (4 ranks of batch 1) batches of padding alone.
+    torch.manual_seed(0)
+    model = OIAModule(ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None),
+                      action_loss=action_loss).eval()
+    split = {"image": torch.randint(0, 255, (7, 3, 32, 32), dtype=torch.uint8), "file_name": [f"{i}.jpg" for i in range(7)],
+             "actions": (torch.rand(7, 4) > 0.5).float(), "explanations": (torch.rand(7, 21) > 0.7).float(),
+             "single_action": torch.tensor([0, 1, -1, 2, 3, -1, 1])}
+    with torch.no_grad():
+        whole = model.losses(model(split), split)["loss"]
+        for i, batch in enumerate(_eval_batches(split, world, batch_size)):
+            model.validation_step(batch, i)
+        # The ranks' states are summed by the sync: one module fed every rank's batches holds the same.
+        logged = {}
+        model.log = lambda name, value, **kwargs: logged.setdefault(name, float(value))
+        model.on_validation_epoch_end()
+        if action_loss == "bce":  # every image has all its labels: the mean of the images' own losses
+            per_image = [model.losses(model(b), b)["loss"] for b in _eval_batches(split, 1, 1)]
+            assert whole.item() == pytest.approx(torch.stack(per_image).mean().item(), rel=1e-6)
+    assert logged["val/loss"] == pytest.approx(whole.item(), rel=1e-6)
 
 
 def test_frozen_backbone_left_out_of_checkpoint():

@@ -7,6 +7,8 @@
   true and no predicted positive scores 0.
 * **mF1**: the mean of the per-class F1s (scikit-learn ``average="macro"``).
 
+The evaluation loss is a :class:`SplitMeans`: each term's mean over the split's labels.
+
 Everything is accumulated as sums over the epoch, so the result is exact under DDP.
 """
 
@@ -73,6 +75,35 @@ class MultilabelF1Scores(Metric):
         per_class = torch.where(denom > 0, 2 * self.tp.double() / denom.clamp(min=1), torch.zeros_like(denom))
         f1_all = self.sample_f1_sum / self.samples.clamp(min=1)
         return {"f1_all": f1_all.float(), "mf1": per_class.mean().float(), "per_class": per_class.float()}
+
+
+class SplitMeans(Metric):
+    """Means of named terms over a whole split, accumulated as sums and counts (float64), so that
+    neither the batching nor the DDP ranks' shares change them: a short last batch weighs what its
+    samples weigh, and the states are summed across ranks.
+
+    ``update(sums)``: ``{name: (sum (), count ())}`` of one batch for each of ``names``.
+    ``compute()``: ``{name: sum / count}`` over the split, float64 (0 for a term that counted nothing).
+    """
+
+    is_differentiable = False
+    full_state_update = False
+
+    def __init__(self, names: tuple[str, ...], **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.names = tuple(names)
+        for name in self.names:
+            self.add_state(f"{name}_sum", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+            self.add_state(f"{name}_count", torch.zeros((), dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, sums: dict[str, tuple[Tensor, Tensor]]) -> None:
+        for name in self.names:
+            total, count = sums[name]
+            getattr(self, f"{name}_sum").add_(total.detach().double())
+            getattr(self, f"{name}_count").add_(count.detach().double())
+
+    def compute(self) -> dict[str, Tensor]:
+        return {name: getattr(self, f"{name}_sum") / getattr(self, f"{name}_count").clamp(min=1) for name in self.names}
 
 
 def constant_baseline(predicted: Tensor, test_targets: Tensor) -> dict[str, Tensor]:

@@ -24,10 +24,9 @@ from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch.nn import functional as F
-from torchmetrics import MeanMetric
 
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
-from oia_lightning.metrics import MultilabelF1Scores, predicted_labels
+from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
 from oia_lightning.models.backbones import BackboneOutput
 from oia_lightning.models.heads import GlobalHead
 from oia_lightning.models.selectors import Selection
@@ -38,6 +37,8 @@ from oia_lightning.models.selectors import Selection
 # DDP ranks (and one host sync); between checks the steps queue on the device undisturbed.
 NON_FINITE_CHECK_EVERY = 8
 _NO_STEP = float("inf")
+# The loss terms, L_A and L_E, as :meth:`OIAModule.losses` names them.
+LOSS_TERMS = ("action_loss", "explanation_loss")
 # Where a checkpoint records the frozen detector its heads were trained on (see detector_record).
 DETECTOR_KEY = "oia_detector"
 
@@ -154,9 +155,11 @@ class OIAModule(LightningModule):
                 for kind, n in (("action", NUM_ACTIONS), ("explanation", NUM_EXPLANATIONS))
             }
         )
-        # The evaluation loss as a metric, its sums synced across ranks: Lightning's own epoch mean
-        # divides by an integer mean of the ranks' sample counts, short when the shares differ.
-        self.eval_losses = nn.ModuleDict({stage: MeanMetric(nan_strategy="disable") for stage in ("val", "test")})
+        # The evaluation loss terms as sums and counts over the split, summed across ranks: a mean
+        # of per-batch (or per-rank) means would weigh a short last batch like a full one. (Not
+        # torchmetrics' MeanMetric: with nan_strategy="disable" it drops the weights given to it,
+        # Lightning-AI/torchmetrics#3434, and so averaged the batch means.)
+        self.eval_losses = nn.ModuleDict({stage: SplitMeans(LOSS_TERMS) for stage in ("val", "test")})
         if channels_last:
             self.to(memory_format=torch.channels_last)
 
@@ -224,23 +227,34 @@ class OIAModule(LightningModule):
 
     def losses(self, out: OIAOutput, batch: dict, keep: Tensor | None = None) -> dict[str, Tensor]:
         """The loss terms, means over the images of ``batch`` (only those where ``keep`` (B,) bool
-        is set: an evaluation batch's padding under DDP is left out). Masked, not indexed, so that
-        no step waits for the host; an empty selection gives 0."""
+        is set: an evaluation batch's padding under DDP is left out), and ``"loss"``, their
+        weighted sum; an empty selection gives 0."""
+        means = {name: total / count.clamp(min=1) for name, (total, count) in self.loss_sums(out, batch, keep).items()}
+        return {"loss": self.objective(means), **means}
+
+    def loss_sums(self, out: OIAOutput, batch: dict, keep: Tensor | None = None) -> dict[str, tuple[Tensor, Tensor]]:
+        """Each of :data:`LOSS_TERMS` as (sum (), count ()) over the images of ``batch`` where
+        ``keep`` (B,) bool is set (all when ``None``): ``action_loss`` over the action labels (one
+        per image for the softmax head, with an unknown action counted nowhere),
+        ``explanation_loss`` over the 21 explanation labels. Masked, not indexed, so that no step
+        waits for the host."""
         rows = torch.ones(len(out.action_logits), dtype=torch.bool, device=out.action_logits.device) if keep is None else keep
         if self.action_loss == "softmax":
             target = self.single_action_targets(batch)
             known = rows & (target >= 0)  # -1: a frame the single-action label file does not name
             per_image = F.cross_entropy(out.action_logits, target.clamp(min=0), reduction="none")
-            action = _masked_mean(per_image, known)
+            action = _masked_sum(per_image, known)
         else:
             per_label = F.binary_cross_entropy_with_logits(
                 out.action_logits, batch["actions"], pos_weight=self.action_pos_weight, reduction="none"
             )
-            action = _masked_mean(per_label, rows[:, None].expand_as(per_label))
+            action = _masked_sum(per_label, rows[:, None].expand_as(per_label))
         per_label = F.binary_cross_entropy_with_logits(out.explanation_logits, batch["explanations"], reduction="none")
-        explanation = _masked_mean(per_label, rows[:, None].expand_as(per_label))
-        total = self.action_weight * action + self.explanation_weight * explanation
-        return {"loss": total, "action_loss": action, "explanation_loss": explanation}
+        return {"action_loss": action, "explanation_loss": _masked_sum(per_label, rows[:, None].expand_as(per_label))}
+
+    def objective(self, means: dict[str, Tensor]) -> Tensor:
+        """``action_weight * L_A + lambda * L_E`` from the terms' means (a batch's or a split's)."""
+        return self.action_weight * means["action_loss"] + self.explanation_weight * means["explanation_loss"]
 
     def single_action_targets(self, batch: dict) -> Tensor:
         """(B,) long: the one action per image of the softmax action head (-1 where unknown)."""
@@ -314,8 +328,7 @@ class OIAModule(LightningModule):
         out = self(batch)
         # Under DDP an evaluation split is padded to equal shares; padding counts nowhere.
         keep = ~batch["padding"] if "padding" in batch else None
-        losses = self.losses(out, batch, keep)
-        self.eval_losses[stage].update(losses["loss"], weight=len(batch["file_name"]) if keep is None else keep.sum())
+        self.eval_losses[stage].update(self.loss_sums(out, batch, keep))
         actions, explanations = self.action_decision_logits(out), out.explanation_logits
         if keep is not None:
             actions, explanations = actions[keep], explanations[keep]
@@ -326,8 +339,9 @@ class OIAModule(LightningModule):
         return out
 
     def _log_metrics(self, stage: str) -> None:
-        # Computed and reset here, as the F1s: the sanity check's batches never count.
-        self.log(f"{stage}/loss", self.eval_losses[stage].compute(), sync_dist=True)
+        # Computed and reset here, as the F1s: the sanity check's batches never count. The loss is
+        # the objective of the whole split, each term a mean over all its images' labels.
+        self.log(f"{stage}/loss", self.objective(self.eval_losses[stage].compute()).float(), sync_dist=True)
         self.eval_losses[stage].reset()
         for kind, keys in (("action", ACTION_KEYS), ("explanation", EXPLANATION_KEYS)):
             metric = self.metrics[f"{stage}_{kind}"]
@@ -453,7 +467,7 @@ class OIAModule(LightningModule):
         )
 
 
-def _masked_mean(values: Tensor, mask: Tensor) -> Tensor:
-    """The mean of ``values`` where ``mask`` (same shape, bool) is set; 0 (with a gradient) when none is."""
+def _masked_sum(values: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """The sum of ``values`` where ``mask`` (same shape, bool) is set, and how many are set."""
     weights = mask.to(values.dtype)
-    return (values * weights).sum() / weights.sum().clamp(min=1)
+    return (values * weights).sum(), weights.sum()

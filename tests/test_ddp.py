@@ -1,7 +1,7 @@
 """Lightning's DDP on CPU (gloo): two processes train into one MLflow run, both read the feature
-cache, validate/test score every sample exactly once (the same metrics as one process on the same
-checkpoint, on splits of odd size), ``hard: true`` trains, and a non-finite loss on one rank stops
-every rank with the step named."""
+cache, validate/test score every sample exactly once (the same F1s and loss as one process on the
+same checkpoint, on splits of odd size), ``hard: true`` trains, and a non-finite loss on one rank
+stops every rank with the step named."""
 
 from __future__ import annotations
 
@@ -45,14 +45,6 @@ def _runs(experiment: str) -> list:
     c = tracking.client()
     exp = c.get_experiment_by_name(experiment)
     return [] if exp is None else c.search_runs([exp.experiment_id], order_by=["attributes.start_time ASC"])
-
-
-LOSSES = ("val/loss", "test/loss")
-
-
-def _scores(metrics: dict[str, float]) -> dict[str, float]:
-    """The F1 metrics, the losses apart."""
-    return {k: v for k, v in metrics.items() if k not in LOSSES}
 
 
 def _stage_metrics(metrics: dict, stage: str) -> dict[str, float]:
@@ -107,22 +99,18 @@ def test_two_processes_score_every_sample_once(ddp_args, in_tmp_cwd):
 
     one_val = _stage_metrics(dict(cli_main(["validate", *common]).trainer.callback_metrics), "val")
     one_test = _stage_metrics(dict(cli_main(["test", *common]).trainer.callback_metrics), "test")
-    assert set(one_val) == set(ddp_val) and len(one_test) == len(one_val)
+    assert set(one_val) == set(ddp_val) and len(one_test) == len(one_val) and "val/loss" in one_val
     assert len({round(v, 4) for v in one_test.values()}) > 3  # real numbers, not all zeros
-    assert _scores(ddp_val) == pytest.approx(_scores(one_val), abs=1e-5)
+    # Every F1 and the loss: each sample once, the padding nowhere, a short batch weighed by its samples.
+    assert ddp_val == pytest.approx(one_val, abs=1e-5)
 
     before = len(_runs(experiment))
     _oia(["test", *common, *DDP], in_tmp_cwd)
     runs = _runs(experiment)
     assert len(runs) == before + 1  # one run for the two processes
     ddp_test = _stage_metrics(runs[-1].data.metrics, "test")
-    assert _scores(ddp_test) == pytest.approx(_scores(one_test), abs=1e-5)
-    # Open: the loss. Every F1 above is exact; the logged val/test loss under DDP still differs
-    # from one process's on an odd split (as if the padding counted in it).
-    differ = {k: (ddp[k], one[k]) for ddp, one in ((ddp_val, one_val), (ddp_test, one_test)) for k in LOSSES
-              if k in one and ddp[k] != pytest.approx(one[k], abs=1e-5)}
-    if differ:
-        pytest.xfail(f"the loss under DDP (2 processes, 1 process): {differ}")
+    assert set(ddp_test) == set(one_test) and "test/loss" in one_test
+    assert ddp_test == pytest.approx(one_test, abs=1e-5)
 
 
 def test_a_non_finite_loss_on_one_rank_stops_both(ddp_args, in_tmp_cwd):

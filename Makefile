@@ -11,7 +11,7 @@ SYNTH_ARGS ?= --train 800 --val 200 --test 300 --height 224 --width 384 --seed 0
 
 export NO_ALBUMENTATIONS_UPDATE := 1
 
-.PHONY: install demo test test-all ui bench ablations clean-demo
+.PHONY: install demo test test-all ui bench bench-gpu ablations clean-demo
 
 install: $(STAMP)
 
@@ -43,6 +43,12 @@ test-all: $(STAMP)
 BENCH_ARGS ?=
 bench: $(STAMP)
 	$(PY) benchmarks/bench.py $(BENCH_ARGS)
+
+# The same setting on one CUDA card (cache extraction, cached training at batch 32-256 from the
+# GPU-held and the memory-mapped cache, predict latency, a 50-epoch fit at BDD-OIA's size):
+# benchmarks/results/gpu.json and a table. BENCH_ARGS=--quick: the same code tiny on a CPU.
+bench-gpu: $(STAMP)
+	$(PY) benchmarks/gpu.py $(BENCH_ARGS)
 
 ui: $(STAMP)
 	@echo "MLflow UI on http://127.0.0.1:5000 (it starts on its GenAI view: switch the toggle at the top left of an experiment to Model training once)"

@@ -808,7 +808,7 @@ def main(argv: list[str] | None = None) -> int:
     if device_name == "cpu" and not args.quick:
         print("error: the full GPU benchmark runs on a GPU: use --quick for the CPU smoke run.", file=sys.stderr)
         return 2
-    device = torch.device(device_name)
+    device = torch.device(device_name, 0) if device_name == "cuda" else torch.device("cpu")  # set_device needs the index
     s = QUICK if args.quick else FULL
     suffix = "-quick" if args.quick else ""
     work = Path(args.work or HERE / "results" / f"gpu-work{suffix}").resolve()

@@ -1,11 +1,13 @@
 """The F1 metrics against scikit-learn, on random and edge-case inputs, to 1e-6."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
 from sklearn.metrics import f1_score
 
-from oia_lightning.metrics import MultilabelF1Scores, all_positive_baseline, majority_baseline
+from oia_lightning.metrics import MultilabelF1Scores, all_positive_baseline, majority_baseline, predicted_labels
 
 
 def _sklearn(pred: np.ndarray, true: np.ndarray) -> dict:
@@ -91,3 +93,77 @@ def test_constant_baselines_match_sklearn():
         assert abs(float(result["mf1"]) - expected.mean()) < 1e-6
     p = test.mean(0)
     assert torch.allclose(all_positive_baseline(test)["per_class"], 2 * p / (1 + p), atol=1e-6)
+
+
+def test_a_single_image_is_averaged_over_one():
+    # One image, predicted exactly: F1_all = 1 (not 1/2, nor anything else from the clamp that guards 0 images).
+    metric = MultilabelF1Scores(4)
+    metric.update(torch.tensor([[1.0, -1.0, 1.0, -1.0]]), torch.tensor([[1.0, 0.0, 1.0, 0.0]]))
+    assert metric.compute()["f1_all"] == 1
+
+
+def test_batch_sizes_that_differ_are_an_error_not_a_broadcast():
+    # A (1, 4) row against (3, 4) targets would broadcast and count that row three times.
+    expected = r"expected logits and target of shape \(B, 4\), got \(1, 4\) and \(3, 4\)"
+    with pytest.raises(ValueError, match=expected):
+        MultilabelF1Scores(4).update(torch.zeros(1, 4), torch.zeros(3, 4))
+
+
+def test_probability_thresholds_cut_exactly_at_their_logit():
+    # p > t  <=>  logit > log(t / (1 - t)), in float64: the logit of t itself is not predicted, the next
+    # double above it is. t = 0.3 has no exact float32 value, so a float32 cut would miss one side.
+    t = 0.3
+    cut = torch.tensor(math.log(t / (1 - t)), dtype=torch.float64)
+    above = torch.nextafter(cut, torch.tensor(math.inf, dtype=torch.float64))
+    logits = torch.stack([cut, above]).view(2, 1)
+    metric = MultilabelF1Scores(1, threshold=t)
+    metric.update(logits, torch.ones(2, 1))
+    assert metric.tp.item() == 1 and metric.fn.item() == 1
+    # The shared rule with a float cut of its own (0.1 has no exact float32 value either).
+    tenth = torch.tensor(0.1, dtype=torch.float64)
+    just_above = torch.nextafter(tenth, torch.tensor(1.0, dtype=torch.float64))
+    assert predicted_labels(torch.stack([tenth, just_above]), 0.1).tolist() == [False, True]
+
+
+def test_a_checkpoint_holds_no_metric_state():
+    # The thresholds and the sums are not saved: a checkpoint loads into a metric with other thresholds.
+    assert MultilabelF1Scores(4, threshold=0.3).state_dict() == {}
+
+
+def test_an_epoch_of_many_batches_does_not_drift():
+    # The test split's 4,572 images in batches of 2: each batch one image at F1 2/3 (4 predicted, 2 true,
+    # both found) and one at 2/5 (1 predicted, 4 true, found), so F1_all = (2/3 + 2/5) / 2 = 8/15.
+    logits = torch.tensor([[1.0, 1.0, 1.0, 1.0], [1.0, -1.0, -1.0, -1.0]])
+    target = torch.tensor([[1.0, 1.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0]])
+    metric = MultilabelF1Scores(4)
+    for _ in range(4572 // 2):
+        metric.update(logits, target)
+    assert abs(metric.compute()["f1_all"].item() - 8 / 15) < 1e-7
+
+
+def test_two_processes_sum_to_the_metric_of_all_samples():
+    # DDP's gather, faked: compute() on rank 0 gathers each state from both ranks and reduces it. The
+    # result must be the metric of the two shards together.
+    g = torch.Generator().manual_seed(4)
+    true = (torch.rand(30, 5, generator=g) < 0.4).float()
+    logits = torch.randn(30, 5, generator=g) + (true - 0.5)
+    other: dict[int, torch.Tensor] = {}  # id of a rank-0 state -> the same state on rank 1
+    gather = lambda t, group=None: [t, other[id(t)]]  # noqa: E731
+    ranks = [MultilabelF1Scores(5, dist_sync_fn=gather, distributed_available_fn=lambda: True), MultilabelF1Scores(5)]
+    ranks[0].update(logits[:13], true[:13])
+    ranks[1].update(logits[13:], true[13:])
+    other.update({id(ranks[0].metric_state[k]): ranks[1].metric_state[k] for k in ranks[0].metric_state})
+    synced = ranks[0].compute()
+    whole = MultilabelF1Scores(5)
+    whole.update(logits, true)
+    for key, value in whole.compute().items():
+        torch.testing.assert_close(synced[key], value, msg=key)
+
+
+def test_a_label_set_in_exactly_half_the_training_images_is_not_a_majority():
+    # Half is no majority: like a probability of exactly 0.5 (facts sheet: predicted when > 0.5), not predicted.
+    train = torch.tensor([[1.0, 1.0], [0.0, 1.0]])  # label 0 in 1 of 2 images, label 1 in both
+    test = torch.tensor([[1.0, 1.0], [1.0, 0.0]])
+    result = majority_baseline(train, test)
+    # label 0 never predicted: F1 0; label 1 always predicted, present in 1 of 2: F1 2 * 1 / (2 + 1) = 2/3
+    assert torch.allclose(result["per_class"], torch.tensor([0.0, 2 / 3]))

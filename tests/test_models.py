@@ -9,7 +9,13 @@ from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, W
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
 from oia_lightning.models.oia_module import OIAModule
-from oia_lightning.models.selectors import AllObjectsPooled, LocalSelector, RandomSelector, TopKSelector
+from oia_lightning.models.selectors import (
+    AllObjectsPooled,
+    AllObjectsSelector,
+    LocalSelector,
+    RandomSelector,
+    TopKSelector,
+)
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
 
@@ -127,6 +133,71 @@ def test_all_objects_pooled_is_one_mean_slot():
     assert out.features.shape == (2, 1, 12, 7, 7)
     torch.testing.assert_close(out.features[0, 0, :8], objs[0].mean(0))
     assert out.mask.tolist() == [[True], [False]]
+
+
+def test_all_objects_pooled_of_one_object_is_that_object():
+    sel = AllObjectsPooled()
+    objs = _objects([1, 0, 3])
+    out = sel(objs, None)
+    torch.testing.assert_close(out.features[0, 0], objs[0][0])
+    torch.testing.assert_close(out.features[2, 0], objs[2].mean(0))
+    assert out.indices.tolist() == [[0], [-1], [0]]  # -1: the empty slot of the image without objects
+    assert out.mask.tolist() == [[True], [False], [True]]
+
+
+@pytest.mark.parametrize(
+    "selector_cls", [TopKSelector, LocalSelector, RandomSelector, AllObjectsSelector, AllObjectsPooled]
+)
+def test_every_selector_returns_the_channels_it_builds_and_the_scene(selector_cls):
+    sel = selector_cls() if selector_cls is AllObjectsPooled else selector_cls(k=3)
+    channels = sel.build(8, 4)
+    scene = torch.randn(2, 4, 7, 7)
+    out = sel(_objects([5, 2]), scene)
+    assert channels == 12 and out.features.shape[2] == 12
+    assert out.scene is scene  # what heads that look at the scene layout read
+
+
+@pytest.mark.parametrize("selector_cls", [TopKSelector, LocalSelector, AllObjectsSelector])
+def test_k_of_one_keeps_one_object_and_zero_is_refused(selector_cls):
+    sel = selector_cls(k=1)
+    sel.build(2, 1)
+    if selector_cls is not AllObjectsSelector:
+        _fix_scores(sel, [0.1, 2.0, -1.0, 1.0])
+    objects, scene = _constant_objects()
+    out = sel(objects, scene)
+    assert out.indices.tolist() == [[0 if selector_cls is AllObjectsSelector else 1]]
+    with pytest.raises(ValueError, match="k must be at least 1, got 0"):
+        selector_cls(k=0)
+
+
+def test_score_network_given_its_channels_up_front():
+    sel = TopKSelector(k=2, in_channels=3)  # built at construction (a checkpoint's hyper-parameters)
+    assert sel.score_net is not None
+    assert sel.build(2, 1) == 3
+    with pytest.raises(ValueError, match="selector built for 3 channels, inputs give 4"):
+        sel.build(2, 2)
+    assert LocalSelector(k=2, in_channels=2).build(2, 5) == 7  # the local score ignores the scene
+
+
+@pytest.mark.parametrize("hard", [False, True])
+def test_score_network_by_hand(hard):
+    """The paper's score network, every weight 1 and bias 0, on an object of 4 channels each 1 at the centre.
+
+    Input / sqrt(4): conv1 sums 4 x 0.5 over the centre's 3x3 block: 2 there, 0 elsewhere. conv2: each cell
+    sums its 3x3 neighbours, 2 a(r) a(c) with a = (0, 1, 2, 3, 2, 1, 0); total 2 x 9 x 9 = 162. conv3: every
+    non-zero cell lies at least one cell inside the 7x7 map, so it reaches 9 outputs: total 1458. The
+    average pool over 49 cells: 1458 / 49. (The final ReLU of ``hard`` leaves it, being positive.)
+    """
+    sel = TopKSelector(k=1, hidden=(1, 1), hard=hard)
+    sel.build(4, 0)
+    with torch.no_grad():
+        for layer in sel.score_net:
+            if isinstance(layer, torch.nn.Conv2d):
+                layer.weight.fill_(1.0)
+                layer.bias.zero_()
+    obj = torch.zeros(1, 1, 4, 7, 7)
+    obj[..., 3, 3] = 1.0
+    torch.testing.assert_close(sel.score(obj, None), torch.tensor([[1458 / 49]]))
 
 
 @pytest.mark.parametrize("batch", [1, 3])

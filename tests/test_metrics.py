@@ -148,7 +148,10 @@ def test_two_processes_sum_to_the_metric_of_all_samples():
     true = (torch.rand(30, 5, generator=g) < 0.4).float()
     logits = torch.randn(30, 5, generator=g) + (true - 0.5)
     other: dict[int, torch.Tensor] = {}  # id of a rank-0 state -> the same state on rank 1
-    gather = lambda t, group=None: [t, other[id(t)]]  # noqa: E731
+
+    def gather(state, group=None):
+        return [state, other[id(state)]]
+
     ranks = [MultilabelF1Scores(5, dist_sync_fn=gather, distributed_available_fn=lambda: True), MultilabelF1Scores(5)]
     ranks[0].update(logits[:13], true[:13])
     ranks[1].update(logits[13:], true[13:])

@@ -144,6 +144,9 @@ def test_label_query_head_ignores_empty_slots_and_handles_no_objects():
     [(LayoutOIAHead, TopKSelector, True), (LabelQueryHead, AllObjectsSelector, True), (OIAHead, TopKSelector, True)],
 )
 def test_beyond_paper_models_train_end_to_end(head, selector, geometry):
+    # Seeded: about one random state in ten leaves the tiny global module's ReLUs all off, so that it gets
+    # no gradient, and the test would depend on what the tests before it drew.
+    torch.manual_seed(0)
     bb = FasterRCNNBackbone(TINY, weights=None, min_objects=3, max_objects=6)
     kwargs = {"d_model": 16, "heads": 2, "feedforward": 32} if head is LabelQueryHead else {}
     model = OIAModule(bb, head(**kwargs), GlobalModule(hidden_channels=8, out_channels=4), selector(k=4),

@@ -135,6 +135,15 @@ def test_all_objects_pooled_is_one_mean_slot():
     assert out.mask.tolist() == [[True], [False]]
 
 
+def test_scores_are_padded_to_the_largest_object_count_only():
+    # scores (B, N_max), N_max the batch's largest N_i: here 1 (the image without objects adds no slot).
+    sel = TopKSelector(k=3)
+    sel.build(8, 0)
+    out = sel(_objects([1, 0]), None)
+    assert out.scores.shape == (2, 1) and out.object_mask.tolist() == [[True], [False]]
+    assert out.indices.tolist() == [[0, -1, -1], [-1, -1, -1]]
+
+
 def test_all_objects_pooled_of_one_object_is_that_object():
     sel = AllObjectsPooled()
     objs = _objects([1, 0, 3])

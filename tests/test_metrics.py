@@ -7,7 +7,7 @@ import pytest
 import torch
 from sklearn.metrics import f1_score
 
-from oia_lightning.metrics import MultilabelF1Scores, all_positive_baseline, majority_baseline, predicted_labels
+from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, all_positive_baseline, majority_baseline, predicted_labels
 
 
 def _sklearn(pred: np.ndarray, true: np.ndarray) -> dict:
@@ -170,3 +170,34 @@ def test_a_label_set_in_exactly_half_the_training_images_is_not_a_majority():
     result = majority_baseline(train, test)
     # label 0 never predicted: F1 0; label 1 always predicted, present in 1 of 2: F1 2 * 1 / (2 + 1) = 2/3
     assert torch.allclose(result["per_class"], torch.tensor([0.0, 2 / 3]))
+
+
+def _term(total: float, count: float) -> tuple[torch.Tensor, torch.Tensor]:
+    return torch.tensor(total, dtype=torch.float64), torch.tensor(count, dtype=torch.float64)
+
+
+def test_split_means_weigh_every_sample_once_and_sum_across_ranks():
+    # Batches of 2 samples (sum 4) and 1 sample (sum 5): the split's mean is 9 / 3, not the batch means' 3.5.
+    means = SplitMeans(("loss",))
+    means.update({"loss": _term(4.0, 2)})
+    means.update({"loss": _term(5.0, 1)})
+    assert means.compute()["loss"].item() == 3.0
+    one = SplitMeans(("loss",))
+    one.update({"loss": _term(7.0, 1)})  # a single sample: its own value
+    assert one.compute()["loss"].item() == 7.0
+    # DDP's gather, faked as above: rank 0 holds 2 samples (sum 4), rank 1 one (sum 5) and a term with none.
+    other: dict[int, torch.Tensor] = {}
+    ranks = [SplitMeans(("loss", "empty"), dist_sync_fn=lambda s, group=None: [s, other[id(s)]], distributed_available_fn=lambda: True),
+             SplitMeans(("loss", "empty"))]
+    ranks[0].update({"loss": _term(4.0, 2), "empty": _term(0.0, 0)})
+    ranks[1].update({"loss": _term(5.0, 1), "empty": _term(0.0, 0)})
+    other.update({id(ranks[0].metric_state[k]): ranks[1].metric_state[k] for k in ranks[0].metric_state})
+    synced = ranks[0].compute()
+    assert synced["loss"].item() == 3.0 and synced["empty"].item() == 0.0
+
+
+def test_split_means_count_past_float32():
+    # 2**24 + 1 samples: a float32 counter would hold 2**24, and the mean of a sum of 2**24 + 1 would not be 1.
+    means = SplitMeans(("loss",))
+    means.update({"loss": _term(2.0**24 + 1, 2**24 + 1)})
+    assert means.compute()["loss"].item() == 1.0

@@ -18,6 +18,7 @@ from oia_lightning.models.selectors import (
     LocalSelector,
     RandomSelector,
     TopKSelector,
+    pad_objects,
 )
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
@@ -365,3 +366,10 @@ def test_batch_objects_are_rows_image_after_image():
     assert picked.squeeze(-1).tolist() == [[1.0, 0.0], [0.0, 0.0], [5.0, 3.0], [0.0, 0.0]]
     assert rows.padded(torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0])).tolist() == [[1, 2, 0], [0, 0, 0], [3, 4, 5], [0, 0, 0]]
     assert BatchObjects.of([torch.zeros(0, 1)] * 2).gather(torch.tensor([[-1], [-1]])).shape == (2, 1, 1)
+
+
+def test_pad_objects_pads_to_the_largest_count_and_takes_one_image():
+    padded, mask = pad_objects([torch.ones(1, 2), torch.zeros(0, 2)])
+    assert padded.shape == (2, 1, 2) and mask.tolist() == [[True], [False]]
+    padded, mask = pad_objects([torch.arange(6.0).view(3, 2)])  # a batch of one image
+    assert padded.tolist() == [[[0, 1], [2, 3], [4, 5]]] and mask.tolist() == [[True] * 3]

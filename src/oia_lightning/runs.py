@@ -27,19 +27,7 @@ def run_tags(suite: str, ablation: str, seed: int) -> dict[str, str]:
 
 def search(experiment: str, filter_string: str = "") -> list:
     """All active runs of ``experiment`` matching ``filter_string``, newest first ([] if no experiment)."""
-    c = tracking.client()
-    exp = c.get_experiment_by_name(experiment)
-    if exp is None:
-        return []
-    runs, token = [], None
-    while True:
-        page = c.search_runs(
-            [exp.experiment_id], filter_string, order_by=["attributes.start_time DESC"], max_results=1000, page_token=token
-        )
-        runs += list(page)
-        token = page.token
-        if not token:
-            return runs
+    return tracking.search_runs(experiment, filter_string)
 
 
 def find_runs(experiment: str, suite: str, ablation: str | None = None, seed: int | None = None) -> list:

@@ -143,10 +143,8 @@ def run_identity(config_files: list[str], data_root: str | None, seed: object) -
     }
 
 
-def matching_runs(experiment: str, identity: dict[str, str], subcommand: str = "fit") -> list:
-    """The runs of ``subcommand`` in ``experiment`` whose tags equal ``identity`` (see
-    :func:`run_identity`), newest first. (Compared here, not in a filter string, so that a path
-    may hold any character.)"""
+def search_runs(experiment: str, filter_string: str = "") -> list:
+    """All active runs of ``experiment`` matching ``filter_string``, newest first ([] if no experiment)."""
     c = client()
     exp = c.get_experiment_by_name(experiment)
     if exp is None:
@@ -154,13 +152,20 @@ def matching_runs(experiment: str, identity: dict[str, str], subcommand: str = "
     runs, token = [], None
     while True:
         page = c.search_runs(
-            [exp.experiment_id], filter_string=f"tags.`{SUBCOMMAND_TAG}` = '{subcommand}'",
-            order_by=["attributes.start_time DESC"], max_results=1000, page_token=token,
+            [exp.experiment_id], filter_string, order_by=["attributes.start_time DESC"], max_results=1000, page_token=token
         )
-        runs += [r for r in page if all(r.data.tags.get(k) == v for k, v in identity.items())]
+        runs += list(page)
         token = page.token
         if not token:
             return runs
+
+
+def matching_runs(experiment: str, identity: dict[str, str], subcommand: str = "fit") -> list:
+    """The runs of ``subcommand`` in ``experiment`` whose tags equal ``identity`` (see
+    :func:`run_identity`), newest first. (Compared here, not in a filter string, so that a path
+    may hold any character.)"""
+    runs = search_runs(experiment, f"tags.`{SUBCOMMAND_TAG}` = '{subcommand}'")
+    return [r for r in runs if all(r.data.tags.get(k) == v for k, v in identity.items())]
 
 
 def describe_run(run) -> str:

@@ -411,7 +411,7 @@ def _fit_rate(work: Path, steps: int) -> float:
     model, dm = _components([*DEMO, "--data.root", str(work / "detector-frames"), "--data.features", str(work / "demo-cache")])
     from oia_lightning import threads
 
-    threads.configure(0)  # as `oia fit` sets it for a cached run
+    threads.configure()  # as `oia fit` sets it
     timer = StepTimer()
     _trainer(steps, timer).fit(model, datamodule=dm)
     return _rate(timer, 2)[0]

@@ -13,10 +13,8 @@ def test_intra_op_threads_follow_the_environment_then_the_cores(monkeypatch):
     monkeypatch.setattr(threads, "available_cores", lambda: 6)
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     assert threads.intra_op_threads() == 6
-    assert threads.intra_op_threads(decoding_workers=2) == 4  # the workers that decode frames keep their cores
-    assert threads.intra_op_threads(decoding_workers=8) == 1
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
-    assert threads.intra_op_threads(decoding_workers=2) == 3  # the user's choice wins
+    assert threads.intra_op_threads() == 3  # the user's choice wins
 
 
 def test_available_cores_is_the_affinity_not_the_machine(monkeypatch):
@@ -26,11 +24,12 @@ def test_available_cores_is_the_affinity_not_the_machine(monkeypatch):
 
 def test_configure_sets_torch_once(monkeypatch):
     monkeypatch.setattr(threads, "_configured", None)
-    monkeypatch.setattr(threads, "intra_op_threads", lambda workers=0: 1 + workers)
+    counts = iter([3, 1])
+    monkeypatch.setattr(threads, "intra_op_threads", lambda: next(counts))
     before = torch.get_num_threads()
     try:
-        assert threads.configure(decoding_workers=2) == 3 and torch.get_num_threads() == 3
-        assert threads.configure(decoding_workers=0) == 3 and torch.get_num_threads() == 3  # set once
+        assert threads.configure() == 3 and torch.get_num_threads() == 3
+        assert threads.configure() == 3 and torch.get_num_threads() == 3  # set once
     finally:
         torch.set_num_threads(before)
 

@@ -249,9 +249,7 @@ class OIACLI(LightningCLI):
 
     def after_instantiate_classes(self) -> None:
         super().after_instantiate_classes()
-        hparams = getattr(self.datamodule, "hparams", {})
-        # Workers that decode frames take cores; workers that read the feature cache hardly do.
-        threads.configure(0 if hparams.get("features") else hparams.get("num_workers", 0))
+        threads.configure()
         if self.subcommand is None or not isinstance(self.model, OIAModule):
             return
         self.model.allow_other_detector = bool(self.config[self.subcommand].get("allow_other_detector"))

@@ -6,7 +6,7 @@ one machine (a demo beside a suite, two suite jobs) then fight over the cores, e
 the other's time. Here:
 
 * intra-op threads: ``OMP_NUM_THREADS`` when it is set, else the cores this process may run on
-  (its CPU affinity, not the machine's count), less the DataLoader workers that decode frames;
+  (its CPU affinity, not the machine's count);
 * waiting threads sleep rather than spin (``OMP_WAIT_POLICY=PASSIVE``, which importing
   ``oia_lightning`` sets before torch loads OpenMP, unless the environment says otherwise);
 * every DataLoader worker runs on one thread (torch's and OpenCV's).
@@ -27,22 +27,22 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
-def intra_op_threads(decoding_workers: int = 0) -> int:
-    """The intra-op thread count for a process whose loader has ``decoding_workers`` busy workers."""
+def intra_op_threads() -> int:
+    """The intra-op thread count: ``OMP_NUM_THREADS`` when set, else the cores available."""
     env = os.environ.get("OMP_NUM_THREADS", "")
     if env.isdigit() and int(env) > 0:
         return int(env)
-    return max(1, available_cores() - decoding_workers)
+    return available_cores()
 
 
-def configure(decoding_workers: int = 0) -> int:
+def configure() -> int:
     """Set torch's intra-op threads for this process, once (later calls keep the first choice);
     returns the count."""
     global _configured
     if _configured is None:
         import torch
 
-        _configured = intra_op_threads(decoding_workers)
+        _configured = intra_op_threads()
         torch.set_num_threads(_configured)
     return _configured
 

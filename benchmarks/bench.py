@@ -7,19 +7,21 @@ Each benchmark runs in its own process (peak RSS only grows, so it is measured p
 synthetic frames made for the purpose; timings are medians over repeated steps after warm-up.
 
 * data: decode + transform images/s of one DataLoader worker vs a bare ``cv2.imdecode`` of the same files;
-* cache: images/s of ``oia cache`` (the detector's pass); the detector alone in bf16 + channels_last
-  vs float32, alternating;
+* cache: images/s of ``oia cache`` (the detector's pass); the detector alone in the fast precision
+  + channels_last vs float32, alternating;
 * training: images/s of Lightning training steps with the detector inline; and, alternating round
   by round in one process, from the feature cache, from the same batches already in memory (the
-  limit), and in memory under bf16-mixed + channels_last; same model, batches of 2;
+  limit), and in memory under the fast precision + channels_last; same model, batches of 2;
 * detector training: seconds per step of the demo's detector (MobileNetV3-FPN, 224x384 frames,
-  batches of 8, bf16 autocast) with torchvision's CPU kernels vs ``prepare_for_cpu_training``,
+  batches of 8, the demo's precision) with torchvision's CPU kernels vs ``prepare_for_cpu_training``,
   alternating round by round;
 * predict: per-frame latency of ``oia predict`` (detector included), batch 1;
 * suite: detector forward passes per image per cache key over a shortened ablation suite, counted by a
   forward hook in every process the suite starts (``benchmarks/hooks/sitecustomize.py``).
 
-The detector is random (``weights: null``): its cost does not depend on its weights, and it
+The fast precision is bf16 where the CPU runs it natively and float32 elsewhere (emulated bf16 is
+about 11x slower: :mod:`oia_lightning.precision`); the results and the table say which ran. The
+detector is random (``weights: null``): its cost does not depend on its weights, and it
 needs no download. Absolute times on shared machines are noisy; the ratios are the result.
 """
 
@@ -50,8 +52,6 @@ MODEL = [
     "--data.num_workers", "0",
     "--trainer.accelerator", "cpu",
 ]
-FAST = ["--trainer.precision", "bf16-mixed", "--model.channels_last", "true"]
-FAST_DETECTOR = ["--model.backbone.init_args.precision", "bf16", "--model.channels_last", "true"]
 SIZES = {"full": {"train": 6, "val": 2, "test": 4}, "quick": {"train": 4, "val": 2, "test": 3}}
 # The shortened suite: small random detector, tiny frames, one seed, one short epoch per run.
 SUITE_DATA = {"train": 16, "val": 8, "test": 8, "height": 96, "width": 160}
@@ -202,12 +202,12 @@ def bench_data(work: Path, repeats: int) -> dict:
 
 def bench_cache(work: Path, rounds: int) -> dict:
     """Build the cache of the training and validation splits (images/s of the detector's pass),
-    then time the detector alone in float32 and in bf16 + channels_last, alternating."""
+    then time the detector alone in float32 and in the fast precision + channels_last, alternating."""
     import shutil
 
     import torch
 
-    from oia_lightning import cache
+    from oia_lightning import cache, precision
 
     folder = work / "cache"
     if folder.exists():
@@ -224,7 +224,8 @@ def bench_cache(work: Path, rounds: int) -> dict:
     seconds = time.perf_counter() - t
 
     image = dm.dataset("train")[0]["image"][None]
-    modes = {"float32": ("32", torch.contiguous_format), "bf16_channels_last": ("bf16", torch.channels_last)}
+    fast, _ = precision.detector_precision()
+    modes = {"float32": ("32", torch.contiguous_format), "fast_channels_last": (fast, torch.channels_last)}
     times: dict[str, list[float]] = {m: [] for m in modes}
     with torch.inference_mode():
         for r in range(rounds + 1):  # round 0 warms each mode up
@@ -237,8 +238,8 @@ def bench_cache(work: Path, rounds: int) -> dict:
                     times[mode].append(time.perf_counter() - t)
     return {
         "images_per_s": n / seconds, "images": n, "bytes_per_image": _size(folder) / n,
-        "detector_seconds": times,
-        "bf16_channels_last_speedup": statistics.median(times["float32"]) / statistics.median(times["bf16_channels_last"]),
+        "detector_seconds": times, "fast_precision": fast,
+        "fast_channels_last_speedup": statistics.median(times["float32"]) / statistics.median(times["fast_channels_last"]),
     }
 
 
@@ -258,9 +259,11 @@ def bench_train_inline(work: Path, steps: int, skip: int) -> dict:
 
 def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> dict:
     """The same model's training steps, alternating round by round: from the feature cache, from
-    the same batches already in memory (the limit), and in memory under bf16-mixed + channels_last."""
+    the same batches already in memory (the limit), and in memory under the fast precision + channels_last."""
     import torch
     from torch.utils.data import DataLoader
+
+    from oia_lightning import precision
 
     model, dm = _components([*MODEL, "--data.root", str(work / "frames"), "--data.features", str(work / "cache")])
     dm.setup("fit")
@@ -268,7 +271,7 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
     modes = {
         "cached": (None, torch.contiguous_format),
         "in_memory": (None, torch.contiguous_format),
-        "in_memory_bf16_channels_last": ("bf16-mixed", torch.channels_last),
+        "in_memory_fast_channels_last": (precision.choose("cpu")[0], torch.channels_last),
     }
     # Memory first (it warms up too): three epochs from the cache, RSS after each step.
     epoch = len(in_memory)
@@ -455,6 +458,7 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
     import torch
     from omegaconf import OmegaConf
 
+    from oia_lightning import precision
     from oia_lightning.detector.cpu_training import prepare_for_cpu_training
     from oia_lightning.detector.datamodule import DetectionDataModule
     from oia_lightning.detector.module import build_detector
@@ -470,6 +474,7 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
     models = {"torchvision": build(), "prepared": prepare_for_cpu_training(build())}
     optimizers = {m: torch.optim.AdamW(model.parameters(), lr=1e-4) for m, model in models.items()}
     times: dict[str, list[float]] = {m: [] for m in models}
+    bf16 = precision.choose("cpu")[0] == precision.BF16  # as `precision: auto` trains the demo's detector
     for r in range(rounds + 1):  # round 0 warms each variant up
         for name, model in models.items():
             model.train()
@@ -477,7 +482,7 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
                 batch = batches[i % len(batches)]
                 targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
                 t = time.perf_counter()
-                with torch.autocast("cpu", dtype=torch.bfloat16):
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
                     loss = sum(model(to_float_images(batch["image"]), targets).values())
                 optimizers[name].zero_grad()
                 loss.backward()
@@ -485,7 +490,7 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
                 if r:
                     times[name].append(time.perf_counter() - t)
     median = {m: statistics.median(v) for m, v in times.items()}
-    return {"step_seconds": times, "median_step_seconds": median, "batch_size": batch_size,
+    return {"step_seconds": times, "median_step_seconds": median, "batch_size": batch_size, "bf16": bf16,
             "speedup": median["torchvision"] / median["prepared"]}
 
 
@@ -572,11 +577,9 @@ def run_one(name: str, work: Path, quick: bool, steps: int | None = None) -> dic
 def machine() -> dict:
     import torch
 
-    cpu = platform.processor()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    from oia_lightning.precision import cpu_name
+
+    cpu = cpu_name()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     return {
         "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
@@ -606,12 +609,13 @@ def table(r: dict) -> str:
         v = r.get(key)
         return "-" if v is None else f"{v:.{digits}f}"
 
+    fast = r.get("fast_precision", {}).get("trainer", "bf16-mixed")
     rows = [
         ("data: bare cv2.imdecode, images/s per worker", f("decode_images_per_s", 1), ""),
         ("data: decode + transform + collate, images/s per worker", f("pipeline_images_per_s", 1),
          f"{r['pipeline_vs_decode']:.2f} x bare decode"),
         ("cache: detector pass (oia cache), images/s", f("cache_extract_images_per_s", 3), ""),
-        ("detector alone, bf16 + channels_last vs float32 (speed-up)", f("detector_bf16_channels_last_speedup", 2), ""),
+        (f"detector alone, {fast} + channels_last vs float32 (speed-up)", f("detector_fast_channels_last_speedup", 2), ""),
         ("train: detector inline, images/s", f("train_inline_images_per_s", 3), ""),
         ("train: from the feature cache, images/s", f("train_cached_images_per_s", 3),
          f"{r['cached_vs_inline']:.2f} x inline"),
@@ -625,9 +629,9 @@ def table(r: dict) -> str:
         ("trainable part, per-image path's Python overhead, ms per image", f("train_per_image_overhead_ms_per_image", 3), ""),
         ("two demo trainings at once, each one's images/s over one alone (min)", f("train_two_at_once_ratio", 2), ""),
         ("train: RSS growth over epochs 2-3 from the cache, MB", f("cached_rss_growth_mb", 0), ""),
-        ("train: in memory, bf16-mixed + channels_last, images/s", f("train_in_memory_bf16_channels_last_images_per_s", 3),
-         f"{r['in_memory_bf16_speedup']:.2f} x float32"),
-        ("detector training (demo's), s per step of 8, faster CPU kernels",
+        (f"train: in memory, {fast} + channels_last, images/s", f("train_in_memory_fast_channels_last_images_per_s", 3),
+         f"{r['in_memory_fast_speedup']:.2f} x float32"),
+        (f"detector training (demo's, {fast}), s per step of 8, faster CPU kernels",
          f"{r['detector_train_step_s']['prepared']:.3f}" if r.get("detector_train_step_s") else "-",
          f"{r['detector_train_speedup']:.2f} x torchvision's" if r.get("detector_train_speedup") else ""),
         ("predict: per-frame latency, batch 1, detector included, ms (p50)", f("predict_latency_ms_p50", 0), ""),
@@ -665,6 +669,10 @@ def main(argv: list[str] | None = None) -> int:
         print("BENCH-RESULT " + json.dumps(run_one(args.one, work, args.quick, args.steps)), flush=True)
         return 0
 
+    from oia_lightning import precision
+
+    chosen, why = precision.choose("cpu")
+    print(f"fast precision: {chosen} ({why})", flush=True)
     work.mkdir(parents=True, exist_ok=True)
     start = time.time()
     load_start = os.getloadavg()
@@ -687,17 +695,18 @@ def main(argv: list[str] | None = None) -> int:
 
     flags = " ".join((["--quick"] if args.quick else []) + ([f"--threads {args.threads}"] if args.threads else []))
     r: dict = {"machine": machine(), "quick": args.quick, "threads": args.threads,
+               "fast_precision": {"trainer": chosen, "why": why},
                "command": "make bench" + (f" BENCH_ARGS='{flags}'" if flags else "")}
     get = lambda name, key: results.get(name, {}).get(key)  # noqa: E731
     r.update(
         decode_images_per_s=get("data", "decode_images_per_s"),
         pipeline_images_per_s=get("data", "pipeline_images_per_s"),
         cache_extract_images_per_s=get("cache", "images_per_s"),
-        detector_bf16_channels_last_speedup=get("cache", "bf16_channels_last_speedup"),
+        detector_fast_channels_last_speedup=get("cache", "fast_channels_last_speedup"),
         train_inline_images_per_s=get("train_inline", "images_per_s"),
         train_cached_images_per_s=get("train_cached", "cached_images_per_s"),
         train_in_memory_images_per_s=get("train_cached", "in_memory_images_per_s"),
-        train_in_memory_bf16_channels_last_images_per_s=get("train_cached", "in_memory_bf16_channels_last_images_per_s"),
+        train_in_memory_fast_channels_last_images_per_s=get("train_cached", "in_memory_fast_channels_last_images_per_s"),
         cached_fetch_share_of_step=get("train_cached", "cached_fetch_share_of_step"),
         cached_rss_growth_mb=get("train_cached", "cached_rss_growth_mb"),
         train_per_image_images_per_s=get("trainable", "per_image_images_per_s"),
@@ -715,7 +724,7 @@ def main(argv: list[str] | None = None) -> int:
         pipeline_vs_decode=ratio("pipeline_images_per_s", "decode_images_per_s"),
         cached_vs_inline=ratio("train_cached_images_per_s", "train_inline_images_per_s"),
         cached_vs_in_memory=ratio("train_cached_images_per_s", "train_in_memory_images_per_s"),
-        in_memory_bf16_speedup=ratio("train_in_memory_bf16_channels_last_images_per_s", "train_in_memory_images_per_s"),
+        in_memory_fast_speedup=ratio("train_in_memory_fast_channels_last_images_per_s", "train_in_memory_images_per_s"),
     )
     r["peak_rss_mb"] = {name: res["peak_rss_mb"] for name, res in results.items()}
     r["suite"] = results.get("suite")

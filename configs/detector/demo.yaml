@@ -1,24 +1,25 @@
 # The demo's detector: the architecture `configs/demo.yaml` freezes, pre-trained from scratch
-# (no download) on the boxes of the synthetic scenes, small enough for a 2-core CPU.
-# `make demo` runs it once and keeps the result (data/detector/demo.pt):
+# (no download) on the boxes of the synthetic scenes, small enough for a 2-core CPU
+# (MobileNetV3-Small FPN with a 256-feature box head: models/detectors.py).
+# `make demo` runs it once and keeps the result (data/detector/demo.pt); by hand:
 #   oia detector fit --config configs/detector/demo.yaml --out data/detector/demo.pt
-#   python -m oia_lightning.demo -- --model.backbone.init_args.weights data/detector/demo.pt
+#   python -m oia_lightning.demo --detector data/detector/demo.pt
 base: bdd100k.yaml
 experiment: oia-detector-demo
 trainer:
-  max_epochs: 7
-  check_val_every_n_epoch: 7   # = max_epochs: validated once, at the end (a pass costs a fifth of an epoch)
+  max_epochs: 3
+  check_val_every_n_epoch: 3   # = max_epochs: validated once, at the end (a pass costs a fifth of an epoch)
   accelerator: cpu
-  precision: bf16-mixed
+  precision: auto   # bf16-mixed where the CPU runs bf16 natively, else 32-true (oia_lightning/precision.py)
   log_every_n_steps: 20
 model:
-  architecture: fasterrcnn_mobilenet_v3_large_320_fpn
+  architecture: fasterrcnn_mobilenet_v3_large_fpn_box256
   weights_backbone: null
   min_size: null   # no resize: trained at the scenes' native 224x384, as the OIA backbone sees them
   max_size: null
   anchor_sizes: [8, 16, 32, 64, 128]   # the scenes' objects are 8-100 px (the architecture's: 32-512)
   model_kwargs:    # training-time sampling only (the exported weights are the architecture's own)
-    box_batch_size_per_image: 64
+    box_batch_size_per_image: 32
     rpn_pre_nms_top_n_train: 600
     rpn_post_nms_top_n_train: 300
   optimizer:            # from scratch, AdamW gets further than SGD in a few hundred steps
@@ -29,7 +30,7 @@ model:
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.CosineAnnealingLR
     init_args:
-      T_max: 7   # = max_epochs
+      T_max: 3   # = max_epochs
   warmup_steps: 50
 data:
   root: data/synthetic

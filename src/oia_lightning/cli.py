@@ -30,7 +30,7 @@ from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
-from oia_lightning import threads, tracking
+from oia_lightning import precision, threads, tracking
 from oia_lightning.callbacks import PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
@@ -88,8 +88,10 @@ def merge_configs(base: dict, override: dict) -> dict:
 
 
 def expand_configs(args: list[str]) -> tuple[list[str], list[str]]:
-    """Replace each ``--config FILE`` by its merged content; returns (args, config file names)."""
-    out, names = [], []
+    """Replace each ``--config FILE`` by its merged content, with ``trainer.precision: auto``
+    resolved (:mod:`oia_lightning.precision`); returns (args, config file names)."""
+    out: list[str | dict] = []
+    names = []
     i = 0
     while i < len(args):
         arg = args[i]
@@ -102,11 +104,48 @@ def expand_configs(args: list[str]) -> tuple[list[str], list[str]]:
             else:
                 raise UsageError("--config needs a file name")
             names.append(value)
-            out += ["--config", yaml.safe_dump(load_config(value), sort_keys=False)]
+            out += ["--config", load_config(value)]
         else:
             out.append(arg)
         i += 1
-    return out, names
+    _resolve_auto_precision(out)
+    return [a if isinstance(a, str) else yaml.safe_dump(a, sort_keys=False) for a in out], names
+
+
+def _trainer_settings(args: list[str | dict], key: str) -> list[tuple[int, str | None]]:
+    """Where ``trainer.<key>`` is set, in order: (index in ``args``, value); a config's value is
+    at the config's index, a command line's ``--trainer.<key> V`` at the value's."""
+    found = []
+    flag = f"--trainer.{key}"
+    for i, arg in enumerate(args):
+        if isinstance(arg, dict):
+            trainer = arg.get("trainer")
+            if isinstance(trainer, dict) and key in trainer:
+                found.append((i, None if trainer[key] is None else str(trainer[key])))
+        elif arg == flag and i + 1 < len(args) and isinstance(args[i + 1], str):
+            found.append((i + 1, args[i + 1]))
+        elif arg.startswith(flag + "="):
+            found.append((i, arg.split("=", 1)[1]))
+    return found
+
+
+def _resolve_auto_precision(args: list[str | dict]) -> None:
+    """Replace every ``trainer.precision: auto`` in ``args`` (config dicts and flags) in place by
+    the precision this machine runs fastest; said in one line when ``auto`` is the one in force."""
+    settings = _trainer_settings(args, "precision")
+    autos = [i for i, v in settings if v == precision.AUTO]
+    if not autos:
+        return
+    accelerators = _trainer_settings(args, "accelerator")
+    accelerator = accelerators[-1][1] if accelerators else None
+    chosen = precision.resolve(precision.AUTO, accelerator, quiet=settings[-1][1] != precision.AUTO)
+    for i in autos:
+        if isinstance(args[i], dict):
+            args[i]["trainer"]["precision"] = chosen
+        elif args[i].startswith("--trainer.precision="):
+            args[i] = f"--trainer.precision={chosen}"
+        else:
+            args[i] = chosen
 
 
 def _architecture(model_config: dict) -> dict:
@@ -246,6 +285,17 @@ class OIACLI(LightningCLI):
         data = cfg.get("data")
         root = data.get("root") if data is not None and hasattr(data, "get") else None
         return tracking.run_identity(self.config_names, root, cfg.get("seed_everything"))
+
+    def before_instantiate_classes(self) -> None:
+        super().before_instantiate_classes()
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        init = cfg.get("model.backbone.init_args") if cfg.get("model.backbone") is not None else None
+        # Oracle objects without `object_labels`: the boxes of the run's own data root.
+        if init is not None and init.get("objects") == "labels" and not init.get("object_labels"):
+            root = cfg.get("data.root")
+            if not root:
+                raise UsageError("objects: labels needs model.backbone.init_args.object_labels or a data.root with box labels.")
+            init.object_labels = str(root)
 
     def after_instantiate_classes(self) -> None:
         super().after_instantiate_classes()

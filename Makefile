@@ -24,13 +24,12 @@ $(STAMP): pyproject.toml
 $(DEMO_DATA)/train_25k_images_actions.json: | $(STAMP)
 	$(OIA) data synth --out $(DEMO_DATA) $(SYNTH_ARGS)
 
-# The demo's detector, pre-trained once on the scenes' boxes (configs/detector/demo.yaml) and kept.
+# The demo's detector, pre-trained once on the scenes' boxes (configs/detector/demo.yaml) by the
+# demo and kept; the demo says how long each stage took, on which CPU (outputs/demo.json).
 DEMO_DETECTOR ?= data/detector/demo.pt
-$(DEMO_DETECTOR): | $(DEMO_DATA)/train_25k_images_actions.json
-	$(OIA) detector fit --config configs/detector/demo.yaml --data.root $(DEMO_DATA) --out $@
 
-demo: $(STAMP) $(DEMO_DATA)/train_25k_images_actions.json $(DEMO_DETECTOR)
-	$(PY) -m oia_lightning.demo --data $(DEMO_DATA) -- --model.backbone.init_args.weights $(DEMO_DETECTOR)
+demo: $(STAMP) $(DEMO_DATA)/train_25k_images_actions.json
+	$(PY) -m oia_lightning.demo --data $(DEMO_DATA) --detector $(DEMO_DETECTOR)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
@@ -54,20 +53,26 @@ ui: $(STAMP)
 	@echo "MLflow UI on http://127.0.0.1:5000 (it starts on its GenAI view: switch the toggle at the top left of an experiment to Model training once)"
 	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns
 
-# The paper's Tables 3-6 as MLflow runs, then `oia report` (resumable: run it again to continue).
-#   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [SUITE=name] [EXTRA="cli overrides"] [DETECTOR=FILE] [THREADS=N] [JOBS=N]
-# Without DATA_ROOT: demo scale on the synthetic scenes. EXTRA is appended to every run's command line.
+# The paper's Tables 3-6 and the project's 7-8 as MLflow runs, then `oia report` (resumable: run
+# it again to continue).
+#   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [TABLES="3 4"] [SUITE=name] [EXTRA="cli overrides"]
+#                  [DETECTOR=FILE] [EPOCHS=N] [THREADS=N] [JOBS=N]
+# Without DATA_ROOT, or on a folder of synthetic scenes: demo scale. EXTRA is appended to every
+# run's command line.
 SEEDS ?= 0 1 2
+TABLES ?=
 SUITE ?=
 DATA_ROOT ?=
 DETECTOR ?=
+EPOCHS ?=
 THREADS ?=
 JOBS ?=
 EXTRA ?=
 ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.json)
 	$(PY) -m oia_lightning.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
+	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) \
 	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) $(if $(JOBS),--jobs $(JOBS)) -- $(EXTRA)
 
 # The demo's scenes, its pre-trained detector and the detector outputs cached from them.
 clean-demo:
-	rm -rf $(DEMO_DATA) $(DEMO_DETECTOR) data/cache
+	rm -rf $(DEMO_DATA) $(DEMO_DETECTOR) $(DEMO_DETECTOR).json data/cache

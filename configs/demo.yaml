@@ -1,16 +1,16 @@
 # The demo: the full model on the built-in synthetic scenes, small enough for a 2-core CPU.
-# A small detector (MobileNetV3-FPN); `make demo` passes the detector it pre-trains on the
+# A small detector (MobileNetV3-Small FPN, models/detectors.py); `make demo` passes the detector it pre-trains on the
 # scenes' boxes, while this file alone uses a random one (`weights: null`) and needs no download.
 base: top10.yaml
 experiment: oia-demo
 trainer:
-  max_epochs: 12
+  max_epochs: 10   # as the synthetic suite (ablations.DEMO_EPOCHS)
   accelerator: cpu
   log_every_n_steps: 10
 model:
   backbone:
     init_args:
-      architecture: fasterrcnn_mobilenet_v3_large_320_fpn
+      architecture: fasterrcnn_mobilenet_v3_large_fpn_box256
       weights: null
       max_objects: 12   # the scenes hold few objects; bounds the selector's work and the cache
   # Narrower trainable layers than the paper's, so an epoch takes seconds on a 2-core CPU.

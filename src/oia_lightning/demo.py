@@ -1,7 +1,8 @@
-"""``make demo``: train the paper's full model and the best model beyond the paper on the
-synthetic scenes, test each one's best checkpoint, and show them side by side with two constant
-predictions: each label's training-set majority, and every label always (the better constant for
-F1 when a label is rare).
+"""``make demo``: pre-train the demo's detector on the synthetic scenes' boxes (once, kept in
+``data/detector/demo.pt``), train the paper's full model and the best model beyond the paper,
+test each one's best checkpoint, and show them side by side with two constant predictions: each
+label's training-set majority, and every label always (the better constant for F1 when a label
+is rare). Says how long each stage took on which CPU, and writes it all to ``outputs/demo.json``.
 
 The detector is frozen, so it runs once over the three splits (``oia cache``, keyed on its
 weights) and both models train from its stored outputs."""
@@ -9,13 +10,14 @@ weights) and both models train from its stored outputs."""
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 
 import torch
 
-from oia_lightning import tracking
+from oia_lightning import precision, threads, tracking
 from oia_lightning.cache import ensure_cache
 from oia_lightning.cli import cli_main
 from oia_lightning.data.bdd_oia import read_split
@@ -24,6 +26,9 @@ from oia_lightning.metrics import all_positive_baseline, majority_baseline
 
 #: The demo's model beyond the paper: the full model's demo config with the best new components.
 DEMO_BEYOND = "configs/demo_beyond.yaml"
+DETECTOR = "data/detector/demo.pt"
+DETECTOR_CONFIG = "configs/detector/demo.yaml"
+RESULTS = "outputs/demo.json"
 
 
 def _targets(root: str, split: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -36,24 +41,43 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default="data/synthetic", help="dataset folder (default: %(default)s)")
     parser.add_argument("--config", default="configs/demo.yaml", help="the paper's model (default: %(default)s)")
     parser.add_argument("--beyond", default=DEMO_BEYOND, help="the model beyond the paper (default: %(default)s; '' for none)")
+    parser.add_argument("--detector", default=DETECTOR,
+                        help="the frozen detector's weights, pre-trained with --detector-config when the file is absent "
+                        "(default: %(default)s; 'none': a random detector)")
+    parser.add_argument("--detector-config", default=DETECTOR_CONFIG, help="its pre-training config (default: %(default)s)")
+    parser.add_argument("--results", default=RESULTS, help="where the numbers go (default: %(default)s)")
     parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every epoch (no feature cache)")
     parser.add_argument("overrides", nargs="*", help="extra `oia fit` arguments for both models, after `--`")
     args = parser.parse_args(argv)
     configs = [c for c in (args.config, args.beyond) if c]
-    data = ["--data.root", args.data, *args.overrides]
-
+    cpu = f"{precision.cpu_name()} ({threads.available_cores()} cores)"
+    fast, why = precision.choose("cpu")
+    print(f"Demo on {cpu}; precision where a config says auto: {fast} ({why})", flush=True)
+    minutes: dict[str, float] = {}
+    detector: dict = {"file": None, "val_map_50": None}
     start = time.time()
+    data = ["--data.root", args.data]
+    if args.detector != "none":
+        detector = pretrain_detector(args.detector, args.detector_config, args.data)
+        minutes["detector"] = (time.time() - start) / 60
+        data += ["--model.backbone.init_args.weights", args.detector]
+    data += args.overrides
+
+    stage = time.time()
     if not args.no_cache:
         features = ensure_cache(["--config", configs[0], *data])  # one cache: both models freeze the same detector
         data += ["--data.features", str(features)]
-        print(f"Detector outputs cached in {features} ({(time.time() - start) / 60:.1f} min)", flush=True)
+        minutes["cache"] = (time.time() - stage) / 60
+        print(f"Detector outputs cached in {features} ({minutes['cache']:.1f} min)", flush=True)
+    stage = time.time()
     runs = {}
     for config in configs:
         common = ["--config", config, *data]
         fit = cli_main(["fit", *common])
         runs[config] = fit.trainer.logger.run_id
         cli_main(["test", *common, "--ckpt_path", f"run:{runs[config]}/best"])  # this run's, whatever ran before
-    minutes = (time.time() - start) / 60
+    minutes["models"] = (time.time() - stage) / 60
+    minutes["total"] = (time.time() - start) / 60
 
     metrics = {c: tracking.client().get_run(r).data.metrics for c, r in runs.items()}
     train_a, train_e = _targets(args.data, "train")
@@ -61,27 +85,83 @@ def main(argv: list[str] | None = None) -> int:
     base_a, base_e = majority_baseline(train_a, test_a), majority_baseline(train_e, test_e)
     pos_a, pos_e = all_positive_baseline(test_a), all_positive_baseline(test_e)
 
-    rows = [
-        ("action mF1", "test/action_mf1", base_a["mf1"], pos_a["mf1"]),
-        ("action F1_all", "test/action_f1_all", base_a["f1_all"], pos_a["f1_all"]),
-        ("explanation mF1", "test/explanation_mf1", base_e["mf1"], pos_e["mf1"]),
-        ("explanation F1_all", "test/explanation_f1_all", base_e["f1_all"], pos_e["f1_all"]),
-    ]
-    rows += [
-        (f"action F1 {k}", f"test/action_f1_{k}", base_a["per_class"][i], pos_a["per_class"][i])
-        for i, k in enumerate(ACTION_KEYS)
-    ]
-    names = [Path(c).stem for c in configs]
-    width = max(9, *(len(n) for n in names))
-    print(f"\nDemo finished in {minutes:.1f} min. Test split of {args.data} ({len(test_a)} images), best checkpoint on val,")
-    print("beside two constant predictions: each label's training-set majority, and every label always:")
-    print(f"  {'metric':<20} " + " ".join(f"{n:>{width}}" for n in names) + f" {'majority':>9} {'all on':>7}")
-    for name, key, base, pos in rows:
-        print(f"  {name:<20} " + " ".join(f"{metrics[c][key]:{width}.3f}" for c in configs) + f" {float(base):9.3f} {float(pos):7.3f}")
+    constants = {
+        "action mF1": (base_a["mf1"], pos_a["mf1"]),
+        "action F1_all": (base_a["f1_all"], pos_a["f1_all"]),
+        "explanation mF1": (base_e["mf1"], pos_e["mf1"]),
+        "explanation F1_all": (base_e["f1_all"], pos_e["f1_all"]),
+        **{f"action F1 {k}": (base_a["per_class"][i], pos_a["per_class"][i]) for i, k in enumerate(ACTION_KEYS)},
+    }
+    results = {
+        "cpu": cpu, "precision": {"auto": fast, "why": why}, "minutes": minutes, "detector": detector,
+        "data": args.data, "test_images": len(test_a),
+        "models": {Path(c).stem: {k.removeprefix("test/"): v for k, v in metrics[c].items() if k.startswith("test/")} for c in configs},
+        "runs": {Path(c).stem: r for c, r in runs.items()},
+        "constants": {name: {"majority": float(b), "all_on": float(p)} for name, (b, p) in constants.items()},
+    }
+    print("\n" + summary(results))
     for config, run_id in runs.items():
         print(f"MLflow run of {config}: {run_id}")
     print(f"in {tracking.tracking_uri()}. Browse them with:  make ui   (then open http://127.0.0.1:5000)")
+    out = Path(args.results)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1) + "\n")
+    print(f"Numbers in {out}")
     return 0
+
+
+#: The demo's table: (row, metric of the test run) in the order printed.
+TABLE_ROWS = (
+    ("action mF1", "action_mf1"), ("action F1_all", "action_f1_all"),
+    ("explanation mF1", "explanation_mf1"), ("explanation F1_all", "explanation_f1_all"),
+    *((f"action F1 {k}", f"action_f1_{k}") for k in ACTION_KEYS),
+)
+
+
+def summary(results: dict) -> str:
+    """What the demo prints at the end, from its results (``outputs/demo.json``)."""
+    minutes = results["minutes"]
+    stages = ", ".join(f"{k} {v:.1f}" for k, v in minutes.items() if k != "total")
+    lines = [f"Demo finished in {minutes['total']:.1f} min ({stages}) on {results['cpu']}."]
+    detector = results["detector"]
+    if detector["file"]:
+        score = detector["val_map_50"]
+        lines.append(f"Detector {detector['file']} ({detector['how']}; val mAP@0.5 "
+                     + (f"{score:.3f}" if score is not None else "not recorded") + ").")
+    names = list(results["models"])
+    width = max(9, *(len(n) for n in names))
+    lines.append(f"Test split of {results['data']} ({results['test_images']} images), best checkpoint on val,")
+    lines.append("beside two constant predictions: each label's training-set majority, and every label always:")
+    lines.append(f"  {'metric':<20} " + " ".join(f"{n:>{width}}" for n in names) + f" {'majority':>9} {'all on':>7}")
+    for row, key in TABLE_ROWS:
+        const = results["constants"][row]
+        lines.append(f"  {row:<20} " + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names)
+                     + f" {const['majority']:9.3f} {const['all_on']:7.3f}")
+    return "\n".join(lines)
+
+
+def pretrain_detector(path: str, config: str, data: str) -> dict:
+    """The demo's detector: kept when ``path`` exists, else pre-trained on ``data``'s boxes with
+    ``config`` and exported there. Returns its file, how it came, and its best val mAP@0.5
+    (read from its MLflow run)."""
+    from oia_lightning.detector import cli as detector_cli
+
+    if Path(path).is_file():
+        print(f"Detector {path} kept from an earlier run (delete it, or `make clean-demo`, to pre-train it again).", flush=True)
+        return {"file": path, "how": "kept", "val_map_50": _recorded_map(path)}
+    print(f"Pre-training the detector ({config}) on the boxes of {data} ...", flush=True)
+    cli, _ = detector_cli.fit(["--config", config, "--data.root", data], out=path)
+    score = cli.trainer.checkpoint_callback.best_model_score
+    value = None if score is None else float(score)
+    Path(path + ".json").write_text(json.dumps({"config": config, "data": data, "val_map_50": value}) + "\n")
+    return {"file": path, "how": f"pre-trained with {config}", "val_map_50": value}
+
+
+def _recorded_map(path: str) -> float | None:
+    try:
+        return json.loads(Path(path + ".json").read_text()).get("val_map_50")
+    except (OSError, ValueError):
+        return None
 
 
 if __name__ == "__main__":

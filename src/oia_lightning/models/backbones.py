@@ -34,12 +34,16 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 from oia_lightning.labels import DETECTION_CLASSES
+from oia_lightning.models.detectors import builder as architecture_builder
+from oia_lightning.models.detectors import has_named_weights
 
 DetectorArchitecture = Literal[
     "fasterrcnn_resnet50_fpn",
     "fasterrcnn_resnet50_fpn_v2",
     "fasterrcnn_mobilenet_v3_large_fpn",
     "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "fasterrcnn_mobilenet_v3_large_fpn_box256",  # this project's (models/detectors.py): the demo's
+    "fasterrcnn_mobilenet_v3_small_fpn_box256",
 ]
 
 # torchvision's COCO detectors predict 91 classes (0 = background).
@@ -223,7 +227,7 @@ def build_torchvision_model(
     ``anchor_sizes`` (detectors, see :func:`set_anchor_sizes`): None keeps the architecture's, or
     those a detector export records.
     """
-    builder = torchvision.models.get_model_builder(architecture)
+    builder = architecture_builder(architecture)
     detector = architecture.startswith("fasterrcnn")
     if detector:
         kwargs.setdefault("weights_backbone", None)
@@ -254,6 +258,11 @@ def build_torchvision_model(
 
 def _named_weights(builder, architecture: str, weights: str, detector: bool, **kwargs) -> tuple[nn.Module, list[str] | None]:
     """A model with torchvision's named weights (downloaded on first use), and its class names."""
+    if not has_named_weights(architecture):
+        raise WeightsError(
+            f"{architecture} has no published weights (it is this project's): pass a local file with "
+            f"`--model.backbone.init_args.weights /path/to/weights.pt`, or `null` for random weights."
+        )
     try:
         enum = torchvision.models.get_model_weights(architecture)[weights]
     except KeyError as err:
@@ -301,7 +310,8 @@ class FasterRCNNBackbone(nn.Module):
             The boxes are in the label file's pixels, scaled to the input image; a mirrored frame
             would need mirrored boxes, so training with ``hflip`` is refused.
         object_labels: with ``objects: labels``: a data root holding ``labels/det_20/det_{split}.json``
-            (as ``oia data synth`` writes, and BDD100K's layout), or one such JSON file.
+            (as ``oia data synth`` writes, and BDD100K's layout), or one such JSON file. The ``oia``
+            commands fill in the run's ``data.root`` when it is left out.
     """
 
     def __init__(

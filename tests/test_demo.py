@@ -1,0 +1,46 @@
+"""`make demo`'s driver at a tiny scale: it pre-trains the detector once (kept after), trains and
+tests both models from one cache, and writes its numbers, stage times and CPU (slow: CI runs it)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from conftest import CONFIGS
+
+from oia_lightning import demo
+
+TINY_MODELS = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--data.batch_size", "4",
+               "--data.num_workers", "0"]
+
+
+@pytest.mark.slow
+def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlflow_store, in_tmp_cwd, capsys):
+    config = in_tmp_cwd / "detector.yaml"
+    config.write_text(
+        f"base: {CONFIGS / 'detector' / 'demo.yaml'}\n"
+        "trainer:\n  max_epochs: 1\n  check_val_every_n_epoch: 1\n  limit_train_batches: 2\n  enable_progress_bar: false\n"
+        "data:\n  batch_size: 4\n  num_workers: 0\n"
+    )
+    detector = in_tmp_cwd / "det" / "demo.pt"
+    args = ["--data", str(tiny_root), "--config", str(CONFIGS / "demo.yaml"), "--beyond", str(CONFIGS / "demo_beyond.yaml"),
+            "--detector", str(detector), "--detector-config", str(config), "--results", "out/demo.json", "--", *TINY_MODELS]
+    assert demo.main(args) == 0
+    out = capsys.readouterr()
+    assert "precision: auto -> " in out.err  # the detector config's auto, resolved and said
+    results = json.loads((in_tmp_cwd / "out" / "demo.json").read_text())
+    assert detector.is_file() and results["detector"]["how"].startswith("pre-trained")
+    assert isinstance(results["detector"]["val_map_50"], float)
+    assert set(results["minutes"]) == {"detector", "cache", "models", "total"}
+    assert results["cpu"] and results["cpu"] in out.out and results["precision"]["auto"] in ("32-true", "bf16-mixed")
+    assert set(results["models"]) == {"demo", "demo_beyond"}
+    assert 0 <= results["models"]["demo_beyond"]["action_mf1"] <= 1
+    assert results["constants"]["action mF1"]["all_on"] > 0
+
+    # Again: the detector is kept (same file, its mAP remembered), the models train anew.
+    before = detector.stat().st_mtime_ns
+    assert demo.main(args) == 0
+    again = json.loads((in_tmp_cwd / "out" / "demo.json").read_text())
+    assert detector.stat().st_mtime_ns == before and again["detector"]["how"] == "kept"
+    assert again["detector"]["val_map_50"] == results["detector"]["val_map_50"]
+    assert again["runs"]["demo"] != results["runs"]["demo"]

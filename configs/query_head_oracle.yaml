@@ -5,4 +5,3 @@ model:
   backbone:
     init_args:
       objects: labels
-      object_labels: data/bdd-oia

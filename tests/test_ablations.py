@@ -257,3 +257,48 @@ def test_real_smoke_suite_of_two_configs(tiny_root, mlflow_store, in_tmp_cwd):
     assert [o.action for o in again] == ["skip", "skip"] and [o.run_id for o in again] == [o.run_id for o in outcomes]
     md = report.build_report(exp, "smoke").markdown
     assert "Table 6" in md and "single action (`single_action`) | 1 |" in md
+
+
+def test_oracle_objects_come_from_the_run_data_root(tiny_root, tmp_path):
+    from oia_lightning.cache import load_components
+
+    args = ["--config", str(CONFIGS / "top10_oracle.yaml"), "--data.root", str(tiny_root), *TINY_DETECTOR, *TINY_DATA]
+    model, _ = load_components(args)
+    assert model.backbone.object_labels == str(tiny_root) and model.backbone.labels_digest() is not None
+    other = tmp_path / "det.json"
+    other.write_text((tiny_root / "labels" / "det_20" / "det_val.json").read_text())
+    model, _ = load_components([*args, "--model.backbone.init_args.object_labels", str(other)])
+    assert model.backbone.object_labels == str(other)  # told otherwise: taken from there
+
+
+def _without_box_labels(root: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    copy = tmp_path / "no-boxes"
+    shutil.copytree(root, copy)
+    shutil.rmtree(copy / "labels" / "det_20")
+    return copy
+
+
+def test_suite_skips_oracle_rows_on_a_root_without_box_labels(tiny_root, tmp_path, capsys):
+    from oia_lightning.data.bdd_oia import read_split
+
+    oracle = {"top10_oracle", "query_head_oracle"}
+    n = {split: len(read_split(tiny_root, split).samples) for split in ("train", "val", "test")}
+    total = sum(n.values())
+    suite, jobs = ablations.build_suite(ablations.parse_args(["--data", str(tiny_root), "--seeds", "0"]))
+    assert oracle <= {a for a, _ in jobs} and suite.demo  # synthetic scenes elsewhere: demo scale
+    assert f"Oracle rows (top10_oracle, query_head_oracle): {total} of {total} frames have box labels" in capsys.readouterr().out
+    bare = _without_box_labels(tiny_root, tmp_path)
+    suite, jobs = ablations.build_suite(ablations.parse_args(["--data", str(bare), "--seeds", "0", "1"]))
+    assert not oracle & {a for a, _ in jobs} and len(jobs) == 2 * (len(ablations.paper.ablations()) - 2)
+    out = capsys.readouterr().out
+    assert "Oracle rows skipped (top10_oracle, query_head_oracle)" in out and f"0 of {total} frames" in out
+    assert ablations.box_label_coverage(tiny_root / "labels" / "det_20" / "det_val.json", tiny_root) == (n["val"], total)
+
+
+def test_scale_follows_the_data_unless_told(tiny_root):
+    parse = ablations.parse_args
+    assert ablations.build_suite(parse(["--data", str(tiny_root), "--tables", "4"]))[0].demo
+    assert not ablations.build_suite(parse(["--data", str(tiny_root), "--tables", "4", "--scale", "paper"]))[0].demo
+    assert ablations.build_suite(parse(["--tables", "4"]))[0].demo  # no --data: the demo's scenes

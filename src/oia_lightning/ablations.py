@@ -1,8 +1,13 @@
 """``oia ablations`` (``make ablations``): the paper's Tables 3-6 as MLflow runs, resumable.
 
     oia ablations [--data DIR] [--seeds 0 1 2] [--suite NAME] [--experiment NAME]
-                  [--tables 3 4 5 6] [--only ABLATION ...] [--epochs N] [--detector FILE]
-                  [--dry-run] [--no-report] [-- EXTRA CLI ARGS ...]
+                  [--tables 3 4 ...] [--only ABLATION ...] [--epochs N] [--detector FILE]
+                  [--scale auto|demo|paper] [--dry-run] [--no-report] [-- EXTRA CLI ARGS ...]
+
+The tables are the paper's 3-6 and this project's 7 (oracle objects) and 8 (beyond the paper);
+all of them by default, ``--tables`` picks some. The oracle rows (table 7) take their boxes
+from the data root's ``labels/det_20/det_{split}.json``; on a root without box labels (BDD-OIA
+as released) they are skipped with one line saying so, and the suite still succeeds.
 
 Every ablation (a config of :mod:`oia_lightning.paper`) x seed is one MLflow run in one experiment,
 tagged ``suite``, ``ablation`` and ``seed``. Each run is ``oia fit`` (the checkpoint picked on val)
@@ -17,13 +22,14 @@ Only one runner per suite at a time (a lock file): a run left RUNNING is therefo
 A finished run is never retrained, even if the arguments change: name a new ``--suite`` for that.
 
 Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
-if absent), so that it finishes on a 2-core CPU: the shipped configs with the overrides below
-(``DEMO_*``) composed on the command line: a MobileNetV3 detector with at most 12 objects, as
+if absent), and so does it on any other folder of synthetic scenes (``--scale auto``; ``--scale
+paper`` runs the shipped configs there as they are), so that it finishes on a 2-core CPU: the
+shipped configs with the overrides below (``DEMO_*``) composed on the command line: a MobileNetV3-Small detector with at most 12 objects, as
 in ``configs/demo.yaml``, so that the suite shares the demo's feature cache (``--detector FILE``:
 the demo's detector pre-trained on the scenes' boxes; without one a random detector, whose
 features carry almost nothing), a narrower global module and selector,
 a ResNet-18 from scratch at 64x112 for the ResNet-101 baseline, batch 16, ``--epochs`` epochs.
-With ``--data`` the shipped configs run as they are (plus ``--detector`` and ``EXTRA``).
+On real data the shipped configs run as they are (plus ``--detector`` and ``EXTRA``).
 """
 
 from __future__ import annotations
@@ -69,7 +75,7 @@ DEMO_COMMON = [
     "--data.num_workers", "2",
 ]
 DEMO_DETECTOR = [
-    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_fpn_box256",
     "--model.backbone.init_args.max_objects", "12",
 ]
 # The ResNet-101 baseline at demo scale: a ResNet-18 from scratch (no ImageNet weights offline) on
@@ -168,6 +174,13 @@ class Suite:
         backbone = self.model_config(ablation).get("backbone") or {}
         return (backbone.get("init_args") or {}).get("objects") == "labels"
 
+    def oracle_label_root(self) -> Path:
+        """Where the oracle rows read their boxes: ``object_labels`` in EXTRA, else the data root
+        (the CLI's default for ``objects: labels``)."""
+        flag = "--model.backbone.init_args.object_labels"
+        given = [self.extra[i + 1] for i, a in enumerate(self.extra[:-1]) if a == flag]
+        return Path(given[-1]) if given else self.data
+
     def monitor(self, ablation: str) -> str:
         """The val metric that picks the checkpoint: action mF1, or explanation F1_all for a
         model trained on explanations only (its action head is untrained)."""
@@ -190,8 +203,6 @@ class Suite:
                 args += DEMO_SELECTOR
         elif self.detector and self.uses_detector(ablation):
             args += ["--model.backbone.init_args.weights", self.detector]
-        if self.demo and self.oracle_objects(ablation):
-            args += ["--model.backbone.init_args.object_labels", str(self.data)]  # the scenes' own boxes
         if self.epochs is not None:
             args += ["--trainer.max_epochs", str(self.epochs)]
         return args
@@ -486,7 +497,13 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--suite", default=None, help="the suite tag (default: 'demo' on the synthetic scenes, else 'main')")
     parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
-    parser.add_argument("--tables", type=int, nargs="+", default=None, help="only these tables (default: 3 4 5 6)")
+    parser.add_argument("--tables", type=int, nargs="+", default=None,
+                        help=f"only these tables (default: all, {' '.join(str(t.number) for t in paper.TABLES)})")
+    parser.add_argument(
+        "--scale", choices=("auto", "demo", "paper"), default="auto",
+        help="demo: small models for a 2-core CPU; paper: the shipped configs as they are; "
+        "auto (default): demo on synthetic scenes (and without --data), paper on real data",
+    )
     parser.add_argument("--only", nargs="+", default=None, help="only these ablations (config names)")
     parser.add_argument("--epochs", type=int, default=None, help=f"trainer.max_epochs (demo scale default: {DEMO_EPOCHS})")
     parser.add_argument("--detector", default=None, help="detector weights file for every detector backbone")
@@ -510,15 +527,16 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]:
-    demo = args.data is None
-    data = DEMO_DATA if demo else Path(args.data).expanduser()
+    data = DEMO_DATA if args.data is None else Path(args.data).expanduser()
+    scale = getattr(args, "scale", "auto")
+    demo = scale == "demo" or (scale == "auto" and (args.data is None or is_synthetic(data)))
     ablations = paper.ablations(tuple(args.tables) if args.tables else None)
     if args.only:
         unknown = sorted(set(args.only) - set(paper.ablations()))
         if unknown:
             raise SuiteError(f"unknown ablation(s) {', '.join(unknown)}; the suite's are {', '.join(paper.ablations())}")
         ablations = [a for a in ablations if a in args.only]
-    name = args.suite or ("demo" if demo else "main")
+    name = args.suite or ("demo" if args.data is None else "main")
     if not name or any(ch in name for ch in "'\"`\\") or name != name.strip():
         raise SuiteError(f"--suite {name!r}: use a name without quotes, backslashes or surrounding spaces")
     suite = Suite(
@@ -534,8 +552,40 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
     missing = [a for a in ablations if not suite.config_path(a).is_file()]
     if missing:
         raise SuiteError(f"no config for {', '.join(missing)} in {suite.configs}/ (run from the repository root)")
+    oracle = [a for a in ablations if suite.oracle_objects(a)]
+    if oracle:
+        root = suite.oracle_label_root()
+        labelled, frames = box_label_coverage(root, data)
+        if labelled == 0:
+            print(f"Oracle rows skipped ({', '.join(oracle)}): no frame of {data} has box labels in {root} "
+                  f"(labels/det_20/det_{{split}}.json; 0 of {frames} frames).", flush=True)
+            ablations = [a for a in ablations if a not in oracle]
+        else:
+            print(f"Oracle rows ({', '.join(oracle)}): {labelled} of {frames} frames have box labels in {root}.", flush=True)
     # Seed by seed: a suite stopped early has whole tables for its first seeds.
     return suite, [(a, s) for s in args.seeds for a in ablations]
+
+
+def box_label_coverage(label_root: Path, data_root: Path | None = None) -> tuple[int, int]:
+    """(frames of ``data_root``'s splits with box labels under ``label_root``, frames in all).
+
+    The box labels are BDD100K's ``labels/det_20/det_{split}.json`` layout (as ``oia data synth``
+    writes it), or one such JSON file; frames are matched by file name."""
+    from oia_lightning.data.bdd_oia import SPLITS, available_splits, read_split
+    from oia_lightning.detector.labels import find_label_file
+
+    data_root = label_root if data_root is None else data_root
+    label_root = Path(label_root)
+    files = [label_root] if label_root.is_file() else [f for f in (find_label_file(label_root, s) for s in SPLITS) if f]
+    names: set[str] = set()
+    for f in files:
+        try:
+            records = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue  # an unreadable label file labels nothing; the oracle run would say why
+        names.update(r["name"] for r in records if isinstance(r, dict) and isinstance(r.get("name"), str))
+    frames = [s.file_name for split in available_splits(data_root) for s in read_split(data_root, split).samples]
+    return sum(n in names for n in frames), len(frames)
 
 
 def main(argv: list[str] | None = None) -> int:

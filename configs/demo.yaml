@@ -1,5 +1,5 @@
 # The demo: the full model on the built-in synthetic scenes, small enough for a 2-core CPU.
-# A small detector (MobileNetV3-Small FPN, models/detectors.py); `make demo` passes the detector it pre-trains on the
+# A small detector (MobileNetV3-FPN); `make demo` passes the detector it pre-trains on the
 # scenes' boxes, while this file alone uses a random one (`weights: null`) and needs no download.
 base: top10.yaml
 experiment: oia-demo
@@ -10,9 +10,10 @@ trainer:
 model:
   backbone:
     init_args:
-      architecture: fasterrcnn_mobilenet_v3_large_fpn_box256
+      architecture: fasterrcnn_mobilenet_v3_large_320_fpn
       weights: null
       max_objects: 12   # the scenes hold few objects; bounds the selector's work and the cache
+      proposals: 50     # the box head scores the best 50 region proposals, not 150: the cache takes half the time
   # Narrower trainable layers than the paper's, so an epoch takes seconds on a 2-core CPU.
   global_module:
     init_args:

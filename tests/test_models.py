@@ -373,3 +373,16 @@ def test_pad_objects_pads_to_the_largest_count_and_takes_one_image():
     assert padded.shape == (2, 1, 2) and mask.tolist() == [[True], [False]]
     padded, mask = pad_objects([torch.arange(6.0).view(3, 2)])  # a batch of one image
     assert padded.tolist() == [[[0, 1], [2, 3], [4, 5]]] and mask.tolist() == [[True] * 3]
+
+
+def test_proposals_bound_what_the_box_head_scores():
+    scored = []
+    det = FasterRCNNBackbone(TINY, weights=None, max_objects=100, min_objects=1, proposals=7)
+    det.detector.roi_heads.box_head.register_forward_hook(lambda m, args, out: scored.append(out.shape[0]))
+    det(torch.randint(0, 255, (2, 3, 64, 112), dtype=torch.uint8))
+    assert scored == [14]  # 7 proposals for each of the 2 images
+    assert det.detector.rpn.training is False and det.detector.rpn._post_nms_top_n["training"] == 2000  # training untouched
+    default = FasterRCNNBackbone(TINY, weights=None, max_objects=100, min_objects=1)
+    assert default.detector.rpn.post_nms_top_n() == 150  # the architecture's own
+    with pytest.raises(ValueError, match="proposals"):
+        FasterRCNNBackbone(TINY, weights=None, proposals=0)

@@ -1,6 +1,5 @@
 # The demo's detector: the architecture `configs/demo.yaml` freezes, pre-trained from scratch
-# (no download) on the boxes of the synthetic scenes, small enough for a 2-core CPU
-# (MobileNetV3-Small FPN with a 256-feature box head: models/detectors.py).
+# (no download) on the boxes of the synthetic scenes, small enough for a 2-core CPU.
 # `make demo` runs it once and keeps the result (data/detector/demo.pt); by hand:
 #   oia detector fit --config configs/detector/demo.yaml --out data/detector/demo.pt
 #   python -m oia_lightning.demo --detector data/detector/demo.pt
@@ -13,7 +12,7 @@ trainer:
   precision: auto   # bf16-mixed where the CPU runs bf16 natively, else 32-true (oia_lightning/precision.py)
   log_every_n_steps: 20
 model:
-  architecture: fasterrcnn_mobilenet_v3_large_fpn_box256
+  architecture: fasterrcnn_mobilenet_v3_large_320_fpn
   weights_backbone: null
   min_size: null   # no resize: trained at the scenes' native 224x384, as the OIA backbone sees them
   max_size: null

@@ -24,7 +24,7 @@ A finished run is never retrained, even if the arguments change: name a new ``--
 Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
 if absent), and so does it on any other folder of synthetic scenes (``--scale auto``; ``--scale
 paper`` runs the shipped configs there as they are), so that it finishes on a 2-core CPU: the
-shipped configs with the overrides below (``DEMO_*``) composed on the command line: a MobileNetV3-Small detector with at most 12 objects, as
+shipped configs with the overrides below (``DEMO_*``) composed on the command line: a MobileNetV3 detector with at most 12 objects, as
 in ``configs/demo.yaml``, so that the suite shares the demo's feature cache (``--detector FILE``:
 the demo's detector pre-trained on the scenes' boxes; without one a random detector, whose
 features carry almost nothing), a narrower global module and selector,
@@ -75,8 +75,9 @@ DEMO_COMMON = [
     "--data.num_workers", "2",
 ]
 DEMO_DETECTOR = [
-    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_fpn_box256",
+    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
     "--model.backbone.init_args.max_objects", "12",
+    "--model.backbone.init_args.proposals", "50",
 ]
 # The ResNet-101 baseline at demo scale: a ResNet-18 from scratch (no ImageNet weights offline) on
 # the frame shrunk as the paper shrinks 720x1280 to 224 (about 0.3x): 224x384 -> 64x112.
@@ -182,10 +183,11 @@ class Suite:
         return Path(given[-1]) if given else self.data
 
     def monitor(self, ablation: str) -> str:
-        """The val metric that picks the checkpoint: action mF1, or explanation F1_all for a
-        model trained on explanations only (its action head is untrained)."""
-        weight = self.model_config(ablation).get("action_weight", 1.0)
-        return "val/explanation_f1_all" if float(weight) == 0 else "val/action_mf1"
+        """The val metric that picks the checkpoint: the config's ``checkpoint_monitor`` (as
+        ``oia fit`` alone reads it; explanation F1_all for explanations only), else action mF1."""
+        from oia_lightning.cli import load_config
+
+        return str(load_config(self.config_path(ablation)).get("checkpoint_monitor") or "val/action_mf1")
 
     def scale_args(self, ablation: str) -> list[str]:
         args = ["--data.root", str(self.data)]

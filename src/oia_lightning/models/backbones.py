@@ -34,16 +34,12 @@ from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 from oia_lightning.labels import DETECTION_CLASSES
-from oia_lightning.models.detectors import builder as architecture_builder
-from oia_lightning.models.detectors import has_named_weights
 
 DetectorArchitecture = Literal[
     "fasterrcnn_resnet50_fpn",
     "fasterrcnn_resnet50_fpn_v2",
     "fasterrcnn_mobilenet_v3_large_fpn",
     "fasterrcnn_mobilenet_v3_large_320_fpn",
-    "fasterrcnn_mobilenet_v3_large_fpn_box256",  # this project's (models/detectors.py): the demo's
-    "fasterrcnn_mobilenet_v3_small_fpn_box256",
 ]
 
 # torchvision's COCO detectors predict 91 classes (0 = background).
@@ -227,7 +223,7 @@ def build_torchvision_model(
     ``anchor_sizes`` (detectors, see :func:`set_anchor_sizes`): None keeps the architecture's, or
     those a detector export records.
     """
-    builder = architecture_builder(architecture)
+    builder = torchvision.models.get_model_builder(architecture)
     detector = architecture.startswith("fasterrcnn")
     if detector:
         kwargs.setdefault("weights_backbone", None)
@@ -258,11 +254,6 @@ def build_torchvision_model(
 
 def _named_weights(builder, architecture: str, weights: str, detector: bool, **kwargs) -> tuple[nn.Module, list[str] | None]:
     """A model with torchvision's named weights (downloaded on first use), and its class names."""
-    if not has_named_weights(architecture):
-        raise WeightsError(
-            f"{architecture} has no published weights (it is this project's): pass a local file with "
-            f"`--model.backbone.init_args.weights /path/to/weights.pt`, or `null` for random weights."
-        )
     try:
         enum = torchvision.models.get_model_weights(architecture)[weights]
     except KeyError as err:
@@ -309,6 +300,10 @@ class FasterRCNNBackbone(nn.Module):
             ``max_objects`` per image, the largest boxes first; a frame without labels has none.
             The boxes are in the label file's pixels, scaled to the input image; a mirrored frame
             would need mirrored boxes, so training with ``hflip`` is refused.
+        proposals: region proposals per image that the box head scores (``None``: the
+            architecture's, 1000, or 150 for the 320 variant). Fewer make the box head and its
+            RoI Align, most of a small detector's time, cheaper; the detections are the best
+            scored among them.
         object_labels: with ``objects: labels``: a data root holding ``labels/det_20/det_{split}.json``
             (as ``oia data synth`` writes, and BDD100K's layout), or one such JSON file. The ``oia``
             commands fill in the run's ``data.root`` when it is left out.
@@ -329,6 +324,7 @@ class FasterRCNNBackbone(nn.Module):
         precision: Literal["32", "bf16"] = "32",
         objects: Literal["detected", "labels"] = "detected",
         object_labels: str | None = None,
+        proposals: int | None = None,
     ) -> None:
         super().__init__()
         if objects == "labels" and not object_labels:
@@ -353,6 +349,12 @@ class FasterRCNNBackbone(nn.Module):
         rh.score_thresh = min_score
         rh.nms_thresh = nms_threshold
         rh.detections_per_img = max_objects
+        self.proposals = proposals
+        if proposals is not None:
+            if proposals < 1:
+                raise ValueError(f"proposals: at least 1, got {proposals}")
+            rpn = self.detector.rpn  # torchvision keeps the count per mode in this dict
+            rpn._post_nms_top_n = {**rpn._post_nms_top_n, "testing": proposals}
         self._global_level = global_level
         self.requires_grad_(False)
         self.eval()

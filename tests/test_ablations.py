@@ -302,3 +302,15 @@ def test_scale_follows_the_data_unless_told(tiny_root):
     assert ablations.build_suite(parse(["--data", str(tiny_root), "--tables", "4"]))[0].demo
     assert not ablations.build_suite(parse(["--data", str(tiny_root), "--tables", "4", "--scale", "paper"]))[0].demo
     assert ablations.build_suite(parse(["--tables", "4"]))[0].demo  # no --data: the demo's scenes
+
+
+def test_explanations_only_picks_its_checkpoint_on_explanations_with_oia_fit_alone(tiny_root, mlflow_store, in_tmp_cwd):
+    from oia_lightning.cli import cli_main
+
+    args = ["fit", "--config", str(CONFIGS / "lambda_inf.yaml"), "--data.root", str(tiny_root), *TINY_DETECTOR, *TINY_DATA,
+            "--experiment", _experiment(), "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1",
+            "--trainer.limit_val_batches", "1", "--trainer.enable_progress_bar", "false"]
+    cli = cli_main(args)
+    assert cli.trainer.checkpoint_callback.monitor == "val/explanation_f1_all"
+    suite = Suite(suite="s", experiment="e", data=tiny_root, demo=True, configs=CONFIGS)
+    assert suite.monitor("lambda_inf") == "val/explanation_f1_all" and suite.monitor("top10") == "val/action_mf1"

@@ -73,7 +73,7 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "lambda_0": ("top10", ("model.explanation_weight",)),
     "lambda_0.01": ("top10", ("model.explanation_weight",)),
     "lambda_0.1": ("top10", ("model.explanation_weight",)),
-    "lambda_inf": ("top10", ("model.explanation_weight", "model.action_weight")),
+    "lambda_inf": ("top10", ("model.explanation_weight", "model.action_weight", "checkpoint_monitor")),
     "local_only": ("top10", ("model.global_module", "model.selector")),
     "global_only": ("top10", ("model.selector", "model.head")),
     "random10": ("top10", ("model.selector",)),

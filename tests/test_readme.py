@@ -1,0 +1,29 @@
+"""The README's demo numbers are the recorded run's (docs/results/demo.json, which `make demo`
+writes to outputs/demo.json), so they cannot drift from what the project measured."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from oia_lightning import demo
+
+REPO = Path(__file__).resolve().parents[1]
+RECORDED = REPO / "docs" / "results" / "demo.json"
+
+
+def test_readme_shows_the_recorded_demo_run():
+    results = json.loads(RECORDED.read_text())
+    readme = (REPO / "README.md").read_text()
+    assert demo.summary(results) in readme
+    assert results["cpu"] in readme.split("## Using the real BDD-OIA data")[0]  # the demo's timing names its CPU
+    assert f"{results['minutes']['total']:.1f} min" in readme
+
+
+def test_summary_is_what_the_demo_prints():
+    results = json.loads(RECORDED.read_text())
+    text = demo.summary(results)
+    first = text.splitlines()[0]
+    assert first.startswith(f"Demo finished in {results['minutes']['total']:.1f} min (") and first.endswith(f"on {results['cpu']}.")
+    for name, model in results["models"].items():
+        assert f"{model['action_mf1']:.3f}" in text and name in text

@@ -314,3 +314,15 @@ def test_explanations_only_picks_its_checkpoint_on_explanations_with_oia_fit_alo
     assert cli.trainer.checkpoint_callback.monitor == "val/explanation_f1_all"
     suite = Suite(suite="s", experiment="e", data=tiny_root, demo=True, configs=CONFIGS)
     assert suite.monitor("lambda_inf") == "val/explanation_f1_all" and suite.monitor("top10") == "val/action_mf1"
+
+
+def test_an_oracle_checkpoint_tests_with_the_config_that_trained_it(tiny_root, mlflow_store, in_tmp_cwd):
+    """The data root filled in for `object_labels` is the same when the checkpoint is checked."""
+    from oia_lightning.cli import cli_main
+
+    common = ["--config", str(CONFIGS / "top10_oracle.yaml"), "--data.root", str(tiny_root), *TINY_DETECTOR, *TINY_DATA,
+              "--experiment", _experiment(), "--data.hflip", "0.0", "--trainer.enable_progress_bar", "false"]
+    fit = cli_main(["fit", *common, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"])
+    run_id = fit.trainer.logger.run_id
+    test = cli_main(["test", *common, "--ckpt_path", f"run:{run_id}/best", "--trainer.limit_test_batches", "1"])
+    assert test.model.backbone.object_labels == str(tiny_root)

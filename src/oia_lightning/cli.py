@@ -286,9 +286,10 @@ class OIACLI(LightningCLI):
         root = data.get("root") if data is not None and hasattr(data, "get") else None
         return tracking.run_identity(self.config_names, root, cfg.get("seed_everything"))
 
-    def before_instantiate_classes(self) -> None:
-        super().before_instantiate_classes()
-        cfg = self.config[self.subcommand] if self.subcommand else self.config
+    def parse_arguments(self, parser, args) -> None:
+        super().parse_arguments(parser, args)
+        sub = self.config.get("subcommand")
+        cfg = self.config[sub] if sub else self.config
         init = cfg.get("model.backbone.init_args") if cfg.get("model.backbone") is not None else None
         # Oracle objects without `object_labels`: the boxes of the run's own data root.
         if init is not None and init.get("objects") == "labels" and not init.get("object_labels"):

@@ -83,6 +83,14 @@ def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert "another model" in err and "selector.k" in err and "Traceback" not in err
+    # The decision rule and the geometry module are part of the model too, named both ways.
+    for flag, value, named in (("--model.action_loss", "softmax", "action_loss: checkpoint bce, config softmax"),
+                               ("--model.geometry", "oia_lightning.models.geometry.ObjectGeometry",
+                                "geometry: checkpoint None, config oia_lightning.models.geometry.ObjectGeometry")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["test", *base, flag, value, "--ckpt_path", "last"])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 1 and named in err and "Traceback" not in err, err[-2000:]
 
     # Another detector (here: a random one of another seed) is refused before any run is made,
     # both named; --allow_other_detector true says the user means it.

@@ -148,15 +148,22 @@ def _resolve_auto_precision(args: list[str | dict]) -> None:
             args[i] = chosen
 
 
+# Model keys that decide the shape of the weights (components) or how outputs become decisions.
+ARCHITECTURE_PARTS = ("backbone", "global_module", "selector", "geometry", "head")
+DECISION_KEYS = ("action_loss",)  # softmax: one action by argmax; bce: each action by threshold
+
+
 def _architecture(model_config: dict) -> dict:
-    """The parts of a model config that decide the shape of its weights."""
+    """The parts of a model config that decide the shape of its weights and its decision rule."""
     arch = {}
-    for part in ("backbone", "global_module", "selector", "head"):
+    for part in ARCHITECTURE_PARTS:
         value = model_config.get(part)
         if isinstance(value, dict):
             init = {k: v for k, v in (value.get("init_args") or {}).items() if k not in _NON_ARCHITECTURE_KEYS}
             value = {"class_path": value.get("class_path"), "init_args": init}
         arch[part] = value
+    for key in DECISION_KEYS:
+        arch[key] = model_config.get(key, "bce")
     return arch
 
 

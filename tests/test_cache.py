@@ -150,6 +150,9 @@ def test_a_weights_file_is_keyed_by_its_content(tmp_path):
     assert key_a["weights"]["sha256"] != features.backbone_key(CountingBackbone(weights=str(b)))["weights"]["sha256"]
     assert "random_seed" not in key_a["weights"]  # the seed does not matter once weights are loaded
     assert features.backbone_key(CountingBackbone(weights=str(a), seed=5)) == key_a
+    copy = tmp_path / "renamed.pt"
+    copy.write_bytes(b"one")
+    assert features.backbone_key(CountingBackbone(weights=str(copy))) == key_a  # a renamed copy: the same cache
 
 
 def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):

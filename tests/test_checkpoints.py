@@ -44,7 +44,8 @@ def test_checkpoint_is_rebuilt_from_its_detector_file(detector_files):
     trained = _model(detector_files["a"], seed=0)
     ckpt = _saved(trained)
     assert not any(k.startswith("backbone.") for k in ckpt["state_dict"])  # the file holds the detector
-    assert ckpt[DETECTOR_KEY]["architecture"] == TINY and ckpt[DETECTOR_KEY]["weights"]["file"] == "a.pt"
+    assert ckpt[DETECTOR_KEY]["architecture"] == TINY and ckpt[DETECTOR_KEY]["file"] == "a.pt"
+    assert set(ckpt[DETECTOR_KEY]["weights"]) == {"sha256"}  # by content
 
     fresh = _model(detector_files["a"], seed=7)  # another process: other heads, the detector from a.pt
     assert not torch.equal(fresh.state_dict()[HEAD_KEY], trained.state_dict()[HEAD_KEY])
@@ -78,3 +79,17 @@ def test_an_old_checkpoint_without_a_record_is_loaded_with_a_warning(detector_fi
     del ckpt[DETECTOR_KEY]
     with pytest.warns(UserWarning, match="does not record its detector"):
         _model(detector_files["b"]).on_load_checkpoint(ckpt)
+
+
+def test_a_renamed_detector_file_is_the_same_detector(detector_files, tmp_path):
+    import shutil
+
+    ckpt = _saved(_model(detector_files["a"]))
+    renamed = tmp_path / "renamed-copy.pt"
+    shutil.copy(detector_files["a"], renamed)
+    _model(renamed).on_load_checkpoint(ckpt)  # accepted: same content
+    older = {**ckpt, DETECTOR_KEY: {**ckpt[DETECTOR_KEY], "weights": {"file": "a.pt", **ckpt[DETECTOR_KEY]["weights"]}}}
+    older[DETECTOR_KEY].pop("file")
+    _model(renamed).on_load_checkpoint(older)  # a record that kept the name among the weights: accepted too
+    with pytest.raises(DetectorMismatchError, match=r"a\.pt"):
+        _model(detector_files["b"]).on_load_checkpoint(older)

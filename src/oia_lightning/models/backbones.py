@@ -198,7 +198,7 @@ def backbone_key(backbone: nn.Module) -> dict:
     if weights is None:
         source: dict[str, Any] = {"random_seed": getattr(backbone, "seed", None)}
     elif _is_path(weights):
-        source = {"file": Path(weights).name, "sha256": file_sha256(weights)}
+        source = {"sha256": file_sha256(weights)}  # by content: a renamed or copied file is the same detector
     else:
         source = {"torchvision": str(torchvision.models.get_model_weights(backbone.architecture)[weights])}
     key = {"class": name, "settings": settings, "weights": source}

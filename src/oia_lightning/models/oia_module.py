@@ -15,6 +15,7 @@ drops the scene context from the object tensors (only-local, local selector).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 import torch
@@ -53,18 +54,30 @@ class DetectorMismatchError(RuntimeError):
 
 def detector_record(backbone: nn.Module) -> dict | None:
     """What identifies a frozen backbone's outputs, for a checkpoint: class, architecture and
-    weights (``{"file", "sha256"}``, ``{"torchvision": name}`` or ``{"random_seed": seed}``).
-    ``None`` for a backbone that trains with the model (its weights are in the checkpoint)."""
+    weights (``{"sha256"}`` of a file's content, ``{"torchvision": name}`` or ``{"random_seed":
+    seed}``), and the weights file's name (``file``, for messages only: a renamed copy is the
+    same detector). ``None`` for a backbone that trains with the model (its weights are in the
+    checkpoint)."""
     if not getattr(backbone, "frozen", False):
         return None
     key = backbone_key(backbone)
-    return {"class": key["class"], "architecture": key["settings"].get("architecture"), "weights": key["weights"]}
+    weights = getattr(backbone, "weights", None)
+    name = Path(weights).name if "sha256" in key["weights"] else None
+    return {"class": key["class"], "architecture": key["settings"].get("architecture"), "weights": key["weights"], "file": name}
+
+
+def _identity(record: dict) -> tuple:
+    """What must match between two detector records (a file's name does not; older records kept it
+    among the weights)."""
+    weights = {k: v for k, v in record["weights"].items() if k != "file"}
+    return record["class"], record["architecture"], weights
 
 
 def _describe_detector(record: dict) -> str:
     weights = record["weights"]
     if "sha256" in weights:
-        source = f"weights {weights['file']} (sha256 {weights['sha256'][:12]})"
+        name = record.get("file") or weights.get("file")
+        source = f"weights {name} (sha256 {weights['sha256'][:12]})"
     elif "torchvision" in weights:
         source = f"torchvision weights {weights['torchvision']}"
     else:
@@ -446,7 +459,7 @@ class OIAModule(LightningModule):
                     f"which nothing checks is the one it was trained on."
                 )
             return
-        if (saved["class"], saved["architecture"], saved["weights"]) == (current["class"], current["architecture"], current["weights"]):
+        if _identity(saved) == _identity(current):
             return
         if self.allow_other_detector:
             rank_zero_warn(

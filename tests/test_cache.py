@@ -311,3 +311,30 @@ def test_shards_reach_the_disk_before_their_rename(tiny_root, tmp_path, monkeypa
         files = {str(Path(tmp) / p.name) for p in Path(shard).iterdir()}
         assert files <= synced and tmp in synced, (files - synced, tmp)
         assert events[i + 1] == ("fsync", str(Path(shard).parent))  # the rename itself
+
+
+@pytest.mark.parametrize("cached", [False, True])
+def test_predicted_boxes_are_mapped_back_to_the_original_frame_when_resized(tiny_root, tmp_path, cached):
+    """Resized frames (data.image_size), inline or from the cache: the rows record the boxes'
+    frame (the resized size), so that explain maps them to the original frame."""
+    from oia_lightning.explain import prediction_record
+
+    torch.manual_seed(0)
+    backbone = FasterRCNNBackbone("fasterrcnn_mobilenet_v3_large_320_fpn", weights=None, max_objects=4, min_objects=4)
+    model = OIAModule(backbone, OIAHead(), GlobalModule(hidden_channels=8, out_channels=8), TopKSelector(k=2, hidden=(8, 4)))
+    model.eval()
+    size = (32, 56)  # half of the scenes' 64x112
+    folder = tmp_path / "cache"
+    if cached:
+        cache.build(folder, backbone, OIADataModule(root=str(tiny_root), num_workers=0, image_size=size), splits=["test"], progress=False)
+    dm = OIADataModule(root=str(tiny_root), num_workers=0, batch_size=3, image_size=size, features=str(folder) if cached else None)
+    dm.setup("predict")
+    batch = next(iter(dm.predict_dataloader()))
+    with torch.no_grad():
+        rows = model.predict_step(batch, 0)
+    for row in rows:
+        assert row["input_size"].tolist() == list(size) and row["orig_size"].tolist() == [64, 112]
+        record = prediction_record(row)
+        assert record["image_size"] == [64, 112]
+        for obj, box in zip(record["objects"], row["boxes"].tolist(), strict=True):
+            assert obj["box"] == pytest.approx([box[0] * 2, box[1] * 2, box[2] * 2, box[3] * 2], abs=0.06)

@@ -403,9 +403,11 @@ class OIAModule(LightningModule):
                     row["selection_scores"] = sel.image_scores(i).detach().cpu()
             if "orig_size" in batch:
                 row["orig_size"] = batch["orig_size"][i].cpu()
-            if "image" in batch:
-                img = batch["image"][i]
-                row["input_size"] = torch.tensor(img.shape[-2:])
+            # The boxes' frame, inline or cached (a cached batch has no image): the backbone's input size.
+            if out.features.image_sizes is not None:
+                row["input_size"] = out.features.image_sizes[i].cpu()
+            elif "image" in batch:
+                row["input_size"] = torch.tensor(batch["image"][i].shape[-2:])
             for key in ("actions", "explanations"):
                 if key in batch:
                     row[f"true_{key}"] = batch[key][i].cpu()

@@ -386,3 +386,27 @@ def test_proposals_bound_what_the_box_head_scores():
     assert default.detector.rpn.post_nms_top_n() == 150  # the architecture's own
     with pytest.raises(ValueError, match="proposals"):
         FasterRCNNBackbone(TINY, weights=None, proposals=0)
+
+
+def test_a_frame_outputs_do_not_depend_on_its_batch_mates_sizes():
+    """Frames of different sizes in one batch (`oia predict` on a mixed folder): each frame's
+    detections, scene and predictions are those it has alone."""
+    torch.manual_seed(0)
+    model = OIAModule(FasterRCNNBackbone(TINY, weights=None, max_objects=6, min_objects=3), OIAHead(),
+                      GlobalModule(hidden_channels=16, out_channels=8), TopKSelector(k=2, hidden=(8, 4))).eval()
+    g = torch.Generator().manual_seed(1)
+    small = torch.randint(0, 255, (3, 64, 112), dtype=torch.uint8, generator=g)
+    large = torch.randint(0, 255, (3, 96, 192), dtype=torch.uint8, generator=g)
+    with torch.no_grad():
+        mixed = model({"image": [small, large, small.flip(-1)]})
+        alone = [model({"image": [im]}) for im in (small, large, small.flip(-1))]
+    assert mixed.features.global_sizes.tolist() == [[2, 4], [3, 6], [2, 4]]
+    scenes = model.scene(mixed.features)
+    for i, one in enumerate(alone):
+        torch.testing.assert_close(mixed.features.global_features[i, :, :2 + (i == 1), :4 + 2 * (i == 1)],
+                                   one.features.global_features[0], rtol=1e-4, atol=1e-5)  # the frame's own map
+        torch.testing.assert_close(scenes[i], model.scene(one.features)[0], rtol=1e-4, atol=1e-6)  # pooled over it alone
+        torch.testing.assert_close(mixed.action_logits[i], one.action_logits[0], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(mixed.explanation_logits[i], one.explanation_logits[0], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(mixed.features.boxes[i], one.features.boxes[0], rtol=1e-4, atol=1e-4)
+        assert mixed.features.image_sizes[i].tolist() == list(one.features.image_sizes[0])

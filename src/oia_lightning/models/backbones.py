@@ -6,7 +6,10 @@ Every backbone maps a batch of images to a :class:`BackboneOutput`:
 * per image ``i``, the N_i detected objects: ``object_features[i]`` (N_i, C_o, 7, 7),
   ``boxes[i]`` (N_i, 4) as x1, y1, x2, y2 in input-image pixels, ``scores[i]`` (N_i,),
   ``classes[i]`` (N_i,) detector class indices (1 = first of ``classes``; 0 is background);
-* ``image_sizes`` (B, 2) long: each input image's (height, width), the frame of the boxes.
+* ``image_sizes`` (B, 2) long: each input image's (height, width), the frame of the boxes;
+* ``global_sizes`` (B, 2) long or ``None``: each image's own (h, w) in ``global_features`` when
+  images of different sizes share a batch (the rest of its map is zero padding); ``None`` when
+  every map fills the tensor.
 
 Images come in as the data module serves them: a uint8 (B, 3, H, W) tensor, or a list of
 uint8 (3, H_i, W_i) tensors when sizes differ. Floats in [0, 1] are accepted too. Every backbone
@@ -65,6 +68,7 @@ class BackboneOutput:
     scores: list[Tensor] = field(default_factory=list)
     classes: list[Tensor] = field(default_factory=list)
     image_sizes: Tensor | None = None
+    global_sizes: Tensor | None = None
     # Set by :meth:`packed`: each object field as one tensor, the lists being views of it.
     flat: dict[str, Tensor] | None = field(default=None, repr=False, compare=False)
 
@@ -86,11 +90,14 @@ class BackboneOutput:
         instead): one call per field when packed, else one per image."""
         feat = features_fn or fn
         sizes = None if self.image_sizes is None else fn(self.image_sizes)
+        extents = None if self.global_sizes is None else fn(self.global_sizes)
         if self.flat is not None:
             flat = {k: (feat if k == "object_features" else fn)(v) for k, v in self.flat.items()}
-            return BackboneOutput.packed(feat(self.global_features), flat, self.num_objects, sizes)
+            out = BackboneOutput.packed(feat(self.global_features), flat, self.num_objects, sizes)
+            out.global_sizes = extents
+            return out
         lists = {k: [(feat if k == "object_features" else fn)(t) for t in getattr(self, k)] for k in _OBJECT_FIELDS}
-        return BackboneOutput(feat(self.global_features), **lists, image_sizes=sizes)
+        return BackboneOutput(feat(self.global_features), **lists, image_sizes=sizes, global_sizes=extents)
 
     def to(self, device: torch.device | str, non_blocking: bool | None = None) -> BackboneOutput:
         """On ``device``; copies from pinned memory do not block (Lightning moves a batch with this)."""
@@ -411,13 +418,41 @@ class FasterRCNNBackbone(nn.Module):
     def forward(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None = None) -> BackboneOutput:
         device = images.device if isinstance(images, Tensor) else images[0].device
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            out = self._detect(images, file_names)
+            out = self._by_size(images, file_names)
         if self.precision != "32":
             out.global_features = out.global_features.float()
             out.object_features = [o.float() for o in out.object_features]
             out.boxes = [b.float() for b in out.boxes]
             out.scores = [s.float() for s in out.scores]
         return out
+
+    def _by_size(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None) -> BackboneOutput:
+        """Images of one size as one batch; of several sizes, one batch per size, so that no frame
+        is padded to a larger batch-mate (its features and detections are then those it has
+        alone). The global maps are zero-padded to the largest, their own extents recorded."""
+        if isinstance(images, Tensor) or len({tuple(im.shape[-2:]) for im in images}) <= 1:
+            return self._detect(images, file_names)
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, im in enumerate(images):
+            groups.setdefault(tuple(im.shape[-2:]), []).append(i)
+        parts = [(idx, self._detect([images[i] for i in idx], None if file_names is None else [file_names[i] for i in idx]))
+                 for idx in groups.values()]
+        b = len(images)
+        maps = [out.global_features for _, out in parts]
+        h, w = max(m.shape[-2] for m in maps), max(m.shape[-1] for m in maps)
+        global_features = maps[0].new_zeros((b, maps[0].shape[1], h, w))
+        extents = torch.zeros(b, 2, dtype=torch.long)
+        image_sizes = torch.zeros(b, 2, dtype=torch.long)
+        lists: dict[str, list] = {k: [None] * b for k in _OBJECT_FIELDS}
+        for idx, out in parts:
+            gh, gw = out.global_features.shape[-2:]
+            for j, i in enumerate(idx):
+                global_features[i, :, :gh, :gw] = out.global_features[j]
+                extents[i] = torch.tensor([gh, gw])
+                image_sizes[i] = out.image_sizes[j]
+                for k in _OBJECT_FIELDS:
+                    lists[k][i] = getattr(out, k)[j]
+        return BackboneOutput(global_features, **lists, image_sizes=image_sizes, global_sizes=extents)
 
     def _detect(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None) -> BackboneOutput:
         det = self.detector

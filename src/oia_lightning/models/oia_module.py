@@ -221,9 +221,24 @@ class OIAModule(LightningModule):
             if (getattr(getattr(datamodule, "hparams", None), "hflip", 0) or 0) > 0:
                 raise ValueError("objects: labels (oracle objects) cannot train with data.hflip: the label boxes are not mirrored")
 
+    def scene(self, feats: BackboneOutput) -> Tensor | None:
+        """The global module's output (B, C, 7, 7), each image's from its own part of the feature
+        map (``global_sizes``), so that a larger batch-mate's zero padding is never pooled with it."""
+        if self.global_module is None:
+            return None
+        if feats.global_sizes is None:
+            return self.global_module(feats.global_features)
+        extents = feats.global_sizes.tolist()
+        out: list[Tensor | None] = [None] * len(extents)
+        for h, w in dict.fromkeys(map(tuple, extents)):
+            idx = [i for i, e in enumerate(extents) if tuple(e) == (h, w)]
+            for i, s in zip(idx, self.global_module(feats.global_features[idx, :, :h, :w]), strict=True):
+                out[i] = s
+        return torch.stack(out)
+
     def forward(self, batch: dict) -> OIAOutput:
         feats = self.encode(batch)
-        scene = self.global_module(feats.global_features) if self.global_module is not None else None
+        scene = self.scene(feats)
         if self.selector is None:
             actions, explanations = self.head(scene if scene is not None else feats.global_features)
             return OIAOutput(actions, explanations, feats)

@@ -111,3 +111,52 @@ def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_stor
 def test_default_run_name(seed, expected):
     assert tracking.default_run_name("configs/top10.yaml", seed) == expected
     assert tracking.default_run_name("configs/detector/demo.yaml", 1, "detector") == "detector-demo-s1"
+
+
+def test_two_runs_logging_one_dataset_at_once_both_get_it(tiny_root, mlflow_store, monkeypatch, capsys):
+    """The store refuses the second of two simultaneous first inserts of a dataset (a unique
+    constraint): the refused run retries, finds it, and logs it; a store that keeps refusing
+    costs the run its dataset input only, said in one line."""
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+
+    from oia_lightning.data.datamodule import OIADataModule
+
+    record = tracking.describe_dataset(OIADataModule(str(tiny_root)))
+    experiment = f"ds-{uuid.uuid4().hex[:8]}"
+    first, second = (tracking.create_run(experiment, None, {}) for _ in range(2))
+    tracking.log_dataset(first, record, "fit")
+    real = MlflowClient.log_inputs
+    refusals = iter([True])  # the first call of the second run is refused, as when both inserted at once
+
+    def racing(self, run_id, datasets=None, **kwargs):
+        if next(refusals, False):
+            raise MlflowException("(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id, datasets.name")
+        return real(self, run_id, datasets=datasets, **kwargs)
+
+    monkeypatch.setattr(MlflowClient, "log_inputs", racing)
+    monkeypatch.setattr(tracking.time, "sleep", lambda s: None)
+    tracking.log_dataset(second, record, "fit")
+    c = tracking.client()
+    assert [d.dataset.digest for d in c.get_run(second).inputs.dataset_inputs] == [record.digest]
+
+    third = tracking.create_run(experiment, None, {})
+    monkeypatch.setattr(MlflowClient, "log_inputs", lambda *a, **k: (_ for _ in ()).throw(MlflowException("locked")))
+    tracking.log_dataset(third, record, "fit")  # no exception: the run goes on
+    assert "dataset input of run" in capsys.readouterr().err and not c.get_run(third).inputs.dataset_inputs
+
+
+def test_an_experiment_made_meanwhile_by_another_process_is_used(mlflow_store, monkeypatch):
+    from mlflow.tracking import MlflowClient
+
+    name = f"race-{uuid.uuid4().hex[:8]}"
+    real_get = MlflowClient.get_experiment_by_name
+    made = tracking.client().create_experiment(name)  # by the other process, just after our first look
+    looks = []
+
+    def look(self, n):
+        looks.append(n)
+        return None if len(looks) == 1 else real_get(self, n)
+
+    monkeypatch.setattr(MlflowClient, "get_experiment_by_name", look)
+    assert tracking.get_or_create_experiment(name) == made and len(looks) == 2

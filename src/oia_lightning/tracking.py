@@ -21,6 +21,8 @@ import json
 import math
 import os
 import subprocess
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote, urlparse
@@ -97,7 +99,15 @@ def get_or_create_experiment(name: str) -> str:
         if EXPERIMENT_KIND_TAG not in exp.tags:  # made before the tag existed, or by another tool
             c.set_experiment_tag(exp.experiment_id, EXPERIMENT_KIND_TAG, MODEL_TRAINING)
         return exp.experiment_id
-    return c.create_experiment(name, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING})
+    from mlflow.exceptions import MlflowException
+
+    try:
+        return c.create_experiment(name, tags={EXPERIMENT_KIND_TAG: MODEL_TRAINING})
+    except MlflowException:  # another process made it meanwhile (two runs of a suite starting at once)
+        exp = c.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
 
 
 def create_run(experiment: str, run_name: str | None, tags: dict[str, str], source: str | None = None) -> str:
@@ -383,6 +393,9 @@ def describe_dataset(datamodule, splits: tuple[str, ...] = ("train", "val", "tes
 _CONTEXTS = {"fit": "training", "validate": "validation", "test": "test"}
 
 
+DATASET_RETRIES = 4
+
+
 def log_dataset(run_id: str, record: DatasetRecord | None, stage: str) -> None:
     """Log ``record`` as the run's dataset input (once: a resumed or tested run keeps its first)."""
     from mlflow.entities import Dataset, DatasetInput, InputTag
@@ -405,4 +418,18 @@ def log_dataset(run_id: str, record: DatasetRecord | None, stage: str) -> None:
         profile=json.dumps({f"{split} samples": n for split, n in record.sizes.items()}),
     )
     context = _CONTEXTS.get(str(getattr(stage, "value", stage)), str(stage))
-    c.log_inputs(run_id, datasets=[DatasetInput(dataset, tags=[InputTag(MLFLOW_DATASET_CONTEXT, context)])])
+    inputs = [DatasetInput(dataset, tags=[InputTag(MLFLOW_DATASET_CONTEXT, context)])]
+    # Two runs starting at once (the suite's --jobs 2) can both find the experiment without this
+    # dataset and both insert it: the store refuses the second (a unique constraint), and on a
+    # retry finds it. The dataset is the run's description, not its result: after the retries the
+    # run goes on without it, said in one line.
+    for attempt in range(DATASET_RETRIES):
+        try:
+            c.log_inputs(run_id, datasets=inputs)
+            return
+        except Exception as err:  # noqa: BLE001 - the store's errors come as several types
+            if attempt == DATASET_RETRIES - 1:
+                print(f"MLflow: the dataset input of run {run_id} was not logged ({type(err).__name__}: "
+                      f"{str(err).splitlines()[0][:200]})", file=sys.stderr)
+                return
+            time.sleep(0.2 * (attempt + 1))

@@ -49,9 +49,12 @@ bench: $(STAMP)
 bench-gpu: $(STAMP)
 	$(PY) benchmarks/gpu.py $(BENCH_ARGS)
 
+# make ui [HOST=0.0.0.0] [PORT=5001]: the MLflow UI of this folder's runs (HOST=0.0.0.0 shows it to other machines).
+HOST ?= 127.0.0.1
+PORT ?= 5000
 ui: $(STAMP)
-	@echo "MLflow UI on http://127.0.0.1:5000 (it starts on its GenAI view: switch the toggle at the top left of an experiment to Model training once)"
-	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns
+	@echo "MLflow UI on http://$(HOST):$(PORT) (it starts on its GenAI view: switch the toggle at the top left of an experiment to Model training once)"
+	$(VENV)/bin/mlflow ui --backend-store-uri sqlite:///mlruns/mlflow.db --default-artifact-root ./mlruns --host $(HOST) --port $(PORT)
 
 # The paper's Tables 3-6 and the project's 7-8 as MLflow runs, then `oia report` (resumable: run
 # it again to continue).

@@ -185,3 +185,17 @@ def test_base_chain_and_interpolation(tmp_path):
     (tmp_path / "c.yaml").write_text("base: a.yaml\nk: 4\nmodel:\n  selector:\n    init_args: {k: '${k}'}\n")
     assert load_config(tmp_path / "b.yaml")["model"]["selector"] == {"class_path": "x.Random", "init_args": {"k": 3}}
     assert load_config(tmp_path / "c.yaml")["model"]["selector"]["init_args"] == {"k": "${k}", "hard": False}
+
+
+def test_oia_help_lists_every_command(capsys):
+    from oia_lightning import cli
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    out = capsys.readouterr().out
+    assert exit_info.value.code == 0
+    listed = [line.split()[0] for line in out.splitlines() if line.startswith("  ")]
+    assert listed[:4] == ["fit", "validate", "test", "predict"] and sorted(listed[4:]) == sorted(cli._COMMAND_GROUPS)
+    with pytest.raises(SystemExit) as exit_info:
+        main([])
+    assert exit_info.value.code == 2 and "commands:" in capsys.readouterr().out

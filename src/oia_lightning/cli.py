@@ -450,8 +450,33 @@ _COMMAND_GROUPS = {
 }
 
 
+# Every `oia` command with one line, for `oia --help` (the Lightning subcommands' own help:
+# `oia fit --help`).
+COMMANDS = (
+    ("fit", "train a model from a config (MLflow run; resume with --ckpt_path last)"),
+    ("validate", "score a checkpoint on the val split"),
+    ("test", "score a checkpoint on the test split, into its training run, with figures"),
+    ("predict", "actions and explanations for a split or a folder of images (JSONL, renders)"),
+    ("data", "check | stats | synth: read the released files, describe them, make synthetic scenes"),
+    ("detector", "fit | validate | test | export: the detector the OIA model freezes"),
+    ("cache", "run the frozen detector once over the data and store its outputs"),
+    ("ablations", "the paper's tables as MLflow runs, resumable (make ablations)"),
+    ("report", "the tables from the runs of a suite, beside the paper's numbers, with figures"),
+)
+
+
+def usage() -> str:
+    width = max(len(name) for name, _ in COMMANDS)
+    lines = ["usage: oia COMMAND [ARGS ...]   (oia COMMAND --help for its arguments)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {what}" for name, what in COMMANDS]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        sys.exit(0 if argv else 2)
     group = _COMMAND_GROUPS.get(argv[0]) if argv else None
     if group is not None:
         module = importlib.import_module(group)

@@ -63,6 +63,9 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     for key in ("val/action_mf1", "train/loss", "val/explanation_f1_all"):
         steps = [s for s, _ in _history(run_id, key)]
         assert steps == [5, 11, 17, 23], (key, steps)  # one point per epoch, none lost or repeated
+    # The learning rate too, once an epoch at the losses' steps (demo.yaml: Adam at 0.001).
+    assert [k for k in tracking.client().get_run(run_id).data.metrics if k.startswith("lr/")] == ["lr/Adam"]
+    assert [(s, round(v, 6)) for s, v in _history(run_id, "lr/Adam")] == [(5, 0.001), (11, 0.001), (17, 0.001), (23, 0.001)]
 
     # The second resume changed max_epochs (3 -> 4): MLflow keeps the first value, a tag the new.
     run = tracking.client().get_run(run_id)

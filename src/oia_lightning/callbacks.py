@@ -115,6 +115,19 @@ def _png_name(file_name: str) -> str:
 
 
 # ----------------------------------------------------------------------- predictions
+class LearningRates(Callback):
+    """Each optimizer parameter group's learning rate, once at the end of every training epoch
+    (``lr/<Optimizer>``, ``/pg<i>`` when there are several groups), at the step of the epoch's
+    losses: an interrupted epoch leaves no point behind, so a resumed run repeats none."""
+
+    def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        for optimizer in trainer.optimizers:
+            groups = optimizer.param_groups
+            for i, group in enumerate(groups):
+                name = f"lr/{type(optimizer).__name__}" + (f"/pg{i}" if len(groups) > 1 else "")
+                pl_module.log(name, float(group["lr"]), on_step=False, on_epoch=True)
+
+
 class PredictionWriter(Callback):
     """Writes ``oia predict``'s outputs as each batch finishes.
 

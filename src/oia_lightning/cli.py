@@ -31,7 +31,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from oia_lightning import precision, threads, tracking
-from oia_lightning.callbacks import PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
+from oia_lightning.callbacks import LearningRates, PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.backbones import UncacheableBackbone, WeightsError
@@ -390,6 +390,7 @@ class OIACLI(LightningCLI):
         params.update(tracking.row_params(resolved.get("model") or {}))
         callbacks = [tracking.TrackingCallback(logger, config_yaml, params, ckpt_dir)]
         if sub == "fit":
+            callbacks.append(LearningRates())
             callbacks.append(
                 ModelCheckpoint(
                     dirpath=ckpt_dir,

@@ -24,8 +24,8 @@ A finished run is never retrained, even if the arguments change: name a new ``--
 Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
 if absent), and so does it on any other folder of synthetic scenes (``--scale auto``; ``--scale
 paper`` runs the shipped configs there as they are), so that it finishes on a 2-core CPU: the
-shipped configs with the overrides below (``DEMO_*``) composed on the command line: a MobileNetV3 detector with at most 12 objects, as
-in ``configs/demo.yaml``, so that the suite shares the demo's feature cache (``--detector FILE``:
+shipped configs with the overrides below (``DEMO_*``) composed on the command line: a
+MobileNetV3 detector with at most 12 objects, as in ``configs/demo.yaml``, so that the suite shares the demo's feature cache (``--detector FILE``:
 the demo's detector pre-trained on the scenes' boxes; without one a random detector, whose
 features carry almost nothing), a narrower global module and selector,
 a ResNet-18 from scratch at 64x112 for the ResNet-101 baseline, batch 16, ``--epochs`` epochs.
@@ -530,8 +530,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]:
     data = DEMO_DATA if args.data is None else Path(args.data).expanduser()
-    scale = getattr(args, "scale", "auto")
-    demo = scale == "demo" or (scale == "auto" and (args.data is None or is_synthetic(data)))
+    demo = args.scale == "demo" or (args.scale == "auto" and (args.data is None or is_synthetic(data)))
     ablations = paper.ablations(tuple(args.tables) if args.tables else None)
     if args.only:
         unknown = sorted(set(args.only) - set(paper.ablations()))
@@ -572,20 +571,13 @@ def box_label_coverage(label_root: Path, data_root: Path | None = None) -> tuple
     """(frames of ``data_root``'s splits with box labels under ``label_root``, frames in all).
 
     The box labels are BDD100K's ``labels/det_20/det_{split}.json`` layout (as ``oia data synth``
-    writes it), or one such JSON file; frames are matched by file name."""
-    from oia_lightning.data.bdd_oia import SPLITS, available_splits, read_split
-    from oia_lightning.detector.labels import find_label_file
+    writes it), or one such JSON file, read as the oracle rows read them (:class:`OracleObjects`);
+    frames are matched by file name. Malformed label files are reported as the oracle run would."""
+    from oia_lightning.data.bdd_oia import available_splits, read_split
+    from oia_lightning.models.backbones import OracleObjects
 
     data_root = label_root if data_root is None else data_root
-    label_root = Path(label_root)
-    files = [label_root] if label_root.is_file() else [f for f in (find_label_file(label_root, s) for s in SPLITS) if f]
-    names: set[str] = set()
-    for f in files:
-        try:
-            records = json.loads(f.read_text())
-        except (OSError, ValueError):
-            continue  # an unreadable label file labels nothing; the oracle run would say why
-        names.update(r["name"] for r in records if isinstance(r, dict) and isinstance(r.get("name"), str))
+    names = set(OracleObjects(str(label_root)).frames) if OracleObjects.label_files(str(label_root)) else set()
     frames = [s.file_name for split in available_splits(data_root) for s in read_split(data_root, split).samples]
     return sum(n in names for n in frames), len(frames)
 

@@ -492,16 +492,25 @@ class OracleObjects:
     dropped). ``lookup`` gives each image's boxes scaled to its input size, largest first.
     """
 
-    def __init__(self, source: str) -> None:
-        from oia_lightning.detector.labels import find_label_file, read_detection_labels, find_image_dir
-        from oia_lightning.data.bdd_oia import SPLITS, DatasetError
+    @staticmethod
+    def label_files(source: str) -> list[tuple[Path, Path]]:
+        """The detection label files ``source`` names, each with the data root it belongs to
+        (a data root's ``labels/det_20/det_{split}.json``, or one such file); empty when none."""
+        from oia_lightning.data.bdd_oia import SPLITS
+        from oia_lightning.detector.labels import find_label_file
 
         path = Path(source).expanduser()
-        files: list[tuple[Path, Path]] = []
         if path.is_file():
-            files.append((path, path.parent.parent.parent if path.parent.name == "det_20" else path.parent))
-        elif path.is_dir():
-            files += [(f, path) for f in (find_label_file(path, s) for s in SPLITS) if f is not None]
+            return [(path, path.parent.parent.parent if path.parent.name == "det_20" else path.parent)]
+        if path.is_dir():
+            return [(f, path) for f in (find_label_file(path, s) for s in SPLITS) if f is not None]
+        return []
+
+    def __init__(self, source: str) -> None:
+        from oia_lightning.data.bdd_oia import DatasetError
+        from oia_lightning.detector.labels import find_image_dir, read_detection_labels
+
+        files = self.label_files(source)
         if not files:
             raise DatasetError(
                 f"object_labels {source}: no detection labels there (expected a data root with "

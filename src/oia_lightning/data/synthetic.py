@@ -12,6 +12,7 @@ What :func:`generate` writes (the released layout, docs/BDD-OIA-FACTS.md section
     <out>/{train,val,test}_25k_images_actions.json    {"images": [...], "annotations": [...]}
     <out>/{train,val,test}_25k_images_reasons.json    [{"file_name", "reason"}], another order
     <out>/labels/det_20/det_{train,val,test}.json     BDD100K detection boxes (section 7)
+    <out>/labels/lane/polygons/lane_{train,val,test}.json   BDD100K lane markings
     <out>/README.md
 
 The detection boxes are at ``detection_labels_path(out, split)``: a list of frames
@@ -20,6 +21,19 @@ The detection boxes are at ``detection_labels_path(out, split)``: a list of fram
 ``labels.DETECTION_CLASSES`` class (a rider gives two: the person, "rider", and the
 "bicycle"/"motorcycle"). Cones, crates and barriers ("obstacle: others") get no box: BDD100K
 has no class for them, so, as with the real data, only the global view can see them.
+
+The lane markings are at ``lanes.lane_labels_path(out, split)``, in BDD100K's lane format (read by
+:func:`oia_lightning.data.lanes.read_lane_labels`): a list of frames ``{"name", "labels": [{"id",
+"category", "attributes": {"laneDirection", "laneStyle", "laneTypes"}, "poly2d": [{"vertices",
+"types", "closed": false}]}]}``, every frame of the split listed (``"labels": []`` when none is in
+view). :func:`lane_markings` computes them from the scene, one label per painted marking: the road
+edge lines ("single white", solid), the line between the ego lane and each side lane ("single
+white"/"single yellow" dashed or solid, or "double white"/"double yellow" as one curve at the centre
+of the pair), the stop line ("single white", vertical) and the crosswalk ("crosswalk", vertical,
+dashed: two labels, its near and its far edge). A dashed line is one curve over its whole extent,
+gaps included, as BDD100K draws them. Ego-lane arrows are not lane markings and get none. Vertices
+are the markings' centre lines, projected as painted and clipped to the image; a marking out of
+frame gets no label, one hidden by a vehicle or the bonnet keeps its label.
 
 Geometry is in metres and normalised image units, so one scene renders alike at any size:
 a pinhole camera 1.4 m above a flat road, focal length ``FOCAL`` image widths, horizon at
@@ -85,6 +99,7 @@ import numpy as np
 from tqdm import tqdm
 
 from oia_lightning.data.bdd_oia import ACTIONS_FILE, REASONS_FILE, SPLITS
+from oia_lightning.data.lanes import LANE_CATEGORIES, lane_labels_path
 from oia_lightning.labels import DETECTION_CLASSES, EXPLANATION_KEYS, NUM_ACTIONS
 
 __all__ = [
@@ -100,6 +115,7 @@ __all__ = [
     "detection_labels_path",
     "generate",
     "labels_for",
+    "lane_markings",
     "render",
     "sample_image",
     "sample_scene",
@@ -1265,6 +1281,111 @@ def render(scene: Scene, height: int = 224, width: int = 384, *, noise: bool = T
     return img, boxes
 
 
+# --- Lane-marking labels ----------------------------------------------------------------
+
+# What _draw_markings paints, in metres (repeated here, so the labels follow the painting without
+# the drawing code changing): lines run from _LINE_NEAR to _LINE_FAR deep, the edge lines
+# _EDGE_INSET inside the road edges, the stop line is _STOP_DEPTH deep, the crosswalk's stripes are
+# _ZEBRA_STRIPE wide every _ZEBRA_STEP from _ZEBRA_INSET inside the left edge, and _ZEBRA_DEPTH deep.
+# A dashed line's label spans the same depths, gaps included (BDD100K draws one curve over the
+# dashes): its nearest dash may start up to 6 m further (its rng phase), so the curve may reach the
+# bottom of the frame through a gap, and its last dash may end up to 3 m beyond _LINE_FAR (a twentieth
+# of a pixel at 384 wide).
+_LINE_NEAR, _LINE_FAR = 1.0, 160.0
+_EDGE_INSET = 0.25
+_STOP_DEPTH = 0.45
+_ZEBRA_INSET, _ZEBRA_STRIPE, _ZEBRA_STEP, _ZEBRA_DEPTH = 0.3, 0.5, 1.0, 3.0
+# The BDD100K lane categories the labels use; checked against the schema so a renamed one fails loudly.
+_LANE_CATEGORIES = ("single white", "single yellow", "double white", "double yellow", "crosswalk")
+if not set(_LANE_CATEGORIES) <= set(LANE_CATEGORIES):
+    raise ImportError(f"lane categories {set(_LANE_CATEGORIES) - set(LANE_CATEGORIES)} not in lanes.LANE_CATEGORIES")
+
+
+def _clip_segment(a: tuple[float, float], b: tuple[float, float], width: int, height: int
+                  ) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The part of the segment ``a``-``b`` in the image, [0, width - 1] x [0, height - 1] (pixel
+    centres), or None when none is (Liang-Barsky)."""
+    (u0, v0), (u1, v1) = a, b
+    du, dv = u1 - u0, v1 - v0
+    t0, t1 = 0.0, 1.0
+    for q, r in ((-du, u0), (du, width - 1 - u0), (-dv, v0), (dv, height - 1 - v0)):
+        if q == 0:
+            if r < 0:
+                return None  # parallel to this border and outside it
+        elif q < 0:
+            t0 = max(t0, r / q)
+        else:
+            t1 = min(t1, r / q)
+    if t0 > t1:
+        return None
+    return (u0 + t0 * du, v0 + t0 * dv), (u0 + t1 * du, v0 + t1 * dv)
+
+
+def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: int = 0) -> list[dict]:
+    """The BDD100K lane labels of what :func:`render` paints on the road of ``scene`` at this size.
+
+    One label per marking (see the module docstring), in painting order, with ids ``first_id``,
+    ``first_id + 1``, ...: ``{"id", "category", "attributes": {"laneDirection", "laneStyle",
+    "laneTypes"}, "poly2d": [{"vertices": [[x, y], [x, y]], "types": "LL", "closed": False}]}``.
+    A straight line on the road is a straight segment in the image, so each curve is the centre line
+    of its marking, from its near end (or the bottom of the frame) to its far end (or left to right
+    for the markings across the road), clipped to the image and rounded to 3 decimals. Depths
+    nearer than where the painter starts the lines (1 m) are never projected.
+    """
+    check_scene(scene)
+    p = _Painter(scene, height, width)  # the projection the drawing uses
+    road = scene.road
+    w = road.lane_width
+    left_edge, right_edge = road_edges(road)
+    labels: list[dict] = []
+
+    def add(category: str, style: str, direction: str, a: tuple[float, float], b: tuple[float, float]) -> None:
+        """A marking from ground point ``a`` to ``b`` ((X, Z), metres, Z >= _LINE_NEAR)."""
+        seg = _clip_segment(p.uv((a[0], 0.0, a[1])), p.uv((b[0], 0.0, b[1])), width, height)
+        if seg is None:
+            return
+        vertices = [[round(min(max(u, 0.0), width - 1.0), 3), round(min(max(v, 0.0), height - 1.0), 3)]
+                    for u, v in seg]
+        if vertices[0] == vertices[1]:
+            return  # less than a thousandth of a pixel of it in the frame
+        labels.append({
+            "id": str(first_id + len(labels)),
+            "category": category,
+            "attributes": {"laneDirection": direction, "laneStyle": style, "laneTypes": category},
+            "poly2d": [{"vertices": vertices, "types": "L" * len(vertices), "closed": False}],
+        })
+
+    def along(x: float, category: str, style: str) -> None:
+        add(category, style, "parallel", (x, _LINE_NEAR), (x, _LINE_FAR))
+
+    if road.edge_lines:
+        along(left_edge + _EDGE_INSET, "single white", "solid")
+        along(right_edge - _EDGE_INSET, "single white", "solid")
+    for sign, lane in ((-1.0, road.left), (1.0, road.right)):
+        if lane is None:
+            continue
+        colour = "yellow" if lane.colour == "yellow" else "white"  # as painted
+        if lane.line == "double":  # two solid lines 0.24 m apart: one curve between them
+            along(sign * w / 2, f"double {colour}", "solid")
+        else:
+            along(sign * w / 2, f"single {colour}", lane.line)
+    if road.stop_line is not None:
+        x0 = -w / 2 if (road.left is None or road.left.oncoming) else left_edge
+        z = road.stop_line + _STOP_DEPTH / 2
+        if z >= _LINE_NEAR:
+            add("single white", "solid", "vertical", (x0, z), (right_edge, z))
+    if road.crosswalk is not None:
+        x0 = x = left_edge + _ZEBRA_INSET
+        x1 = None
+        while x < right_edge - 0.5:  # the stripes _draw_markings paints (same loop)
+            x1 = x + _ZEBRA_STRIPE
+            x += _ZEBRA_STEP
+        for z in (road.crosswalk, road.crosswalk + _ZEBRA_DEPTH):  # near edge, far edge
+            if x1 is not None and z >= _LINE_NEAR:
+                add("crosswalk", "dashed", "vertical", (x0, z), (x1, z))
+    return labels
+
+
 # --- Writing the dataset ----------------------------------------------------------------
 
 _TIME_OF_DAY = {"day": "daytime", "overcast": "daytime", "dusk": "dawn/dusk", "night": "night"}
@@ -1321,6 +1442,9 @@ The same seed and sizes give byte-identical files.
 * `{{train,val,test}}_25k_images_reasons.json`: `file_name` and 21 `reason` bits, in another order.
 * `labels/det_20/det_{{train,val,test}}.json`: BDD100K-format detection boxes of every drawn
   object of a BDD100K class (cones, crates and barriers have none).
+* `labels/lane/polygons/lane_{{train,val,test}}.json`: BDD100K-format lane markings (`poly2d`
+  curves) of every painted line in view: road edges, lane lines, stop lines and crosswalks
+  (a frame without any is listed with no labels).
 
 As in the release, about {CONFUSE_RATE:.1%} of the images have the confuse bit set (the reader drops
 them by default) and one train image has an all-zero action row.
@@ -1341,7 +1465,7 @@ def generate(
     """Render the three splits into ``out`` in the released layout (see the module docstring).
 
     Returns a summary: ``{"root", "seed", "height", "width", "splits": {split: {"images",
-    "confuse", "actions", "reasons", "detections"}}}`` (paths as strings).
+    "confuse", "actions", "reasons", "detections", "lanes"}}}`` (paths as strings).
     """
     counts = {"train": train, "val": val, "test": test}
     if any(n < 0 for n in counts.values()):
@@ -1354,14 +1478,15 @@ def generate(
     images_dir = root / IMAGE_DIR
     images_dir.mkdir(parents=True, exist_ok=True)
     detection_labels_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
+    lane_labels_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
 
     summary: dict = {"root": str(root), "seed": seed, "height": height, "width": width, "splits": {}}
     taken: set[str] = set()
     with tqdm(total=sum(counts.values()), desc="synthetic scenes", unit="img", disable=not progress) as bar:
         for split_no, split in enumerate(SPLITS):
-            images, annotations, reasons, frames = [], [], [], []
+            images, annotations, reasons, frames, lane_frames = [], [], [], [], []
             confused = 0
-            box_id = 0
+            box_id = lane_id = 0
             for i in range(counts[split]):
                 image = sample_image(seed, split, i, taken)
                 name, scene, confuse = image.file_name, image.scene, image.confuse
@@ -1399,6 +1524,9 @@ def generate(
                     "timestamp": 10000,
                     "labels": labels,
                 })
+                lanes = lane_markings(scene, height, width, first_id=lane_id)
+                lane_id += len(lanes)
+                lane_frames.append({"name": name, "labels": lanes})
                 bar.update(1)
 
             # The release's three lists are in three orders: annotations shuffled against the
@@ -1414,10 +1542,12 @@ def generate(
                 "actions": root / ACTIONS_FILE.format(split=split),
                 "reasons": root / REASONS_FILE.format(split=split),
                 "detections": detection_labels_path(root, split),
+                "lanes": lane_labels_path(root, split),
             }
             _write_json(paths["actions"], {"images": images, "annotations": [annotations[j] for j in order]})
             _write_json(paths["reasons"], reasons)
             _write_json(paths["detections"], frames)
+            _write_json(paths["lanes"], lane_frames)
             summary["splits"][split] = {"images": len(images), "confuse": confused,
                                         **{k: str(v) for k, v in paths.items()}}
     (root / "README.md").write_text(_readme(summary), encoding="utf-8")

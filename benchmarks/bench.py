@@ -361,6 +361,19 @@ def _per_image_forward(selector):
     return forward
 
 
+def _step_times(model, optimizer, batches) -> list[float]:
+    """Seconds of each training step (forward, loss, backward, optimiser step) over ``batches``."""
+    times = []
+    for b in batches:
+        start = time.perf_counter()
+        loss = model.losses(model(b), b)["loss"]
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        times.append(time.perf_counter() - start)
+    return times
+
+
 def bench_trainable(work: Path, rounds: int, steps: int, batch: int = 128) -> dict:
     """The trainable part at the demo's widths (global module, top-k selector, head; forward,
     loss, backward, optimizer step) on in-memory cached batches of ``batch``: the per-image
@@ -383,14 +396,7 @@ def bench_trainable(work: Path, rounds: int, steps: int, batch: int = 128) -> di
 
     def run(forward) -> float:
         model.selector.forward = forward
-        times = []
-        for b in batches:
-            start = time.perf_counter()
-            loss = model.losses(model(b), b)["loss"]
-            loss.backward()
-            optimizer.step()
-            optimizer.zero_grad(set_to_none=True)
-            times.append(time.perf_counter() - start)
+        times = _step_times(model, optimizer, batches)
         model.selector.forward = batched
         return statistics.median(times[1:])  # the first step warms up
 
@@ -406,6 +412,29 @@ def bench_trainable(work: Path, rounds: int, steps: int, batch: int = 128) -> di
         "per_image_overhead_ms_per_image": 1000 * (step["per_image"] - step["batched"]) / batch,
         "round_step_seconds": seconds, "outputs_max_abs_difference": max_diff,
     }
+
+
+BRANCH = ["--config", str(CONFIGS / "demo_branch.yaml"), "--model.backbone.init_args.weights", "null", "--trainer.accelerator", "cpu"]
+
+
+def bench_scene_branch(work: Path, steps: int, batch: int = 16, branch: bool = True) -> dict:
+    """A training step of the demo's scene-branch model (``configs/demo_branch.yaml``) or, with
+    ``branch=False``, of the same model without the branch (``demo_beyond.yaml``'s frozen scene),
+    on in-memory cached batches of ``batch`` (the demo's batch size) with the cached half-size
+    frames: seconds per step, seconds per demo epoch (800 scenes); this process's peak RSS is the
+    memory it took (``run_one`` records it)."""
+    import torch
+
+    config = CONFIGS / ("demo_branch.yaml" if branch else "demo_beyond.yaml")
+    model, _ = _components(["--config", str(config), *BRANCH[2:], "--data.root", str(work / "detector-frames")])
+    _, batches = _demo_batches(work, batch, steps + 1)
+    g = torch.Generator().manual_seed(1)
+    for b in batches:
+        b["features"].scene_image = torch.randint(0, 256, (batch, 3, 112, 192), dtype=torch.uint8, generator=g)
+    model.train()
+    times = _step_times(model, model.configure_optimizers()["optimizer"], batches)
+    step = statistics.median(times[1:])  # the first step warms up
+    return {"batch": batch, "step_seconds": step, "epoch_seconds_800": step * 800 / batch, "steps": times}
 
 
 def _fit_rate(work: Path, steps: int) -> float:
@@ -567,6 +596,8 @@ def run_one(name: str, work: Path, quick: bool, steps: int | None = None) -> dic
         "two_at_once": lambda: bench_two_at_once(work, 8 if quick else 40),
         "fit_rate": lambda: {"images_per_s": _fit_rate(work, steps or (8 if quick else 40))},
         "predict": lambda: bench_predict(work, 1),
+        "scene_frozen": lambda: bench_scene_branch(work, 4 if quick else 12, branch=False),
+        "scene_branch": lambda: bench_scene_branch(work, 4 if quick else 12, branch=True),
         "suite": lambda: bench_suite(work, quick),
     }
     result = benches[name]()
@@ -635,6 +666,11 @@ def table(r: dict) -> str:
          f"{r['detector_train_step_s']['prepared']:.3f}" if r.get("detector_train_step_s") else "-",
          f"{r['detector_train_speedup']:.2f} x torchvision's" if r.get("detector_train_speedup") else ""),
         ("predict: per-frame latency, batch 1, detector included, ms (p50)", f("predict_latency_ms_p50", 0), ""),
+        ("demo epoch from the cache, scene layout model (frozen scene), s", f("scene_frozen_epoch_s", 1),
+         f"peak RSS {f('scene_frozen_peak_rss_mb', 0)} MB"),
+        ("demo epoch from the cache, + trainable scene branch, s", f("scene_branch_epoch_s", 1),
+         (f"{r['scene_branch_epoch_vs_frozen']:.2f} x frozen; " if r.get("scene_branch_epoch_vs_frozen") else "")
+         + f"peak RSS {f('scene_branch_peak_rss_mb', 0)} MB"),
         ("suite: detector passes per image per cache key", f("suite_detector_passes_per_image", 2),
          f"{r['suite']['runs']} runs, {r['suite']['cache_keys']} key(s)" if r.get("suite") else ""),
     ]
@@ -677,7 +713,8 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     load_start = os.getloadavg()
     prepare(work, args.quick)
-    order = ["data", "cache", "train_inline", "train_cached", "trainable", "two_at_once", "detector_train", "predict", "suite"]
+    order = ["data", "cache", "train_inline", "train_cached", "trainable", "two_at_once", "detector_train", "predict",
+             "scene_frozen", "scene_branch", "suite"]
     results: dict[str, dict] = {}
     for name in order:
         if args.only and name not in args.only:
@@ -718,6 +755,10 @@ def main(argv: list[str] | None = None) -> int:
         detector_train_speedup=get("detector_train", "speedup"),
         predict_latency_ms_p50=get("predict", "latency_ms_p50"),
         suite_detector_passes_per_image=get("suite", "suite_detector_passes_per_image"),
+        scene_frozen_epoch_s=get("scene_frozen", "epoch_seconds_800"),
+        scene_branch_epoch_s=get("scene_branch", "epoch_seconds_800"),
+        scene_frozen_peak_rss_mb=get("scene_frozen", "peak_rss_mb"),
+        scene_branch_peak_rss_mb=get("scene_branch", "peak_rss_mb"),
     )
     ratio = lambda a, b: (r[a] / r[b]) if r.get(a) and r.get(b) else None  # noqa: E731
     r.update(
@@ -725,6 +766,7 @@ def main(argv: list[str] | None = None) -> int:
         cached_vs_inline=ratio("train_cached_images_per_s", "train_inline_images_per_s"),
         cached_vs_in_memory=ratio("train_cached_images_per_s", "train_in_memory_images_per_s"),
         in_memory_fast_speedup=ratio("train_in_memory_fast_channels_last_images_per_s", "train_in_memory_images_per_s"),
+        scene_branch_epoch_vs_frozen=ratio("scene_branch_epoch_s", "scene_frozen_epoch_s"),
     )
     r["peak_rss_mb"] = {name: res["peak_rss_mb"] for name, res in results.items()}
     r["suite"] = results.get("suite")

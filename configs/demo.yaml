@@ -14,6 +14,7 @@ model:
       weights: null
       max_objects: 12   # the scenes hold few objects; bounds the selector's work and the cache
       proposals: 50     # the box head scores the best 50 region proposals, not 150: the cache takes half the time
+      scene_image: [112, 192]   # half-size frames cached for the scene branch of demo_branch.yaml (unused here)
   # Narrower trainable layers than the paper's, so an epoch takes seconds on a 2-core CPU.
   global_module:
     init_args:

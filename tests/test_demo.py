@@ -1,5 +1,6 @@
-"""`make demo`'s driver at a tiny scale: it pre-trains the detector once (kept after), trains and
-tests both models from one cache, and writes its numbers, stage times and CPU (slow: CI runs it)."""
+"""`make demo`'s driver at a tiny scale: it pre-trains the detector once (kept after), trains the
+paper's model and the candidates beyond it from one cache, tests the paper's and the candidate best
+on val (never the others), and writes its numbers, stage times and CPU (slow: CI runs it)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import json
 import pytest
 from conftest import CONFIGS
 
-from oia_lightning import demo
+from oia_lightning import demo, tracking
 
 TINY_MODELS = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--data.batch_size", "4",
                "--data.num_workers", "0"]
@@ -23,18 +24,22 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
         "data:\n  batch_size: 4\n  num_workers: 0\n"
     )
     detector = in_tmp_cwd / "det" / "demo.pt"
-    args = ["--data", str(tiny_root), "--config", str(CONFIGS / "demo.yaml"), "--beyond", str(CONFIGS / "demo_beyond.yaml"),
-            "--detector", str(detector), "--detector-config", str(config), "--results", "out/demo.json", "--", *TINY_MODELS]
+    args = ["--data", str(tiny_root), "--config", str(CONFIGS / "demo.yaml"),
+            "--beyond", str(CONFIGS / "demo_beyond.yaml"), str(CONFIGS / "demo_branch.yaml"), "--detector", str(detector), "--detector-config", str(config), "--results", "out/demo.json", "--", *TINY_MODELS]
     assert demo.main(args) == 0
     out = capsys.readouterr()
     assert "precision: auto -> " in out.err  # the detector config's auto, resolved and said
     results = json.loads((in_tmp_cwd / "out" / "demo.json").read_text())
     assert detector.is_file() and results["detector"]["how"].startswith("pre-trained")
-    assert isinstance(results["detector"]["val_map_50"], float)
+    assert all(isinstance(results["detector"][k], float) for k in ("val_map_50", "val_colour_acc", "val_lane_miou"))
     assert set(results["minutes"]) == {"detector", "cache", "models", "total"}
     assert results["cpu"] and results["cpu"] in out.out and results["precision"]["auto"] in ("32-true", "bf16-mixed")
-    assert set(results["models"]) == {"demo", "demo_beyond"}
-    assert 0 <= results["models"]["demo_beyond"]["action_mf1"] <= 1
+    val, chosen = results["val_action_mf1"], results["chosen"]
+    assert set(val) == {"demo", "demo_beyond", "demo_branch"} and val[chosen] == max(val["demo_beyond"], val["demo_branch"])
+    assert set(results["models"]) == {"demo", chosen} and 0 <= results["models"][chosen]["action_mf1"] <= 1
+    other = ({"demo_beyond", "demo_branch"} - {chosen}).pop()  # chosen on val: the other never saw the test split
+    assert not any(k.startswith("test/") for k in tracking.client().get_run(results["runs"][other]).data.metrics)
+    assert f"Beyond the paper: {chosen}" in out.out
     assert results["constants"]["action mF1"]["all_on"] > 0
 
     # Again: the detector is kept (same file, its mAP remembered), the models train anew.
@@ -42,5 +47,5 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
     assert demo.main(args) == 0
     again = json.loads((in_tmp_cwd / "out" / "demo.json").read_text())
     assert detector.stat().st_mtime_ns == before and again["detector"]["how"] == "kept"
-    assert again["detector"]["val_map_50"] == results["detector"]["val_map_50"]
+    assert all(again["detector"][k] == results["detector"][k] for k in ("val_map_50", "val_colour_acc", "val_lane_miou"))
     assert again["runs"]["demo"] != results["runs"]["demo"]

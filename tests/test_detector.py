@@ -146,13 +146,13 @@ def test_flip_mirrors_the_boxes_and_drops_boxes_left_without_area():
     image = np.zeros((20, 30, 3), np.uint8)
     boxes = np.array([[2, 3, 10, 8], [25, 0, 30, 5]], np.float32)
     labels = np.array([3, 9])
-    _, out, kept = DetectionTransform(hflip=1.0)(image, boxes, labels)
-    np.testing.assert_allclose(out, [[20, 3, 28, 8], [0, 0, 5, 5]], atol=1e-4)
-    assert kept.tolist() == [3, 9]
+    out = DetectionTransform(hflip=1.0)(image, boxes, labels, np.array([0, 2]))
+    np.testing.assert_allclose(out.boxes, [[20, 3, 28, 8], [0, 0, 5, 5]], atol=1e-4)
+    assert out.labels.tolist() == [3, 9] and out.colours.tolist() == [0, 2]
     # A resize that squeezes a thin box below one pixel keeps it only if it still has area.
-    _, out, kept = DetectionTransform(image_size=(10, 15))(image, boxes, labels)
-    np.testing.assert_allclose(out, boxes / 2, atol=1e-4)
-    assert kept.dtype == np.int64
+    out = DetectionTransform(image_size=(10, 15))(image, boxes, labels)
+    np.testing.assert_allclose(out.boxes, boxes / 2, atol=1e-4)
+    assert out.labels.dtype == np.int64 and out.colours.tolist() == [0, 0]
 
 
 def test_datamodule_serves_the_synthetic_boxes(tiny_root):

@@ -29,7 +29,8 @@ def test_row_params_tell_every_row_apart():
     # ... by what the paper's row names.
     assert rows["top10"] == {
         "row.backbone": "fasterrcnn_resnet50_fpn", "row.objects": "detector", "row.global": "yes", "row.selector": "TopK",
-        "row.k": "10", "row.head": "OIA", "row.geometry": "no", "row.actions": "multi-label", "row.lambda": "1",
+        "row.k": "10", "row.head": "OIA", "row.geometry": "no", "row.scene_branch": "no", "row.actions": "multi-label",
+        "row.lambda": "1",
     }
     assert rows["top5"]["row.k"] == "5" and rows["random10"]["row.selector"] == "Random"
     assert [rows[f"lambda_{x}"]["row.lambda"] for x in ("0", "0.01", "0.1", "inf")] == ["0", "0.01", "0.1", "inf"]
@@ -39,6 +40,7 @@ def test_row_params_tell_every_row_apart():
     assert rows["local_selector"]["row.selector"] == "Local" and rows["single_action"]["row.actions"] == "softmax"
     assert rows["top10_oracle"]["row.objects"] == "labels" and rows["top10_geometry"]["row.geometry"] == "yes"
     assert rows["top10_layout"]["row.head"] == "LayoutOIA" and rows["query_head"]["row.head"] == "LabelQuery"
+    assert rows["top10_branch"]["row.scene_branch"] == "plain" and rows["top10_layout_branch"]["row.head"] == "LayoutOIA"
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.

@@ -31,6 +31,10 @@ model:
     init_args:
       T_max: 3   # = max_epochs
   warmup_steps: 50
+  # The heads that teach the features what the explanations need (oia_lightning/detector/heads.py):
+  # each light's colour on its RoI features, lane markings on the map the global module reads.
+  colour_weight: 1.0
+  lane_weight: 1.0
 data:
   root: data/synthetic
   batch_size: 8

@@ -78,6 +78,7 @@ DEMO_DETECTOR = [
     "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
     "--model.backbone.init_args.max_objects", "12",
     "--model.backbone.init_args.proposals", "50",
+    "--model.backbone.init_args.scene_image", "[112, 192]",  # as configs/demo.yaml: one cache for every row
 ]
 # The ResNet-101 baseline at demo scale: a ResNet-18 from scratch (no ImageNet weights offline) on
 # the frame shrunk as the paper shrinks 720x1280 to 224 (about 0.3x): 224x384 -> 64x112.

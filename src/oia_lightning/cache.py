@@ -119,6 +119,8 @@ def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
     }
     if records[0]["objects"] is not None:
         arrays["objects"] = np.concatenate([r["objects"] for r in records])
+    if records[0].get("scene") is not None:  # the frames a scene branch reads, as uint8
+        arrays["scene"] = np.stack([r["scene"] for r in records])
     exponents = {}
     for name in ("global", "objects"):
         if name in arrays:
@@ -157,6 +159,7 @@ def _records(out: BackboneOutput, batch: dict) -> list[dict]:
                 "boxes": out.boxes[i].float().cpu().numpy() if has_objects else np.zeros((0, 4), np.float32),
                 "scores": out.scores[i].float().cpu().numpy() if has_objects else np.zeros(0, np.float32),
                 "classes": out.classes[i].cpu().numpy() if has_objects else np.zeros(0, np.int64),
+                "scene": None if out.scene_image is None else out.scene_image[i].cpu().numpy(),
             }
         )
     return recs

@@ -149,7 +149,7 @@ def _resolve_auto_precision(args: list[str | dict]) -> None:
 
 
 # Model keys that decide the shape of the weights (components) or how outputs become decisions.
-ARCHITECTURE_PARTS = ("backbone", "global_module", "selector", "geometry", "head")
+ARCHITECTURE_PARTS = ("backbone", "global_module", "scene_branch", "selector", "geometry", "head")
 DECISION_KEYS = ("action_loss",)  # softmax: one action by argmax; bce: each action by threshold
 
 

@@ -1,8 +1,10 @@
-"""``make demo``: pre-train the demo's detector on the synthetic scenes' boxes (once, kept in
-``data/detector/demo.pt``), train the paper's full model and the best model beyond the paper,
-test each one's best checkpoint, and show them side by side with two constant predictions: each
-label's training-set majority, and every label always (the better constant for F1 when a label
-is rare). Says how long each stage took on which CPU, and writes it all to ``outputs/demo.json``.
+"""``make demo``: pre-train the demo's detector on the synthetic scenes' boxes, light colours and
+lane markings (once, kept in ``data/detector/demo.pt``), train the paper's full model and the
+candidate models beyond the paper, keep the candidate with the best val action mF1 (its best
+checkpoint's; the test split plays no part in the choice), test the paper's model and that one, and
+show them side by side with two constant predictions: each label's training-set majority, and every
+label always (the better constant for F1 when a label is rare). Says how long each stage took on
+which CPU, and writes it all to ``outputs/demo.json``.
 
 The detector is frozen, so it runs once over the three splits (``oia cache``, keyed on its
 weights) and both models train from its stored outputs."""
@@ -24,8 +26,9 @@ from oia_lightning.data.bdd_oia import read_split
 from oia_lightning.labels import ACTION_KEYS
 from oia_lightning.metrics import all_positive_baseline, majority_baseline
 
-#: The demo's model beyond the paper: the full model's demo config with the best new components.
-DEMO_BEYOND = "configs/demo_beyond.yaml"
+#: The demo's candidates beyond the paper (the full model's demo config with new components); the
+#: one with the best val action mF1 is shown.
+DEMO_BEYOND = ("configs/demo_beyond.yaml", "configs/demo_branch.yaml")
 DETECTOR = "data/detector/demo.pt"
 DETECTOR_CONFIG = "configs/detector/demo.yaml"
 RESULTS = "outputs/demo.json"
@@ -40,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m oia_lightning.demo", description=__doc__)
     parser.add_argument("--data", default="data/synthetic", help="dataset folder (default: %(default)s)")
     parser.add_argument("--config", default="configs/demo.yaml", help="the paper's model (default: %(default)s)")
-    parser.add_argument("--beyond", default=DEMO_BEYOND, help="the model beyond the paper (default: %(default)s; '' for none)")
+    parser.add_argument("--beyond", nargs="*", default=list(DEMO_BEYOND),
+                        help="candidate models beyond the paper, the best on val shown (default: %(default)s; none: no flag value)")
     parser.add_argument("--detector", default=DETECTOR,
                         help="the frozen detector's weights, pre-trained with --detector-config when the file is absent "
                         "(default: %(default)s; 'none': a random detector)")
@@ -49,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every epoch (no feature cache)")
     parser.add_argument("overrides", nargs="*", help="extra `oia fit` arguments for both models, after `--`")
     args = parser.parse_args(argv)
-    configs = [c for c in (args.config, args.beyond) if c]
+    configs = [args.config, *(c for c in args.beyond if c)]
     cpu = f"{precision.cpu_name()} ({threads.available_cores()} cores)"
     fast, why = precision.choose("cpu")
     print(f"Demo on {cpu}; precision where a config says auto: {fast} ({why})", flush=True)
@@ -70,16 +74,21 @@ def main(argv: list[str] | None = None) -> int:
         minutes["cache"] = (time.time() - stage) / 60
         print(f"Detector outputs cached in {features} ({minutes['cache']:.1f} min)", flush=True)
     stage = time.time()
-    runs = {}
+    runs, val = {}, {}
     for config in configs:
-        common = ["--config", config, *data]
-        fit = cli_main(["fit", *common])
+        fit = cli_main(["fit", "--config", config, *data])
         runs[config] = fit.trainer.logger.run_id
-        cli_main(["test", *common, "--ckpt_path", f"run:{runs[config]}/best"])  # this run's, whatever ran before
+        score = fit.trainer.checkpoint_callback.best_model_score
+        val[config] = None if score is None else float(score)
+    candidates = configs[1:]
+    chosen = max(candidates, key=lambda c: val[c] if val[c] is not None else float("-inf")) if candidates else None
+    shown = [args.config] + ([chosen] if chosen else [])
+    for config in shown:  # only the models shown see the test split
+        cli_main(["test", "--config", config, *data, "--ckpt_path", f"run:{runs[config]}/best"])  # this run's
     minutes["models"] = (time.time() - stage) / 60
     minutes["total"] = (time.time() - start) / 60
 
-    metrics = {c: tracking.client().get_run(r).data.metrics for c, r in runs.items()}
+    metrics = {c: tracking.client().get_run(runs[c]).data.metrics for c in shown}
     train_a, train_e = _targets(args.data, "train")
     test_a, test_e = _targets(args.data, "test")
     base_a, base_e = majority_baseline(train_a, test_a), majority_baseline(train_e, test_e)
@@ -95,8 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     results = {
         "cpu": cpu, "precision": {"auto": fast, "why": why}, "minutes": minutes, "detector": detector,
         "data": args.data, "test_images": len(test_a),
-        "models": {Path(c).stem: {k.removeprefix("test/"): v for k, v in metrics[c].items() if k.startswith("test/")} for c in configs},
+        "models": {Path(c).stem: {k.removeprefix("test/"): v for k, v in metrics[c].items() if k.startswith("test/")} for c in shown},
         "runs": {Path(c).stem: r for c, r in runs.items()},
+        "val_action_mf1": {Path(c).stem: v for c, v in val.items()},
+        "chosen": None if chosen is None else Path(chosen).stem,
         "constants": {name: {"majority": float(b), "all_on": float(p)} for name, (b, p) in constants.items()},
     }
     print("\n" + summary(results))
@@ -125,11 +136,17 @@ def summary(results: dict) -> str:
     lines = [f"Demo finished in {minutes['total']:.1f} min ({stages}) on {results['cpu']}."]
     detector = results["detector"]
     if detector["file"]:
-        score = detector["val_map_50"]
-        lines.append(f"Detector {detector['file']} ({detector['how']}; val mAP@0.5 "
-                     + (f"{score:.3f}" if score is not None else "not recorded") + ").")
+        scores = [(name, detector.get(key)) for name, key in
+                  (("mAP@0.5", "val_map_50"), ("light colour accuracy", "val_colour_acc"), ("lane mIoU", "val_lane_miou"))]
+        shown = ", ".join(f"{name} {value:.3f}" for name, value in scores if value is not None) or "mAP not recorded"
+        lines.append(f"Detector {detector['file']} ({detector['how']}; val {shown}).")
     names = list(results["models"])
     width = max(9, *(len(n) for n in names))
+    chosen, val = results.get("chosen"), results.get("val_action_mf1") or {}
+    if chosen:
+        others = ", ".join(f"{n} {v:.3f}" for n, v in val.items() if n not in names)
+        lines.append(f"Beyond the paper: {chosen}, the best val action mF1 of the candidates ({val[chosen]:.3f}"
+                     + (f"; {others}" if others else "") + ").")
     lines.append(f"Test split of {results['data']} ({results['test_images']} images), best checkpoint on val,")
     lines.append("beside two constant predictions: each label's training-set majority, and every label always:")
     lines.append(f"  {'metric':<20} " + " ".join(f"{n:>{width}}" for n in names) + f" {'majority':>9} {'all on':>7}")
@@ -141,27 +158,37 @@ def summary(results: dict) -> str:
 
 
 def pretrain_detector(path: str, config: str, data: str) -> dict:
-    """The demo's detector: kept when ``path`` exists, else pre-trained on ``data``'s boxes with
-    ``config`` and exported there. Returns its file, how it came, and its best val mAP@0.5
-    (read from its MLflow run)."""
+    """The demo's detector: kept when ``path`` exists, else pre-trained on ``data``'s labels with
+    ``config`` and exported there. Returns its file, how it came, its best val mAP@0.5 and its
+    heads' val colour accuracy and lane mIoU (None for a head it has not)."""
     from oia_lightning.detector import cli as detector_cli
 
     if Path(path).is_file():
         print(f"Detector {path} kept from an earlier run (delete it, or `make clean-demo`, to pre-train it again).", flush=True)
-        return {"file": path, "how": "kept", "val_map_50": _recorded_map(path)}
-    print(f"Pre-training the detector ({config}) on the boxes of {data} ...", flush=True)
+        return {"file": path, "how": "kept", **_recorded(path)}
+    print(f"Pre-training the detector ({config}) on the boxes, light colours and lane markings of {data} ...", flush=True)
     cli, _ = detector_cli.fit(["--config", config, "--data.root", data], out=path)
     score = cli.trainer.checkpoint_callback.best_model_score
-    value = None if score is None else float(score)
-    Path(path + ".json").write_text(json.dumps({"config": config, "data": data, "val_map_50": value}) + "\n")
-    return {"file": path, "how": f"pre-trained with {config}", "val_map_50": value}
+    record = {"config": config, "data": data, "val_map_50": None if score is None else float(score)}
+    # The heads' last val scores (the demo's detector is validated once, at its last epoch).
+    for key, metric in HEAD_METRICS.items():
+        value = cli.trainer.callback_metrics.get(metric)
+        record[key] = None if value is None else float(value)
+    Path(path + ".json").write_text(json.dumps(record) + "\n")
+    return {"file": path, "how": f"pre-trained with {config}", **{k: v for k, v in record.items() if k not in ("config", "data")}}
 
 
-def _recorded_map(path: str) -> float | None:
+#: The detector heads' val scores the demo reports (``oia_lightning.detector.heads``).
+HEAD_METRICS = {"val_colour_acc": "val/colour_acc", "val_lane_miou": "val/lane_miou"}
+
+
+def _recorded(path: str) -> dict:
+    """What the sidecar of a kept detector recorded: its val mAP@0.5 and its heads' scores."""
     try:
-        return json.loads(Path(path + ".json").read_text()).get("val_map_50")
+        record = json.loads(Path(path + ".json").read_text())
     except (OSError, ValueError):
-        return None
+        record = {}
+    return {k: record.get(k) for k in ("val_map_50", *HEAD_METRICS)}
 
 
 if __name__ == "__main__":

@@ -89,6 +89,9 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "top10_layout": ("top10", ("model.head",)),
     "top10_layout_geometry": ("top10", ("model.geometry", "model.head")),
     "query_head": ("top10", ("model.selector", "model.geometry", "model.head")),
+    # the scene branch: the reduced frames the backbone keeps for it, the branch, its learning rate
+    "top10_branch": ("top10", ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr")),
+    "top10_layout_branch": ("top10_layout", ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr")),
 }
 
 
@@ -165,10 +168,14 @@ TABLES: tuple[Table, ...] = (
             Row("+ scene layout", "top10_layout", NONE),
             Row("+ object geometry + scene layout", "top10_layout_geometry", NONE),
             Row("label queries (objects with geometry + 49 scene tokens)", "query_head", NONE),
+            Row("+ scene branch", "top10_branch", NONE),
+            Row("+ scene layout + scene branch", "top10_layout_branch", NONE),
         ),
         "Same cache, protocol and budget as the paper's rows. Object geometry: each kept object's box, class and "
         "score embedded and added to its slot. Scene layout: the head also reads the global module's 7x7 map "
-        "position by position. Label queries: 25 learned queries attend over the objects and the scene.",
+        "position by position. Label queries: 25 learned queries attend over the objects and the scene. Scene "
+        "branch: a small network trained with the OIA loss on each frame reduced (to a quarter of its sides; "
+        "half at demo scale), its 7x7 map beside the global module's.",
         in_paper=False,
     ),
 )

@@ -310,7 +310,8 @@ def row_params(model: dict) -> dict[str, str]:
     ``row.backbone`` (its architecture), ``row.objects`` (where the objects the head sees come
     from: ``detector``, ``labels`` for oracle objects, ``none`` without a selector, else the
     backbone's class), ``row.global`` (the global module, yes/no), ``row.selector`` and
-    ``row.k``, ``row.head``, ``row.geometry`` (object geometry, yes/no), ``row.actions``
+    ``row.k``, ``row.head``, ``row.geometry`` (object geometry, yes/no), ``row.scene_branch``
+    (its class without ``SceneBranch``: ``plain`` for ``SceneBranch``, ``ResNet``, or ``no``), ``row.actions``
     (``multi-label`` sigmoids or one ``softmax`` action) and ``row.lambda`` (the explanation
     loss weight over the action loss weight; ``inf`` when actions are not trained). A config of
     another kind of model (the detector's, with no ``backbone``) has none: ``{}``.
@@ -337,6 +338,8 @@ def row_params(model: dict) -> dict[str, str]:
         "row.k": str(selector_args["k"]) if "k" in selector_args else "-",
         "row.head": head,
         "row.geometry": "yes" if isinstance(model.get("geometry"), dict) else "no",
+        "row.scene_branch": _component(model, "scene_branch")[0].removesuffix("SceneBranch") or "plain"
+        if isinstance(model.get("scene_branch"), dict) else "no",
         "row.actions": "softmax" if model.get("action_loss") == "softmax" else "multi-label",
         "row.lambda": "inf" if math.isinf(lam) else f"{lam:g}",
     }

@@ -33,7 +33,7 @@ DTYPES = ("float16", "float32")
 KEY_FILE = "key.json"
 PLAN_FILE = "plan.json"
 MANIFEST_FILE = "manifest.json"
-ARRAYS = ("global", "objects", "boxes", "scores", "classes", "offsets")
+ARRAYS = ("global", "objects", "boxes", "scores", "classes", "offsets", "scene")  # "scene": uint8 frames, when kept
 # File descriptors left free for everything else a process opens beside the memory maps.
 _SPARE_FILES = 256
 
@@ -126,6 +126,8 @@ class _Shard:
         }
         if "objects" in self.arrays:
             out["object_features"] = self._read("objects", slice(a, b))
+        if "scene" in self.arrays:
+            out["scene_image"] = self._read("scene", row)
         return out
 
 
@@ -245,10 +247,11 @@ def collate_features(items: list[dict[str, Tensor]]) -> BackboneOutput:
     dtype = dtypes.pop() if len(dtypes) == 1 else torch.float32
     global_features = torch.stack([it["global_features"].to(dtype) for it in items])
     sizes = torch.stack([it["image_size"] for it in items]) if "image_size" in items[0] else None
+    scene_image = torch.stack([it["scene_image"] for it in items]) if "scene_image" in items[0] else None
     if not has_objects:
-        return BackboneOutput(global_features, image_sizes=sizes)
+        return BackboneOutput(global_features, image_sizes=sizes, scene_image=scene_image)
     flat = {name: torch.cat([it[name] for it in items]) for name in ("object_features", "boxes", "scores", "classes")}
-    return BackboneOutput.packed(global_features, flat, [len(it["scores"]) for it in items], sizes)
+    return BackboneOutput.packed(global_features, flat, [len(it["scores"]) for it in items], sizes, scene_image)
 
 
 class FeatureCache:
@@ -364,6 +367,7 @@ class ResidentSplit:
         self._rows = _Rows(offsets)
         self._order = order
         self.global_features = torch.from_numpy(concat("global")[order]).to(device)
+        self.scene_image = torch.from_numpy(concat("scene")[order]).to(device) if "scene" in arrays else None
         self.has_objects = "objects" in arrays
         self.objects = {}
         if self.has_objects:
@@ -398,6 +402,7 @@ class ResidentSplit:
         if self._scene_scale is not None:
             scene = scene.float() * self._scene_scale[index].view(-1, 1, 1, 1)
         sizes = self.image_sizes[index]
+        scene_image = None if self.scene_image is None else self.scene_image[index]
         if self.has_objects:
             rows, counts = self._rows.of(self._order[images])
             rows_t = torch.from_numpy(rows).to(self.device, non_blocking=True)
@@ -406,9 +411,9 @@ class ResidentSplit:
                 flat["object_features"] = flat["object_features"].float() * self._row_scale[rows_t].view(-1, 1, 1, 1)
             if self._scene_scale is not None or self._row_scale is not None:  # one dtype for both, as collate does
                 scene, flat["object_features"] = scene.float(), flat["object_features"].float()
-            features = BackboneOutput.packed(scene, flat, counts.tolist(), sizes)
+            features = BackboneOutput.packed(scene, flat, counts.tolist(), sizes, scene_image)
         else:
-            features = BackboneOutput(scene, image_sizes=sizes)
+            features = BackboneOutput(scene, image_sizes=sizes, scene_image=scene_image)
         batch = {
             "features": features,
             "file_name": [self.file_names[i] for i in images],

@@ -51,7 +51,7 @@ from oia_lightning.labels import ACTION_FLIP, EXPLANATION_FLIP
 AugmentConfig = list[dict[str, Any]]
 
 _MIRRORING = frozenset({"HorizontalFlip", "Transpose", "D4", "SquareSymmetry", "RandomRotate90"})
-_FLIP = "HorizontalFlip"
+FLIP_STEP = "HorizontalFlip"  # the flip step's name among the applied transforms
 # OpenCV >= 4.10 decodes straight to RGB, which saves a colour conversion per frame.
 _IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
@@ -247,7 +247,7 @@ class OIATransform:
         if self.compose is None:
             return Transformed(image, actions, explanations, flipped=False)
         out = self.compose(image=image)
-        flipped = any(name == _FLIP for name, _ in out["applied_transforms"])
+        flipped = any(name == FLIP_STEP for name, _ in out["applied_transforms"])
         if flipped and actions is not None and explanations is not None:
             actions, explanations = flip_labels(actions, explanations)
         return Transformed(out["image"], actions, explanations, flipped)

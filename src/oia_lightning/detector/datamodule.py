@@ -5,6 +5,9 @@ A batch is a dict of lists (frames may differ in size; torchvision's detectors t
 * ``"image"``: B (3, H_i, W_i) uint8 RGB tensors;
 * ``"boxes"``: B (N_i, 4) float32, x1, y1, x2, y2 in the served image's pixels (N_i may be 0);
 * ``"labels"``: B (N_i,) int64 detector classes (1 = ``labels.DETECTION_CLASSES[0]``);
+* ``"colours"``: B (N_i,) int64 traffic-light colours (``detector.labels.LIGHT_COLOURS``; 0 for other classes);
+* ``"lanes"``: B (len(LANE_CLASSES), H_i, W_i) uint8 lane-marking maps (``data.lanes``), or ``None``
+  for a frame without lane labels (a split without a lane label file has none);
 * ``"file_name"``: B str.
 """
 
@@ -12,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import albumentations as A
 import numpy as np
@@ -23,17 +26,30 @@ from torch.utils.data import Dataset
 
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import SplitLoaders
-from oia_lightning.data.transforms import AugmentConfig, decode_image, to_tensor, transform_steps
+from oia_lightning.data.lanes import LANE_FILE, LaneMarking, find_lane_file, flip_lane_targets, lane_targets, read_lane_labels
+from oia_lightning.data.transforms import FLIP_STEP, AugmentConfig, decode_image, to_tensor, transform_steps
 from oia_lightning.detector.labels import DetectionFrame, DetectionSplit, read_detection_split
 from oia_lightning.labels import DETECTION_CLASSES
 
 _STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}
 
 
-class DetectionTransform:
-    """Resize, augment and (with probability ``hflip``) mirror a frame; its boxes follow.
+class Transformed(NamedTuple):
+    """A frame after :class:`DetectionTransform`: image (H, W, 3) uint8, boxes (N, 4) float32,
+    labels and colours (N,) int64, lane maps (H, W, K) uint8 or None."""
 
-    Boxes that leave the frame are clipped; those left with no area are dropped with their labels.
+    image: np.ndarray
+    boxes: np.ndarray
+    labels: np.ndarray
+    colours: np.ndarray
+    lanes: np.ndarray | None
+
+
+class DetectionTransform:
+    """Resize, augment and (with probability ``hflip``) mirror a frame; its boxes and lane maps follow.
+
+    Boxes that leave the frame are clipped; those left with no area are dropped with their labels
+    and colours. A mirrored frame's lane maps swap left and right.
 
     Args:
         image_size: (H, W) to resize to; None keeps the native size (what the frozen OIA
@@ -53,9 +69,9 @@ class DetectionTransform:
         steps = transform_steps(image_size, augment, hflip)
         self.compose: A.Compose | None = None
         if steps:
-            boxes = A.BboxParams(format="pascal_voc", label_fields=["labels"], clip=True, filter_invalid_bboxes=True)
+            boxes = A.BboxParams(format="pascal_voc", label_fields=["labels", "colours"], clip=True, filter_invalid_bboxes=True)
             try:
-                self.compose = A.Compose(steps, bbox_params=boxes, strict=True)
+                self.compose = A.Compose(steps, bbox_params=boxes, strict=True, save_applied_params=True)
             except ValueError as e:
                 raise ValueError(f"augment: {e}") from None
             self.set_random_seed(torch.initial_seed() if seed is None else seed)
@@ -65,24 +81,47 @@ class DetectionTransform:
         if self.compose is not None:
             self.compose.set_random_seed(seed % 2**32)
 
-    def __call__(self, image: np.ndarray, boxes: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """image (H, W, 3) uint8, boxes (N, 4) float32 pixels, labels (N,) -> the same after the transform."""
+    def __call__(
+        self,
+        image: np.ndarray,
+        boxes: np.ndarray,
+        labels: np.ndarray,
+        colours: np.ndarray | None = None,
+        lanes: np.ndarray | None = None,
+    ) -> Transformed:
+        """image (H, W, 3) uint8, boxes (N, 4) float32 pixels, labels and colours (N,) (colours
+        default to none), lane maps (H, W, K) uint8 or None -> the same after the transform."""
+        colours = np.zeros(len(labels), np.int64) if colours is None else colours
         if self.compose is None:
-            return image, boxes, labels
-        out = self.compose(image=image, bboxes=boxes, labels=labels)
+            return Transformed(image, boxes, labels, colours, lanes)
+        extra = {} if lanes is None else {"mask": lanes}
+        out = self.compose(image=image, bboxes=boxes, labels=labels, colours=colours, **extra)
         kept = np.asarray(out["bboxes"], dtype=np.float32).reshape(-1, 4)
-        return out["image"], kept, np.asarray(out["labels"], dtype=np.int64).reshape(-1)
+        if lanes is not None:
+            lanes = out["mask"]
+            if any(name == FLIP_STEP for name, _ in out["applied_transforms"]):
+                lanes = flip_lane_targets(lanes)
+        labels, colours = (np.asarray(out[k], dtype=np.int64).reshape(-1) for k in ("labels", "colours"))
+        return Transformed(out["image"], kept, labels, colours, lanes)
 
 
 class DetectionDataset(Dataset):
     """The frames of one split.
 
-    Item: ``image`` (3, H, W) uint8, ``boxes`` (N, 4) float32, ``labels`` (N,) int64, ``file_name`` str.
+    Item: ``image`` (3, H, W) uint8, ``boxes`` (N, 4) float32, ``labels`` and ``colours`` (N,) int64,
+    ``lanes`` (K, H, W) uint8 or None, ``file_name`` str. ``lanes``: {frame name: its lane markings}
+    for the frames that have lane labels (None: no frame has).
     """
 
-    def __init__(self, frames: Sequence[DetectionFrame], transform: DetectionTransform | None = None) -> None:
+    def __init__(
+        self,
+        frames: Sequence[DetectionFrame],
+        transform: DetectionTransform | None = None,
+        lanes: Mapping[str, tuple[LaneMarking, ...]] | None = None,
+    ) -> None:
         self.frames = list(frames)
         self.transform = transform
+        self.lanes = lanes
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -92,21 +131,26 @@ class DetectionDataset(Dataset):
         image = decode_image(frame.image_path)
         boxes = np.asarray(frame.boxes, dtype=np.float32).reshape(-1, 4)
         labels = np.asarray(frame.classes, dtype=np.int64)
+        colours = np.asarray(frame.colours or (0,) * len(labels), dtype=np.int64)
         if image.shape[:2] != (frame.height, frame.width):
             raise DatasetError(f"{frame.image_path}: decoded as {image.shape[1]}x{image.shape[0]}, its header says {frame.width}x{frame.height}.")
+        markings = None if self.lanes is None else self.lanes.get(frame.name)
+        lanes = None if markings is None else lane_targets(markings, frame.height, frame.width)
         if self.transform is not None:
-            image, boxes, labels = self.transform(image, boxes, labels)
+            image, boxes, labels, colours, lanes = self.transform(image, boxes, labels, colours, lanes)
         return {
             "image": to_tensor(image),
             "boxes": torch.from_numpy(np.ascontiguousarray(boxes)),
             "labels": torch.from_numpy(np.ascontiguousarray(labels)),
+            "colours": torch.from_numpy(np.ascontiguousarray(colours)),
+            "lanes": None if lanes is None else torch.from_numpy(np.ascontiguousarray(lanes.transpose(2, 0, 1))),
             "file_name": frame.name,
         }
 
 
 def collate(items: list[dict[str, Any]]) -> dict[str, list]:
     """Items -> a batch of lists (see the module docstring)."""
-    return {key: [item[key] for item in items] for key in ("image", "boxes", "labels", "file_name")}
+    return {key: [item[key] for item in items] for key in ("image", "boxes", "labels", "colours", "lanes", "file_name")}
 
 
 class DetectionDataModule(SplitLoaders, LightningDataModule):
@@ -123,6 +167,9 @@ class DetectionDataModule(SplitLoaders, LightningDataModule):
             ``oia_lightning.data.transforms``); boxes follow the geometric ones.
         labels: label file pattern under ``root`` with ``{split}``, for other layouts.
         images: image folder pattern under ``root`` with ``{split}``, for other layouts.
+        lanes: lane label file pattern under ``root`` with ``{split}`` (default BDD100K's
+            ``labels/lane/polygons/lane_{split}.json``, which ``oia data synth`` writes too); a split
+            without that file has no lane maps; ``null`` never reads lane labels.
         pin_memory: pin batches in page-locked memory (for faster copies to a GPU).
     """
 
@@ -138,6 +185,7 @@ class DetectionDataModule(SplitLoaders, LightningDataModule):
         augment: AugmentConfig | None = None,
         labels: str | None = None,
         images: str | None = None,
+        lanes: str | None = LANE_FILE,
         pin_memory: bool = False,
     ) -> None:
         super().__init__()
@@ -173,5 +221,16 @@ class DetectionDataModule(SplitLoaders, LightningDataModule):
     def dataset(self, split: str) -> DetectionDataset:
         if split not in self._datasets:
             transform = self.train_transform if split == "train" else self.eval_transform
-            self._datasets[split] = DetectionDataset(self.split_data(split).frames, transform)
+            self._datasets[split] = DetectionDataset(self.split_data(split).frames, transform, self.lane_labels(split))
         return self._datasets[split]
+
+    def lane_labels(self, split: str) -> dict[str, tuple[LaneMarking, ...]] | None:
+        """The lane markings of ``split``'s frames by name, or None without a lane label file."""
+        pattern = self.hparams.lanes
+        path = None if pattern is None else find_lane_file(self.root, split, pattern)
+        if path is None:
+            return None
+        lanes = read_lane_labels(path)
+        frames = self.split_data(split).frames
+        rank_zero_info(f"Lane markings {split}: {path}: {sum(f.name in lanes for f in frames)} of {len(frames)} frames labelled")
+        return lanes

@@ -9,6 +9,11 @@ Both class-name sets are read: the current one (``labels.DETECTION_CLASSES``) an
 releases' ("person", "bike", "motor", through ``labels.DETECTION_CLASS_ALIASES``). A frame with
 no labels is kept: it is a negative (background only).
 
+A traffic light's ``attributes.trafficLightColor`` is read into :data:`LIGHT_COLOURS` (the detector's
+colour head learns it): BDD100K's documented names (``red``, ``green``, ``yellow``, ``none``) and the
+short codes its det_20 files use (``R``, ``G``, ``Y``, ``NA``), any case. A light without the
+attribute has colour ``none``; another value is malformed.
+
 Bad input, counted per split and reported once (:meth:`DetectionSplit.summary`):
 
 * a box reaching outside its image is clipped to it (the image size is read from the image
@@ -54,9 +59,13 @@ UNKNOWN_CATEGORY = "labels of other categories dropped"
 MISSING_IMAGE = "frames without an image dropped"
 DUPLICATE = "duplicate frames dropped"
 
+LIGHT_COLOURS = ("none", "red", "green", "yellow")  # the colour head's classes, in this order
+_COLOUR_NAMES = {"none": 0, "na": 0, "n/a": 0, "red": 1, "r": 1, "green": 2, "g": 2, "yellow": 3, "y": 3}
+
 #: Category name (either naming) -> detector class index (1-based; 0 is background).
 CLASS_INDEX: dict[str, int] = {name: i + 1 for i, name in enumerate(DETECTION_CLASSES)}
 CLASS_INDEX.update({old: CLASS_INDEX[new] for old, new in DETECTION_CLASS_ALIASES.items()})
+LIGHT_CLASS = CLASS_INDEX["traffic light"]
 
 
 @dataclass(frozen=True)
@@ -65,7 +74,8 @@ class DetectionFrame:
 
     ``boxes`` are (x1, y1, x2, y2) pixels inside the image (positive area); ``classes`` the
     detector class of each (1 = ``DETECTION_CLASSES[0]``; 0 is background). Both empty for a
-    frame without objects.
+    frame without objects. ``colours``: per box, its traffic-light colour as an index in
+    ``LIGHT_COLOURS`` (0, ``none``, for every other class).
     """
 
     name: str
@@ -74,6 +84,7 @@ class DetectionFrame:
     height: int
     boxes: tuple[tuple[float, float, float, float], ...] = ()
     classes: tuple[int, ...] = ()
+    colours: tuple[int, ...] = ()
 
 
 @dataclass
@@ -165,6 +176,20 @@ def _box(where: str, label: dict) -> tuple[float, float, float, float]:
     return tuple(values)  # type: ignore[return-value]
 
 
+def _light_colour(where: str, label: dict) -> int:
+    attributes = label.get("attributes")
+    value = attributes.get("trafficLightColor") if isinstance(attributes, dict) else None
+    if value is None:
+        return 0
+    index = _COLOUR_NAMES.get(value.lower()) if isinstance(value, str) else None
+    if index is None:
+        raise DatasetError(
+            f"{where}: trafficLightColor is {json.dumps(value)}, expected one of red, green, yellow, none "
+            f"(or BDD100K's short codes R, G, Y, NA)."
+        )
+    return index
+
+
 def read_detection_labels(label_file: str | os.PathLike[str], image_dir: str | os.PathLike[str], split: str = "") -> DetectionSplit:
     """Parse one BDD100K detection label file whose images are in ``image_dir``.
 
@@ -188,7 +213,8 @@ def read_detection_labels(label_file: str | os.PathLike[str], image_dir: str | o
             if not isinstance(label, dict) or not isinstance(label.get("category"), str):
                 raise DatasetError(f"{at}: expected an object with a 'category' string, got {json.dumps(label)[:80]}.")
             cls = CLASS_INDEX.get(label["category"])
-            raw.append((label["category"], cls, None if cls is None else _box(at, label)))
+            colour = _light_colour(at, label) if cls == LIGHT_CLASS else 0
+            raw.append((label["category"], cls, None if cls is None else _box(at, label), colour))
         if name in seen:
             out.counts[DUPLICATE] += 1
             continue
@@ -199,8 +225,8 @@ def read_detection_labels(label_file: str | os.PathLike[str], image_dir: str | o
             out.counts[MISSING_IMAGE] += 1
             continue
         width, height = size
-        boxes, classes = [], []
-        for category, cls, box in raw:
+        boxes, classes, colours = [], [], []
+        for category, cls, box, colour in raw:
             if cls is None:
                 out.counts[UNKNOWN_CATEGORY] += 1
                 out.other_categories[category] += 1
@@ -214,7 +240,8 @@ def read_detection_labels(label_file: str | os.PathLike[str], image_dir: str | o
                 out.counts[CLIPPED] += 1
             boxes.append(clipped)
             classes.append(cls)
-        out.frames.append(DetectionFrame(name, image_path, width, height, tuple(boxes), tuple(classes)))
+            colours.append(colour)
+        out.frames.append(DetectionFrame(name, image_path, width, height, tuple(boxes), tuple(classes), tuple(colours)))
     return out
 
 

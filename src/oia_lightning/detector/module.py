@@ -7,12 +7,21 @@ frozen (docs/BDD-OIA-FACTS.md sections 5 and 7). :class:`DetectorModule` is that
 
     {"architecture": "fasterrcnn_mobilenet_v3_large_320_fpn",
      "classes": ["pedestrian", ..., "traffic sign"],
-     "state_dict": <the torchvision model's state dict>}
+     "anchor_sizes": [8, 16, 32, 64, 128],                 # when set
+     "state_dict": <the torchvision model's state dict>,
+     "heads": {"colour": <state dict>, "lanes": <state dict>}}   # the optional heads it had, if any
 
 Evaluation is COCO-style mAP (torchmetrics' ``MeanAveragePrecision``, pycocotools), logged as
 ``{stage}/map`` (IoU 0.5:0.95), ``{stage}/map_50``, ``{stage}/map_75``, by size, recall, and per
 class ``{stage}/ap_<class>`` (0.5:0.95) and ``{stage}/ap50_<class>`` (classes without a
 ground-truth box in the split are not logged).
+
+Optional heads (``oia_lightning.detector.heads``), each switched on by its loss weight: with
+``colour_weight`` > 0 a traffic-light colour head on the lights' RoI features, logged as
+``{stage}/colour_acc`` (accuracy over the labelled lights) and ``train/colour_loss``; with
+``lane_weight`` > 0 a lane-marking head on the global feature map, logged as ``{stage}/lane_iou_<class>``
+and ``{stage}/lane_miou`` (cells, logit > 0) and ``train/lane_loss``. A frame without lane labels adds
+no lane loss. The export records the heads and keeps their weights under ``"heads"``.
 """
 
 from __future__ import annotations
@@ -30,17 +39,21 @@ from torchmetrics.detection import MeanAveragePrecision
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 
 from oia_lightning.detector.cpu_training import prepare_for_cpu_training
+from oia_lightning.detector.heads import LaneHead, LaneIoU, LightColourHead, lane_cells
+from oia_lightning.detector.labels import LIGHT_CLASS
 from oia_lightning.labels import DETECTION_CLASSES
 from oia_lightning.models.backbones import (
     DetectorArchitecture,
     WeightsError,
     _NoResizeTransform,
     build_torchvision_model,
+    global_level,
     to_float_images,
 )
 from oia_lightning.models.oia_module import NonFiniteLossError
 
 STATE_PREFIX = "detector."
+HEADS_PREFIX = "heads."
 ANCHORS_KEY = "anchor_sizes"  # in a checkpoint of DetectorModule
 
 
@@ -126,6 +139,11 @@ class DetectorModule(LightningModule):
         scheduler_interval: ``"epoch"`` or ``"step"`` (then e.g. a cosine's ``T_max`` is in steps).
         warmup_steps: linear learning-rate warm-up over the first optimiser steps (0 for none),
             multiplying the schedule's rate (PyTorch's step, multi-step and cosine schedules chain).
+        colour_weight: weight of the traffic-light colour head's loss (cross-entropy over the
+            labelled lights); 0 for no colour head.
+        lane_weight: weight of the lane-marking head's loss (binary cross-entropy per cell and
+            class); 0 for no lane head.
+        lane_pos_weight: weight of a lane cell that is on, against one that is off (markings are thin).
     """
 
     def __init__(
@@ -142,8 +160,16 @@ class DetectorModule(LightningModule):
         lr_scheduler: LRSchedulerCallable | None = None,
         scheduler_interval: Literal["epoch", "step"] = "epoch",
         warmup_steps: int = 0,
+        colour_weight: float = 0.0,
+        lane_weight: float = 0.0,
+        lane_pos_weight: float = 4.0,
     ) -> None:
         super().__init__()
+        if colour_weight < 0 or lane_weight < 0 or lane_pos_weight <= 0:
+            raise ValueError(
+                f"colour_weight and lane_weight must be >= 0 (0: no head) and lane_pos_weight > 0, "
+                f"got {colour_weight}, {lane_weight}, {lane_pos_weight}"
+            )
         # As in OIAModule: under the CLI the hparams are the parsed config; from Python, the
         # callables are not hyper-parameters.
         callables = ["optimizer", "lr_scheduler"]
@@ -153,6 +179,16 @@ class DetectorModule(LightningModule):
         self.detector = build_detector(
             architecture, weights, weights_backbone, min_size, max_size, seed, anchor_sizes, **(model_kwargs or {})
         )
+        channels = self.detector.backbone.out_channels
+        self.heads = nn.ModuleDict()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            if colour_weight > 0:
+                self.heads["colour"] = LightColourHead(channels)
+            if lane_weight > 0:
+                self.heads["lanes"] = LaneHead(channels)
+        self.loss_weights = {"colour": colour_weight, "lanes": lane_weight}
+        self.lane_pos_weight = lane_pos_weight
         prepare_for_cpu_training(self.detector)  # same weights and detections, faster to train on CPU
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
@@ -161,16 +197,72 @@ class DetectorModule(LightningModule):
         self.metrics = nn.ModuleDict(
             {stage: MeanAveragePrecision(box_format="xyxy", class_metrics=True, extended_summary=True) for stage in ("val", "test")}
         )
+        self.lane_iou = nn.ModuleDict({stage: LaneIoU() for stage in ("val", "test")})
+        self._colour_counts = {stage: [0, 0] for stage in ("val", "test")}  # right, labelled lights
 
     # ------------------------------------------------------------------- forward
     def forward(self, images: list[Tensor]) -> list[dict[str, Tensor]]:
         """Detections per image: ``boxes`` (N, 4) in input pixels, ``scores`` (N,), ``labels`` (N,)."""
         return self.detector(to_float_images(images))
 
+    def _run(self, batch: dict, with_targets: bool) -> tuple[dict[str, Tensor], list[dict[str, Tensor]], dict[str, Tensor]]:
+        """torchvision's Faster R-CNN forward, step by step, so that the heads see its features.
+
+        Returns the detector's losses (training) or its detections in input pixels (evaluation),
+        and the heads' outputs on the transformed frames: ``colour`` (N, colours) logits of the
+        labelled lights with ``colour_target`` (N,), ``lanes`` (B', K, h, w) logits of the frames
+        with lane labels with ``lane_target`` and ``lane_valid``.
+        """
+        det = self.detector
+        images = to_float_images(batch["image"])
+        original_sizes = [tuple(im.shape[-2:]) for im in images]
+        targets = None
+        if with_targets:
+            targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
+        image_list, targets_t = det.transform(images, targets)
+        features = det.backbone(image_list.tensors)
+        proposals, proposal_losses = det.rpn(image_list, features, targets_t if self.training else None)
+        detections, detector_losses = det.roi_heads(features, proposals, image_list.image_sizes, targets_t if self.training else None)
+        if not self.training:
+            detections = det.transform.postprocess(detections, image_list.image_sizes, original_sizes)
+        heads: dict[str, Tensor] = {}
+        if "colour" in self.heads and targets_t is not None:
+            lights = [t["boxes"][t["labels"] == LIGHT_CLASS] for t in targets_t]
+            colours = [c[lab == LIGHT_CLASS] for c, lab in zip(batch["colours"], batch["labels"], strict=True)]
+            if sum(len(b) for b in lights):
+                pooled = det.roi_heads.box_roi_pool(features, lights, image_list.image_sizes)
+                heads["colour"] = self.heads["colour"](pooled)
+                heads["colour_target"] = torch.cat(colours)
+        if "lanes" in self.heads:
+            lanes = batch.get("lanes") or [None] * len(images)
+            have = [i for i, t in enumerate(lanes) if t is not None]
+            if have:
+                fmap = features[global_level(features, image_list.tensors.shape[-2])]
+                stride = image_list.tensors.shape[-2] / fmap.shape[-2]
+                cells = [lane_cells(lanes[i], image_list.image_sizes[i], stride, tuple(fmap.shape[-2:])) for i in have]
+                heads["lanes"] = self.heads["lanes"](fmap[have])
+                heads["lane_target"] = torch.stack([c for c, _ in cells])
+                heads["lane_valid"] = torch.stack([v for _, v in cells])
+        return {**proposal_losses, **detector_losses}, detections, heads
+
+    def _head_losses(self, heads: dict[str, Tensor]) -> dict[str, Tensor]:
+        """{head name: its loss} of the heads that had labels in the batch."""
+        losses = {}
+        if "colour" in heads:
+            losses["colour"] = nn.functional.cross_entropy(heads["colour"].float(), heads["colour_target"])
+        if "lanes" in heads:
+            logits, target, valid = heads["lanes"].float(), heads["lane_target"], heads["lane_valid"]
+            pos = logits.new_tensor(self.lane_pos_weight)
+            per_cell = nn.functional.binary_cross_entropy_with_logits(logits, target, pos_weight=pos, reduction="none")
+            mask = valid[:, None].expand_as(per_cell)
+            losses["lanes"] = per_cell[mask].mean()
+        return losses
+
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
-        targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
-        losses = self.detector(to_float_images(batch["image"]), targets)
-        loss = sum(losses.values())
+        losses, _, heads = self._run(batch, with_targets=True)
+        extra = self._head_losses(heads)
+        loss = sum(losses.values()) + sum(self.loss_weights[name] * v for name, v in extra.items())
+        losses.update({f"{name.removesuffix('s')}_loss": v for name, v in extra.items()})
         if not torch.isfinite(loss):
             raise NonFiniteLossError(
                 f"The training loss became {loss.item()} at step {self.global_step} "
@@ -186,9 +278,15 @@ class DetectorModule(LightningModule):
     def _eval_step(self, batch: dict, stage: str) -> None:
         # Evaluated in float32 whatever the trainer's precision: the OIA backbone runs it so by default.
         with torch.autocast(self.device.type, enabled=False):
-            preds = self(batch["image"])
+            _, preds, heads = self._run(batch, with_targets=bool(self.heads))
         targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
         self.metrics[stage].update(preds, targets)
+        if "colour" in heads:
+            counts = self._colour_counts[stage]
+            counts[0] += int((heads["colour"].argmax(1) == heads["colour_target"]).sum())
+            counts[1] += len(heads["colour_target"])
+        if "lanes" in heads:
+            self.lane_iou[stage].update(heads["lanes"], heads["lane_target"], heads["lane_valid"])
 
     def _log_metrics(self, stage: str) -> None:
         metric = self.metrics[stage]
@@ -209,6 +307,14 @@ class DetectorModule(LightningModule):
             values[f"{stage}/ap_{name}"] = ap
             p = precision[0, :, k, 0, -1]
             values[f"{stage}/ap50_{name}"] = p[p > -1].mean() if (p > -1).any() else p.new_tensor(0.0)
+        right, lights = self._colour_counts[stage]
+        if lights:
+            values[f"{stage}/colour_acc"] = right / lights
+        self._colour_counts[stage] = [0, 0]
+        if "lanes" in self.heads:
+            ious = self.lane_iou[stage].compute()
+            self.lane_iou[stage].reset()
+            values.update({f"{stage}/lane_{'miou' if c == 'mean' else 'iou_' + c}": v for c, v in ious.items()})
         self.log_dict({k: torch.as_tensor(v, dtype=torch.float32) for k, v in values.items()})
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
@@ -250,7 +356,8 @@ class DetectorModule(LightningModule):
 
     def export_state(self) -> dict[str, Any]:
         """The export (see the module docstring) of the weights in memory."""
-        return export_state(self.architecture, self.classes, self.detector.state_dict(), anchor_sizes(self.detector))
+        heads = {name: head.state_dict() for name, head in self.heads.items()}
+        return export_state(self.architecture, self.classes, self.detector.state_dict(), anchor_sizes(self.detector), heads)
 
 
 def anchor_sizes(detector: nn.Module) -> list[int]:
@@ -259,17 +366,24 @@ def anchor_sizes(detector: nn.Module) -> list[int]:
 
 
 def export_state(
-    architecture: str, classes: list[str], state_dict: dict[str, Tensor], anchors: list[int] | None = None
+    architecture: str,
+    classes: list[str],
+    state_dict: dict[str, Tensor],
+    anchors: list[int] | None = None,
+    heads: dict[str, dict[str, Tensor]] | None = None,
 ) -> dict[str, Any]:
     """The export of a detector's state dict, in the layout of a detector built without
     pretrained backbone weights (the OIA backbone's): torchvision freezes the batch norm of an
-    ImageNet backbone, which drops their ``num_batches_tracked`` buffers; they are put back."""
+    ImageNet backbone, which drops their ``num_batches_tracked`` buffers; they are put back.
+    ``heads``: {name: state dict} of the optional heads it was trained with (``"heads"`` in the export)."""
     state = {k: v.detach().cpu().clone() for k, v in state_dict.items()}
     for key in [k for k in state if k.endswith(".running_mean")]:
         state.setdefault(key.removesuffix("running_mean") + "num_batches_tracked", torch.tensor(0, dtype=torch.long))
     export = {"architecture": architecture, "classes": list(classes), "state_dict": state}
     if anchors is not None:
         export["anchor_sizes"] = list(anchors)
+    if heads:
+        export["heads"] = {name: {k: v.detach().cpu().clone() for k, v in sd.items()} for name, sd in sorted(heads.items())}
     return export
 
 
@@ -292,7 +406,12 @@ def export_checkpoint(ckpt_path: str | os.PathLike[str], out: str | os.PathLike[
         raise WeightsError(f"{path} is not a checkpoint of `oia detector fit` (no detector architecture in it).")
     detector = {k.removeprefix(STATE_PREFIX): v for k, v in state.items() if k.startswith(STATE_PREFIX)}
     anchors = ckpt.get(ANCHORS_KEY, hparams.get("anchor_sizes"))  # the key: those the model used
-    return save_export(export_state(hparams["architecture"], list(DETECTION_CLASSES), detector, anchors), out)
+    heads: dict[str, dict[str, Tensor]] = {}
+    for k, v in state.items():
+        if k.startswith(HEADS_PREFIX):
+            name, _, rest = k.removeprefix(HEADS_PREFIX).partition(".")
+            heads.setdefault(name, {})[rest] = v
+    return save_export(export_state(hparams["architecture"], list(DETECTION_CLASSES), detector, anchors, heads), out)
 
 
 def save_export(export: dict[str, Any], out: str | os.PathLike[str]) -> Path:

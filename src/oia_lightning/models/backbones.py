@@ -9,7 +9,9 @@ Every backbone maps a batch of images to a :class:`BackboneOutput`:
 * ``image_sizes`` (B, 2) long: each input image's (height, width), the frame of the boxes;
 * ``global_sizes`` (B, 2) long or ``None``: each image's own (h, w) in ``global_features`` when
   images of different sizes share a batch (the rest of its map is zero padding); ``None`` when
-  every map fills the tensor.
+  every map fills the tensor;
+* ``scene_image`` (B, 3, h, w) uint8 or ``None``: a reduced copy of each frame, for a trainable
+  scene branch (``FasterRCNNBackbone(scene_image=[h, w])``; cached with the rest).
 
 Images come in as the data module serves them: a uint8 (B, 3, H, W) tensor, or a list of
 uint8 (3, H_i, W_i) tensors when sizes differ. Floats in [0, 1] are accepted too. Every backbone
@@ -69,6 +71,7 @@ class BackboneOutput:
     classes: list[Tensor] = field(default_factory=list)
     image_sizes: Tensor | None = None
     global_sizes: Tensor | None = None
+    scene_image: Tensor | None = None
     # Set by :meth:`packed`: each object field as one tensor, the lists being views of it.
     flat: dict[str, Tensor] | None = field(default=None, repr=False, compare=False)
 
@@ -77,13 +80,16 @@ class BackboneOutput:
         return [len(b) for b in self.boxes]
 
     @classmethod
-    def packed(cls, global_features: Tensor, flat: dict[str, Tensor], counts: Sequence[int], image_sizes: Tensor | None = None) -> BackboneOutput:
+    def packed(
+        cls, global_features: Tensor, flat: dict[str, Tensor], counts: Sequence[int], image_sizes: Tensor | None = None,
+        scene_image: Tensor | None = None,
+    ) -> BackboneOutput:
         """A batch whose per-image lists are views of one tensor per field (``flat[name]``: the
         objects of image 0, then of image 1, ...; ``counts`` per image). It is moved, pinned and
         cast one tensor per field rather than one per image."""
         counts = list(counts)
         lists = {name: list(torch.split(t, counts)) for name, t in flat.items()}
-        return cls(global_features, **lists, image_sizes=image_sizes, flat=flat)
+        return cls(global_features, **lists, image_sizes=image_sizes, scene_image=scene_image, flat=flat)
 
     def apply(self, fn, features_fn=None) -> BackboneOutput:
         """``fn`` applied to every tensor (``features_fn``, when given, to the two feature fields
@@ -91,13 +97,14 @@ class BackboneOutput:
         feat = features_fn or fn
         sizes = None if self.image_sizes is None else fn(self.image_sizes)
         extents = None if self.global_sizes is None else fn(self.global_sizes)
+        scene_image = None if self.scene_image is None else fn(self.scene_image)  # uint8: never cast by features_fn
         if self.flat is not None:
             flat = {k: (feat if k == "object_features" else fn)(v) for k, v in self.flat.items()}
-            out = BackboneOutput.packed(feat(self.global_features), flat, self.num_objects, sizes)
+            out = BackboneOutput.packed(feat(self.global_features), flat, self.num_objects, sizes, scene_image)
             out.global_sizes = extents
             return out
         lists = {k: [(feat if k == "object_features" else fn)(t) for t in getattr(self, k)] for k in _OBJECT_FIELDS}
-        return BackboneOutput(feat(self.global_features), **lists, image_sizes=sizes, global_sizes=extents)
+        return BackboneOutput(feat(self.global_features), **lists, image_sizes=sizes, global_sizes=extents, scene_image=scene_image)
 
     def to(self, device: torch.device | str, non_blocking: bool | None = None) -> BackboneOutput:
         """On ``device``; copies from pinned memory do not block (Lightning moves a batch with this)."""
@@ -180,7 +187,8 @@ def backbone_key(backbone: nn.Module) -> dict:
     """What about ``backbone`` decides its outputs: class, settings and weights.
 
     Settings are the constructor's arguments as the built module holds them (``name`` or
-    ``_name``). Weights: ``{"sha256": ...}`` of a weights file, ``{"torchvision": ...}`` for a
+    ``_name``), but for those in the class's ``KEY_OPTIONAL`` left at None (settings added later:
+    the caches and checkpoints made before them keep their keys). Weights: ``{"sha256": ...}`` of a weights file, ``{"torchvision": ...}`` for a
     torchvision weights name, ``{"random_seed": ...}`` for a random backbone.
 
     Raises:
@@ -192,12 +200,15 @@ def backbone_key(backbone: nn.Module) -> dict:
     if not getattr(backbone, "frozen", False):
         raise UncacheableBackbone(f"{cls.__name__} is not frozen (it trains with the model): its outputs cannot be cached.")
     settings = {}
+    optional = getattr(backbone, "KEY_OPTIONAL", ())
     for arg, param in inspect.signature(cls.__init__).parameters.items():
         if arg in ("self", "weights", "seed") or param.kind in (param.VAR_POSITIONAL, param.VAR_KEYWORD):
             continue
         for attr in (arg, f"_{arg}"):
             if hasattr(backbone, attr):
-                settings[arg] = _plain(getattr(backbone, attr))
+                value = _plain(getattr(backbone, attr))
+                if not (arg in optional and value is None):  # a later setting, off: older keys still match
+                    settings[arg] = value
                 break
         else:
             raise UncacheableBackbone(f"Cannot key a feature cache on {cls.__name__}: the built module does not hold its `{arg}`.")
@@ -209,6 +220,9 @@ def backbone_key(backbone: nn.Module) -> dict:
     else:
         source = {"torchvision": str(torchvision.models.get_model_weights(backbone.architecture)[weights])}
     key = {"class": name, "settings": settings, "weights": source}
+    heads = getattr(backbone, "detector_heads", None)
+    if heads:  # the detector's training heads (see FasterRCNNBackbone): with none, older keys still match
+        key["detector_heads"] = list(heads)
     digest = getattr(backbone, "labels_digest", lambda: None)()
     if digest is not None:  # oracle objects: the boxes come from these label files
         key["object_labels_sha256"] = digest
@@ -221,6 +235,7 @@ def build_torchvision_model(
     seed: int = 0,
     classes: list[str] | None = None,
     anchor_sizes: Sequence[int] | None = None,
+    export: dict[str, Any] | None = None,
     **kwargs,
 ) -> tuple[nn.Module, list[str] | None]:
     """Build a torchvision model from a weights name, a local file, or ``None`` (random, seeded).
@@ -228,7 +243,8 @@ def build_torchvision_model(
     Returns the model and its class names when known. Never downloads a backbone for a random
     model; a failed download of named weights becomes a :class:`WeightsError` saying what to do.
     ``anchor_sizes`` (detectors, see :func:`set_anchor_sizes`): None keeps the architecture's, or
-    those a detector export records.
+    those a detector export records. ``export``: a dict that receives what a local export file
+    records beside its state dict (classes, anchors, its heads' weights).
     """
     builder = torchvision.models.get_model_builder(architecture)
     detector = architecture.startswith("fasterrcnn")
@@ -242,6 +258,8 @@ def build_torchvision_model(
             model = builder(weights=None, **kwargs)
     elif _is_path(weights):
         state, meta = _load_weights_file(Path(weights), architecture)
+        if export is not None:
+            export.update(meta)
         classes = meta.get("classes") or classes
         anchor_sizes = anchor_sizes or meta.get("anchor_sizes")
         if detector:
@@ -280,6 +298,14 @@ def _named_weights(builder, architecture: str, weights: str, detector: bool, **k
     return model, (categories[1:] if detector else categories) or None
 
 
+def global_level(features: dict[str, Tensor], padded_height: int, level: str | None = None) -> str:
+    """The FPN level the global module reads: ``level`` when given, else the one closest to stride 16
+    (the detector's lane head reads the same one)."""
+    if level is not None:
+        return level
+    return min(features, key=lambda k: abs(features[k].shape[-2] * 16 - padded_height))
+
+
 class FasterRCNNBackbone(nn.Module):
     """A frozen torchvision Faster R-CNN: global feature map plus the detected objects' ROI features.
 
@@ -314,6 +340,9 @@ class FasterRCNNBackbone(nn.Module):
         object_labels: with ``objects: labels``: a data root holding ``labels/det_20/det_{split}.json``
             (as ``oia data synth`` writes, and BDD100K's layout), or one such JSON file. The ``oia``
             commands fill in the run's ``data.root`` when it is left out.
+        scene_image: ``[h, w]``: also output each frame reduced to h x w (uint8, antialiased), the
+            input of a trainable scene branch (``oia_lightning.models.scene_branch``); cached with
+            the detector's outputs. ``None`` (the paper) for none.
     """
 
     def __init__(
@@ -332,8 +361,12 @@ class FasterRCNNBackbone(nn.Module):
         objects: Literal["detected", "labels"] = "detected",
         object_labels: str | None = None,
         proposals: int | None = None,
+        scene_image: list[int] | None = None,
     ) -> None:
         super().__init__()
+        if scene_image is not None and (len(scene_image) != 2 or min(scene_image) < 8):
+            raise ValueError(f"scene_image: [height, width] of at least 8 pixels each, got {scene_image}")
+        self.scene_image = None if scene_image is None else [int(v) for v in scene_image]
         if objects == "labels" and not object_labels:
             raise ValueError("objects: labels needs object_labels (a data root with labels/det_20/, or a label JSON file)")
         self.objects = objects
@@ -348,7 +381,11 @@ class FasterRCNNBackbone(nn.Module):
         self.nms_threshold = nms_threshold
         self.seed = seed
         self.precision = precision
-        self.detector, self.classes = build_torchvision_model(architecture, weights, seed, classes)
+        export: dict[str, Any] = {}
+        self.detector, self.classes = build_torchvision_model(architecture, weights, seed, classes, export=export)
+        # The optional heads the detector was trained with (`oia detector fit`): they shaped its
+        # features, so they are part of what identifies it (the backbone itself never runs them).
+        self.detector_heads = sorted(export.get("heads") or {})
         # No resize, no box filtering beyond `min_score`: the adaptive rule below decides.
         t = self.detector.transform
         self.detector.transform = _NoResizeTransform(t.image_mean, t.image_std, t.size_divisible)
@@ -365,6 +402,8 @@ class FasterRCNNBackbone(nn.Module):
         self._global_level = global_level
         self.requires_grad_(False)
         self.eval()
+
+    KEY_OPTIONAL = ("scene_image",)
 
     # A frozen detector can be rebuilt from its weights, so checkpoints leave it out;
     # a random one cannot, so it is saved with the model.
@@ -400,9 +439,7 @@ class FasterRCNNBackbone(nn.Module):
         return keep.nonzero().flatten()[: self.max_objects]
 
     def _pick_level(self, features: dict[str, Tensor], padded_height: int) -> str:
-        if self._global_level is not None:
-            return self._global_level
-        return min(features, key=lambda k: abs(features[k].shape[-2] * 16 - padded_height))
+        return global_level(features, padded_height, self._global_level)
 
     @property
     def num_classes(self) -> int:
@@ -452,7 +489,19 @@ class FasterRCNNBackbone(nn.Module):
                 image_sizes[i] = out.image_sizes[j]
                 for k in _OBJECT_FIELDS:
                     lists[k][i] = getattr(out, k)[j]
-        return BackboneOutput(global_features, **lists, image_sizes=image_sizes, global_sizes=extents)
+        return BackboneOutput(global_features, **lists, image_sizes=image_sizes, global_sizes=extents,
+                              scene_image=self._scene_images(images))
+
+    def _scene_images(self, images: Tensor | list[Tensor]) -> Tensor | None:
+        """(B, 3, h, w) uint8: each frame reduced to ``scene_image`` (antialiased), or None."""
+        if self.scene_image is None:
+            return None
+        out = []
+        for img in images:
+            x = img.float() if img.dtype == torch.uint8 else img.float() * 255.0
+            x = nn.functional.interpolate(x[None], size=tuple(self.scene_image), mode="bilinear", antialias=True, align_corners=False)
+            out.append(x[0].round_().clamp_(0, 255).to(torch.uint8))
+        return torch.stack(out)
 
     def _detect(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None) -> BackboneOutput:
         det = self.detector
@@ -481,6 +530,7 @@ class FasterRCNNBackbone(nn.Module):
             scores=scores,
             classes=classes,
             image_sizes=torch.tensor(image_list.image_sizes, dtype=torch.long),
+            scene_image=self._scene_images(images),
         )
 
 

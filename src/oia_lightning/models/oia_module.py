@@ -55,7 +55,8 @@ class DetectorMismatchError(RuntimeError):
 def detector_record(backbone: nn.Module) -> dict | None:
     """What identifies a frozen backbone's outputs, for a checkpoint: class, architecture and
     weights (``{"sha256"}`` of a file's content, ``{"torchvision": name}`` or ``{"random_seed":
-    seed}``), and the weights file's name (``file``, for messages only: a renamed copy is the
+    seed}``), the optional heads the detector was trained with (``heads``, e.g. ``["colour",
+    "lanes"]``), and the weights file's name (``file``, for messages only: a renamed copy is the
     same detector). ``None`` for a backbone that trains with the model (its weights are in the
     checkpoint)."""
     if not getattr(backbone, "frozen", False):
@@ -63,14 +64,15 @@ def detector_record(backbone: nn.Module) -> dict | None:
     key = backbone_key(backbone)
     weights = getattr(backbone, "weights", None)
     name = Path(weights).name if "sha256" in key["weights"] else None
-    return {"class": key["class"], "architecture": key["settings"].get("architecture"), "weights": key["weights"], "file": name}
+    return {"class": key["class"], "architecture": key["settings"].get("architecture"), "weights": key["weights"],
+            "heads": key.get("detector_heads", []), "file": name}
 
 
 def _identity(record: dict) -> tuple:
     """What must match between two detector records (a file's name does not; older records kept it
     among the weights)."""
     weights = {k: v for k, v in record["weights"].items() if k != "file"}
-    return record["class"], record["architecture"], weights
+    return record["class"], record["architecture"], weights, tuple(record.get("heads", ()))
 
 
 def _describe_detector(record: dict) -> str:
@@ -105,6 +107,11 @@ class OIAModule(LightningModule):
             the (global-module or backbone) scene features alone.
         geometry: :class:`~oia_lightning.models.geometry.ObjectGeometry` to add each kept
             object's box, class and score to its slot before the head; ``None`` (the paper) for none.
+        scene_branch: :class:`~oia_lightning.models.scene_branch.SceneBranch`, a light network
+            trained with the OIA loss on the backbone's reduced frames (``scene_image``), its map
+            concatenated to the global module's; needs a global module. ``None`` (the paper) for none.
+        scene_branch_lr: the scene branch's own learning rate (a parameter group of the
+            optimiser); ``None`` for the optimiser's.
         explanation_weight: lambda, the weight of the explanation loss.
         action_weight: weight of the action loss (0 = explanations only).
         action_pos_weight: BCE positive-class weight per action (F, S, L, R).
@@ -128,6 +135,8 @@ class OIAModule(LightningModule):
         global_module: nn.Module | None = None,
         selector: nn.Module | None = None,
         geometry: nn.Module | None = None,
+        scene_branch: nn.Module | None = None,
+        scene_branch_lr: float | None = None,
         explanation_weight: float = 1.0,
         action_weight: float = 1.0,
         action_pos_weight: list[float] = [1.0, 1.0, 2.0, 2.0],  # noqa: B006 - read only; jsonargparse needs a literal
@@ -140,12 +149,14 @@ class OIAModule(LightningModule):
         # Under the Lightning CLI the hparams are the parsed config (class paths and plain values),
         # kept whole so a checkpoint records its architecture; built from Python, modules and
         # callables are not hyper-parameters. Parameters are logged by the tracking callback.
-        components = ["backbone", "head", "global_module", "selector", "geometry", "optimizer", "lr_scheduler"]
+        components = ["backbone", "head", "global_module", "selector", "geometry", "scene_branch", "optimizer", "lr_scheduler"]
         self.save_hyperparameters(ignore=None if _given_hyperparameters.get() is not None else components, logger=False)
         self.backbone = backbone
         self.global_module = global_module
         self.selector = selector
         self.geometry = geometry
+        self.scene_branch = scene_branch
+        self.scene_branch_lr = scene_branch_lr
         self.head = head
         self.explanation_weight = explanation_weight
         self.action_weight = action_weight
@@ -177,9 +188,16 @@ class OIAModule(LightningModule):
     def _wire(self) -> None:
         """Let channel counts follow the inputs: build what was left ``None``."""
         bb = self.backbone
+        if self.scene_branch is not None:
+            if self.global_module is None:
+                raise ValueError("a scene branch adds to the global module's map: it needs a global module")
+            if self.scene_branch.pool_size != self.global_module.pool_size:
+                raise ValueError(f"scene branch pools to {self.scene_branch.pool_size}, the global module to {self.global_module.pool_size}")
+            if getattr(bb, "scene_image", None) is None:
+                raise ValueError("a scene branch reads the backbone's reduced frames: set model.backbone.init_args.scene_image [h, w]")
         if self.global_module is not None:
             self.global_module.build(bb.global_channels)
-            scene_channels = self.global_module.out_channels
+            scene_channels = self.global_module.out_channels + (self.scene_branch.out_channels if self.scene_branch is not None else 0)
             scene_size = self.global_module.pool_size**2
         else:
             scene_channels = bb.global_channels
@@ -227,14 +245,21 @@ class OIAModule(LightningModule):
         if self.global_module is None:
             return None
         if feats.global_sizes is None:
-            return self.global_module(feats.global_features)
-        extents = feats.global_sizes.tolist()
-        out: list[Tensor | None] = [None] * len(extents)
-        for h, w in dict.fromkeys(map(tuple, extents)):
-            idx = [i for i, e in enumerate(extents) if tuple(e) == (h, w)]
-            for i, s in zip(idx, self.global_module(feats.global_features[idx, :, :h, :w]), strict=True):
-                out[i] = s
-        return torch.stack(out)
+            scene = self.global_module(feats.global_features)
+        else:
+            extents = feats.global_sizes.tolist()
+            out: list[Tensor | None] = [None] * len(extents)
+            for h, w in dict.fromkeys(map(tuple, extents)):
+                idx = [i for i, e in enumerate(extents) if tuple(e) == (h, w)]
+                for i, s in zip(idx, self.global_module(feats.global_features[idx, :, :h, :w]), strict=True):
+                    out[i] = s
+            scene = torch.stack(out)
+        if self.scene_branch is not None:
+            if feats.scene_image is None:
+                raise ValueError("the scene branch needs the backbone's reduced frames, and this batch has none "
+                                 "(a feature cache built without model.backbone.init_args.scene_image?)")
+            scene = torch.cat([scene, self.scene_branch(feats.scene_image).to(scene.dtype)], dim=1)
+        return scene
 
     def forward(self, batch: dict) -> OIAOutput:
         feats = self.encode(batch)
@@ -431,7 +456,11 @@ class OIAModule(LightningModule):
 
     # --------------------------------------------------------------- optimiser
     def configure_optimizers(self):
-        params = [p for p in self.parameters() if p.requires_grad]
+        params: list = [p for p in self.parameters() if p.requires_grad]
+        if self.scene_branch is not None and self.scene_branch_lr is not None:
+            own = {id(p) for p in self.scene_branch.parameters()}
+            params = [{"params": [p for p in params if id(p) not in own]},
+                      {"params": [p for p in params if id(p) in own], "lr": self.scene_branch_lr}]
         if self.optimizer_factory is None:
             optimizer = torch.optim.Adam(params, lr=1e-3, weight_decay=1e-4)
         else:

@@ -730,7 +730,8 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = json.loads(line[len("BENCH-RESULT "):])
         print(f"{name}: {time.time() - t:.0f} s", flush=True)
 
-    flags = " ".join((["--quick"] if args.quick else []) + ([f"--threads {args.threads}"] if args.threads else []))
+    flags = " ".join((["--quick"] if args.quick else []) + ([f"--threads {args.threads}"] if args.threads else [])
+                     + ([f"--only {' '.join(args.only)}"] if args.only else []))
     r: dict = {"machine": machine(), "quick": args.quick, "threads": args.threads,
                "fast_precision": {"trainer": chosen, "why": why},
                "command": "make bench" + (f" BENCH_ARGS='{flags}'" if flags else "")}

@@ -65,13 +65,29 @@ def test_soft_selection_weights_by_hand():
 
 def test_random_and_all_objects_selectors():
     objects = _objects([6, 0, 2])
-    out = RandomSelector(k=4)(objects, None)
+    random = RandomSelector(k=4)
+    random.build(objects[0].shape[1], 0)
+    out = random(objects, None)
     assert out.mask.sum(1).tolist() == [4, 0, 2]
-    for i, obj in enumerate(objects):
-        for slot, j in enumerate(out.indices[i].tolist()):
-            if j >= 0:
-                torch.testing.assert_close(out.features[i, slot], obj[j])
     assert len(set(out.indices[0].tolist())) == 4
+    # Only the choice differs from the top-k selector: each kept object is gated as TopKSelector
+    # gates its own, by the softmax of the kept objects' scores times how many were kept.
+    for i, obj in enumerate(objects):
+        idx = out.indices[i][out.mask[i]]
+        if len(idx):
+            w = torch.softmax(out.scores[i, idx], 0) * len(idx)
+            for slot, j in enumerate(idx.tolist()):
+                torch.testing.assert_close(out.features[i, slot], obj[j] * w[slot])
+    # Evaluation draws by the file name: the same objects for a frame every time, others for another.
+    random.eval()
+    names = ["a.jpg", "b.jpg", "c.jpg"]
+    first = random(objects, None, file_names=names).indices
+    assert torch.equal(random(objects, None, file_names=names).indices, first)
+    assert torch.equal(random([objects[0]], None, file_names=["a.jpg"]).indices, first[:1])  # whatever the batch
+    draws = {tuple(random([objects[0]], None, file_names=[f"{i}.jpg"]).indices[0].tolist()) for i in range(8)}
+    assert len(draws) > 1
+    random.train()
+    assert len({tuple(random([objects[0]], None, file_names=names[:1]).indices[0].tolist()) for _ in range(8)}) > 1
     everything = AllObjectsSelector(k=4)(objects, None)
     assert everything.indices.tolist() == [[0, 1, 2, 3], [-1] * 4, [0, 1, -1, -1]]
 

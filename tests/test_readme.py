@@ -27,3 +27,17 @@ def test_summary_is_what_the_demo_prints():
     assert first.startswith(f"Demo finished in {results['minutes']['total']:.1f} min (") and first.endswith(f"on {results['cpu']}.")
     for name, model in results["models"].items():
         assert f"{model['action_mf1']:.3f}" in text and name in text
+
+
+BENCH_SCENE = REPO / "benchmarks" / "results" / "scene_branch.json"
+
+
+def test_readme_shows_the_measured_cost_of_the_scene_branch():
+    r = json.loads(BENCH_SCENE.read_text())
+    readme = (REPO / "README.md").read_text()
+    section = readme.split("**A scene branch that learns.**")[1].split("**Oracle objects.**")[0]
+    assert r["command"] in section and r["machine"]["cpu"] in section
+    for value in (f"{r['scene_frozen_epoch_s']:.1f} s", f"{r['scene_branch_epoch_s']:.1f} s",
+                  f"{r['scene_branch_epoch_vs_frozen']:.1f}x", f"{r['scene_frozen_peak_rss_mb']:.0f} MB",
+                  f"{r['scene_branch_peak_rss_mb']:.0f} MB"):
+        assert value in section, value

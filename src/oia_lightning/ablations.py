@@ -202,7 +202,7 @@ class Suite:
                 args += DEMO_RESNET
             if self._component(ablation, "global_module") == "GlobalModule":
                 args += DEMO_GLOBAL_MODULE
-            if self._component(ablation, "selector") in ("TopKSelector", "LocalSelector"):
+            if self._component(ablation, "selector") in ("TopKSelector", "LocalSelector", "RandomSelector"):
                 args += DEMO_SELECTOR
         elif self.detector and self.uses_detector(ablation):
             args += ["--model.backbone.init_args.weights", self.detector]

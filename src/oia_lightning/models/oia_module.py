@@ -267,7 +267,10 @@ class OIAModule(LightningModule):
         if self.selector is None:
             actions, explanations = self.head(scene if scene is not None else feats.global_features)
             return OIAOutput(actions, explanations, feats)
-        selection = self.selector(feats.object_features, scene)
+        if getattr(self.selector, "takes_file_names", False):  # e.g. RandomSelector: draws seeded by the frames' names
+            selection = self.selector(feats.object_features, scene, file_names=batch.get("file_name"))
+        else:
+            selection = self.selector(feats.object_features, scene)
         if self.geometry is not None:
             selection = self.geometry(selection, feats)
         actions, explanations = self.head(selection)

@@ -27,6 +27,7 @@ never built; only the k kept slots are.
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import dataclass
 
 import torch
@@ -198,10 +199,14 @@ class _ScoringSelector(nn.Module):
             x = x + F.conv2d(global_features, first.weight[:, c_o:] * scale, None, padding=1)[objects.image]
         return rest(x).flatten()
 
-    def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
+    def choose(self, scores: Tensor, mask: Tensor, file_names: list[str] | None) -> Tensor:
+        """(B, k) indices of the objects kept: the k best scores (subclasses choose otherwise)."""
+        return _top_k(scores.detach(), mask, self.k)
+
+    def forward(self, objects: list[Tensor], global_features: Tensor | None, file_names: list[str] | None = None) -> Selection:
         rows = BatchObjects.of(objects)
         scores = rows.padded(self.score(rows, global_features))
-        indices = _top_k(scores.detach(), rows.mask, self.k)
+        indices = self.choose(scores, rows.mask, file_names)
         weights = None
         if not self.hard:
             # Softmax over the kept objects' scores, times how many were kept (mean weight 1). Empty
@@ -233,21 +238,23 @@ class LocalSelector(_ScoringSelector):
     uses_global_for_score = False
 
 
-class RandomSelector(nn.Module):
-    """Keeps k objects chosen uniformly at random (the paper's "random selection" ablation, and,
-    without a global module, its "only local branch")."""
+class RandomSelector(_ScoringSelector):
+    """The paper's "random selection" (and, without a global module, its "only local branch"): the
+    top-k selector with k objects drawn uniformly at random instead of the k best scored. Its
+    score network and soft gate stay (the kept objects are weighted by the softmax of their
+    scores, as :class:`TopKSelector` weights its own), so only the choice changes. Training draws
+    anew at every step; evaluation draws each frame's objects by a seed from its file name (the
+    same objects every time the frame is scored), or at random when no file names are given."""
 
-    def __init__(self, k: int = 10) -> None:
-        super().__init__()
-        self.k = k
+    takes_file_names = True  # the OIA module passes each batch's file names
 
-    def build(self, object_channels: int, global_channels: int) -> int:
-        return object_channels + global_channels
-
-    def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        rows = BatchObjects.of(objects)
-        indices = _top_k(torch.rand(rows.mask.shape, device=rows.mask.device), rows.mask, self.k)
-        return Selection(_slots(rows, global_features, indices, None), indices >= 0, indices, scene=global_features)
+    def choose(self, scores: Tensor, mask: Tensor, file_names: list[str] | None) -> Tensor:
+        if self.training or file_names is None:
+            keys = torch.rand(mask.shape, device=mask.device)
+        else:
+            keys = torch.stack([torch.rand(mask.shape[1], generator=torch.Generator().manual_seed(zlib.crc32(name.encode())))
+                                for name in file_names]).to(mask.device)
+        return _top_k(keys, mask, self.k)
 
 
 class AllObjectsSelector(nn.Module):

@@ -7,7 +7,7 @@ label always (the better constant for F1 when a label is rare). Says how long ea
 which CPU, and writes it all to ``outputs/demo.json``.
 
 The detector is frozen, so it runs once over the three splits (``oia cache``, keyed on its
-weights) and both models train from its stored outputs."""
+weights) and every model trains from its stored outputs."""
 
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--detector-config", default=DETECTOR_CONFIG, help="its pre-training config (default: %(default)s)")
     parser.add_argument("--results", default=RESULTS, help="where the numbers go (default: %(default)s)")
     parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every epoch (no feature cache)")
-    parser.add_argument("overrides", nargs="*", help="extra `oia fit` arguments for both models, after `--`")
+    parser.add_argument("overrides", nargs="*", help="extra `oia fit` arguments for every model, after `--`")
     args = parser.parse_args(argv)
     configs = [args.config, *(c for c in args.beyond if c)]
     cpu = f"{precision.cpu_name()} ({threads.available_cores()} cores)"

@@ -456,6 +456,7 @@ class FasterRCNNBackbone(nn.Module):
         device = images.device if isinstance(images, Tensor) else images[0].device
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
             out = self._by_size(images, file_names)
+        out.scene_image = self._scene_images(images)  # once per frame, whatever batch it was detected in
         if self.precision != "32":
             out.global_features = out.global_features.float()
             out.object_features = [o.float() for o in out.object_features]
@@ -489,8 +490,7 @@ class FasterRCNNBackbone(nn.Module):
                 image_sizes[i] = out.image_sizes[j]
                 for k in _OBJECT_FIELDS:
                     lists[k][i] = getattr(out, k)[j]
-        return BackboneOutput(global_features, **lists, image_sizes=image_sizes, global_sizes=extents,
-                              scene_image=self._scene_images(images))
+        return BackboneOutput(global_features, **lists, image_sizes=image_sizes, global_sizes=extents)
 
     def _scene_images(self, images: Tensor | list[Tensor]) -> Tensor | None:
         """(B, 3, h, w) uint8: each frame reduced to ``scene_image`` (antialiased), or None."""
@@ -530,7 +530,6 @@ class FasterRCNNBackbone(nn.Module):
             scores=scores,
             classes=classes,
             image_sizes=torch.tensor(image_list.image_sizes, dtype=torch.long),
-            scene_image=self._scene_images(images),
         )
 
 

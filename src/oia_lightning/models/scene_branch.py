@@ -26,6 +26,21 @@ _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
 
 
+class _Normalise(nn.Module):
+    """uint8 (or float in [0, 1]) frames -> float frames normalised by ImageNet's mean and spread."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: Tensor, size: tuple[int, int] | None = None) -> Tensor:
+        x = images.float().div(255.0) if images.dtype == torch.uint8 else images.float()
+        if size is not None and tuple(x.shape[-2:]) != size:
+            x = nn.functional.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
+        return (x - self.mean) / self.std
+
+
 class SceneBranch(nn.Module):
     """One stage per entry of ``channels``: a strided 3x3 convolution with batch norm and ReLU
     (halving the resolution), then ``blocks`` residual blocks (torchvision's ResNet
@@ -51,13 +66,10 @@ class SceneBranch(nn.Module):
             c_in = c
         layers += [nn.Conv2d(c_in, out_channels, 1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(pool_size)]
         self.layers = nn.Sequential(*layers)
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+        self.normalise = _Normalise()
 
     def forward(self, images: Tensor) -> Tensor:
-        x = images.float().div(255.0) if images.dtype == torch.uint8 else images.float()
-        x = ((x - self.mean) / self.std).to(self.layers[0].weight.dtype)
-        return self.layers(x)
+        return self.layers(self.normalise(images).to(self.layers[0].weight.dtype))
 
 
 class ResNetSceneBranch(nn.Module):
@@ -83,12 +95,7 @@ class ResNetSceneBranch(nn.Module):
         self.trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4)
         width = net.fc.in_features
         self.project = nn.Sequential(nn.Conv2d(width, out_channels, 1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(pool_size))
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
+        self.normalise = _Normalise()
 
     def forward(self, images: Tensor) -> Tensor:
-        x = images.float().div(255.0) if images.dtype == torch.uint8 else images.float()
-        if self.input_size is not None and tuple(x.shape[-2:]) != self.input_size:
-            x = nn.functional.interpolate(x, size=self.input_size, mode="bilinear", antialias=True, align_corners=False)
-        x = ((x - self.mean) / self.std).to(self.trunk[0].weight.dtype)
-        return self.project(self.trunk(x))
+        return self.project(self.trunk(self.normalise(images, self.input_size).to(self.trunk[0].weight.dtype)))

@@ -5,9 +5,11 @@ PY := $(VENV)/bin/python
 OIA := $(VENV)/bin/oia
 STAMP := $(VENV)/.installed-stamp
 
-# The built-in synthetic scenes used by the demo (regenerated only if absent).
+# The built-in synthetic scenes used by the demo (regenerated only if absent): the generator's
+# defaults (800/200/300 scenes of 224x384, seed 0), as `oia ablations` makes them; SYNTH_ARGS adds
+# `oia data synth` options.
 DEMO_DATA ?= data/synthetic
-SYNTH_ARGS ?= --train 800 --val 200 --test 300 --height 224 --width 384 --seed 0
+SYNTH_ARGS ?=
 
 export NO_ALBUMENTATIONS_UPDATE := 1
 

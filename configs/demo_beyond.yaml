@@ -1,10 +1,5 @@
-# The demo's model beyond the paper: configs/demo.yaml (the full model at demo scale) whose head
-# also reads the scene's 7x7 layout (the best new row of the synthetic suite, README).
-# `make demo` trains it beside demo.yaml from the same feature cache.
-base: demo.yaml
+# A demo candidate beyond the paper: the scene-layout model (top10_layout.yaml, the head also reads
+# the scene's 7x7 layout) at demo scale, the synthetic suite's top10_layout row.
+# `make demo` trains the candidates beside demo.yaml from the same feature cache.
+base: [top10_layout.yaml, scale/demo/run.yaml, scale/demo/FasterRCNNBackbone.yaml, scale/demo/GlobalModule.yaml, scale/demo/TopKSelector.yaml]
 experiment: oia-demo
-model:
-  head:
-    class_path: oia_lightning.models.heads.LayoutOIAHead
-    init_args:
-      dropout: 0.5

@@ -1,14 +1,5 @@
-# A demo candidate beyond the paper: the scene-layout model at demo scale (demo_beyond.yaml) with
-# a scene branch (oia_lightning/models/scene_branch.py) on each frame reduced to 112x192.
-# `make demo` trains it beside the other candidates from the same feature cache.
-base: demo_beyond.yaml
-model:
-  backbone:
-    init_args:
-      scene_image: [112, 192]
-  scene_branch:
-    class_path: oia_lightning.models.scene_branch.SceneBranch
-    init_args:
-      channels: [32, 64, 96, 128]
-      out_channels: 64
-  scene_branch_lr: 0.001
+# A demo candidate beyond the paper: the scene-layout model with a trainable scene branch
+# (top10_layout_branch.yaml, oia_lightning/models/scene_branch.py) at demo scale, the synthetic
+# suite's top10_layout_branch row. `make demo` trains the candidates from the same feature cache.
+base: [top10_layout_branch.yaml, scale/demo/run.yaml, scale/demo/FasterRCNNBackbone.yaml, scale/demo/GlobalModule.yaml, scale/demo/TopKSelector.yaml]
+experiment: oia-demo

@@ -197,7 +197,9 @@ def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
     assert fit[fit.index("--trainer.max_epochs") + 1] == "2"
     # the ResNet baseline gets the small ResNet, not the detector's arguments
     base = suite.fit_command("baseline_resnet101", 0)
-    assert base[base.index("--model.backbone.init_args.architecture") + 1] == "resnet18"
+    configs = [Path(base[i + 1]).name for i, a in enumerate(base) if a == "--config"]
+    assert configs == ["baseline_resnet101.yaml", "run.yaml", "ResNetBackbone.yaml"]
+    assert "--model.backbone.init_args.weights" not in base
     assert "detector" not in json.loads(base[base.index("--tags") + 1])
     detector = tmp_path / "det.pt"
     detector.write_bytes(b"weights")

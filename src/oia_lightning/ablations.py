@@ -23,12 +23,13 @@ A finished run is never retrained, even if the arguments change: name a new ``--
 
 Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
 if absent), and so does it on any other folder of synthetic scenes (``--scale auto``; ``--scale
-paper`` runs the shipped configs there as they are), so that it finishes on a 2-core CPU: the
-shipped configs with the overrides below (``DEMO_*``) composed on the command line: a
-MobileNetV3 detector with at most 12 objects, as in ``configs/demo.yaml``, so that the suite shares the demo's feature cache (``--detector FILE``:
-the demo's detector pre-trained on the scenes' boxes; without one a random detector, whose
-features carry almost nothing), a narrower global module and selector,
-a ResNet-18 from scratch at 64x112 for the ResNet-101 baseline, batch 16, ``--epochs`` epochs.
+paper`` runs the shipped configs there as they are), so that it finishes on a 2-core CPU: each
+shipped config composed with the demo-scale configs under ``configs/scale/demo/`` (``run.yaml``,
+then the file named after each of its components' classes): a MobileNetV3 detector with at most
+12 objects, as in ``configs/demo.yaml``, so that the suite shares the demo's feature cache
+(``--detector FILE``: the demo's detector pre-trained on the scenes' labels; without one a random
+detector, whose features carry almost nothing), a narrower global module and selector, a
+ResNet-18 from scratch at 64x112 for the ResNet-101 baseline, batch 16, 10 epochs (``--epochs``).
 On real data the shipped configs run as they are (plus ``--detector`` and ``EXTRA``).
 """
 
@@ -62,36 +63,16 @@ from oia_lightning.runs import (
 CONFIGS = Path("configs")
 LOG_DIR = Path("mlruns") / "ablation-logs"
 
-# Demo scale: the synthetic scenes that `make demo` uses, small models, few epochs.
+# Demo scale: the synthetic scenes that `make demo` uses (the generator's defaults), small models, few epochs.
 DEMO_DATA = Path("data/synthetic")
-DEMO_SYNTH = {"train": 800, "val": 200, "test": 300, "height": 224, "width": 384, "seed": 0}
-DEMO_EPOCHS = 10  # from the val curves of the full model, the global branch, the new heads (README)
 DEMO_THREADS = 1  # 2 cores shared by the data workers (and often other work): 1 thread per run is faster
 # The demo's detector, pre-trained on the scenes' boxes (`make demo` makes it); used when present.
 DEMO_DETECTOR_FILE = Path("data/detector/demo.pt")
-DEMO_COMMON = [
-    "--trainer.accelerator", "cpu",
-    "--data.batch_size", "16",
-    "--data.num_workers", "2",
-]
-DEMO_DETECTOR = [
-    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
-    "--model.backbone.init_args.max_objects", "12",
-    "--model.backbone.init_args.proposals", "50",
-    "--model.backbone.init_args.scene_image", "[112, 192]",  # as configs/demo.yaml: one cache for every row
-]
-# The ResNet-101 baseline at demo scale: a ResNet-18 from scratch (no ImageNet weights offline) on
-# the frame shrunk as the paper shrinks 720x1280 to 224 (about 0.3x): 224x384 -> 64x112.
-DEMO_RESNET = [
-    "--model.backbone.init_args.architecture", "resnet18",
-    "--model.backbone.init_args.weights", "null",
-    "--model.backbone.init_args.input_size", "[64, 112]",
-]
-# Narrower trainable parts (the paper's widths are for 1024-channel maps of 720x1280 frames).
-DEMO_GLOBAL_MODULE = ["--model.global_module.init_args.hidden_channels", "128", "--model.global_module.init_args.out_channels", "64"]
-DEMO_SELECTOR = ["--model.selector.init_args.hidden", "[64, 16]"]
-# A selector that keeps every object keeps the demo detector's at most 12.
-DEMO_ALL_OBJECTS = ["--model.selector.init_args.k", "12"]
+# The demo scale, as configs: `run.yaml` for every run, `<component class>.yaml` for every config
+# that uses that class, composed after the row's config (configs/demo*.yaml list the same files).
+DEMO_SCALE = Path("scale") / "demo"  # under the configs folder
+DEMO_SCALE_RUN = "run.yaml"
+DEMO_SCALE_PARTS = ("backbone", "global_module", "selector", "head", "scene_branch", "geometry")
 # Every run of the suite: quiet logs (one file per run) instead of progress bars.
 QUIET = ["--trainer.enable_progress_bar", "false"]
 TUNED = ["--trainer.callbacks+=oia_lightning.thresholds.ValTunedThresholds"]
@@ -190,21 +171,23 @@ class Suite:
 
         return str(load_config(self.config_path(ablation)).get("checkpoint_monitor") or "val/action_mf1")
 
+    def scale_files(self, ablation: str) -> list[Path]:
+        """The demo-scale config files of an ablation (:data:`DEMO_SCALE`): ``run.yaml``, then the
+        file of each of its components' classes that has one; none at paper scale."""
+        if not self.demo:
+            return []
+        folder = self.configs / DEMO_SCALE
+        files = [folder / DEMO_SCALE_RUN]
+        for part in DEMO_SCALE_PARTS:
+            name = self._component(ablation, part)
+            if name and (folder / f"{name}.yaml").is_file():
+                files.append(folder / f"{name}.yaml")
+        return files
+
     def scale_args(self, ablation: str) -> list[str]:
-        args = ["--data.root", str(self.data)]
-        if self.demo:
-            args += DEMO_COMMON
-            if self.uses_detector(ablation):
-                args += DEMO_DETECTOR + ["--model.backbone.init_args.weights", self.detector or "null"]
-            if self._component(ablation, "selector") == "AllObjectsSelector":
-                args += DEMO_ALL_OBJECTS
-            elif self._component(ablation, "backbone") == "ResNetBackbone":
-                args += DEMO_RESNET
-            if self._component(ablation, "global_module") == "GlobalModule":
-                args += DEMO_GLOBAL_MODULE
-            if self._component(ablation, "selector") in ("TopKSelector", "LocalSelector", "RandomSelector"):
-                args += DEMO_SELECTOR
-        elif self.detector and self.uses_detector(ablation):
+        args = [a for f in self.scale_files(ablation) for a in ("--config", str(f))]
+        args += ["--data.root", str(self.data)]
+        if self.detector and self.uses_detector(ablation):
             args += ["--model.backbone.init_args.weights", self.detector]
         if self.epochs is not None:
             args += ["--trainer.max_epochs", str(self.epochs)]
@@ -442,7 +425,7 @@ def ensure_demo_data(root: Path) -> None:
     from oia_lightning.data.synthetic import generate
 
     print(f"Making the synthetic scenes in {root} ...", flush=True)
-    generate(root, **DEMO_SYNTH)
+    generate(root)
 
 
 def run_suite(suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli, parallel: int = 1) -> list[Outcome]:
@@ -508,7 +491,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         "auto (default): demo on synthetic scenes (and without --data), paper on real data",
     )
     parser.add_argument("--only", nargs="+", default=None, help="only these ablations (config names)")
-    parser.add_argument("--epochs", type=int, default=None, help=f"trainer.max_epochs (demo scale default: {DEMO_EPOCHS})")
+    parser.add_argument("--epochs", type=int, default=None, help=f"trainer.max_epochs (demo scale: {CONFIGS / DEMO_SCALE / DEMO_SCALE_RUN}'s)")
     parser.add_argument("--detector", default=None, help="detector weights file for every detector backbone")
     parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every run (no feature cache)")
     parser.add_argument(
@@ -546,7 +529,7 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
         experiment=args.experiment,
         data=data,
         demo=demo,
-        epochs=args.epochs if args.epochs is not None else (DEMO_EPOCHS if demo else None),
+        epochs=args.epochs,
         detector=args.detector or (str(DEMO_DETECTOR_FILE) if demo and DEMO_DETECTOR_FILE.is_file() else None),
         extra=list(args.extra),
         use_cache=not args.no_cache,
@@ -597,7 +580,10 @@ def main(argv: list[str] | None = None) -> int:
             ensure_demo_data(suite.data)
         print(f"Suite {suite.suite!r}: {len(jobs)} runs into experiment {suite.experiment!r} of {tracking.tracking_uri()}", flush=True)
         if suite.demo:
-            print(f"Demo scale on {suite.data}, {suite.epochs} epochs, detector "
+            from oia_lightning.cli import load_config
+
+            epochs = suite.epochs or load_config(suite.configs / DEMO_SCALE / DEMO_SCALE_RUN)["trainer"]["max_epochs"]
+            print(f"Demo scale ({suite.configs / DEMO_SCALE}) on {suite.data}, {epochs} epochs, detector "
                   f"{suite.detector or 'random (no --detector and no ' + str(DEMO_DETECTOR_FILE) + '): its features carry almost nothing'}",
                   flush=True)
         start = time.time()

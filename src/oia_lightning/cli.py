@@ -52,7 +52,10 @@ class UsageError(Exception):
 
 # --------------------------------------------------------------------------- configs
 def load_config(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
-    """A config file with its ``base:`` chain merged (interpolations left for the CLI to resolve)."""
+    """A config file with its ``base:`` chain merged (interpolations left for the CLI to resolve).
+
+    ``base:`` names one file or a list of files (relative to this one), merged in order, this
+    file's own keys last."""
     from omegaconf import OmegaConf
 
     path = Path(path)
@@ -68,7 +71,10 @@ def load_config(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     base = data.pop(BASE_KEY, None)
     if base is None:
         return data
-    return merge_configs(load_config(path.parent / str(base), _seen + (path.resolve(),)), data)
+    merged: dict = {}
+    for name in base if isinstance(base, list) else [base]:
+        merged = merge_configs(merged, load_config(path.parent / str(name), _seen + (path.resolve(),)))
+    return merge_configs(merged, data)
 
 
 def merge_configs(base: dict, override: dict) -> dict:

@@ -1,0 +1,2 @@
+# Demo scale: the selector score network as TopKSelector's.
+base: TopKSelector.yaml

@@ -1,0 +1,14 @@
+# The demo scale: the shipped configs shrunk to finish on a 2-core CPU, on the built-in synthetic
+# scenes. `oia ablations` on synthetic scenes composes these files after each row's config
+# (`--config ROW --config run.yaml --config <component>.yaml ...`), and configs/demo*.yaml list
+# them in `base:`, so the demo's models are the suite's rows at this scale.
+# This file applies to every run; a file named after a component's class, to every config that
+# uses that class.
+trainer:
+  max_epochs: 10   # from the val curves of the full model, the global branch and the new heads
+  accelerator: cpu
+  log_every_n_steps: 10
+data:
+  root: data/synthetic
+  batch_size: 16
+  num_workers: 2

@@ -6,8 +6,8 @@
 base: bdd100k.yaml
 experiment: oia-detector-demo
 trainer:
-  max_epochs: 3
-  check_val_every_n_epoch: 3   # = max_epochs: validated once, at the end (a pass costs a fifth of an epoch)
+  max_epochs: 2   # the demo's models scored as well on val as after 3 (README), a third less time
+  check_val_every_n_epoch: 2   # = max_epochs: validated once, at the end (a pass costs a fifth of an epoch)
   accelerator: cpu
   precision: auto   # bf16-mixed where the CPU runs bf16 natively, else 32-true (oia_lightning/precision.py)
   log_every_n_steps: 20
@@ -18,7 +18,7 @@ model:
   max_size: null
   anchor_sizes: [8, 16, 32, 64, 128]   # the scenes' objects are 8-100 px (the architecture's: 32-512)
   model_kwargs:    # training-time sampling only (the exported weights are the architecture's own)
-    box_batch_size_per_image: 32
+    box_batch_size_per_image: 16   # box samples per frame: the scenes hold about 5 objects
     rpn_pre_nms_top_n_train: 600
     rpn_post_nms_top_n_train: 300
   optimizer:            # from scratch, AdamW gets further than SGD in a few hundred steps
@@ -29,7 +29,7 @@ model:
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.CosineAnnealingLR
     init_args:
-      T_max: 3   # = max_epochs
+      T_max: 2   # = max_epochs
   warmup_steps: 50
   # The heads that teach the features what the explanations need (oia_lightning/detector/heads.py):
   # each light's colour on its RoI features, lane markings on the map the global module reads.

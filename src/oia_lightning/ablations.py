@@ -28,8 +28,9 @@ shipped config composed with the demo-scale configs under ``configs/scale/demo/`
 then the file named after each of its components' classes): a MobileNetV3 detector with at most
 12 objects, as in ``configs/demo.yaml``, so that the suite shares the demo's feature cache
 (``--detector FILE``: the demo's detector pre-trained on the scenes' labels; without one a random
-detector, whose features carry almost nothing), a narrower global module and selector, a
-ResNet-18 from scratch at 64x112 for the ResNet-101 baseline, batch 16, 10 epochs (``--epochs``).
+detector, whose features carry almost nothing), a narrower global module and selector, more
+dropout in the OIA heads and more weight decay (800 scenes), a ResNet-18 from scratch at 64x112
+for the ResNet-101 baseline, batch 16, 10 epochs (``--epochs``).
 On real data the shipped configs run as they are (plus ``--detector`` and ``EXTRA``).
 """
 

@@ -26,9 +26,10 @@ from oia_lightning.data.bdd_oia import read_split
 from oia_lightning.labels import ACTION_KEYS
 from oia_lightning.metrics import all_positive_baseline, majority_baseline
 
-#: The demo's candidates beyond the paper (the full model's demo config with new components); the
-#: one with the best val action mF1 is shown.
-DEMO_BEYOND = ("configs/demo_beyond.yaml", "configs/demo_branch.yaml")
+#: The demo's candidates beyond the paper (suite rows at demo scale); the one with the best val
+#: action mF1 is shown. The scene branch (configs/demo_branch.yaml) costs three times as much per
+#: epoch and scored no better on val: pass it with --beyond to try it.
+DEMO_BEYOND = ("configs/demo_beyond.yaml",)
 DETECTOR = "data/detector/demo.pt"
 DETECTOR_CONFIG = "configs/detector/demo.yaml"
 RESULTS = "outputs/demo.json"

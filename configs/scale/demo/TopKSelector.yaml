@@ -2,4 +2,4 @@
 model:
   selector:
     init_args:
-      hidden: [64, 16]
+      hidden: [32, 16]

@@ -8,6 +8,10 @@ trainer:
   max_epochs: 10   # from the val curves of the full model, the global branch and the new heads
   accelerator: cpu
   log_every_n_steps: 10
+model:
+  optimizer:
+    init_args:
+      weight_decay: 0.001   # 800 scenes: chosen on val against the paper's 0.0001 (README)
 data:
   root: data/synthetic
   batch_size: 16

@@ -1,0 +1,2 @@
+# Demo scale: as OIAHead's.
+base: OIAHead.yaml

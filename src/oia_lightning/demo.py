@@ -146,8 +146,10 @@ def summary(results: dict) -> str:
     chosen, val = results.get("chosen"), results.get("val_action_mf1") or {}
     if chosen:
         others = ", ".join(f"{n} {v:.3f}" for n, v in val.items() if n not in names)
-        lines.append(f"Beyond the paper: {chosen}, the best val action mF1 of the candidates ({val[chosen]:.3f}"
-                     + (f"; {others}" if others else "") + ").")
+        if others:
+            lines.append(f"Beyond the paper: {chosen}, the best val action mF1 of the candidates ({val[chosen]:.3f}; {others}).")
+        else:
+            lines.append(f"Beyond the paper: {chosen} (val action mF1 {val[chosen]:.3f}; the paper's model {val[names[0]]:.3f}).")
     lines.append(f"Test split of {results['data']} ({results['test_images']} images), best checkpoint on val,")
     lines.append("beside two constant predictions: each label's training-set majority, and every label always:")
     lines.append(f"  {'metric':<20} " + " ".join(f"{n:>{width}}" for n in names) + f" {'majority':>9} {'all on':>7}")

@@ -13,7 +13,7 @@ SYNTH_ARGS ?=
 
 export NO_ALBUMENTATIONS_UPDATE := 1
 
-.PHONY: install demo test test-all ui bench bench-gpu ablations clean-demo
+.PHONY: install demo test test-all ui bench bench-gpu ablations paper clean-demo
 
 install: $(STAMP)
 
@@ -77,6 +77,15 @@ ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.jso
 	$(PY) -m oia_lightning.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
 	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) \
 	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) $(if $(JOBS),--jobs $(JOBS)) -- $(EXTRA)
+
+# From the downloaded data to the paper's tables (oia_lightning/pipeline.py), resumable:
+#   make paper DATA_ROOT=<BDD-OIA> BDD100K_ROOT=<BDD100K> [DETECTOR=FILE] [SEEDS="0 1 2"] [EPOCHS=N]
+#              [JOBS=N] [TABLES="3 4 5 6"] [QUICK=1]
+# DETECTOR skips the pre-training; QUICK=1 is an offline first look (random weights, 1 epoch, 1 seed).
+paper: $(STAMP)
+	$(PY) -m oia_lightning.pipeline --data $(DATA_ROOT) $(if $(BDD100K_ROOT),--bdd100k $(BDD100K_ROOT)) \
+	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(filter command line environment,$(origin SEEDS)),--seeds $(SEEDS)) \
+	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(JOBS),--jobs $(JOBS)) $(if $(QUICK),--quick)
 
 # The demo's scenes, its pre-trained detector and the detector outputs cached from them.
 clean-demo:

@@ -20,7 +20,9 @@ model:
   optimizer:
     class_path: torch.optim.SGD
     init_args:
-      lr: 0.02
+      # torchvision's recipe: 0.02 for 16 images a step (8 GPUs x 2), scaled linearly to the
+      # images of one step here: lr = 0.02 x batch_size x GPUs / 16 (batch 4 on one GPU: 0.005).
+      lr: 0.005
       momentum: 0.9
       weight_decay: 0.0001
   lr_scheduler:

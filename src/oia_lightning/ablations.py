@@ -133,6 +133,7 @@ class Suite:
     configs: Path = CONFIGS
     log_dir: Path = LOG_DIR
     use_cache: bool = True
+    offline: bool = False  # no backbone downloads weights: random initial weights instead
     _caches: dict[str, list[str]] = field(default_factory=dict, repr=False)
     _verified: set[str] = field(default_factory=set, repr=False)
     _detector_id: str | None = field(default=None, repr=False)
@@ -190,6 +191,8 @@ class Suite:
         args += ["--data.root", str(self.data)]
         if self.detector and self.uses_detector(ablation):
             args += ["--model.backbone.init_args.weights", self.detector]
+        elif self.offline and self._component(ablation, "backbone") in ("FasterRCNNBackbone", "ResNetBackbone"):
+            args += ["--model.backbone.init_args.weights", "null"]
         if self.epochs is not None:
             args += ["--trainer.max_epochs", str(self.epochs)]
         return args
@@ -495,6 +498,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--epochs", type=int, default=None, help=f"trainer.max_epochs (demo scale: {CONFIGS / DEMO_SCALE / DEMO_SCALE_RUN}'s)")
     parser.add_argument("--detector", default=None, help="detector weights file for every detector backbone")
     parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every run (no feature cache)")
+    parser.add_argument("--offline", action="store_true",
+                        help="random initial weights for every backbone that would download them (the ResNet baseline; "
+                        "detector rows without --detector)")
     parser.add_argument(
         "--threads", type=int, default=None,
         help=f"CPU threads per run (OMP_NUM_THREADS; demo scale default: {DEMO_THREADS}, else torch's)",
@@ -534,6 +540,7 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
         detector=args.detector or (str(DEMO_DETECTOR_FILE) if demo and DEMO_DETECTOR_FILE.is_file() else None),
         extra=list(args.extra),
         use_cache=not args.no_cache,
+        offline=args.offline,
     )
     missing = [a for a in ablations if not suite.config_path(a).is_file()]
     if missing:

@@ -454,6 +454,7 @@ _COMMAND_GROUPS = {
     "cache": "oia_lightning.cache",
     "report": "oia_lightning.report",
     "ablations": "oia_lightning.ablations",
+    "paper": "oia_lightning.pipeline",
 }
 
 
@@ -469,6 +470,7 @@ COMMANDS = (
     ("cache", "run the frozen detector once over the data and store its outputs"),
     ("ablations", "the paper's tables as MLflow runs, resumable (make ablations)"),
     ("report", "the tables from the runs of a suite, beside the paper's numbers, with figures"),
+    ("paper", "from the downloaded data to the paper's tables: detector, check, tables, report (make paper)"),
 )
 
 

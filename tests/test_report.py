@@ -42,6 +42,9 @@ def store(mlflow_store, tmp_path_factory):
     _run(exp, "top5", 2, {"val/action_mf1": 0.3}, status="KILLED", tags=synthetic)  # unfinished
     _run(exp, "local_only", 0, _metrics(0.30), tags=synthetic)  # seeds 1 and 2 missing
     _run(exp, "top10", 0, _metrics(0.99), suite="other", tags={"detector": "b.pt:2"})  # another suite: never mixed in
+    per_class = {"test/explanation_f1_s_traffic_light": 0.9, "test/explanation_f1_no_l_solid_line": 0.4, "test/action_f1_left": 0.5}
+    _run(exp, "top10_layout", 0, {**_metrics(0.45), **per_class}, tags=synthetic)
+    _run(exp, "top10_layout", 1, {**_metrics(0.46), **{k: v + 0.1 for k, v in per_class.items()}}, tags=synthetic)
     return exp
 
 
@@ -92,6 +95,17 @@ def test_report_states_protocol_data_and_tuned_thresholds(store):
     assert "Detector: `a.pt:1`." in md and "Mixed detectors" not in md
 
 
+def test_per_class_f1_are_means_over_the_finished_seeds(store):
+    rows = list(csv.DictReader(io.StringIO(report.per_class_csv(report.build_report(store, "known").tables))))
+    layout = next(r for r in rows if r["ablation"] == "top10_layout")
+    assert layout["n_seeds"] == "2"
+    assert float(layout["s_traffic_light mean"]) == pytest.approx(0.95) and float(layout["no_l_solid_line mean"]) == pytest.approx(0.45)
+    assert float(layout["left mean"]) == pytest.approx(0.55) and float(layout["left std"]) == pytest.approx(statistics.stdev([0.5, 0.6]))
+    assert layout["s_obstacle_person mean"] == "" and float(layout["stop mean"]) == pytest.approx(0.465)  # unlogged: no number, not 0
+    killed = next(r for r in rows if r["ablation"] == "top5")
+    assert killed["n_seeds"] == "2"  # the unfinished seed adds nothing
+
+
 def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cwd, capsys):
     out = in_tmp_cwd / "rep" / "tables.md"
     assert report.main(["--experiment", store, "--suite", "known", "--out", str(out)]) == 0
@@ -102,7 +116,8 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     summaries = [r for r in runs.search(store) if r.data.tags.get(runs.KIND_TAG) == "summary"]
     assert len(summaries) == 1 and summaries[0].data.tags["suite"] == "known"
     names = {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id)}
-    assert {"report.md", "report.csv"} <= names
+    assert {"report.md", "report.csv", "report-per-class.csv"} <= names
+    assert out.with_name("tables-per-class.csv").read_text().startswith("table,row,ablation,n_seeds,forward mean")
     figures = {f"figures/table{t.number}.png" for t in paper.TABLES}
     assert {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id, "figures")} == figures
     for n in (t.number for t in paper.TABLES):  # beside the Markdown too

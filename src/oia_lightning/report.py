@@ -11,9 +11,10 @@ under it the paper's published number and the difference (ours - paper). Runs th
 finished (no test metrics) and seeds missing from a config are flagged. A second set of tables
 shows the same runs with per-class thresholds tuned on val (``test_tuned/...``).
 
-The Markdown goes to stdout and to ``--out`` (with a ``.csv`` of the same numbers beside it, and
-one figure per table, ``<out>-table<N>.png``: every row's scores as bars beside the paper's); it
-is also logged as ``report.md`` / ``report.csv`` / ``figures/table<N>.png`` of one summary run per
+The Markdown goes to stdout and to ``--out`` (with a ``.csv`` of the same numbers beside it, each
+row's F1 of every action and explanation in ``<out>-per-class.csv``, and one figure per table,
+``<out>-table<N>.png``: every row's scores as bars beside the paper's); it is also logged as
+``report.md`` / ``report.csv`` / ``report-per-class.csv`` / ``figures/table<N>.png`` of one summary run per
 suite (tagged ``oia.kind = summary``), which is reused each time the report is made again.
 """
 
@@ -43,7 +44,7 @@ from oia_lightning.runs import (
     is_done,
     search,
 )
-from oia_lightning.labels import SINGLE_ACTION_RULE
+from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, SINGLE_ACTION_RULE
 
 METRIC_SETS = {
     "test": "threshold 0.5 for every label (the paper's protocol)",
@@ -79,6 +80,7 @@ class RowResult:
     seeds: list[str]  # finished seeds
     cells: dict[str, Cell]
     flags: list[str] = field(default_factory=list)
+    per_class: dict[str, Cell] = field(default_factory=dict)  # "<action or explanation key>" -> its F1 over seeds
 
 
 def _fmt(x: float | None, signed: bool = False) -> str:
@@ -122,7 +124,29 @@ def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: st
     for column, metric in paper.COLUMNS:
         values = [r.data.metrics[f"{prefix}/{metric}"] for r in finished.values() if f"{prefix}/{metric}" in r.data.metrics]
         cells[column] = Cell(values, row.paper.get(column))
-    return RowResult(row, sorted(finished, key=_seed_key), cells, flags)
+    per_class = {}
+    for group, keys in (("action", ACTION_KEYS), ("explanation", EXPLANATION_KEYS)):
+        for key in keys:
+            metric = f"{prefix}/{group}_f1_{key}"
+            per_class[key] = Cell([r.data.metrics[metric] for r in finished.values() if metric in r.data.metrics], None)
+    return RowResult(row, sorted(finished, key=_seed_key), cells, flags, per_class)
+
+
+def per_class_csv(tables: list[tuple[paper.Table, list[RowResult]]]) -> str:
+    """Each row's test F1 of every action and explanation, mean and std over its finished seeds."""
+    records = []
+    for table, results in tables:
+        for res in results:
+            rec = {"table": table.number, "row": res.row.label, "ablation": res.row.ablation, "n_seeds": len(res.seeds)}
+            for key, cell in res.per_class.items():
+                rec.update({f"{key} mean": cell.mean, f"{key} std": cell.std})
+            records.append(rec)
+    buf = io.StringIO()
+    if records:
+        writer = csv.DictWriter(buf, fieldnames=list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+    return buf.getvalue()
 
 
 def markdown_table(results: list[RowResult], with_paper: bool = True) -> str:
@@ -275,6 +299,7 @@ def log_report(experiment: str, suite: str, report: Report) -> str:
     run_id = summary_run(experiment, suite)
     c.log_text(run_id, report.markdown, "report.md")
     c.log_text(run_id, report.csv, "report.csv")
+    c.log_text(run_id, per_class_csv(report.tables), "report-per-class.csv")
     with tempfile.TemporaryDirectory(prefix="oia-report-") as folder:
         write_figures(report, Path(folder))
         c.log_artifacts(run_id, folder, "figures")
@@ -310,9 +335,12 @@ def main(argv: list[str] | None = None) -> int:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(report.markdown)
         out.with_suffix(".csv").write_text(report.csv)
+        per_class = out.with_name(f"{out.stem}-per-class.csv")
+        per_class.write_text(per_class_csv(report.tables))
         figures = write_figures(report, out.parent, f"{out.stem}-")
         names = ", ".join(f.name for f in figures)
-        print(f"Written {out}, {out.with_suffix('.csv')} and one figure per table beside them ({names})", file=sys.stderr)
+        print(f"Written {out}, {out.with_suffix('.csv')}, {per_class.name} (each label's F1) and one figure per table "
+              f"beside them ({names})", file=sys.stderr)
     if not args.no_log:
         run_id = log_report(args.experiment, suite, report)
         print(f"Logged as report.md of run {run_id} (suite {suite!r}, experiment {args.experiment!r})", file=sys.stderr)

@@ -56,7 +56,7 @@ def _check_record(rec, labelled: bool):
     h, w = rec["image_size"]
     assert rec["objects"], "the tiny detector always keeps some objects"
     ranks = sorted(o["rank"] for o in rec["objects"] if o["selected"])
-    assert ranks == list(range(1, len(ranks) + 1)) and 0 < len(ranks) <= 5  # demo: k = 5
+    assert ranks == list(range(1, len(ranks) + 1)) and 0 < len(ranks) <= 10  # demo: k = 10 (top10 at demo scale)
     for obj in rec["objects"]:
         assert set(obj) == OBJECT_KEYS
         x1, y1, x2, y2 = obj["box"]

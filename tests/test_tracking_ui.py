@@ -86,7 +86,7 @@ def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_stor
     tags = run.data.tags
     assert tags["mlflow.source.name"] == "oia fit" and tags["mlflow.source.type"] == "LOCAL"
     assert len(tags.get("mlflow.source.git.commit", "")) == 40  # the code's checkout, from any folder
-    assert run.data.params["row.k"] == "5" and run.data.params["row.selector"] == "TopK"  # demo.yaml: top-5
+    assert run.data.params["row.k"] == "10" and run.data.params["row.selector"] == "TopK"  # demo.yaml: top10 at demo scale
 
     (dataset,) = run.inputs.dataset_inputs
     assert dataset.dataset.name == tiny_root.name

@@ -55,3 +55,50 @@ def test_readme_shows_the_measured_cost_of_the_scene_branch():
                   f"{r['scene_branch_epoch_vs_frozen']:.1f}x", f"{r['scene_frozen_peak_rss_mb']:.0f} MB",
                   f"{r['scene_branch_peak_rss_mb']:.0f} MB"):
         assert value in section, value
+
+
+SUITE = REPO / "docs" / "results" / "suite.csv"
+SUITE_PER_CLASS = REPO / "docs" / "results" / "suite-per-class.csv"
+
+
+def _cell(mean: str, std: str = "") -> str:
+    if mean == "":
+        return "–"
+    return f"{float(mean):.3f}" + (f" ± {float(std):.3f}" if std else "")
+
+
+def test_the_suite_findings_are_the_recorded_report():
+    """docs/tables.md's findings table is the recorded suite's report (docs/results/suite*.csv,
+    which `oia report --out docs/results/suite.md` writes), row by row, to the digit."""
+    import csv
+    import re
+
+    rows = {r["ablation"]: r for r in csv.DictReader(SUITE.open()) if r["metrics"] == "test"}
+    per_class = {r["ablation"]: r for r in csv.DictReader(SUITE_PER_CLASS.open())}
+    docs = (REPO / "docs" / "tables.md").read_text().split("**What it found on the synthetic scenes.**")[1]
+    shown = {}
+    for line in docs.splitlines():
+        m = re.match(r"\| .* \(`([^`]+)`\) \| (.+) \|$", line)
+        if m and m.group(1) not in shown:
+            shown[m.group(1)] = [c.strip() for c in m.group(2).split("|")]
+    assert set(shown) == set(rows), "every row of the report, and only those"
+    for ablation, cells in shown.items():
+        r, p = rows[ablation], per_class[ablation]
+        expected = [r["n_seeds"], _cell(r["act mF1 mean"], r["act mF1 std"]), _cell(r["L mean"]), _cell(r["R mean"]),
+                    _cell(r["expl mF1 mean"], r["expl mF1 std"]),
+                    f"{_cell(p['no_l_solid_line mean'])} / {_cell(p['no_r_solid_line mean'])}", _cell(p["s_traffic_light mean"])]
+        assert [c.replace("**", "") for c in cells] == expected, ablation
+
+
+def test_the_readme_quotes_the_recorded_suite():
+    import csv
+
+    rows = {r["ablation"]: r for r in csv.DictReader(SUITE.open()) if r["metrics"] == "test"}
+    readme = " ".join((REPO / "README.md").read_text().split())
+    best, resnet = rows["top10_layout_branch"], rows["baseline_resnet101"]
+    assert f"(`top10_layout_branch`), scores {float(best['act mF1 mean']):.3f} test action mF1 (one seed)" in readme
+    assert best["n_seeds"] == "1" and resnet["n_seeds"] == "2"
+    assert f"({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])}, two seeds)" in readme
+    paper_rows = ("lambda_0", "lambda_0.01", "lambda_0.1", "top10", "local_only", "global_only", "random10", "top5", "local_selector")
+    means = [float(rows[a]["act mF1 mean"]) for a in paper_rows]
+    assert f"({min(means):.3f}-{max(means):.3f})" in readme

@@ -57,7 +57,7 @@ class Plan:
 
     def detector_args(self) -> list[str]:
         args = ["--config", self.detector_config, "--data.root", str(self.bdd100k), "--experiment", self.detector_experiment]
-        if self.quick:  # --epochs is the OIA runs': the detector keeps the paper's schedule but here
+        if self.quick:  # offline, one epoch (--epochs is the OIA runs'; otherwise the paper's schedule)
             args += ["--model.weights_backbone", "null", "--trainer.max_epochs", "1"]
         return args
 

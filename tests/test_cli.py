@@ -43,7 +43,7 @@ def _history(run_id: str, key: str) -> list[tuple[int, float]]:
 def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "resume.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: resume-test\n")
-    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR, "--trainer.log_every_n_steps", "1"]
     interrupted = base + ["--trainer.max_epochs", "3", "--trainer.callbacks+=cli_helpers.InterruptAt",
                           "--trainer.callbacks.epoch", "1", "--trainer.callbacks.batch", "2"]
     with pytest.raises(SystemExit):
@@ -63,6 +63,10 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     for key in ("val/action_mf1", "train/loss", "val/explanation_f1_all"):
         steps = [s for s, _ in _history(run_id, key)]
         assert steps == [5, 11, 17, 23], (key, steps)  # one point per epoch, none lost or repeated
+    # The step's loss at every log_every_n_steps (here 1): every step of the 4 epochs has a point;
+    # the interrupted epoch's steps before the resume point are the only ones logged twice.
+    steps = [s for s, _ in _history(run_id, "train/loss_step")]
+    assert sorted(steps) == sorted([*range(24), 6, 7]), steps  # epoch 1's batches 0-1 ran twice
     # The learning rate too, once an epoch at the losses' steps (demo.yaml: Adam at 0.001).
     assert [k for k in tracking.client().get_run(run_id).data.metrics if k.startswith("lr/")] == ["lr/Adam"]
     assert [(s, round(v, 6)) for s, v in _history(run_id, "lr/Adam")] == [(5, 0.001), (11, 0.001), (17, 0.001), (23, 0.001)]

@@ -219,7 +219,8 @@ def test_fit_tracks_map_resumes_and_exports(tiny_root, mlflow_store, in_tmp_cwd)
     config = in_tmp_cwd / "det.yaml"
     config.write_text(f"base: {CONFIGS / 'detector' / 'demo.yaml'}\nexperiment: detector-test\n")
     base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_RUN,
-            "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "2", "--trainer.check_val_every_n_epoch", "1"]
+            "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "2", "--trainer.check_val_every_n_epoch", "1",
+            "--trainer.log_every_n_steps", "1"]
     cli, written = fit([*base, "--trainer.max_epochs", "1"])
     run_id = cli.trainer.logger.run_id
     ckpt_dir = tracking.checkpoint_dir(run_id)
@@ -227,6 +228,7 @@ def test_fit_tracks_map_resumes_and_exports(tiny_root, mlflow_store, in_tmp_cwd)
     metrics = tracking.client().get_run(run_id).data.metrics
     assert {"val/map", "val/map_50", "train/loss"} <= set(metrics)
     assert 0.0 <= metrics["val/map_50"] <= 1.0
+    assert [m.step for m in tracking.client().get_metric_history(run_id, "train/loss_step")] == [0, 1]  # every step
 
     # Resume into the same run, then test its best checkpoint there.
     cli, _ = fit([*base, "--trainer.max_epochs", "2", "--ckpt_path", "last"])

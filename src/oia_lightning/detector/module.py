@@ -269,9 +269,10 @@ class DetectorModule(LightningModule):
                 f"(epoch {self.current_epoch}, batch {batch_idx}); the run stops, earlier checkpoints are kept."
             )
         bs = len(batch["image"])
-        # Epoch-level points only, as in OIAModule: resuming never duplicates or loses a point.
+        # As in OIAModule: the epoch's losses once an epoch, the step's loss every log_every_n_steps.
         self.log_dict({f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs)
         self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=bs)
+        self.log("train/loss_step", loss, on_step=True, on_epoch=False, batch_size=bs)
         self.log("loss", loss, prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
         return loss
 

@@ -335,9 +335,10 @@ class OIAModule(LightningModule):
         if (batch_idx + 1) % NON_FINITE_CHECK_EVERY == 0 or batch_idx + 1 == self.trainer.num_training_batches:
             self._raise_if_non_finite()
         bs = len(batch["file_name"])
-        # Epoch-level points only: an interrupted epoch then leaves no partial points behind,
-        # so resuming never duplicates or loses a logged value.
+        # The epoch's losses as one point each (an interrupted epoch leaves none behind, so a
+        # resumed run repeats no point), and the step's loss every ``log_every_n_steps``.
         self.log_dict({f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
+        self.log("train/loss_step", losses["loss"], on_step=True, on_epoch=False, batch_size=bs)
         self.log("loss", losses["loss"], prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
         return losses["loss"]
 

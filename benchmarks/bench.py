@@ -414,6 +414,44 @@ def bench_trainable(work: Path, rounds: int, steps: int, batch: int = 128) -> di
     }
 
 
+def bench_fused_optimizer(work: Path, rounds: int, steps: int, batch: int = 16) -> dict:
+    """A training step of the demo's model (``configs/demo.yaml``: Adam, ``fused: true``) on
+    in-memory cached batches of ``batch`` (the demo's batch size), with the config's optimizer
+    against the same one unfused (torch's default on CPU, one tensor at a time), alternating
+    round by round; and the optimizer step alone over the demo detector's parameters (AdamW)."""
+    import torch
+
+    from oia_lightning.detector.module import build_detector
+
+    model, batches = _demo_batches(work, batch, steps + 1)
+    model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizers = {"fused": model.configure_optimizers()["optimizer"]}
+    assert optimizers["fused"].defaults.get("fused"), "configs/top10.yaml no longer asks for the fused optimizer"
+    optimizers["default"] = torch.optim.Adam(params, **{**optimizers["fused"].defaults, "fused": None})
+    detector = [p for p in build_detector("fasterrcnn_mobilenet_v3_large_320_fpn").parameters() if p.requires_grad]
+    for p in detector:
+        p.grad = torch.zeros_like(p)
+    alone = {"fused": torch.optim.AdamW(detector, lr=1e-4, fused=True), "default": torch.optim.AdamW(detector, lr=1e-4)}
+    step: dict[str, list[float]] = {m: [] for m in optimizers}
+    detector_step: dict[str, list[float]] = {m: [] for m in optimizers}
+    for _ in range(rounds):
+        for name in optimizers:
+            step[name].append(statistics.median(_step_times(model, optimizers[name], batches)[1:]))  # the first warms up
+            times = []
+            for _ in range(steps):
+                start = time.perf_counter()
+                alone[name].step()
+                times.append(time.perf_counter() - start)
+            detector_step[name].append(statistics.median(times[1:]))
+    median = {m: statistics.median(v) for m, v in step.items()}
+    detector_median = {m: statistics.median(v) for m, v in detector_step.items()}
+    return {"batch": batch, "round_step_seconds": step, "step_seconds": median, "speedup": median["default"] / median["fused"],
+            "detector_optimizer_step_seconds": detector_median,
+            "detector_optimizer_speedup": detector_median["default"] / detector_median["fused"],
+            "trainable_parameters": sum(p.numel() for p in params), "detector_parameters": sum(p.numel() for p in detector)}
+
+
 BRANCH = ["--config", str(CONFIGS / "demo_branch.yaml"), "--model.backbone.init_args.weights", "null", "--trainer.accelerator", "cpu"]
 
 
@@ -593,6 +631,7 @@ def run_one(name: str, work: Path, quick: bool, steps: int | None = None) -> dic
         "train_cached": lambda: bench_train_side_by_side(work, rounds, 3 if quick else 4, 1),
         "detector_train": lambda: bench_detector_train(work, 2 if quick else 3, 3 if quick else 5),
         "trainable": lambda: bench_trainable(work, 2 if quick else 3, 3 if quick else 6, 32 if quick else 128),
+        "fused_optimizer": lambda: bench_fused_optimizer(work, 2 if quick else 3, 4 if quick else 12),
         "two_at_once": lambda: bench_two_at_once(work, 8 if quick else 40),
         "fit_rate": lambda: {"images_per_s": _fit_rate(work, steps or (8 if quick else 40))},
         "predict": lambda: bench_predict(work, 1),
@@ -659,6 +698,10 @@ def table(r: dict) -> str:
          f"{r['train_batched_vs_per_image']:.2f} x per-image" if r.get("train_batched_vs_per_image") else ""),
         ("trainable part, per-image path's Python overhead, ms per image", f("train_per_image_overhead_ms_per_image", 3), ""),
         ("two demo trainings at once, each one's images/s over one alone (min)", f("train_two_at_once_ratio", 2), ""),
+        ("demo training step, batch 16, fused Adam (configs/top10.yaml), s",
+         f"{r['fused_step_s']['fused']:.3f}" if r.get("fused_step_s") else "-",
+         f"{r['fused_speedup']:.2f} x unfused; detector's AdamW step alone {r['fused_detector_optimizer_speedup']:.2f} x"
+         if r.get("fused_speedup") else ""),
         ("train: RSS growth over epochs 2-3 from the cache, MB", f("cached_rss_growth_mb", 0), ""),
         (f"train: in memory, {fast} + channels_last, images/s", f("train_in_memory_fast_channels_last_images_per_s", 3),
          f"{r['in_memory_fast_speedup']:.2f} x float32"),
@@ -713,7 +756,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     load_start = os.getloadavg()
     prepare(work, args.quick)
-    order = ["data", "cache", "train_inline", "train_cached", "trainable", "two_at_once", "detector_train", "predict",
+    order = ["data", "cache", "train_inline", "train_cached", "trainable", "fused_optimizer", "two_at_once", "detector_train", "predict",
              "scene_frozen", "scene_branch", "suite"]
     results: dict[str, dict] = {}
     for name in order:
@@ -752,6 +795,9 @@ def main(argv: list[str] | None = None) -> int:
         train_batched_vs_per_image=get("trainable", "speedup"),
         train_per_image_overhead_ms_per_image=get("trainable", "per_image_overhead_ms_per_image"),
         train_two_at_once_ratio=get("two_at_once", "two_at_once_ratio"),
+        fused_step_s=get("fused_optimizer", "step_seconds"),
+        fused_speedup=get("fused_optimizer", "speedup"),
+        fused_detector_optimizer_speedup=get("fused_optimizer", "detector_optimizer_speedup"),
         detector_train_step_s=get("detector_train", "median_step_seconds"),
         detector_train_speedup=get("detector_train", "speedup"),
         predict_latency_ms_p50=get("predict", "latency_ms_p50"),

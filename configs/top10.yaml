@@ -46,6 +46,7 @@ model:
     init_args:
       lr: 0.001
       weight_decay: 0.0001
+      fused: true   # the same update in one kernel over all parameters (docs/speed.md)
   lr_scheduler:
     class_path: torch.optim.lr_scheduler.StepLR
     init_args:

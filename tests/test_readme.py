@@ -102,3 +102,21 @@ def test_the_readme_quotes_the_recorded_suite():
     paper_rows = ("lambda_0", "lambda_0.01", "lambda_0.1", "top10", "local_only", "global_only", "random10", "top5", "local_selector")
     means = [float(rows[a]["act mF1 mean"]) for a in paper_rows]
     assert f"({min(means):.3f}-{max(means):.3f})" in readme
+
+
+BENCH_FUSED = REPO / "benchmarks" / "results" / "fused_optimizer.json"
+
+
+def test_speed_page_quotes_the_fused_optimizer_benchmark():
+    r = json.loads(BENCH_FUSED.read_text())
+    d = r["details"]["fused_optimizer"]
+    section = (REPO / "docs" / "speed.md").read_text().split("**The fused optimizer.**")[1].split("## On a GPU")[0]
+    section = " ".join(section.split())
+    assert r["machine"]["cpu"] in section
+    for value in (f"{1000 * d['detector_optimizer_step_seconds']['fused']:.0f} ms fused",
+                  f"{1000 * d['detector_optimizer_step_seconds']['default']:.0f} ms", f"({d['detector_optimizer_speedup']:.1f}x)",
+                  f"{d['step_seconds']['fused']:.3f} s against {d['step_seconds']['default']:.3f} s ({d['speedup']:.2f}x)"):
+        assert value in section, value
+    # What the page says the configs do, they do.
+    for config in ("top10.yaml", "detector/demo.yaml"):
+        assert "fused: true" in (REPO / "configs" / config).read_text(), config

@@ -17,10 +17,12 @@ model:
   min_size: null   # no resize: trained at the scenes' native 224x384, as the OIA backbone sees them
   max_size: null
   anchor_sizes: [8, 16, 32, 64, 128]   # the scenes' objects are 8-100 px (the architecture's: 32-512)
-  model_kwargs:    # training-time sampling only (the exported weights are the architecture's own)
+  model_kwargs:    # sampling only (the exported weights are the architecture's own)
     box_batch_size_per_image: 16   # box samples per frame: the scenes hold about 5 objects
     rpn_pre_nms_top_n_train: 600
     rpn_post_nms_top_n_train: 300
+    rpn_pre_nms_top_n_test: 300    # val: 100 proposals a frame (the OIA model keeps 50), not 1000:
+    rpn_post_nms_top_n_test: 100   # the same val mAP, a val pass 30% shorter (docs/detector.md)
   optimizer:            # from scratch, AdamW gets further than SGD in a few hundred steps
     class_path: torch.optim.AdamW
     init_args:

@@ -6,7 +6,8 @@
 base: bdd100k.yaml
 experiment: oia-detector-demo
 trainer:
-  max_epochs: 2   # the demo's models scored as well on val as after 3 (README), a third less time
+  max_epochs: 2   # the demo's models scored as well on val as after 3 (docs/demo.md), a third less time
+  limit_train_batches: 75   # of 100: 150 steps, each epoch a fresh draw of 600 of the 800 scenes (docs/demo.md)
   check_val_every_n_epoch: 2   # = max_epochs: validated once, at the end (a pass costs a fifth of an epoch)
   accelerator: cpu
   precision: auto   # bf16-mixed where the CPU runs bf16 natively, else 32-true (oia_lightning/precision.py)

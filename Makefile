@@ -1,9 +1,11 @@
-# Every target installs into .venv first (once, and again when pyproject.toml changes).
+# Every target installs into .venv first (once, and again when pyproject.toml changes): the
+# package and what it runs on; `make test` and `make install` add the test tools (extra `dev`).
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 OIA := $(VENV)/bin/oia
 STAMP := $(VENV)/.installed-stamp
+DEV_STAMP := $(VENV)/.installed-dev-stamp
 
 # The built-in synthetic scenes used by the demo (regenerated only if absent): the generator's
 # defaults (800/200/300 scenes of 224x384, seed 0), as `oia ablations` makes them; SYNTH_ARGS adds
@@ -15,13 +17,17 @@ export NO_ALBUMENTATIONS_UPDATE := 1
 
 .PHONY: install demo test test-all ui bench bench-gpu ablations paper clean-demo
 
-install: $(STAMP)
+install: $(DEV_STAMP)
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e .
 	touch $(STAMP)
+
+$(DEV_STAMP): $(STAMP)
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $(DEV_STAMP)
 
 $(DEMO_DATA)/train_25k_images_actions.json: | $(STAMP)
 	$(OIA) data synth --out $(DEMO_DATA) $(SYNTH_ARGS)
@@ -33,10 +39,10 @@ DEMO_DETECTOR ?= data/detector/demo.pt
 demo: $(STAMP) $(DEMO_DATA)/train_25k_images_actions.json
 	$(PY) -m oia_lightning.demo --data $(DEMO_DATA) --detector $(DEMO_DETECTOR)
 
-test: $(STAMP)
+test: $(DEV_STAMP)
 	$(PY) -m pytest -q
 
-test-all: $(STAMP)
+test-all: $(DEV_STAMP)
 	$(PY) -m pytest -q -m ''
 
 # Where the time goes at 720x1280 (data, cache, training, predict, the suite's detector passes):

@@ -120,3 +120,20 @@ def test_speed_page_quotes_the_fused_optimizer_benchmark():
     # What the page says the configs do, they do.
     for config in ("top10.yaml", "detector/demo.yaml"):
         assert "fused: true" in (REPO / "configs" / config).read_text(), config
+
+
+def test_the_computed_gpu_times_follow_from_the_configs():
+    """README's and docs/speed.md's GPU times are computed (no GPU has run them): the formula
+    on the shipped detector config's epochs and the data sets' sizes gives the figures quoted."""
+    import yaml
+
+    epochs = yaml.safe_load((REPO / "configs" / "detector" / "bdd100k.yaml").read_text())["trainer"]["max_epochs"]
+    train_s_per_image, infer_s_per_image = 0.210 / 2, 0.038  # Detectron2's R50-FPN 1x, per V100
+    pretrain_h = 70_000 * epochs * train_s_per_image / 3600
+    val_h = 10_000 * epochs * infer_s_per_image / 3600
+    cache_min = (16_082 + 2_270 + 4_572) * infer_s_per_image / 60  # BDD-OIA's splits (BDD-OIA-FACTS)
+    speed = " ".join((REPO / "docs" / "speed.md").read_text().split())
+    readme = " ".join((REPO / "README.md").read_text().split())
+    assert f"| {pretrain_h:.1f} h |" in speed and f"| {val_h:.1f} h |" in speed and f"| {cache_min:.1f} min |" in speed
+    assert f"x {epochs} epochs" in speed
+    assert f"about {pretrain_h:.1f} h on one V100 and the feature cache {cache_min:.1f} min" in readme

@@ -137,3 +137,21 @@ def test_the_computed_gpu_times_follow_from_the_configs():
     assert f"| {pretrain_h:.1f} h |" in speed and f"| {val_h:.1f} h |" in speed and f"| {cache_min:.1f} min |" in speed
     assert f"x {epochs} epochs" in speed
     assert f"about {pretrain_h:.1f} h on one V100 and the feature cache {cache_min:.1f} min" in readme
+
+
+def test_readme_names_every_experiment_the_commands_log_to():
+    import yaml
+
+    from oia_lightning import pipeline, runs
+
+    readme = " ".join((REPO / "README.md").read_text().split())
+    names = {yaml.safe_load((REPO / "configs" / c).read_text())["experiment"]
+             for c in ("top10.yaml", "demo.yaml", "demo_beyond.yaml", "detector/demo.yaml", "detector/bdd100k.yaml")}
+    names.add(runs.DEFAULT_EXPERIMENT)
+    for quick in (False, True):
+        plan = pipeline.make_plan(pipeline.build_parser().parse_args(["--data", "d", "--bdd100k", "b"] + (["--quick"] if quick else [])))
+        names |= {plan.detector_experiment.removesuffix("-quick"), plan.experiment.removesuffix("-quick")}
+        if quick:
+            assert plan.experiment.endswith("-quick") and "`-quick` with `QUICK=1`" in readme
+    for name in sorted(names):
+        assert f"`{name}`" in readme, name

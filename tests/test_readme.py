@@ -95,10 +95,12 @@ def test_the_readme_quotes_the_recorded_suite():
 
     rows = {r["ablation"]: r for r in csv.DictReader(SUITE.open()) if r["metrics"] == "test"}
     readme = " ".join((REPO / "README.md").read_text().split())
-    best, resnet = rows["top10_layout_branch"], rows["baseline_resnet101"]
-    assert f"(`top10_layout_branch`), scores {float(best['act mF1 mean']):.3f} test action mF1 (one seed)" in readme
-    assert best["n_seeds"] == "1" and resnet["n_seeds"] == "2"
-    assert f"({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])}, two seeds)" in readme
+    objects = [a for a in rows if a not in ("baseline_resnet101", "lambda_inf", "single_action") and "oracle" not in a]
+    assert max(objects, key=lambda a: float(rows[a]["act mF1 mean"])) == "top10_layout"  # the README's best object row
+    best, resnet = rows["top10_layout"], rows["baseline_resnet101"]
+    assert best["n_seeds"] == resnet["n_seeds"] == "2" and "two seeds" in readme
+    assert f"(`top10_layout`), scores {_cell(best['act mF1 mean'], best['act mF1 std'])} test action mF1" in readme
+    assert f"ResNet baseline ({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})" in readme
     paper_rows = ("lambda_0", "lambda_0.01", "lambda_0.1", "top10", "local_only", "global_only", "random10", "top5", "local_selector")
     means = [float(rows[a]["act mF1 mean"]) for a in paper_rows]
     assert f"({min(means):.3f}-{max(means):.3f})" in readme

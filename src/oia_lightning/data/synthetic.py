@@ -13,6 +13,7 @@ What :func:`generate` writes (the released layout, docs/BDD-OIA-FACTS.md section
     <out>/{train,val,test}_25k_images_reasons.json    [{"file_name", "reason"}], another order
     <out>/labels/det_20/det_{train,val,test}.json     BDD100K detection boxes (section 7)
     <out>/labels/lane/polygons/lane_{train,val,test}.json   BDD100K lane markings
+    <out>/labels/causes/causes_{train,val,test}.json   what makes each explanation true
     <out>/README.md
 
 The detection boxes are at ``detection_labels_path(out, split)``: a list of frames
@@ -34,6 +35,10 @@ dashed: two labels, its near and its far edge). A dashed line is one curve over 
 gaps included, as BDD100K draws them. Ego-lane arrows are not lane markings and get none. Vertices
 are the markings' centre lines, projected as painted and clipped to the image; a marking out of
 frame gets no label, one hidden by a vehicle or the bonnet keeps its label.
+
+The causes are at ``causes.causes_path(out, split)`` (:mod:`oia_lightning.data.causes`): for every
+explanation that is on, the boxes and lane markings that make it true by the rules below
+(:func:`reasons_for`), or ``null`` when it has no single cause. BDD-OIA has no such file.
 
 Geometry is in metres and normalised image units, so one scene renders alike at any size:
 a pinhole camera 1.4 m above a flat road, focal length ``FOCAL`` image widths, horizon at
@@ -99,6 +104,7 @@ import numpy as np
 from tqdm import tqdm
 
 from oia_lightning.data.bdd_oia import ACTIONS_FILE, REASONS_FILE, SPLITS
+from oia_lightning.data.causes import cause_entries, causes_path
 from oia_lightning.data.lanes import LANE_CATEGORIES, lane_labels_path
 from oia_lightning.labels import DETECTION_CLASSES, EXPLANATION_KEYS, NUM_ACTIONS
 
@@ -301,56 +307,87 @@ def check_scene(scene: Scene) -> None:
             raise ValueError(f"unknown lane line {line!r}, expected one of {LINE_KINDS}")
 
 
-def labels_for(scene: Scene) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """The scene's labels by the rules in the module docstring.
-
-    Returns ``(actions, explanations)``: 4 ints in ``labels.ACTIONS`` order and 21 in
-    ``labels.EXPLANATIONS`` order.
+def _decide(scene: Scene) -> tuple[tuple[int, ...], dict[str, tuple[str, ...]]]:
+    """The explanations that hold for ``scene`` (the rules in the module docstring), each with what
+    makes it hold: the sources of the drawn things (``"agent:<i>"``, ``"light:<i>"``, ``"sign:<i>"``,
+    indices into the scene, as :class:`Box` names them) or the lane line (``"line:left"``,
+    ``"line:right"``: the marking between the ego lane and that side's lane). An empty tuple: the
+    explanation has no single cause (an absence, as "the road is clear" or "no lane on the left",
+    or the painted turn arrow, which has no label). Keys in ``EXPLANATION_KEYS`` order. Returns
+    the actions too (4 ints in ``labels.ACTIONS`` order), which the same rules decide.
     """
     check_scene(scene)
-    reasons: set[str] = set()
-    ahead = sorted((a for a in scene.agents if a.region == EGO), key=lambda a: a.z)
-    facing = [light for light in scene.lights if light.facing]
+    reasons: dict[str, tuple[str, ...]] = {}
+    ahead = sorted(((i, a) for i, a in enumerate(scene.agents) if a.region == EGO), key=lambda t: t[1].z)
+    facing = [(i, light) for i, light in enumerate(scene.lights) if light.facing]
 
-    for agent in ahead:
+    def add(key: str, sources: list[str]) -> None:
+        reasons[key] = tuple(dict.fromkeys(reasons.get(key, ()) + tuple(sources)))
+
+    for i, agent in ahead:
         if agent.z <= NEAR:
-            reasons.add(_STOP_KEY[agent.kind])
-    if any(light.state == "red" for light in facing):
-        reasons.add("s_traffic_light")
-    if any(sign.kind == "stop" and sign.z <= STOP_SIGN_NEAR for sign in scene.signs):
-        reasons.add("s_traffic_sign")
+            add(_STOP_KEY[agent.kind], [f"agent:{i}"])
+    red = [f"light:{i}" for i, light in facing if light.state == "red"]
+    if red:
+        add("s_traffic_light", red)
+    stop_signs = [f"sign:{i}" for i, sign in enumerate(scene.signs) if sign.kind == "stop" and sign.z <= STOP_SIGN_NEAR]
+    if stop_signs:
+        add("s_traffic_sign", stop_signs)
     stop = bool(reasons)
     forward = not stop
     if forward:
         if not ahead:
-            reasons.add("f_road_clear")
-        if any(a.kind in VEHICLES + RIDERS for a in ahead):
-            reasons.add("f_follow_traffic")
-        if any(light.state == "green" for light in facing):
-            reasons.add("f_traffic_light_green")
+            add("f_road_clear", [])
+        traffic = [f"agent:{i}" for i, a in ahead if a.kind in VEHICLES + RIDERS]
+        if traffic:
+            add("f_follow_traffic", traffic)
+        green = [f"light:{i}" for i, light in facing if light.state == "green"]
+        if green:
+            add("f_traffic_light_green", green)
 
     front = ahead[0] if ahead else None
     possible = {}
     for side, lane in (("left", scene.road.left), ("right", scene.road.right)):
         s = side[0]
-        blocked = lane is not None and any(a.region == side and a.z <= NEAR for a in scene.agents)
+        blockers = [f"agent:{i}" for i, a in enumerate(scene.agents) if a.region == side and a.z <= NEAR]
+        blocked = lane is not None and bool(blockers)
         on_turn_lane = scene.road.arrow == side
-        light_allows = any(light.state == "green" and light.arrow == side for light in facing)
-        front_turning = front is not None and front.kind == "car" and front.turning == side
-        turn_ahead = on_turn_lane or light_allows or front_turning
+        allowing = [f"light:{i}" for i, light in facing if light.state == "green" and light.arrow == side]
+        front_turning = front is not None and front[1].kind == "car" and front[1].turning == side
+        turn_ahead = on_turn_lane or bool(allowing) or front_turning
         possible[side] = not blocked and (turn_ahead or (lane is not None and lane.line == "dashed"))
         if possible[side]:
-            for key, holds in (("on_turn_lane", on_turn_lane), ("front_car_turning", front_turning),
-                               ("traffic_light_allows", light_allows)):
-                if holds:
-                    reasons.add(f"{s}_{key}")
+            if on_turn_lane:
+                add(f"{s}_on_turn_lane", [])
+            if front_turning:
+                add(f"{s}_front_car_turning", [f"agent:{front[0]}"])
+            if allowing:
+                add(f"{s}_traffic_light_allows", allowing)
         else:
             if blocked:
-                reasons.add(f"no_{s}_obstacle")
+                add(f"no_{s}_obstacle", blockers)
             if not turn_ahead:
-                reasons.add(f"no_{s}_lane" if lane is None else f"no_{s}_solid_line")
-
+                if lane is None:
+                    add(f"no_{s}_lane", [])
+                else:
+                    add(f"no_{s}_solid_line", [f"line:{side}"])
     actions = (int(forward), int(stop), int(possible["left"]), int(possible["right"]))
+    return actions, {key: reasons[key] for key in EXPLANATION_KEYS if key in reasons}
+
+
+def reasons_for(scene: Scene) -> dict[str, tuple[str, ...]]:
+    """The explanations that hold for ``scene``, each with the sources that make it hold (see
+    :func:`_decide`; an empty tuple: no single cause)."""
+    return _decide(scene)[1]
+
+
+def labels_for(scene: Scene) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """The scene's labels by the rules in the module docstring (decided by :func:`_decide`).
+
+    Returns ``(actions, explanations)``: 4 ints in ``labels.ACTIONS`` order and 21 in
+    ``labels.EXPLANATIONS`` order.
+    """
+    actions, reasons = _decide(scene)
     explanations = tuple(int(key in reasons) for key in EXPLANATION_KEYS)
     return actions, explanations
 
@@ -1321,7 +1358,8 @@ def _clip_segment(a: tuple[float, float], b: tuple[float, float], width: int, he
     return (u0 + t0 * du, v0 + t0 * dv), (u0 + t1 * du, v0 + t1 * dv)
 
 
-def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: int = 0) -> list[dict]:
+def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: int = 0,
+                  sources: list[str] | None = None) -> list[dict]:
     """The BDD100K lane labels of what :func:`render` paints on the road of ``scene`` at this size.
 
     One label per marking (see the module docstring), in painting order, with ids ``first_id``,
@@ -1330,7 +1368,10 @@ def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: i
     A straight line on the road is a straight segment in the image, so each curve is the centre line
     of its marking, from its near end (or the bottom of the frame) to its far end (or left to right
     for the markings across the road), clipped to the image and rounded to 3 decimals. Depths
-    nearer than where the painter starts the lines (1 m) are never projected.
+    nearer than where the painter starts the lines (1 m) are never projected. ``sources``, when
+    given, gets what each label marks, in the same order: ``"edge:left"`` / ``"edge:right"``,
+    ``"line:left"`` / ``"line:right"`` (between the ego lane and that side's lane), ``"stop"``,
+    ``"crosswalk:near"`` / ``"crosswalk:far"``.
     """
     check_scene(scene)
     p = _Painter(scene, height, width)  # the projection the drawing uses
@@ -1339,7 +1380,7 @@ def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: i
     left_edge, right_edge = road_edges(road)
     labels: list[dict] = []
 
-    def add(category: str, style: str, direction: str, a: tuple[float, float], b: tuple[float, float]) -> None:
+    def add(category: str, style: str, direction: str, a: tuple[float, float], b: tuple[float, float], source: str) -> None:
         """A marking from ground point ``a`` to ``b`` ((X, Z), metres, Z >= _LINE_NEAR)."""
         seg = _clip_segment(p.uv((a[0], 0.0, a[1])), p.uv((b[0], 0.0, b[1])), width, height)
         if seg is None:
@@ -1354,35 +1395,37 @@ def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: i
             "attributes": {"laneDirection": direction, "laneStyle": style, "laneTypes": category},
             "poly2d": [{"vertices": vertices, "types": "L" * len(vertices), "closed": False}],
         })
+        if sources is not None:
+            sources.append(source)
 
-    def along(x: float, category: str, style: str) -> None:
-        add(category, style, "parallel", (x, _LINE_NEAR), (x, _LINE_FAR))
+    def along(x: float, category: str, style: str, source: str) -> None:
+        add(category, style, "parallel", (x, _LINE_NEAR), (x, _LINE_FAR), source)
 
     if road.edge_lines:
-        along(left_edge + _EDGE_INSET, "single white", "solid")
-        along(right_edge - _EDGE_INSET, "single white", "solid")
-    for sign, lane in ((-1.0, road.left), (1.0, road.right)):
+        along(left_edge + _EDGE_INSET, "single white", "solid", "edge:left")
+        along(right_edge - _EDGE_INSET, "single white", "solid", "edge:right")
+    for side, sign, lane in (("left", -1.0, road.left), ("right", 1.0, road.right)):
         if lane is None:
             continue
         colour = "yellow" if lane.colour == "yellow" else "white"  # as painted
         if lane.line == "double":  # two solid lines 0.24 m apart: one curve between them
-            along(sign * w / 2, f"double {colour}", "solid")
+            along(sign * w / 2, f"double {colour}", "solid", f"line:{side}")
         else:
-            along(sign * w / 2, f"single {colour}", lane.line)
+            along(sign * w / 2, f"single {colour}", lane.line, f"line:{side}")
     if road.stop_line is not None:
         x0 = -w / 2 if (road.left is None or road.left.oncoming) else left_edge
         z = road.stop_line + _STOP_DEPTH / 2
         if z >= _LINE_NEAR:
-            add("single white", "solid", "vertical", (x0, z), (right_edge, z))
+            add("single white", "solid", "vertical", (x0, z), (right_edge, z), "stop")
     if road.crosswalk is not None:
         x0 = x = left_edge + _ZEBRA_INSET
         x1 = None
         while x < right_edge - 0.5:  # the stripes _draw_markings paints (same loop)
             x1 = x + _ZEBRA_STRIPE
             x += _ZEBRA_STEP
-        for z in (road.crosswalk, road.crosswalk + _ZEBRA_DEPTH):  # near edge, far edge
+        for edge, z in (("near", road.crosswalk), ("far", road.crosswalk + _ZEBRA_DEPTH)):
             if x1 is not None and z >= _LINE_NEAR:
-                add("crosswalk", "dashed", "vertical", (x0, z), (x1, z))
+                add("crosswalk", "dashed", "vertical", (x0, z), (x1, z), f"crosswalk:{edge}")
     return labels
 
 
@@ -1445,6 +1488,9 @@ The same seed and sizes give byte-identical files.
 * `labels/lane/polygons/lane_{{train,val,test}}.json`: BDD100K-format lane markings (`poly2d`
   curves) of every painted line in view: road edges, lane lines, stop lines and crosswalks
   (a frame without any is listed with no labels).
+* `labels/causes/causes_{{train,val,test}}.json`: for every explanation that is on, the boxes and
+  lane markings that make it true, or `null` when it has no single cause (not part of BDD-OIA;
+  the format is in the docstring of `oia_lightning.data.causes`).
 
 As in the release, about {CONFUSE_RATE:.1%} of the images have the confuse bit set (the reader drops
 them by default) and one train image has an all-zero action row.
@@ -1465,7 +1511,7 @@ def generate(
     """Render the three splits into ``out`` in the released layout (see the module docstring).
 
     Returns a summary: ``{"root", "seed", "height", "width", "splits": {split: {"images",
-    "confuse", "actions", "reasons", "detections", "lanes"}}}`` (paths as strings).
+    "confuse", "actions", "reasons", "detections", "lanes", "causes"}}}`` (paths as strings).
     """
     counts = {"train": train, "val": val, "test": test}
     if any(n < 0 for n in counts.values()):
@@ -1479,18 +1525,20 @@ def generate(
     images_dir.mkdir(parents=True, exist_ok=True)
     detection_labels_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
     lane_labels_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
+    causes_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
 
     summary: dict = {"root": str(root), "seed": seed, "height": height, "width": width, "splits": {}}
     taken: set[str] = set()
     with tqdm(total=sum(counts.values()), desc="synthetic scenes", unit="img", disable=not progress) as bar:
         for split_no, split in enumerate(SPLITS):
-            images, annotations, reasons, frames, lane_frames = [], [], [], [], []
+            images, annotations, reasons, frames, lane_frames, cause_frames = [], [], [], [], [], []
             confused = 0
             box_id = lane_id = 0
             for i in range(counts[split]):
                 image = sample_image(seed, split, i, taken)
                 name, scene, confuse = image.file_name, image.scene, image.confuse
-                actions, explanations = labels_for(scene)
+                actions, why = _decide(scene)
+                explanations = tuple(int(key in why) for key in EXPLANATION_KEYS)
                 category = list(actions) + [int(confuse)]
                 if split == "train" and i == ALL_ZERO_INDEX:
                     category = [0] * (NUM_ACTIONS + 1)
@@ -1506,9 +1554,14 @@ def generate(
                 annotations.append({"id": i, "category": category})
                 reasons.append({"file_name": name, "reason": list(explanations)})
                 labels = []
+                drawn = []  # (source, label id, category, box) of every drawn box, for the causes
                 for box in boxes:
+                    xyxy = (box.x1, box.y1, box.x2, box.y2)
                     if box.category is None:
+                        kind = scene.agents[int(box.source.split(":")[1])].kind if box.source.startswith("agent:") else None
+                        drawn.append((box.source, None, kind, xyxy))
                         continue
+                    drawn.append((box.source, str(box_id), box.category, xyxy))
                     labels.append({
                         "id": str(box_id),
                         "category": box.category,
@@ -1524,9 +1577,12 @@ def generate(
                     "timestamp": 10000,
                     "labels": labels,
                 })
-                lanes = lane_markings(scene, height, width, first_id=lane_id)
+                lane_sources: list[str] = []
+                lanes = lane_markings(scene, height, width, first_id=lane_id, sources=lane_sources)
                 lane_id += len(lanes)
                 lane_frames.append({"name": name, "labels": lanes})
+                marked = [(src, lane["id"], lane["category"]) for src, lane in zip(lane_sources, lanes, strict=True)]
+                cause_frames.append({"name": name, "explanations": cause_entries(why, drawn, marked)})
                 bar.update(1)
 
             # The release's three lists are in three orders: annotations shuffled against the
@@ -1543,11 +1599,13 @@ def generate(
                 "reasons": root / REASONS_FILE.format(split=split),
                 "detections": detection_labels_path(root, split),
                 "lanes": lane_labels_path(root, split),
+                "causes": causes_path(root, split),
             }
             _write_json(paths["actions"], {"images": images, "annotations": [annotations[j] for j in order]})
             _write_json(paths["reasons"], reasons)
             _write_json(paths["detections"], frames)
             _write_json(paths["lanes"], lane_frames)
+            _write_json(paths["causes"], cause_frames)
             summary["splits"][split] = {"images": len(images), "confuse": confused,
                                         **{k: str(v) for k, v in paths.items()}}
     (root / "README.md").write_text(_readme(summary), encoding="utf-8")

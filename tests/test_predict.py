@@ -20,7 +20,7 @@ from oia_lightning.data.transforms import decode_image
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 
 RECORD_KEYS = {"file_name", "image_size", "actions", "explanations", "predicted_actions", "predicted_explanations",
-               "objects", "text", "thresholds"}
+               "objects", "evidence", "text", "thresholds"}
 OBJECT_KEYS = {"box", "score", "class", "selected", "rank", "selection_score"}
 
 
@@ -62,6 +62,13 @@ def _check_record(rec, labelled: bool):
         x1, y1, x2, y2 = obj["box"]
         assert 0 <= x1 <= x2 <= w + 0.5 and 0 <= y1 <= y2 <= h + 0.5  # original-image pixels
         assert obj["selected"] == (obj["rank"] is not None)
+    # Evidence: every predicted explanation ranks the selected objects by their weight, highest first.
+    assert list(rec["evidence"]) == rec["predicted_explanations"]
+    selected = {i for i, o in enumerate(rec["objects"]) if o["selected"]}
+    for ranked in rec["evidence"].values():
+        assert {e["object"] for e in ranked} == selected
+        weights = [e["weight"] for e in ranked]
+        assert weights == sorted(weights, reverse=True)
 
 
 def test_predict_split_jsonl_and_renders(trained, tiny_root, in_tmp_cwd):
@@ -164,6 +171,12 @@ def test_test_logs_figures_to_the_run(trained, in_tmp_cwd):
     expected = {f"{TEST_FIGURES_DIR}/{n}.png" for n in ("f1_per_class", "pr_curves", "label_frequency")}
     assert expected <= names and f"{TEST_FIGURES_DIR}/renders" in names
     assert len(c.list_artifacts(run_id, f"{TEST_FIGURES_DIR}/renders")) == 2
+    # Calibration and grounding: logged on every `oia test` of a model with object slots, on scenes with causes.
+    assert f"{TEST_FIGURES_DIR}/reliability.png" in names
+    metrics = c.get_run(run_id).data.metrics
+    assert {"test/ece_all", "test/ece_actions", "test/ece_explanations", "test/ece_not_L", "test_calibrated/ece_all",
+            "val_temperature/action", "val_temperature/explanation", "test/grounding_count"} <= set(metrics)
+    assert 0 <= metrics["test/ece_all"] <= 1 and metrics["val_temperature/explanation"] > 0
 
 
 def test_data_stats_plot(tiny_root, tmp_path, capsys):
@@ -307,3 +320,14 @@ def test_fit_stops_at_an_unreadable_frame_naming_it(workers, tiny_root, mlflow_s
     err = capsys.readouterr().err
     assert exit_info.value.code == 1 and "Traceback" not in err
     assert f"error: {victim.file_name}: truncated JPEG" in err and f"oia data check --root {root}" in err
+
+
+def test_predict_writes_a_page_with_every_frame_and_its_evidence(trained, in_tmp_cwd):
+    base, _ = trained
+    folder = in_tmp_cwd / "page"
+    cli_main(["predict", *base, "--ckpt_path", "last", "--html", str(folder)])
+    text = (folder / "index.html").read_text()
+    data = json.loads(text.split('<script id="data" type="application/json">')[1].split("</script>")[0].replace("<\\/", "</"))
+    assert len(data["records"]) == 6 and all(r["evidence"] is not None for r in data["records"])
+    for r in data["records"]:
+        assert (folder / r["image"]).is_file() and cv2.imread(str(folder / r["image"])) is not None

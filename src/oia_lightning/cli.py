@@ -31,9 +31,11 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from oia_lightning import precision, threads, tracking
+from oia_lightning.calibration import Calibration
 from oia_lightning.callbacks import LearningRates, PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.grounding import GroundingScore
 from oia_lightning.models.backbones import UncacheableBackbone, WeightsError
 from oia_lightning.models.oia_module import DETECTOR_KEY, DetectorMismatchError, NonFiniteLossError, OIAModule
 
@@ -354,10 +356,11 @@ class OIACLI(LightningCLI):
         trainer_cfg = cfg.trainer
         existing = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
         if sub == "predict":
-            if not (cfg.output or cfg.render or cfg.feature_maps):
-                raise UsageError("oia predict writes nothing without --output FILE.jsonl, --render DIR or --feature_maps FILE.png.")
+            if not (cfg.output or cfg.render or cfg.feature_maps or cfg.html):
+                raise UsageError("oia predict writes nothing without --output FILE.jsonl, --render DIR, --html DIR "
+                                 "or --feature_maps FILE.png.")
             try:
-                writer = PredictionWriter(cfg.output, cfg.render, cfg.thresholds, cfg.feature_maps)
+                writer = PredictionWriter(cfg.output, cfg.render, cfg.thresholds, cfg.feature_maps, cfg.html)
             except ValueError as err:  # a bad thresholds file
                 raise UsageError(str(err)) from err
             kwargs["callbacks"] = list(existing) + [writer]
@@ -411,6 +414,7 @@ class OIACLI(LightningCLI):
             )
         if sub == "test" and isinstance(self.model, OIAModule):
             callbacks.append(TestFigures(logger, cfg.num_renders))
+            callbacks += [GroundingScore(), Calibration(logger)]
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)

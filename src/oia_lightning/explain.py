@@ -169,7 +169,9 @@ def prediction_record(
     and always for argmax actions); optional ``boxes`` (N, 4) in the model's input
     pixels, ``scores``/``classes`` (N,), ``selected`` (n <= k,) indices in rank order,
     ``selection_scores`` (N,), ``orig_size``/``input_size`` (2,) as (height, width),
-    ``true_actions``/``true_explanations`` 0/1). ``selects_objects=False`` for a selector whose
+    ``true_actions``/``true_explanations`` 0/1; ``evidence_objects`` (n,) indices and ``evidence``
+    (n, 21) the occlusion effect of each kept object on each explanation logit,
+    :meth:`OIAModule.object_evidence`). ``selects_objects=False`` for a selector whose
     "selection" is not a choice among the objects (all objects pooled): none is marked selected.
 
     Returns::
@@ -179,8 +181,13 @@ def prediction_record(
          "predicted_actions": [keys], "predicted_explanations": [keys],
          "objects": [{"box": [x1, y1, x2, y2] (original-image pixels), "score", "class",
                       "selected": bool, "rank": 1..k or None, "selection_score": float or None}],
+         "evidence": {key: [{"object": index in "objects", "weight": logit drop without it}, ...]},
          "text": "...", "thresholds": {"source", "actions", "explanations"},
          "true_actions": [keys], "true_explanations": [keys]}   # the last two when labelled
+
+    ``evidence`` (for a model whose head reads one object per slot, else ``{}``): for each predicted
+    explanation, every kept object ranked by its weight, highest first: how much the explanation's
+    logit falls when that object is removed (negative: the object argues against it).
     """
     thresholds = thresholds or Thresholds()
     actions = _floats(row["actions"])
@@ -210,6 +217,14 @@ def prediction_record(
                     "selection_score": None if sel_scores is None or not math.isfinite(s := float(sel_scores[i])) else round(s, 4),
                 }
             )
+    evidence = {}
+    if row.get("evidence") is not None and boxes is not None:
+        kept = [int(i) for i in row["evidence_objects"]]
+        weights = row["evidence"].tolist()
+        for key in predicted_explanations:
+            j = EXPLANATION_KEYS.index(key)
+            ranked = sorted(zip(kept, (w[j] for w in weights), strict=True), key=lambda t: -t[1])
+            evidence[key] = [{"object": obj, "weight": round(float(w), 4)} for obj, w in ranked]
     record = {
         "file_name": row["file_name"],
         "image_size": orig or inp,
@@ -218,6 +233,7 @@ def prediction_record(
         "predicted_actions": predicted_actions,
         "predicted_explanations": predicted_explanations,
         "objects": objects,
+        "evidence": evidence,
         "text": explanation_text(predicted_actions, predicted_explanations),
         "thresholds": thresholds.to_dict(),
     }

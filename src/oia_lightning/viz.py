@@ -4,11 +4,13 @@ Every function returns a matplotlib :class:`~matplotlib.figure.Figure` built wit
 global state, no display needed) and writes it as PNG when given a ``path``.
 
 * :func:`render_prediction`: the paper's qualitative figure for one image: every detected object
-  in yellow, the k selected (action-inducing) objects in red with their rank, and a side panel
+  in yellow, the k selected (action-inducing) objects in red with their rank, each predicted
+  explanation's strongest evidence dashed in its own colour with a letter tag, and a side panel
   (so no text covers the boxes) with predicted vs true actions and the explanations coloured
   green (true positive), red (false positive) or grey (missed).
 * :func:`feature_map_figure`: input, mean backbone feature map, mean global-module output.
 * :func:`f1_bar_chart`, :func:`pr_curves`, :func:`label_frequency_chart`: evaluation plots.
+* :func:`reliability_diagram`: predicted probability against how often the label holds.
 * :func:`table_chart`: one of the paper's tables as bars, each row's score beside the paper's.
 """
 
@@ -79,6 +81,32 @@ def _draw_objects(ax, objects: Sequence[dict], width: int, height: int) -> None:
             )
 
 
+EVIDENCE_COLOURS = ("#1e88e5", "#8e24aa", "#00897b", "#f4511e", "#3949ab", "#6d4c41", "#d81b60", "#7cb342")
+
+
+def top_evidence(record: dict) -> list[tuple[str, str, int, float]]:
+    """Each predicted explanation whose strongest evidence argues for it (weight > 0), as
+    ``(tag, explanation key, object index, weight)``, tags "a", "b", ... in explanation order."""
+    tops = []
+    for key, ranked in record.get("evidence", {}).items():
+        if ranked and ranked[0]["weight"] > 0:
+            tops.append((chr(ord("a") + len(tops)) if len(tops) < 26 else "*", key, ranked[0]["object"], ranked[0]["weight"]))
+    return tops
+
+
+def _draw_evidence(ax, record: dict, width: int, height: int) -> None:
+    """Each explanation's top evidence box, dashed, in its own colour, tagged with its letter below."""
+    line = max(1.0, min(width, height) / 300)
+    for n, (tag, _, index, _) in enumerate(top_evidence(record)):
+        colour = EVIDENCE_COLOURS[n % len(EVIDENCE_COLOURS)]
+        x1, y1, x2, y2 = record["objects"][index]["box"]
+        inset = 1.5 * line * (n % 3)  # explanations sharing a box stay apart
+        ax.add_patch(Rectangle((x1 - inset, y1 - inset), x2 - x1 + 2 * inset, y2 - y1 + 2 * inset, fill=False,
+                               edgecolor=colour, linewidth=1.6 * line, linestyle="--"))
+        ax.text(x1 - inset + 9 * line * (n % 3), min(y2 + inset, height), tag, color="white", fontsize=8.5, fontweight="bold",
+                va="top", ha="left", clip_on=True, bbox={"boxstyle": "square,pad=0.12", "facecolor": colour, "edgecolor": "none"})
+
+
 def _panel_lines(record: dict) -> list[tuple[str, str, dict]]:
     """The side panel as (text, colour, text options) lines, top to bottom."""
     labelled = "true_actions" in record
@@ -121,6 +149,15 @@ def _panel_lines(record: dict) -> list[tuple[str, str, dict]]:
             sel = obj.get("selection_score")
             sel_text = f", selector {sel:.2f}" if sel is not None else ""
             lines.append((f"  {obj['rank']:>2}  {obj['class']} (detector {obj['score']:.2f}{sel_text})", SELECTED, {}))
+    tops = top_evidence(record)
+    if tops:
+        lines.append(("", "black", {}))
+        lines.append(("Evidence: the object each explanation leans on most", "black", bold))
+        for n, (tag, key, index, weight) in enumerate(tops):
+            obj = record["objects"][index]
+            rank = f" #{obj['rank']}" if obj.get("rank") else ""
+            lines.append((f"  [{tag}] {_EXPLANATION[key].sentence}: {obj['class']}{rank} (logit -{weight:.2f} without it)",
+                          EVIDENCE_COLOURS[n % len(EVIDENCE_COLOURS)], {}))
     return lines
 
 
@@ -146,6 +183,7 @@ def render_prediction(image: np.ndarray, record: dict, path: str | os.PathLike[s
     ax.set_ylim(height, 0)
     ax.axis("off")
     _draw_objects(ax, record.get("objects", []), width, height)
+    _draw_evidence(ax, record, width, height)
 
     panel = fig.add_axes((img_w + 0.005, 0.0, 1 - img_w - 0.01, 1.0))
     panel.axis("off")
@@ -163,6 +201,8 @@ def render_prediction(image: np.ndarray, record: dict, path: str | os.PathLike[s
     legend = [Patch(facecolor=c, label=n) for c, n in (
         (DETECTED, "detected"), (SELECTED, "selected (rank)"),
     )]
+    if top_evidence(record):
+        legend.append(Patch(facecolor="white", edgecolor=EVIDENCE_COLOURS[0], linestyle="--", label="evidence [tag]"))
     if "true_actions" in record:
         legend += [Patch(facecolor=c, label=n) for c, n in (
             (TRUE_POSITIVE, "true positive"), (FALSE_POSITIVE, "false positive"), (MISSED, "missed"))]
@@ -245,6 +285,55 @@ def f1_bar_chart(
         ax.grid(axis="x", alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)
+    return save(fig, path)
+
+
+def reliability_diagram(curves: Mapping[str, tuple[tuple, float]], path: str | os.PathLike[str] | None = None) -> Figure:
+    """Reliability diagram: per probability bin, the share of labels that hold against the mean
+    probability (the diagonal: perfectly calibrated), one line per entry of ``curves``
+    (``{name: ((count, mean probability, share), ECE)}``, :func:`oia_lightning.calibration.reliability`),
+    and below it how many probabilities fall in each bin."""
+    fig = Figure(figsize=(5.5, 6.0), facecolor="white", layout="constrained")
+    ax, ax_n = fig.subplots(2, 1, height_ratios=[3, 1], sharex=True)
+    ax.plot([0, 1], [0, 1], color="#9e9e9e", linestyle="--", linewidth=1, label="calibrated")
+    for (name, ((count, conf, share), ece)), colour in zip(curves.items(), ("#1565c0", "#ef6c00", "#2e7d32"), strict=False):
+        count, conf, share = (np.asarray(v, dtype=float) for v in (count, conf, share))
+        used = count > 0
+        ax.plot(conf[used], share[used], marker="o", markersize=4, color=colour, label=f"{name} (ECE {ece:.3f})")
+        bins = len(count)
+        ax_n.bar((np.arange(bins) + 0.5) / bins, count, width=0.9 / bins / max(len(curves), 1), color=colour, alpha=0.6)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_ylabel("share of labels that hold", fontsize=8.5)
+    ax.set_title("Reliability on the test split (all labels)", fontsize=9.5, loc="left")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3)
+    ax_n.set_yscale("log")
+    ax_n.set_xlabel("predicted probability", fontsize=8.5)
+    ax_n.set_ylabel("labels", fontsize=8.5)
+    return save(fig, path)
+
+
+def grounding_chart(rows: Sequence[tuple[str, Mapping[str, float | None]]], path: str | os.PathLike[str] | None = None) -> Figure:
+    """Per row (label, {"hit@1", "hit@3", "random hit@1", "detector-score hit@1", ...}): the model's
+    grounding hit rates beside the two references, as grouped horizontal bars."""
+    series = (("hit@1", "#1565c0"), ("hit@3", "#90caf9"), ("detector-score hit@1", "#ef6c00"), ("random hit@1", "#9e9e9e"))
+    fig = Figure(figsize=(8.0, 1.2 + 0.55 * len(rows)), facecolor="white", layout="constrained")
+    ax = fig.subplots()
+    height = 0.8 / len(series)
+    for n, (name, colour) in enumerate(series):
+        y = np.arange(len(rows)) + (n - (len(series) - 1) / 2) * height
+        values = [v[name] if v.get(name) is not None else 0.0 for _, v in rows]
+        ax.barh(y, values, height=height * 0.95, color=colour, label=name)
+        for yi, v in zip(y, values):
+            ax.text(v + 0.01, yi, f"{v:.2f}", va="center", fontsize=6.5)
+    ax.set_yticks(np.arange(len(rows)), [textwrap.shorten(label, 40) for label, _ in rows], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1.05)
+    ax.set_xlabel("share of explanations whose evidence box overlaps a cause (IoU >= 0.5)", fontsize=8)
+    ax.set_title("Grounding on the test split: the model's evidence against two references", fontsize=9.5, loc="left")
+    ax.legend(fontsize=7.5, loc="lower right")
+    ax.grid(axis="x", alpha=0.3)
     return save(fig, path)
 
 

@@ -14,7 +14,7 @@ drops the scene context from the object tensors (only-local, local selector).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -30,7 +30,7 @@ from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
 from oia_lightning.models.backbones import BackboneOutput, backbone_key
 from oia_lightning.models.heads import GlobalHead
-from oia_lightning.models.selectors import Selection
+from oia_lightning.models.selectors import AllObjectsPooled, Selection
 
 
 
@@ -417,6 +417,31 @@ class OIAModule(LightningModule):
     def on_test_epoch_end(self) -> None:
         self._log_metrics("test")
 
+    @property
+    def has_object_slots(self) -> bool:
+        """Whether each slot the head reads is one object (a selector that keeps objects, not one
+        that pools them): then :meth:`object_evidence` says what each kept object does."""
+        return self.selector is not None and not isinstance(self.selector, AllObjectsPooled)
+
+    @torch.no_grad()
+    def object_evidence(self, out: OIAOutput) -> Tensor | None:
+        """(B, k, 21): what each kept object does to each explanation, by occlusion: the
+        explanation logit minus its logit with that object's slot emptied (zero features, masked,
+        as a slot past the last object is), the scene and the other slots unchanged. Only the head
+        runs again, once per slot. Positive: the object argues for the explanation. Zero in empty
+        slots; ``None`` without object slots (no selector, or one that pools the objects)."""
+        sel = out.selection
+        if sel is None or not self.has_object_slots:
+            return None
+        base = out.explanation_logits.float()
+        deltas = []
+        for j in range(sel.features.shape[1]):
+            features, mask = sel.features.clone(), sel.mask.clone()
+            features[:, j] = 0
+            mask[:, j] = False
+            deltas.append(base - self.head(replace(sel, features=features, mask=mask))[1].float())
+        return torch.stack(deltas, dim=1) * sel.mask[..., None]
+
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
         """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""
         if not batch["file_name"]:  # every image of the batch was unreadable (the writer says which)
@@ -426,20 +451,25 @@ class OIAModule(LightningModule):
     def prediction_rows(self, out: OIAOutput, batch: dict) -> list[dict]:
         """``out`` of ``batch`` as one dict per image (see :meth:`predict_step`)."""
         a = self.action_probabilities(out).cpu()
-        e = torch.sigmoid(out.explanation_logits.float()).cpu()
+        logits_e = out.explanation_logits.float().cpu()
+        e = torch.sigmoid(logits_e)
         # The decisions the metrics score (logit > 0, or the softmax head's argmax), beside the
         # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
         decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
         decided_e = predicted_labels(out.explanation_logits).cpu()
+        evidence = self.object_evidence(out) if out.features.boxes else None
         rows = []
         for i, name in enumerate(batch["file_name"]):
-            row = {"file_name": name, "actions": a[i], "explanations": e[i],
+            row = {"file_name": name, "actions": a[i], "explanations": e[i], "explanation_logits": logits_e[i],
                    "action_decisions": decided_a[i], "explanation_decisions": decided_e[i],
                    "action_rule": "argmax" if self.action_loss == "softmax" else "threshold"}
             if out.features.boxes:
                 row.update(
                     boxes=out.features.boxes[i].cpu(), scores=out.features.scores[i].cpu(), classes=out.features.classes[i].cpu()
                 )
+            if evidence is not None:  # per kept object (rank order), its effect on each explanation logit
+                row["evidence_objects"] = out.selection.indices[i][out.selection.mask[i]].cpu()
+                row["evidence"] = evidence[i][out.selection.mask[i]].cpu()
             if out.selection is not None:
                 sel = out.selection
                 row["selected"] = sel.indices[i][sel.mask[i]].cpu()

@@ -1,0 +1,129 @@
+"""Evidence per explanation (occlusion of one kept object), the grounding score against the causes,
+and calibration (ECE, the val temperature): the numbers on hand-made inputs."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from oia_lightning.calibration import expected_calibration_error, fit_temperature, group_errors, reliability
+from oia_lightning.data.causes import Cause
+from oia_lightning.grounding import explanation_scores, frame_scores
+from oia_lightning.labels import EXPLANATION_KEYS
+from oia_lightning.models.oia_module import OIAModule, OIAOutput
+from oia_lightning.models.selectors import Selection
+
+RED = EXPLANATION_KEYS.index("s_traffic_light")
+CLEAR = EXPLANATION_KEYS.index("f_road_clear")
+
+
+# --- evidence ------------------------------------------------------------------------------------
+
+
+class SumHead(torch.nn.Module):
+    """Explanation logits = sum over slots of (slot j's mean feature x weight j + bias j if the slot
+    is real): it reads both the features (as OIAHead) and the mask (as LabelQueryHead)."""
+
+    def __init__(self, weights: torch.Tensor, bias: torch.Tensor) -> None:
+        super().__init__()
+        self.weights, self.bias = weights, bias  # (k, 21) each
+
+    def forward(self, sel: Selection):
+        per_slot = sel.features.mean(dim=(2, 3, 4))[..., None] * self.weights + sel.mask[..., None] * self.bias
+        return per_slot.sum(1)[:, :4], per_slot.sum(1)
+
+
+def test_the_evidence_of_a_slot_is_what_removing_it_does_to_each_logit() -> None:
+    torch.manual_seed(0)
+    k = 3
+    features = torch.rand(2, k, 4, 7, 7)
+    mask = torch.tensor([[True, True, True], [True, True, False]])
+    features[1, 2] = 0  # an empty slot, as the selectors leave it
+    sel = Selection(features, mask, torch.tensor([[0, 2, 1], [1, 0, -1]]))
+    head = SumHead(torch.randn(k, 21), torch.randn(k, 21))
+    _, logits = head(sel)
+    module = SimpleNamespace(selector=object(), head=head, has_object_slots=True)
+    evidence = OIAModule.object_evidence(module, OIAOutput(logits[:, :4], logits, None, sel))
+    expected = (features.mean(dim=(2, 3, 4))[..., None] * head.weights + head.bias) * mask[..., None]  # each slot's own term
+    assert evidence.shape == (2, k, 21)
+    torch.testing.assert_close(evidence, expected)
+    assert (evidence[1, 2] == 0).all()
+    module.has_object_slots = False
+    assert OIAModule.object_evidence(module, OIAOutput(logits[:, :4], logits, None, sel)) is None
+
+
+# --- the grounding score ---------------------------------------------------------------------------
+
+
+def test_hit_at_1_and_3_the_references_and_the_deletion_drop() -> None:
+    boxes = torch.tensor([[0.0, 0, 10, 10], [50, 50, 60, 60], [100, 0, 110, 10]])
+    cause = torch.tensor([[1.0, 1, 10, 10]])  # IoU 0.81 with box 0, none with the others
+    weights = torch.tensor([0.5, 2.0, -1.0])  # the model's top evidence is box 1: a miss
+    scores = torch.tensor([0.9, 0.5, 0.7])  # the detector's best box is box 0: a hit
+    got = explanation_scores(boxes, scores, weights, logit=1.0, cause_boxes=cause)
+    assert got["hit1"] == 0.0 and got["hit3"] == 1.0
+    assert got["hit1_random"] == pytest.approx(1 / 3) and got["hit1_score"] == 1.0
+    sig = lambda x: 1 / (1 + math.exp(-x))  # noqa: E731
+    assert got["deletion_top"] == pytest.approx(sig(1.0) - sig(1.0 - 2.0))
+    assert got["deletion_random"] == pytest.approx(sum(sig(1.0) - sig(1.0 - w) for w in (0.5, 2.0, -1.0)) / 3)
+    # IoU below 0.5 is no hit
+    assert explanation_scores(boxes, scores, weights, 1.0, torch.tensor([[0.0, 0, 10, 30]]))["hit3"] == 0.0
+
+
+def _row(decided: list[int], true: list[int]) -> dict:
+    e = torch.zeros(21)
+    decisions = torch.zeros(21, dtype=torch.bool)
+    truth = torch.zeros(21)
+    decisions[decided] = True
+    truth[true] = 1
+    evidence = torch.zeros(2, 21)
+    evidence[:, RED] = torch.tensor([0.1, 3.0])  # kept object 1 (the light) argues for the red light
+    return {
+        "file_name": "a.jpg", "explanations": torch.sigmoid(e), "explanation_logits": e, "explanation_decisions": decisions,
+        "true_explanations": truth, "boxes": torch.tensor([[5.0, 5, 10, 10], [20, 2, 24, 12], [0, 0, 1, 1]]),
+        "scores": torch.tensor([0.9, 0.8, 0.3]), "evidence_objects": torch.tensor([0, 1]), "evidence": evidence,
+        "orig_size": torch.tensor([40, 60]), "input_size": torch.tensor([20, 30]),  # the model saw half size
+    }
+
+
+def test_a_frame_scores_its_true_predicted_explanations_with_a_cause_in_the_frame_s_pixels() -> None:
+    causes = {"s_traffic_light": Cause(boxes=((40.0, 4.0, 48.0, 24.0),)), "f_road_clear": None}
+    scored = frame_scores(_row([RED, CLEAR], [RED, CLEAR]), causes)
+    assert [key for key, _ in scored] == ["s_traffic_light"]  # road clear has no single cause
+    assert scored[0][1]["hit1"] == 1.0  # box 1 at twice its size is the cause box
+    assert frame_scores(_row([], [RED]), causes) == []  # not predicted
+    assert frame_scores(_row([RED], []), causes) == []  # not true
+    assert frame_scores(_row([RED], [RED]), {"s_traffic_light": Cause()}) == []  # its cause is out of the frame
+
+
+# --- calibration -----------------------------------------------------------------------------------
+
+
+def test_ece_is_zero_when_probabilities_are_frequencies_and_the_gap_when_overconfident() -> None:
+    p = torch.tensor([0.3] * 10 + [0.8] * 10)
+    t = torch.tensor([1.0] * 3 + [0.0] * 7 + [1.0] * 8 + [0.0] * 2)
+    assert expected_calibration_error(p, t) == pytest.approx(0.0, abs=1e-6)  # float32 0.3 and 0.8
+    assert expected_calibration_error(torch.full((10,), 0.9), torch.tensor([1.0, 0.0] * 5)) == pytest.approx(0.4)
+    count, conf, share = reliability(p, t, bins=10)
+    assert count.sum() == 20 and count[3] == 10 and share[8] == pytest.approx(0.8)
+
+
+def test_the_val_temperature_undoes_an_overconfident_scale() -> None:
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(20000, generator=g) * 2
+    targets = (torch.rand(20000, generator=g) < torch.sigmoid(z)).float()
+    assert fit_temperature(3 * z, targets) == pytest.approx(3.0, rel=0.1)
+    raw = expected_calibration_error(torch.sigmoid(3 * z), targets)
+    fixed = expected_calibration_error(torch.sigmoid(3 * z / fit_temperature(3 * z, targets)), targets)
+    assert fixed < 0.02 < raw
+
+
+def test_group_errors_name_every_group_and_leave_out_a_softmax_head_s_actions() -> None:
+    e = (torch.rand(8, 21), torch.ones(8, 21))
+    with_actions = group_errors((torch.rand(8, 4), torch.zeros(8, 4)), e)
+    assert set(with_actions) == {"ece_actions", "ece_explanations", "ece_all", "ece_F", "ece_S", "ece_L", "ece_R",
+                                 "ece_not_L", "ece_not_R"}
+    assert "ece_actions" not in group_errors(None, e)

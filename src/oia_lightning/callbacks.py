@@ -38,6 +38,8 @@ def add_predict_arguments(parser) -> None:
     """The ``oia predict`` options (added to the predict subcommand's parser only)."""
     parser.add_argument("--output", type=str | None, default=None, help="write one JSON object per image to this .jsonl file")
     parser.add_argument("--render", type=str | None, default=None, help="write one rendered PNG per image into this folder")
+    parser.add_argument("--html", type=str | None, default=None,
+                        help="write a static page to browse the predictions into this folder (index.html and images/)")
     parser.add_argument(
         "--thresholds", type=str | None, default=None,
         help="JSON file of per-label thresholds tuned on val (default: 0.5 for every label, as the test metrics)",
@@ -139,6 +141,8 @@ class PredictionWriter(Callback):
         render_dir: folder for one PNG per image (:func:`oia_lightning.viz.render_prediction`).
         thresholds: JSON file of per-label thresholds (see :meth:`Thresholds.load`); None = 0.5.
         feature_maps: PNG path of the feature-map figure of the first ``FEATURE_MAP_IMAGES`` images.
+        html_dir: folder for the page that browses the predictions (:mod:`oia_lightning.html`),
+            written at the end, and on an exception with the frames predicted so far.
 
     A file that cannot be read (another extension in the folder, empty, cut short, not an image)
     is skipped with one line naming it and the reason, and counted in the summary at the end;
@@ -151,11 +155,14 @@ class PredictionWriter(Callback):
         render_dir: str | None = None,
         thresholds: str | None = None,
         feature_maps: str | None = None,
+        html_dir: str | None = None,
     ) -> None:
         self.output = Path(output) if output else None
         self.render_dir = Path(render_dir) if render_dir else None
         self.thresholds = Thresholds.load(thresholds) if thresholds else Thresholds()
         self.feature_maps = Path(feature_maps) if feature_maps else None
+        self.html_dir = Path(html_dir) if html_dir else None
+        self._page = None
         self._fd: int | None = None
         self._written = 0
         self.count = 0
@@ -198,7 +205,11 @@ class PredictionWriter(Callback):
         self._skip(trainer, list(getattr(dataset, "skipped", [])))  # files of other kinds in the folder
         self._classes = detector_classes(pl_module)
         self._selects = selects_objects(pl_module)
-        self._paths = _image_paths(trainer, "predict") if self.render_dir else {}
+        self._paths = _image_paths(trainer, "predict") if self.render_dir or self.html_dir else {}
+        if self.html_dir is not None and trainer.is_global_zero:
+            from oia_lightning.html import Page
+
+            self._page = Page(self.html_dir)
         if self.output is not None:
             path = self._path(trainer)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -223,6 +234,9 @@ class PredictionWriter(Callback):
                     rank_zero_warn(f"--render: no image for {record['file_name']}; skipped")
                     continue
                 render_prediction(image, record, self.render_dir / _png_name(record["file_name"]))
+        if self._page is not None:
+            for i, record in enumerate(records):
+                self._page.add(record, original_image(record, batch, i, self._paths))
         if self.feature_maps is not None and len(self._maps) < FEATURE_MAP_IMAGES:
             self._maps += feature_map_items(pl_module, batch, FEATURE_MAP_IMAGES - len(self._maps))
 
@@ -242,6 +256,8 @@ class PredictionWriter(Callback):
             done.append(f"renders in {self.render_dir}")
         if self.feature_maps is not None:
             done.append(f"feature maps in {self.feature_maps}")
+        if self._page is not None:
+            done.append(f"a page to browse them at {self._page.write()}")
         threshold = "0.5" if self.thresholds.source == "default" else f"thresholds of {self.thresholds.source}"
         rank_zero_info(f"oia predict: {', '.join(done)} (labels predicted above {threshold}).")
         if self.count == 0 and self.skipped:
@@ -249,6 +265,8 @@ class PredictionWriter(Callback):
 
     def on_exception(self, trainer: Trainer, pl_module: LightningModule, exception: BaseException) -> None:
         self._close(cut=True)
+        if self._page is not None and self._page.records:
+            self._page.write()  # the frames predicted so far
 
 
 @torch.no_grad()

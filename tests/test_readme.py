@@ -157,3 +157,26 @@ def test_readme_names_every_experiment_the_commands_log_to():
             assert plan.experiment.endswith("-quick") and "`-quick` with `QUICK=1`" in readme
     for name in sorted(names):
         assert f"`{name}`" in readme, name
+
+
+def test_readme_defines_the_grounding_and_calibration_numbers_with_their_sources():
+    readme = " ".join((REPO / "README.md").read_text().split())
+    section = readme.split("## Explanations you can check")[1].split("## ")[0]
+    for term in ("grounding hit@1", "random object", "detector's best", "deletion", "ECE", "IoU >= 0.5", "fitted on val"):
+        assert term in section, term
+    assert "Zhang et al. (ECCV 2016)" in section and "Petsiuk et al. (RISE, BMVC 2018)" in section
+
+
+def test_summary_shows_grounding_and_calibration_once_every_model_has_them():
+    results = json.loads(RECORDED.read_text())
+    for model in results["models"].values():
+        for key in [k for _, k in demo.QUALITY_ROWS] + ["grounding_count"]:
+            model.pop(key, None)
+    assert "Grounding:" not in demo.summary(results)
+    for n, model in enumerate(results["models"].values()):
+        model.update({key: 0.1 * (i + 1) + n / 100 for i, (_, key) in enumerate(demo.QUALITY_ROWS)}, grounding_count=40 + n)
+    text = demo.summary(results)
+    assert "40 / 41 explanations scored" in text
+    first, second = results["models"]
+    assert "  grounding hit@1" in text and f"{results['models'][second]['grounding_hit1']:.3f}" in text
+    assert text.splitlines()[-1].split()[-2:] == ["0.800", "0.810"]  # ECE after the val temperature, both models

@@ -43,8 +43,12 @@ def store(mlflow_store, tmp_path_factory):
     _run(exp, "local_only", 0, _metrics(0.30), tags=synthetic)  # seeds 1 and 2 missing
     _run(exp, "top10", 0, _metrics(0.99), suite="other", tags={"detector": "b.pt:2"})  # another suite: never mixed in
     per_class = {"test/explanation_f1_s_traffic_light": 0.9, "test/explanation_f1_no_l_solid_line": 0.4, "test/action_f1_left": 0.5}
-    _run(exp, "top10_layout", 0, {**_metrics(0.45), **per_class}, tags=synthetic)
-    _run(exp, "top10_layout", 1, {**_metrics(0.46), **{k: v + 0.1 for k, v in per_class.items()}}, tags=synthetic)
+    grounding = {"test/grounding_hit1": 0.6, "test/grounding_hit3": 0.9, "test/grounding_hit1_random": 0.2,
+                 "test/grounding_hit1_score": 0.3, "test/grounding_deletion_top": 0.25, "test/grounding_deletion_random": 0.05,
+                 "test/grounding_count": 100, "test/ece_all": 0.08, "test_calibrated/ece_all": 0.03}
+    _run(exp, "top10_layout", 0, {**_metrics(0.45), **per_class, **grounding}, tags=synthetic)
+    _run(exp, "top10_layout", 1, {**_metrics(0.46), **{k: v + 0.1 for k, v in per_class.items()},
+                                  **{k: v + 0.1 for k, v in grounding.items()}}, tags=synthetic)
     return exp
 
 
@@ -118,7 +122,7 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     names = {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id)}
     assert {"report.md", "report.csv", "report-per-class.csv"} <= names
     assert out.with_name("tables-per-class.csv").read_text().startswith("table,row,ablation,n_seeds,forward mean")
-    figures = {f"figures/table{t.number}.png" for t in paper.TABLES}
+    figures = {f"figures/table{t.number}.png" for t in paper.TABLES} | {"figures/grounding.png"}
     assert {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id, "figures")} == figures
     for n in (t.number for t in paper.TABLES):  # beside the Markdown too
         assert cv2.imread(str(out.parent / f"tables-table{n}.png")) is not None
@@ -136,7 +140,7 @@ def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
     from oia_lightning.viz import table_chart
 
     rep = report.build_report(store, "known")
-    assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{t.number}.png" for t in paper.TABLES]
+    assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{t.number}.png" for t in paper.TABLES] + ["grounding.png"]
     table, results = next((t, r) for t, r in rep.tables if t.number == 3)  # rows with no published numbers
     assert [r.row.ablation for r in results] == [r.ablation for r in table.rows]
     # The bars are the numbers: each row's mean, then the paper's (NaN: no bar) per column.
@@ -146,3 +150,16 @@ def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
     heights = [b.get_height() for b in ax.patches]
     assert heights == pytest.approx([0.6, 0.64, np.nan, 0.829, np.nan, np.nan], nan_ok=True)
     assert ax.get_xticklabels()[1].get_text() == "act mF1"
+
+
+def test_grounding_and_calibration_table_has_the_rows_that_logged_them(store, tmp_path):
+    rep = report.build_report(store, "known")
+    md = rep.markdown
+    assert "## Grounding and calibration (not in the paper)" in md
+    # seeds 0.6 / 0.7 -> 0.650 +- 0.071; scored 100 / 100.1 -> 100
+    assert ("| + scene layout (`top10_layout`) | 2 | 0.650 ± 0.071 | 0.950 ± 0.071 | 0.250 ± 0.071 | 0.350 ± 0.071 | "
+            "0.300 ± 0.071 | 0.100 ± 0.071 | 100 | 0.130 ± 0.071 | 0.080 ± 0.071 |") in md
+    assert "(`top10`) | 3 | 0.6" not in md.split("## Grounding")[1]  # rows without grounding are left out
+    assert "pointing game" in md and "RISE" in md
+    path = next(p for p in report.write_figures(rep, tmp_path) if p.name == "grounding.png")
+    assert cv2.imread(str(path)) is not None

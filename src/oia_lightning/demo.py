@@ -21,6 +21,7 @@ import torch
 
 from oia_lightning import precision, threads, tracking
 from oia_lightning.cache import ensure_cache
+from oia_lightning.calibration import CALIBRATED_PREFIX
 from oia_lightning.cli import cli_main
 from oia_lightning.data.bdd_oia import read_split
 from oia_lightning.labels import ACTION_KEYS
@@ -105,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     results = {
         "cpu": cpu, "precision": {"auto": fast, "why": why}, "minutes": minutes, "detector": detector,
         "data": args.data, "test_images": len(test_a),
-        "models": {Path(c).stem: {k.removeprefix("test/"): v for k, v in metrics[c].items() if k.startswith("test/")} for c in shown},
+        "models": {Path(c).stem: {**{k.removeprefix("test/"): v for k, v in metrics[c].items() if k.startswith("test/")},
+                                  **{f"calibrated_{k.split('/', 1)[1]}": v for k, v in metrics[c].items()
+                                     if k.startswith(f"{CALIBRATED_PREFIX}/")}} for c in shown},
         "runs": {Path(c).stem: r for c, r in runs.items()},
         "val_action_mf1": {Path(c).stem: v for c, v in val.items()},
         "chosen": None if chosen is None else Path(chosen).stem,
@@ -127,6 +130,16 @@ TABLE_ROWS = (
     ("action mF1", "action_mf1"), ("action F1_all", "action_f1_all"),
     ("explanation mF1", "explanation_mf1"), ("explanation F1_all", "explanation_f1_all"),
     *((f"action F1 {k}", f"action_f1_{k}") for k in ACTION_KEYS),
+)
+
+
+#: Rows the demo prints when every model shown has them (a model with object slots, on scenes with
+#: causes): how its explanations ground (oia_lightning.grounding) and how calibrated it is.
+QUALITY_ROWS = (
+    ("grounding hit@1", "grounding_hit1"), ("  random object", "grounding_hit1_random"),
+    ("  detector's best", "grounding_hit1_score"), ("grounding hit@3", "grounding_hit3"),
+    ("deletion: top", "grounding_deletion_top"), ("  random object", "grounding_deletion_random"),
+    ("ECE (25 labels)", "ece_all"), ("  val temperature", "calibrated_ece_all"),
 )
 
 
@@ -157,6 +170,13 @@ def summary(results: dict) -> str:
         const = results["constants"][row]
         lines.append(f"  {row:<20} " + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names)
                      + f" {const['majority']:9.3f} {const['all_on']:7.3f}")
+    quality = [(row, key) for row, key in QUALITY_ROWS if all(key in results["models"][n] for n in names)]
+    if quality:
+        scored = " / ".join(f"{results['models'][n].get('grounding_count', 0):.0f}" for n in names)
+        lines.append(f"Grounding: the object each true, predicted explanation leans on most (IoU >= 0.5 with a cause;"
+                     f" {scored} explanations scored), and calibration:")
+        for row, key in quality:
+            lines.append(f"  {row:<20} " + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names))
     return "\n".join(lines)
 
 

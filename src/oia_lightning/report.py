@@ -5,6 +5,10 @@
 Tables 7 (oracle objects) and 8 (beyond the paper) are this project's own, with no published
 numbers (see :mod:`oia_lightning.paper`).
 
+After them, a table of grounding and calibration (``test/grounding_...``, ``test/ece_all``; see
+:mod:`oia_lightning.grounding` and :mod:`oia_lightning.calibration`) for the rows that logged them,
+with a figure.
+
 One row per config: F, S, L, R (per-action F1), action mF1 and F1_all, explanation mF1 and
 F1_all, as mean +- sample standard deviation over the finished seeds, with the number of seeds;
 under it the paper's published number and the difference (ours - paper). Runs that are not
@@ -132,6 +136,53 @@ def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: st
     return RowResult(row, sorted(finished, key=_seed_key), cells, flags, per_class)
 
 
+#: The grounding and calibration table (not in the paper): (column, test metric).
+GROUNDING_COLUMNS = (
+    ("hit@1", "test/grounding_hit1"), ("hit@3", "test/grounding_hit3"),
+    ("random hit@1", "test/grounding_hit1_random"), ("detector-score hit@1", "test/grounding_hit1_score"),
+    ("deletion top", "test/grounding_deletion_top"), ("deletion random", "test/grounding_deletion_random"),
+    ("scored", "test/grounding_count"), ("ECE", "test/ece_all"), ("ECE val T", "test_calibrated/ece_all"),
+)
+
+
+def grounding_results(runs: list, rows: list[paper.Row]) -> list[tuple[paper.Row, int, dict[str, Cell]]]:
+    """Per row (each ablation once, in order) with any finished run that logged grounding or ECE:
+    (row, finished seeds, {column: Cell}) for :data:`GROUNDING_COLUMNS`."""
+    out = []
+    for row in dict((r.ablation, r) for r in rows).values():
+        finished = {}
+        for r in sorted((r for r in runs if r.data.tags.get(ABLATION_TAG) == row.ablation and is_done(r)),
+                        key=lambda r: r.info.start_time or 0, reverse=True):
+            finished.setdefault(r.data.tags.get(SEED_TAG, "?"), r)
+        cells = {c: Cell([r.data.metrics[m] for r in finished.values() if m in r.data.metrics], None) for c, m in GROUNDING_COLUMNS}
+        if any(cell.values for cell in cells.values()):
+            out.append((row, len(finished), cells))
+    return out
+
+
+def grounding_markdown(results: list[tuple[paper.Row, int, dict[str, Cell]]]) -> str:
+    header = ["config", "n", *(c for c, _ in GROUNDING_COLUMNS)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row, n, cells in results:
+        values = [(f"{cells[c].mean:.0f}" if c == "scored" and cells[c].mean is not None else _mean_std(cells[c]))
+                  for c, _ in GROUNDING_COLUMNS]
+        lines.append(f"| {row.label} (`{row.ablation}`) | {n} | " + " | ".join(values) + " |")
+    return "\n".join(lines)
+
+
+GROUNDING_NOTE = (
+    "Over the test explanations that are on, predicted, and have a cause box (the synthetic scenes' "
+    "`labels/causes/`; *scored*: how many, mean over seeds). *hit@1* / *hit@3*: the kept object whose removal "
+    "lowers the explanation's logit most (any of the three most) overlaps a cause box (IoU >= 0.5), the "
+    "pointing game (Zhang et al., ECCV 2016) on objects; *random hit@1*: a kept object drawn at random; "
+    "*detector-score hit@1*: the kept object the detector scores highest. *deletion top* / *random*: the "
+    "explanation's probability drop when its top evidence object (a random kept object) is removed, the "
+    "deletion metric of RISE (Petsiuk et al., BMVC 2018). *ECE*: expected calibration error of all 25 labels' "
+    "probabilities (15 bins); *ECE val T*: after a temperature per kind fitted on val. Rows without object "
+    "slots have no grounding (–)."
+)
+
+
 def per_class_csv(tables: list[tuple[paper.Table, list[RowResult]]]) -> str:
     """Each row's test F1 of every action and explanation, mean and std over its finished seeds."""
     records = []
@@ -196,6 +247,7 @@ class Report:
     markdown: str
     csv: str
     tables: list[tuple[paper.Table, list[RowResult]]] = field(default_factory=list)  # at threshold 0.5
+    grounding: list[tuple[paper.Row, int, dict[str, Cell]]] = field(default_factory=list)
 
 
 def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
@@ -208,6 +260,14 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
                  res.row.paper, len(res.seeds)) for res in results]
         path = folder / f"{prefix}table{table.number}.png"
         table_chart(f"{table.heading.split(' (not in')[0]} (test split, threshold 0.5)", paper.COLUMN_NAMES, rows, path)
+        paths.append(path)
+    rows = [(row.label, {c: cells[c].mean for c, _ in GROUNDING_COLUMNS}) for row, _, cells in report.grounding
+            if cells["hit@1"].values]
+    if rows:
+        from oia_lightning.viz import grounding_chart
+
+        path = folder / f"{prefix}grounding.png"
+        grounding_chart(rows, path)
         paths.append(path)
     return paths
 
@@ -275,12 +335,16 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
             flags = [f"- `{r.row.ablation}` {f}" for r in results for f in r.flags]
             if flags and prefix == "test":
                 md += ["Unfinished or missing:", *dict.fromkeys(flags), ""]
+    grounding = grounding_results(runs, [row for table in wanted for row in table.rows])
+    if grounding:
+        md += ["## Grounding and calibration (not in the paper)", "", grounding_markdown(grounding), "",
+               f"*{GROUNDING_NOTE}*", ""]
     buf = io.StringIO()
     if csv_records:
         writer = csv.DictWriter(buf, fieldnames=list(csv_records[0]))
         writer.writeheader()
         writer.writerows(csv_records)
-    return Report("\n".join(md).rstrip() + "\n", buf.getvalue(), charted)
+    return Report("\n".join(md).rstrip() + "\n", buf.getvalue(), charted, grounding)
 
 
 def summary_run(experiment: str, suite: str) -> str:

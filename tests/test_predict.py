@@ -331,3 +331,53 @@ def test_predict_writes_a_page_with_every_frame_and_its_evidence(trained, in_tmp
     assert len(data["records"]) == 6 and all(r["evidence"] is not None for r in data["records"])
     for r in data["records"]:
         assert (folder / r["image"]).is_file() and cv2.imread(str(folder / r["image"])) is not None
+
+
+def _clip(path, frames: int, fourcc: str = "mp4v") -> list[np.ndarray]:
+    """A clip of ``frames`` synthetic scenes (64x112, 10 fps) at ``path``; returns the frames (RGB)."""
+    from oia_lightning.data.synthetic import render, sample_image
+
+    images = [render(sample_image(0, "test", i).scene, 64, 112)[0] for i in range(frames)]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 10.0, (112, 64))
+    for image in images:
+        writer.write(cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    writer.release()
+    return images
+
+
+def test_predict_a_video_every_nth_frame_to_jsonl_and_an_annotated_mp4(trained, in_tmp_cwd, capsys):
+    base, _ = trained
+    _clip(in_tmp_cwd / "drive.mp4", 7)
+    out = in_tmp_cwd / "drive.jsonl"
+    cli_main(["predict", *base, "--ckpt_path", "last", "--data.images", str(in_tmp_cwd / "drive.mp4"),
+              "--data.frame_step", "3", "--output", str(out)])
+    records = _read(out)
+    assert [r["frame_index"] for r in records] == [0, 3, 6]
+    assert [r["time_s"] for r in records] == [0.0, 0.3, 0.6]
+    assert [r["file_name"] for r in records] == ["drive_000000.jpg", "drive_000003.jpg", "drive_000006.jpg"]
+    for rec in records:
+        _check_record(rec, labelled=False)
+    video = cv2.VideoCapture(str(out.with_suffix(".mp4")))
+    assert video.isOpened() and int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    assert (int(video.get(cv2.CAP_PROP_FRAME_WIDTH)), int(video.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (112, 64)
+
+
+def test_a_video_opencv_cannot_open_or_that_ends_early_is_named(trained, in_tmp_cwd, capsys):
+    base, _ = trained
+    bad = in_tmp_cwd / "broken.mp4"
+    bad.write_bytes(b"not a video at all")
+    with pytest.raises(SystemExit):
+        main(["predict", *base, "--ckpt_path", "last", "--data.images", str(bad), "--output", str(in_tmp_cwd / "b.jsonl")])
+    assert f"{bad}: OpenCV cannot open it as a video" in capsys.readouterr().err
+
+    clip = in_tmp_cwd / "short.avi"
+    _clip(clip, 12, "MJPG")
+    data = clip.read_bytes()
+    clip.write_bytes(data[: len(data) * 2 // 3])  # the header still counts 12 frames
+    out = in_tmp_cwd / "short.jsonl"
+    cli_main(["predict", *base, "--ckpt_path", "last", "--data.images", str(clip), "--output", str(out)])
+    records = _read(out)
+    assert 0 < len(records) < 12 and [r["frame_index"] for r in records] == list(range(len(records)))
+    err = capsys.readouterr().err
+    assert "skipped short.avi: the video ends early" in err
+    assert int(cv2.VideoCapture(str(out.with_suffix(".mp4"))).get(cv2.CAP_PROP_FRAME_COUNT)) == len(records)

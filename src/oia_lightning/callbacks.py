@@ -144,6 +144,11 @@ class PredictionWriter(Callback):
         html_dir: folder for the page that browses the predictions (:mod:`oia_lightning.html`),
             written at the end, and on an exception with the frames predicted so far.
 
+    On a video (``--data.images drive.mp4``), each line also has the frame's ``frame_index`` and
+    ``time_s``, and the frames, annotated (:func:`oia_lightning.annotate.annotate_frame`), go to an
+    MP4 beside ``output`` (``<stem>.mp4``) at the rate of the frames predicted; it is closed, with the
+    frames done, also when predicting stops early.
+
     A file that cannot be read (another extension in the folder, empty, cut short, not an image)
     is skipped with one line naming it and the reason, and counted in the summary at the end;
     when no image at all could be read, predicting fails (:class:`DatasetError`) after the summary.
@@ -163,6 +168,7 @@ class PredictionWriter(Callback):
         self.feature_maps = Path(feature_maps) if feature_maps else None
         self.html_dir = Path(html_dir) if html_dir else None
         self._page = None
+        self._video = None
         self._fd: int | None = None
         self._written = 0
         self.count = 0
@@ -216,6 +222,12 @@ class PredictionWriter(Callback):
             self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         if self.render_dir is not None:
             self.render_dir.mkdir(parents=True, exist_ok=True)
+        from oia_lightning.data.video import VideoFrames
+
+        if isinstance(dataset, VideoFrames) and self.output is not None and trainer.is_global_zero:
+            from oia_lightning.annotate import VideoOut
+
+            self._video = VideoOut(self._path(trainer).with_suffix(".mp4"), dataset.fps / dataset.step)
 
     def on_predict_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs: Any, batch: Any, batch_idx: int, dataloader_idx: int = 0
@@ -237,6 +249,13 @@ class PredictionWriter(Callback):
         if self._page is not None:
             for i, record in enumerate(records):
                 self._page.add(record, original_image(record, batch, i, self._paths))
+        if self._video is not None:
+            from oia_lightning.annotate import annotate_frame
+
+            for i, record in enumerate(records):
+                image = original_image(record, batch, i, self._paths)
+                if image is not None:
+                    self._video.write(annotate_frame(image, record))
         if self.feature_maps is not None and len(self._maps) < FEATURE_MAP_IMAGES:
             self._maps += feature_map_items(pl_module, batch, FEATURE_MAP_IMAGES - len(self._maps))
 
@@ -258,6 +277,9 @@ class PredictionWriter(Callback):
             done.append(f"feature maps in {self.feature_maps}")
         if self._page is not None:
             done.append(f"a page to browse them at {self._page.write()}")
+        if self._video is not None:
+            self._video.close()
+            done.append(f"the annotated video in {self._video.path} ({self._video.frames} frames)")
         threshold = "0.5" if self.thresholds.source == "default" else f"thresholds of {self.thresholds.source}"
         rank_zero_info(f"oia predict: {', '.join(done)} (labels predicted above {threshold}).")
         if self.count == 0 and self.skipped:
@@ -265,6 +287,8 @@ class PredictionWriter(Callback):
 
     def on_exception(self, trainer: Trainer, pl_module: LightningModule, exception: BaseException) -> None:
         self._close(cut=True)
+        if self._video is not None:
+            self._video.close()  # the frames done stay playable
         if self._page is not None and self._page.records:
             self._page.write()  # the frames predicted so far
 

@@ -183,7 +183,8 @@ def prediction_record(
                       "selected": bool, "rank": 1..k or None, "selection_score": float or None}],
          "evidence": {key: [{"object": index in "objects", "weight": logit drop without it}, ...]},
          "text": "...", "thresholds": {"source", "actions", "explanations"},
-         "true_actions": [keys], "true_explanations": [keys]}   # the last two when labelled
+         "true_actions": [keys], "true_explanations": [keys],   # these two when labelled
+         "frame_index": int, "time_s": float}                  # these two for a video's frames
 
     ``evidence`` (for a model whose head reads one object per slot, else ``{}``): for each predicted
     explanation, every kept object ranked by its weight, highest first: how much the explanation's
@@ -237,6 +238,8 @@ def prediction_record(
         "text": explanation_text(predicted_actions, predicted_explanations),
         "thresholds": thresholds.to_dict(),
     }
+    if row.get("frame_index") is not None:  # a video's frame: where it is in the video
+        record["frame_index"], record["time_s"] = int(row["frame_index"]), float(row["time_s"])
     if row.get("true_actions") is not None:
         record["true_actions"] = keys_of([v > 0.5 for v in row["true_actions"].tolist()], ACTION_KEYS)
         record["true_explanations"] = keys_of([v > 0.5 for v in row["true_explanations"].tolist()], EXPLANATION_KEYS)

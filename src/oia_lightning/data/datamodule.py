@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.utilities import rank_zero_info
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDataset
 
 from oia_lightning.data.bdd_oia import (
     SPLITS,
@@ -46,6 +46,7 @@ from oia_lightning.data.bdd_oia import (
     read_split,
 )
 from oia_lightning.data.features import CachedSplit, FeatureCache, ResidentLoader, ResidentSplit, collate_features
+from oia_lightning.data.video import VideoFrames, is_video
 from oia_lightning.data.transforms import (
     AugmentConfig,
     OIATransform,
@@ -219,6 +220,9 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
         batch["single_action"] = torch.tensor([item["single_action"] for item in items], dtype=torch.long)
     if "padding" in items[0]:
         batch["padding"] = torch.tensor([item["padding"] for item in items], dtype=torch.bool)
+    if "frame_index" in items[0]:  # frames of a video
+        batch["frame_index"] = [item["frame_index"] for item in items]
+        batch["time_s"] = [item["time_s"] for item in items]
     return batch
 
 
@@ -264,8 +268,8 @@ class SplitLoaders:
     collate_fn = staticmethod(collate)
 
     def _loader(self, split: str, shuffle: bool = False, sampler: DistributedSampler | None = None) -> DataLoader:
-        workers = self.hparams.num_workers
         dataset = self.dataset(split)
+        workers = 0 if isinstance(dataset, IterableDataset) else self.hparams.num_workers  # a video: read once, in order
         single_threaded_workers(workers)
         return DataLoader(
             dataset if sampler is None else PaddingMarked(dataset),
@@ -312,7 +316,9 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         strict: refuse data with any problem (missing images, records in one label file only, ...)
             instead of dropping those records.
         predict_split: the split served by ``predict_dataloader`` when ``images`` is not given.
-        images: a folder of unlabelled images (any size) to predict on instead of a split.
+        images: a folder of unlabelled images (any size) to predict on instead of a split, or a
+            video file (:mod:`oia_lightning.data.video`: ``.mp4``, ``.avi``, ``.mov``, ...).
+        frame_step: for a video in ``images``, predict every ``frame_step``-th frame (1: all).
         pin_memory: pin batches in page-locked memory (for faster copies to a GPU); None (the
             default): when the trainer runs on a GPU.
         features: a feature cache folder (``oia cache``) to serve the splits from instead of
@@ -344,6 +350,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         single_action_labels: str | None = None,
         features: str | None = None,
         features_device: str | None = None,
+        frame_step: int = 1,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)  # logged as flat `data.*` params by the tracking callback
@@ -410,8 +417,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         """The dataset of ``split`` (one of ``SPLITS``), or of ``"predict"``."""
         if split not in self._datasets:
             if split == PREDICT:
-                if self.hparams.images is not None:
-                    ds: Dataset = ImageFolderDataset(self.hparams.images, self.eval_transform)
+                if self.hparams.images is not None and is_video(self.hparams.images):
+                    ds: Dataset = VideoFrames(self.hparams.images, self.hparams.frame_step, self.eval_transform)
+                elif self.hparams.images is not None:
+                    ds = ImageFolderDataset(self.hparams.images, self.eval_transform)
                 else:
                     ds = self.dataset(self.hparams.predict_split)
             elif split in SPLITS:

@@ -477,6 +477,8 @@ class OIAModule(LightningModule):
                     row["selection_scores"] = sel.image_scores(i).detach().cpu()
             if "orig_size" in batch:
                 row["orig_size"] = batch["orig_size"][i].cpu()
+            if "frame_index" in batch:  # a video's frame
+                row["frame_index"], row["time_s"] = batch["frame_index"][i], batch["time_s"][i]
             # The boxes' frame, inline or cached (a cached batch has no image): the backbone's input size.
             if out.features.image_sizes is not None:
                 row["input_size"] = out.features.image_sizes[i].cpu()

@@ -163,3 +163,16 @@ def test_grounding_and_calibration_table_has_the_rows_that_logged_them(store, tm
     assert "pointing game" in md and "RISE" in md
     path = next(p for p in report.write_figures(rep, tmp_path) if p.name == "grounding.png")
     assert cv2.imread(str(path)) is not None
+
+
+def test_the_csv_has_the_val_score_that_picked_each_row_s_checkpoints(store):
+    c = tracking.client()
+    exp = f"report-val-{uuid.uuid4().hex[:8]}"
+    for seed, curve in enumerate(([0.5, 0.7, 0.6], [0.4, 0.45, 0.5])):  # best epochs 0.7 and 0.5, not the last
+        run_id = _run(exp, "top10", seed, _metrics(0.5), tags={"checkpoint_monitor": "val/action_mf1"})
+        for step, value in enumerate(curve):
+            c.log_metric(run_id, "val/action_mf1", value, step=step)
+    rows = list(csv.DictReader(io.StringIO(report.build_report(exp, "known").csv)))
+    full = next(r for r in rows if r["metrics"] == "test" and r["ablation"] == "top10")
+    assert full["val monitor"] == "val/action_mf1"
+    assert float(full["val mean"]) == pytest.approx(0.6) and float(full["val std"]) == pytest.approx(statistics.stdev([0.7, 0.5]))

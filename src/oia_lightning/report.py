@@ -15,7 +15,8 @@ under it the paper's published number and the difference (ours - paper). Runs th
 finished (no test metrics) and seeds missing from a config are flagged. A second set of tables
 shows the same runs with per-class thresholds tuned on val (``test_tuned/...``).
 
-The Markdown goes to stdout and to ``--out`` (with a ``.csv`` of the same numbers beside it, each
+The Markdown goes to stdout and to ``--out`` (with a ``.csv`` of the same numbers beside it, and
+each row's val score that picked its checkpoints, ``val mean`` / ``val std`` of ``val monitor``; each
 row's F1 of every action and explanation in ``<out>-per-class.csv``, and one figure per table,
 ``<out>-table<N>.png``: every row's scores as bars beside the paper's); it is also logged as
 ``report.md`` / ``report.csv`` / ``report-per-class.csv`` / ``figures/table<N>.png`` of one summary run per
@@ -85,6 +86,8 @@ class RowResult:
     cells: dict[str, Cell]
     flags: list[str] = field(default_factory=list)
     per_class: dict[str, Cell] = field(default_factory=dict)  # "<action or explanation key>" -> its F1 over seeds
+    val: Cell | None = None  # the val score that picked each seed's checkpoint (its monitor's best)
+    monitor: str = ""
 
 
 def _fmt(x: float | None, signed: bool = False) -> str:
@@ -133,7 +136,18 @@ def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: st
         for key in keys:
             metric = f"{prefix}/{group}_f1_{key}"
             per_class[key] = Cell([r.data.metrics[metric] for r in finished.values() if metric in r.data.metrics], None)
-    return RowResult(row, sorted(finished, key=_seed_key), cells, flags, per_class)
+    monitors = {r.data.tags.get(MONITOR_TAG, "val/action_mf1") for r in finished.values()}
+    monitor = monitors.pop() if len(monitors) == 1 else ""
+    val = Cell([v for r in finished.values() if (v := checkpoint_score(r, monitor)) is not None], None) if monitor else None
+    return RowResult(row, sorted(finished, key=_seed_key), cells, flags, per_class, val, monitor)
+
+
+def checkpoint_score(run, monitor: str) -> float | None:
+    """The best value ``run`` logged of ``monitor`` (lowest for a loss): its checkpoint's score on val."""
+    history = [m.value for m in tracking.client().get_metric_history(run.info.run_id, monitor)]
+    if not history:
+        return None
+    return min(history) if monitor.endswith("loss") else max(history)
 
 
 #: The grounding and calibration table (not in the paper): (column, test metric).
@@ -216,7 +230,9 @@ def csv_rows(table: paper.Table, results: list[RowResult], prefix: str) -> list[
     out = []
     for res in results:
         rec = {"metrics": prefix, "table": table.number, "row": res.row.label, "ablation": res.row.ablation,
-               "n_seeds": len(res.seeds), "seeds": " ".join(res.seeds), "flags": "; ".join(res.flags)}
+               "n_seeds": len(res.seeds), "seeds": " ".join(res.seeds), "flags": "; ".join(res.flags),
+               "val monitor": res.monitor, "val mean": res.val.mean if res.val else None,
+               "val std": res.val.std if res.val else None}
         for c in paper.COLUMN_NAMES:
             cell = res.cells[c]
             rec.update({f"{c} mean": cell.mean, f"{c} std": cell.std, f"{c} paper": cell.paper, f"{c} delta": cell.delta})
@@ -261,7 +277,7 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
         path = folder / f"{prefix}table{table.number}.png"
         table_chart(f"{table.heading.split(' (not in')[0]} (test split, threshold 0.5)", paper.COLUMN_NAMES, rows, path)
         paths.append(path)
-    rows = [(row.label, {c: cells[c].mean for c, _ in GROUNDING_COLUMNS}) for row, _, cells in report.grounding
+    rows = [(f"{row.ablation}", {c: cells[c].mean for c, _ in GROUNDING_COLUMNS}) for row, _, cells in report.grounding
             if cells["hit@1"].values]
     if rows:
         from oia_lightning.viz import grounding_chart
@@ -338,7 +354,7 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
     grounding = grounding_results(runs, [row for table in wanted for row in table.rows])
     if grounding:
         md += ["## Grounding and calibration (not in the paper)", "", grounding_markdown(grounding), "",
-               f"*{GROUNDING_NOTE}*", ""]
+               GROUNDING_NOTE, ""]
     buf = io.StringIO()
     if csv_records:
         writer = csv.DictWriter(buf, fieldnames=list(csv_records[0]))

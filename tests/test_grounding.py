@@ -127,3 +127,47 @@ def test_group_errors_name_every_group_and_leave_out_a_softmax_head_s_actions() 
     assert set(with_actions) == {"ece_actions", "ece_explanations", "ece_all", "ece_F", "ece_S", "ece_L", "ece_R",
                                  "ece_not_L", "ece_not_R"}
     assert "ece_actions" not in group_errors(None, e)
+
+
+def test_label_queries_attention_is_the_decoder_s_own_pass_and_skips_empty_slots() -> None:
+    from oia_lightning.models.heads import LabelQueryHead
+
+    torch.manual_seed(0)
+    head = LabelQueryHead(d_model=16, heads=2, layers=2, feedforward=32)
+    head.build(in_channels=6, num_objects=3, scene_channels=5, scene_size=49)
+    head.eval()
+    mask = torch.tensor([[True, True, True], [True, False, False]])
+    sel = Selection(torch.rand(2, 3, 6, 7, 7) * mask[..., None, None, None], mask, torch.tensor([[0, 1, 2], [0, -1, -1]]),
+                    scene=torch.rand(2, 5, 7, 7))
+    weights, (actions, explanations) = head.attention(sel)
+    want_a, want_e = head(sel)
+    torch.testing.assert_close(actions, want_a)
+    torch.testing.assert_close(explanations, want_e)  # the same pass as forward, layer by layer
+    assert weights.shape == (2, 25, 3 + 49)
+    torch.testing.assert_close(weights.sum(-1), torch.ones(2, 25))
+    assert (weights[1, :, 1:3] == 0).all()  # the empty slots get no attention
+    module = SimpleNamespace(selector=object(), head=head, has_object_slots=True)
+    per_object = OIAModule.object_attention(module, OIAOutput(want_a, want_e, None, sel))
+    assert per_object.shape == (2, 3, 21)
+    torch.testing.assert_close(per_object[0], weights[0, 4:, :3].T)
+    assert OIAModule.object_attention(SimpleNamespace(selector=object(), head=SumHead(torch.zeros(3, 21), torch.zeros(3, 21)),
+                                                      has_object_slots=True), OIAOutput(want_a, want_e, None, sel)) is None
+
+
+def test_a_record_ranks_the_objects_by_evidence_and_by_attention_for_each_predicted_explanation() -> None:
+    from oia_lightning.explain import prediction_record
+
+    e = torch.full((21,), 0.1)
+    e[RED] = 0.9
+    evidence, attention = torch.zeros(2, 21), torch.zeros(2, 21)
+    evidence[:, RED] = torch.tensor([0.2, 1.5])  # object 2 matters more when removed
+    attention[:, RED] = torch.tensor([0.6, 0.1])  # but object 0 is looked at more
+    row = {"file_name": "a.jpg", "actions": torch.full((4,), 0.2), "explanations": e,
+           "boxes": torch.tensor([[0.0, 0, 5, 5], [1, 1, 2, 2], [3, 3, 9, 9]]), "scores": torch.tensor([0.9, 0.5, 0.4]),
+           "classes": torch.tensor([1, 2, 3]), "evidence_objects": torch.tensor([0, 2]), "evidence": evidence,
+           "attention": attention}
+    record = prediction_record(row)
+    assert record["predicted_explanations"] == ["s_traffic_light"]
+    assert record["evidence"] == {"s_traffic_light": [{"object": 2, "weight": 1.5}, {"object": 0, "weight": 0.2}]}
+    assert record["attention"] == {"s_traffic_light": [{"object": 0, "weight": 0.6}, {"object": 2, "weight": 0.1}]}
+    assert "attention" not in prediction_record({k: v for k, v in row.items() if k != "attention"})

@@ -188,7 +188,10 @@ def prediction_record(
 
     ``evidence`` (for a model whose head reads one object per slot, else ``{}``): for each predicted
     explanation, every kept object ranked by its weight, highest first: how much the explanation's
-    logit falls when that object is removed (negative: the object argues against it).
+    logit falls when that object is removed (negative: the object argues against it). A head that
+    attends over its objects (``LabelQueryHead``, ``row["attention"]``) adds ``"attention"``, the same
+    lists ranked by the explanation query's attention on each object (its share of the query's
+    attention, averaged over heads and layers; the scene's tokens take the rest).
     """
     thresholds = thresholds or Thresholds()
     actions = _floats(row["actions"])
@@ -218,14 +221,19 @@ def prediction_record(
                     "selection_score": None if sel_scores is None or not math.isfinite(s := float(sel_scores[i])) else round(s, 4),
                 }
             )
-    evidence = {}
-    if row.get("evidence") is not None and boxes is not None:
+    def ranked(weights) -> dict:
+        """For each predicted explanation, the kept objects ranked by their weight, highest first."""
         kept = [int(i) for i in row["evidence_objects"]]
-        weights = row["evidence"].tolist()
+        per_object = weights.tolist()
+        out = {}
         for key in predicted_explanations:
             j = EXPLANATION_KEYS.index(key)
-            ranked = sorted(zip(kept, (w[j] for w in weights), strict=True), key=lambda t: -t[1])
-            evidence[key] = [{"object": obj, "weight": round(float(w), 4)} for obj, w in ranked]
+            order = sorted(zip(kept, (w[j] for w in per_object), strict=True), key=lambda t: -t[1])
+            out[key] = [{"object": obj, "weight": round(float(w), 4)} for obj, w in order]
+        return out
+
+    evidence = ranked(row["evidence"]) if row.get("evidence") is not None and boxes is not None else {}
+    attention = ranked(row["attention"]) if row.get("attention") is not None and boxes is not None else {}
     record = {
         "file_name": row["file_name"],
         "image_size": orig or inp,
@@ -235,6 +243,7 @@ def prediction_record(
         "predicted_explanations": predicted_explanations,
         "objects": objects,
         "evidence": evidence,
+        **({"attention": attention} if row.get("attention") is not None else {}),
         "text": explanation_text(predicted_actions, predicted_explanations),
         "thresholds": thresholds.to_dict(),
     }

@@ -182,17 +182,42 @@ class LabelQueryHead(nn.Module):
         self.readout_weight = nn.Parameter(torch.randn(n_labels, d) * d**-0.5)
         self.readout_bias = nn.Parameter(torch.zeros(n_labels))
 
-    def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
+    def _tokens(self, selection: Selection) -> tuple[Tensor, Tensor]:
+        """The memory (B, k + hw, d): object tokens, then scene tokens; and its padding mask (True = ignore)."""
         if selection.scene is None:
             raise ValueError("LabelQueryHead needs the scene (a global module)")
         objects = self.object_proj(selection.features.mean(dim=(-2, -1))) + self.token_type[0]  # (B, k, d)
         scene = self.scene_proj(selection.scene.flatten(2).transpose(1, 2)) + self.scene_position + self.token_type[1]  # (B, hw, d)
         memory = torch.cat([objects, scene], dim=1)
-        b = memory.shape[0]
-        padding = torch.cat([~selection.mask, selection.mask.new_zeros(b, scene.shape[1])], dim=1)  # True = ignore
-        out = self.decoder(self.queries.expand(b, -1, -1), memory, memory_key_padding_mask=padding)  # (B, 25, d)
+        padding = torch.cat([~selection.mask, selection.mask.new_zeros(memory.shape[0], scene.shape[1])], dim=1)
+        return memory, padding
+
+    def _readout(self, out: Tensor) -> tuple[Tensor, Tensor]:
         logits = (out * self.readout_weight).sum(-1) + self.readout_bias
         return logits[:, : self.num_actions], logits[:, self.num_actions :]
+
+    def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
+        memory, padding = self._tokens(selection)
+        out = self.decoder(self.queries.expand(memory.shape[0], -1, -1), memory, memory_key_padding_mask=padding)  # (B, 25, d)
+        return self._readout(out)
+
+    def attention(self, selection: Selection) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """What each label's query reads: (B, 25, k + hw) cross-attention weights on the object
+        tokens, then the scene's, averaged over heads and layers, and the logits of that same pass
+        (the decoder's layers run one by one through their public parts, pre-norm as built; in
+        eval mode the logits are :meth:`forward`'s, tested)."""
+        memory, padding = self._tokens(selection)
+        x = self.queries.expand(memory.shape[0], -1, -1)
+        weights = []
+        for layer in self.decoder.layers:
+            q = layer.norm1(x)
+            x = x + layer.dropout1(layer.self_attn(q, q, q, need_weights=False)[0])
+            attended, w = layer.multihead_attn(layer.norm2(x), memory, memory, key_padding_mask=padding,
+                                               need_weights=True, average_attn_weights=True)
+            x = x + layer.dropout2(attended)
+            x = x + layer.dropout3(layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm3(x))))))
+            weights.append(w)
+        return torch.stack(weights).mean(0), self._readout(self.decoder.norm(x))
 
 
 class GlobalHead(nn.Module):

@@ -442,6 +442,16 @@ class OIAModule(LightningModule):
             deltas.append(base - self.head(replace(sel, features=features, mask=mask))[1].float())
         return torch.stack(deltas, dim=1) * sel.mask[..., None]
 
+    @torch.no_grad()
+    def object_attention(self, out: OIAOutput) -> Tensor | None:
+        """(B, k, 21): for a head that attends over its objects (``LabelQueryHead``), each
+        explanation query's attention on each kept object (zero in empty slots); else ``None``."""
+        if out.selection is None or not hasattr(self.head, "attention") or not self.has_object_slots:
+            return None
+        weights, _ = self.head.attention(out.selection)
+        k = out.selection.features.shape[1]
+        return weights[:, self.head.num_actions :, :k].transpose(1, 2) * out.selection.mask[..., None]
+
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
         """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""
         if not batch["file_name"]:  # every image of the batch was unreadable (the writer says which)
@@ -458,6 +468,7 @@ class OIAModule(LightningModule):
         decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
         decided_e = predicted_labels(out.explanation_logits).cpu()
         evidence = self.object_evidence(out) if out.features.boxes else None
+        attention = self.object_attention(out) if evidence is not None else None
         rows = []
         for i, name in enumerate(batch["file_name"]):
             row = {"file_name": name, "actions": a[i], "explanations": e[i], "explanation_logits": logits_e[i],
@@ -470,6 +481,8 @@ class OIAModule(LightningModule):
             if evidence is not None:  # per kept object (rank order), its effect on each explanation logit
                 row["evidence_objects"] = out.selection.indices[i][out.selection.mask[i]].cpu()
                 row["evidence"] = evidence[i][out.selection.mask[i]].cpu()
+            if attention is not None:  # per kept object (rank order), each explanation query's attention on it
+                row["attention"] = attention[i][out.selection.mask[i]].cpu()
             if out.selection is not None:
                 sel = out.selection
                 row["selected"] = sel.indices[i][sel.mask[i]].cpu()

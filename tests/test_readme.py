@@ -32,6 +32,11 @@ def test_readme_reads_the_recorded_demo_run_right():
     assert f'"the light is red" test F1 {chosen["explanation_f1_s_traffic_light"]:.3f}' in readme
     minutes = results["minutes"]
     assert f"({minutes['detector']:.1f} of the {minutes['total']:.1f} minutes)" in readme
+    paper, beyond = results["models"][next(iter(results["models"]))], chosen
+    for key, words in (("grounding_hit1", "overlaps a cause in"), ("grounding_hit1_random", "random kept object"),
+                       ("grounding_hit1_score", "surest box")):
+        assert f"{100 * paper[key]:.1f}%" in readme and f"{100 * beyond[key]:.1f}%" in readme and words in readme, key
+    assert f"(ECE {paper['ece_all']:.3f} and {beyond['ece_all']:.3f}" in readme
 
 
 def test_summary_is_what_the_demo_prints():
@@ -84,7 +89,8 @@ def test_the_suite_findings_are_the_recorded_report():
     assert set(shown) == set(rows), "every row of the report, and only those"
     for ablation, cells in shown.items():
         r, p = rows[ablation], per_class[ablation]
-        expected = [r["n_seeds"], _cell(r["act mF1 mean"], r["act mF1 std"]), _cell(r["L mean"]), _cell(r["R mean"]),
+        expected = [r["n_seeds"], _cell(r["val mean"], r["val std"]), _cell(r["act mF1 mean"], r["act mF1 std"]),
+                    _cell(r["L mean"]), _cell(r["R mean"]),
                     _cell(r["expl mF1 mean"], r["expl mF1 std"]),
                     f"{_cell(p['no_l_solid_line mean'])} / {_cell(p['no_r_solid_line mean'])}", _cell(p["s_traffic_light mean"])]
         assert [c.replace("**", "") for c in cells] == expected, ablation
@@ -96,10 +102,13 @@ def test_the_readme_quotes_the_recorded_suite():
     rows = {r["ablation"]: r for r in csv.DictReader(SUITE.open()) if r["metrics"] == "test"}
     readme = " ".join((REPO / "README.md").read_text().split())
     objects = [a for a in rows if a not in ("baseline_resnet101", "lambda_inf", "single_action") and "oracle" not in a]
-    assert max(objects, key=lambda a: float(rows[a]["act mF1 mean"])) == "top10_layout"  # the README's best object row
-    best, resnet = rows["top10_layout"], rows["baseline_resnet101"]
-    assert best["n_seeds"] == resnet["n_seeds"] == "2" and "two seeds" in readme
-    assert f"(`top10_layout`), scores {_cell(best['act mF1 mean'], best['act mF1 std'])} test action mF1" in readme
+    # The README's best object row is chosen on val (the mean of the scores that picked each seed's checkpoint).
+    assert all(rows[a]["val monitor"] == "val/action_mf1" for a in objects)
+    chosen = max(objects, key=lambda a: float(rows[a]["val mean"]))
+    best, resnet = rows[chosen], rows["baseline_resnet101"]
+    assert best["n_seeds"] == resnet["n_seeds"] == "3" and "three seeds" in readme
+    assert f"(`{chosen}`, val action mF1 {_cell(best['val mean'], best['val std'])}), scores " \
+           f"{_cell(best['act mF1 mean'], best['act mF1 std'])} test action mF1" in readme
     assert f"ResNet baseline ({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})" in readme
     paper_rows = ("lambda_0", "lambda_0.01", "lambda_0.1", "top10", "local_only", "global_only", "random10", "top5", "local_selector")
     means = [float(rows[a]["act mF1 mean"]) for a in paper_rows]
@@ -180,3 +189,15 @@ def test_summary_shows_grounding_and_calibration_once_every_model_has_them():
     first, second = results["models"]
     assert "  grounding hit@1" in text and f"{results['models'][second]['grounding_hit1']:.3f}" in text
     assert text.splitlines()[-1].split()[-2:] == ["0.800", "0.810"]  # ECE after the val temperature, both models
+
+
+def test_the_readme_s_grounding_summary_is_the_recorded_report_s():
+    import re
+
+    report = (REPO / "docs" / "results" / "suite.md").read_text().split("## Grounding and calibration")[1]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in report.splitlines() if re.match(r"\| .*\(`", line)]
+    hit1 = [float(r[2].split(" ")[0]) for r in rows if r[2] != "–"]
+    ece = [float(r[9].split(" ")[0]) for r in rows]  # test ECE, as trained
+    readme = " ".join((REPO / "README.md").read_text().split())
+    assert f"overlaps a cause in at most {round(100 * max(hit1))}% of them" in readme
+    assert f"(test ECE at most {max(ece):.3f})" in readme

@@ -296,12 +296,13 @@ def reliability_diagram(curves: Mapping[str, tuple[tuple, float]], path: str | o
     fig = Figure(figsize=(5.5, 6.0), facecolor="white", layout="constrained")
     ax, ax_n = fig.subplots(2, 1, height_ratios=[3, 1], sharex=True)
     ax.plot([0, 1], [0, 1], color="#9e9e9e", linestyle="--", linewidth=1, label="calibrated")
-    for (name, ((count, conf, share), ece)), colour in zip(curves.items(), ("#1565c0", "#ef6c00", "#2e7d32"), strict=False):
+    for n, ((name, ((count, conf, share), ece)), colour) in enumerate(
+            zip(curves.items(), ("#1565c0", "#ef6c00", "#2e7d32"), strict=False)):
         count, conf, share = (np.asarray(v, dtype=float) for v in (count, conf, share))
         used = count > 0
         ax.plot(conf[used], share[used], marker="o", markersize=4, color=colour, label=f"{name} (ECE {ece:.3f})")
-        bins = len(count)
-        ax_n.bar((np.arange(bins) + 0.5) / bins, count, width=0.9 / bins / max(len(curves), 1), color=colour, alpha=0.6)
+        bins, width = len(count), 0.9 / len(count) / max(len(curves), 1)
+        ax_n.bar((np.arange(bins) + 0.5) / bins + (n - (len(curves) - 1) / 2) * width, count, width=width, color=colour, alpha=0.8)
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_ylabel("share of labels that hold", fontsize=8.5)

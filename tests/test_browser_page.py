@@ -32,6 +32,7 @@ def _record(name: str, predicted: list[str], true: list[str], explanations: list
             "explanations": {k: 0.8 for k in explanations}, "predicted_actions": predicted,
             "predicted_explanations": explanations, "objects": objects,
             "evidence": {k: [{"object": 0, "weight": 1.5}, {"object": 1, "weight": -0.2}] for k in explanations},
+            "cells": {k: [{"cell": [3, 4], "weight": 0.7}] for k in explanations}, "cell_grid": [7, 7],
             "text": "Stop or slow down.", "true_actions": true, "true_explanations": explanations}
 
 
@@ -67,4 +68,5 @@ def test_the_page_shows_every_frame_filters_them_and_opens_one_with_its_evidence
 
     opened = _dom(url + "#open=0", tmp_path)
     assert 'class="evidence" data-explanation="s_traffic_light"' in opened  # its box drawn
+    assert 'class="cell" data-explanation="s_traffic_light" x="64"' in opened  # and its cell: column 4 of 7 at 112 wide
     assert "the traffic light is red" in opened.split('id="details"')[1] and "traffic light (logit" in opened

@@ -24,9 +24,10 @@ def frame_causes(scene: Scene) -> dict[str, Cause | None]:
              for i, b in enumerate(boxes)]
     sources: list[str] = []
     lanes = syn.lane_markings(scene, H, W, sources=sources)
-    marked = [(s, lane["id"], lane["category"]) for s, lane in zip(sources, lanes, strict=True)]
+    marked = [(s, lane["id"], lane["category"], lane["poly2d"][0]["vertices"]) for s, lane in zip(sources, lanes, strict=True)]
     return {key: None if e is None else Cause(tuple(tuple(o["box2d"].values()) for o in e["objects"]),
-                                              tuple(o["id"] for o in e["objects"]), tuple(x["id"] for x in e["lanes"]))
+                                              tuple(o["id"] for o in e["objects"]), tuple(x["id"] for x in e["lanes"]),
+                                              tuple(tuple(map(tuple, x["vertices"])) for x in e["lanes"]))
             for key, e in cause_entries(reasons_for(scene), drawn, marked).items()}
 
 
@@ -50,7 +51,9 @@ def test_a_red_light_and_a_close_car_are_the_causes_of_stopping_not_the_far_red_
     assert len(causes["s_traffic_light"].boxes) == 2  # both red lights
     assert causes["s_traffic_light"].object_ids and all(i is not None for i in causes["s_traffic_light"].object_ids)
     line = causes["no_l_solid_line"]
-    assert line.boxes == () and len(line.lane_ids) == 1  # the solid line, as a lane label
+    assert line.boxes == () and len(line.lane_ids) == 1  # the solid line, as a lane label, with its curve
+    (u0, _), (u1, _) = line.lanes[0]
+    assert min(u0, u1) < W / 2  # on the left of the frame
     assert causes["no_r_lane"] is None  # an absence: no single cause
 
 
@@ -102,7 +105,9 @@ def test_the_file_lists_every_frame_and_matches_the_reasons_boxes_and_lanes(gene
         assert set(causes) == set(reasons)
         boxes = {f["name"]: {lab["id"]: lab for lab in f["labels"]}
                  for f in json.loads(syn.detection_labels_path(generated, split).read_text())}
-        lanes = {f["name"]: {lab["id"] for lab in f["labels"]} for f in json.loads(lane_labels_path(generated, split).read_text())}
+        lane_file = json.loads(lane_labels_path(generated, split).read_text())
+        lanes = {f["name"]: {lab["id"] for lab in f["labels"]} for f in lane_file}
+        curves = {f["name"]: {lab["id"]: lab["poly2d"][0]["vertices"] for lab in f["labels"]} for f in lane_file}
         objects = 0
         for name, frame in causes.items():
             on = {k for k, v in zip(EXPLANATION_KEYS, reasons[name], strict=True) if v}
@@ -114,6 +119,8 @@ def test_the_file_lists_every_frame_and_matches_the_reasons_boxes_and_lanes(gene
                         assert box == (b["x1"], b["y1"], b["x2"], b["y2"])
                         objects += 1
                 assert set(cause.lane_ids) <= lanes[name]
+                for lane_id, curve in zip(cause.lane_ids, cause.lanes, strict=True):
+                    assert [list(v) for v in curve] == curves[name][lane_id]
         assert split == "test" or objects > 0
 
 
@@ -127,6 +134,8 @@ def test_the_file_lists_every_frame_and_matches_the_reasons_boxes_and_lanes(gene
         ('[{"name": "a.jpg", "explanations": {"s_traffic_light": {"objects": [{"id": "1", "box2d": {"x1": 3}}], "lanes": []}}}]',
          "a.jpg: s_traffic_light: objects[0]: expected 'box2d'"),
         ('[{"name": "a.jpg", "explanations": {"no_l_solid_line": {"objects": [], "lanes": [{"id": 7}]}}}]', "lanes[0]"),
+        ('[{"name": "a.jpg", "explanations": {"no_l_solid_line": {"objects": [], "lanes": [{"id": "7", "vertices": [[1, "x"]]}]}}}]',
+         "lanes[0]: 'vertices' must be"),
     ],
 )
 def test_a_malformed_file_is_named_with_its_frame_and_explanation(tmp_path: Path, content: str, message: str) -> None:

@@ -18,6 +18,7 @@ from oia_lightning.models.selectors import Selection
 
 RED = EXPLANATION_KEYS.index("s_traffic_light")
 CLEAR = EXPLANATION_KEYS.index("f_road_clear")
+LEFT_SOLID = EXPLANATION_KEYS.index("no_l_solid_line")
 
 
 # --- evidence ------------------------------------------------------------------------------------
@@ -171,3 +172,45 @@ def test_a_record_ranks_the_objects_by_evidence_and_by_attention_for_each_predic
     assert record["evidence"] == {"s_traffic_light": [{"object": 2, "weight": 1.5}, {"object": 0, "weight": 0.2}]}
     assert record["attention"] == {"s_traffic_light": [{"object": 0, "weight": 0.6}, {"object": 2, "weight": 0.1}]}
     assert "attention" not in prediction_record({k: v for k, v in row.items() if k != "attention"})
+
+
+def test_the_evidence_of_a_scene_cell_is_what_zeroing_it_does_after_the_scene() -> None:
+    torch.manual_seed(0)
+    scene = torch.rand(2, 3, 7, 7)
+    weights = torch.randn(3, 49, 21)
+
+    def decide(feats, hidden, file_names=None):  # logits linear in the scene, cell by cell
+        e = torch.einsum("bcn,cnk->bk", hidden.flatten(2), weights)
+        return OIAOutput(e[:, :4], e, feats)
+
+    module = SimpleNamespace(global_module=object(), decide=decide, scene=lambda feats: scene)
+    base = decide(None, scene)
+    out = OIAOutput(base.action_logits, base.explanation_logits, None, Selection(torch.zeros(2, 1, 1, 7, 7), torch.ones(2, 1, dtype=torch.bool),
+                                                                                 torch.zeros(2, 1, dtype=torch.long), scene=scene))
+    cells = OIAModule.cell_evidence(module, out)
+    torch.testing.assert_close(cells, torch.einsum("bcn,cnk->bnk", scene.flatten(2), weights))
+    module.global_module = None
+    assert OIAModule.cell_evidence(module, out) is None
+
+
+def test_the_cells_of_a_cause_are_those_its_box_overlaps_or_its_curve_passes() -> None:
+    from oia_lightning.grounding import cause_cells
+
+    # a 70x140 frame on a 7x7 grid: cells 10 high, 20 wide
+    assert cause_cells(Cause(boxes=((25.0, 15.0, 45.0, 18.0),)), (7, 7), (70, 140)) == {1 * 7 + 1, 1 * 7 + 2}
+    diagonal = cause_cells(Cause(lanes=(((0.0, 0.0), (139.0, 69.0)),)), (7, 7), (70, 140))
+    assert {0, 8, 16, 24, 32, 40, 48} <= diagonal and 6 not in diagonal  # corner to corner, not the other corner
+
+
+def test_a_frame_scores_the_top_cell_against_a_lane_cause() -> None:
+    row = _row([LEFT_SOLID], [LEFT_SOLID])
+    row["cell_grid"] = (7, 7)
+    cells = torch.zeros(49, 21)
+    cells[7 * 6 + 0, LEFT_SOLID] = 2.0  # bottom-left cell, where the left line is
+    row["cell_evidence"] = cells
+    line = Cause(lane_ids=("3",), lanes=(((25.0, 20.0), (0.0, 39.0)),))  # in the 40x60 frame, from mid-left to bottom-left
+    scored = dict(frame_scores(row, {"no_l_solid_line": line}))
+    assert scored["no_l_solid_line"]["cell_hit1"] == 1.0 and "hit1" not in scored["no_l_solid_line"]  # no box: no object score
+    assert 0 < scored["no_l_solid_line"]["cell_hit1_random"] < 0.3
+    cells[7 * 0 + 6, LEFT_SOLID] = 3.0  # the top-right cell wins: a miss
+    assert dict(frame_scores(row, {"no_l_solid_line": line}))["no_l_solid_line"]["cell_hit1"] == 0.0

@@ -20,7 +20,7 @@ from oia_lightning.data.transforms import decode_image
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 
 RECORD_KEYS = {"file_name", "image_size", "actions", "explanations", "predicted_actions", "predicted_explanations",
-               "objects", "evidence", "text", "thresholds"}
+               "objects", "evidence", "cells", "cell_grid", "text", "thresholds"}
 OBJECT_KEYS = {"box", "score", "class", "selected", "rank", "selection_score"}
 
 
@@ -62,6 +62,11 @@ def _check_record(rec, labelled: bool):
         x1, y1, x2, y2 = obj["box"]
         assert 0 <= x1 <= x2 <= w + 0.5 and 0 <= y1 <= y2 <= h + 0.5  # original-image pixels
         assert obj["selected"] == (obj["rank"] is not None)
+    # The scene's cells (a model with a global module): the 3 whose occlusion costs each explanation most.
+    assert list(rec["cells"]) == rec["predicted_explanations"] and rec["cell_grid"] == [7, 7]
+    for top in rec["cells"].values():
+        assert len(top) == 3 and all(0 <= r < 7 and 0 <= c < 7 for r, c in (t["cell"] for t in top))
+        assert [t["weight"] for t in top] == sorted((t["weight"] for t in top), reverse=True)
     # Evidence: every predicted explanation ranks the selected objects by their weight, highest first.
     assert list(rec["evidence"]) == rec["predicted_explanations"]
     selected = {i for i, o in enumerate(rec["objects"]) if o["selected"]}
@@ -175,7 +180,8 @@ def test_test_logs_figures_to_the_run(trained, in_tmp_cwd):
     assert f"{TEST_FIGURES_DIR}/reliability.png" in names
     metrics = c.get_run(run_id).data.metrics
     assert {"test/ece_all", "test/ece_actions", "test/ece_explanations", "test/ece_not_L", "test_calibrated/ece_all",
-            "val_temperature/action", "val_temperature/explanation", "test/grounding_count"} <= set(metrics)
+            "val_temperature/action", "val_temperature/explanation", "test/grounding_count",
+            "test/grounding_cell_count"} <= set(metrics)
     assert 0 <= metrics["test/ece_all"] <= 1 and metrics["val_temperature/explanation"] > 0
 
 

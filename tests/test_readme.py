@@ -171,7 +171,8 @@ def test_readme_names_every_experiment_the_commands_log_to():
 def test_readme_defines_the_grounding_and_calibration_numbers_with_their_sources():
     readme = " ".join((REPO / "README.md").read_text().split())
     section = readme.split("## Explanations you can check")[1].split("## ")[0]
-    for term in ("grounding hit@1", "random object", "detector's best", "deletion", "ECE", "IoU >= 0.5", "fitted on val"):
+    for term in ("grounding hit@1", "random object", "detector's best", "deletion", "cell hit@1", "ECE", "IoU >= 0.5",
+                 "fitted on val"):
         assert term in section, term
     assert "Zhang et al. (ECCV 2016)" in section and "Petsiuk et al. (RISE, BMVC 2018)" in section
 
@@ -188,7 +189,8 @@ def test_summary_shows_grounding_and_calibration_once_every_model_has_them():
     assert "40 / 41 explanations scored" in text
     first, second = results["models"]
     assert "  grounding hit@1" in text and f"{results['models'][second]['grounding_hit1']:.3f}" in text
-    assert text.splitlines()[-1].split()[-2:] == ["0.800", "0.810"]  # ECE after the val temperature, both models
+    calibrated = next(line for line in text.splitlines() if line.startswith("    val temperature"))
+    assert calibrated.split()[-2:] == ["0.800", "0.810"]  # ECE after the val temperature, both models
 
 
 def test_the_readme_s_grounding_summary_is_the_recorded_report_s():

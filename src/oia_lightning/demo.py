@@ -140,6 +140,7 @@ QUALITY_ROWS = (
     ("  detector's best", "grounding_hit1_score"), ("grounding hit@3", "grounding_hit3"),
     ("deletion: top", "grounding_deletion_top"), ("  random object", "grounding_deletion_random"),
     ("ECE (25 labels)", "ece_all"), ("  val temperature", "calibrated_ece_all"),
+    ("cell hit@1", "grounding_cell_hit1"), ("  random cell", "grounding_cell_hit1_random"),
 )
 
 

@@ -18,9 +18,12 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
+
 from oia_lightning.labels import ACTION_KEYS, ACTIONS, EXPLANATION_KEYS, EXPLANATIONS, GROUP_HEADINGS, Group, keys_of
 
 DEFAULT_THRESHOLD = 0.5  # sigmoid(logit) > 0.5, as the metrics decide
+CELLS = 3  # scene cells listed per explanation
 
 # The explanations that argue for each action, and against it ("... is not possible").
 _FOR_ACTION = {"forward": Group.FORWARD, "stop": Group.STOP, "left": Group.LEFT, "right": Group.RIGHT}
@@ -191,7 +194,10 @@ def prediction_record(
     logit falls when that object is removed (negative: the object argues against it). A head that
     attends over its objects (``LabelQueryHead``, ``row["attention"]``) adds ``"attention"``, the same
     lists ranked by the explanation query's attention on each object (its share of the query's
-    attention, averaged over heads and layers; the scene's tokens take the rest).
+    attention, averaged over heads and layers; the scene's tokens take the rest). A model with a
+    global module (``row["cell_evidence"]``, ``oia predict``) adds ``"cells"``: for each predicted
+    explanation the ``CELLS`` scene cells ([row, column] of ``"cell_grid"``, 7x7) whose occlusion
+    lowers its logit most, with that drop.
     """
     thresholds = thresholds or Thresholds()
     actions = _floats(row["actions"])
@@ -233,6 +239,14 @@ def prediction_record(
         return out
 
     evidence = ranked(row["evidence"]) if row.get("evidence") is not None and boxes is not None else {}
+    cells = {}
+    if row.get("cell_evidence") is not None:  # the scene's cells, top CELLS of each predicted explanation
+        _, w = row["cell_grid"]
+        per_cell = row["cell_evidence"]
+        for key in predicted_explanations:
+            column = per_cell[:, EXPLANATION_KEYS.index(key)]
+            top = torch.argsort(column, descending=True, stable=True)[:CELLS].tolist()
+            cells[key] = [{"cell": [c // w, c % w], "weight": round(float(column[c]), 4)} for c in top]
     attention = ranked(row["attention"]) if row.get("attention") is not None and boxes is not None else {}
     record = {
         "file_name": row["file_name"],
@@ -244,6 +258,7 @@ def prediction_record(
         "objects": objects,
         "evidence": evidence,
         **({"attention": attention} if row.get("attention") is not None else {}),
+        **({"cells": cells, "cell_grid": list(row["cell_grid"])} if row.get("cell_evidence") is not None else {}),
         "text": explanation_text(predicted_actions, predicted_explanations),
         "thresholds": thresholds.to_dict(),
     }

@@ -11,11 +11,17 @@ object is removed), and:
   objects that overlap a cause); ``hit1_score``: for the kept object of highest detection score;
 * ``deletion_top``: the explanation's probability drop when its top evidence object is removed, and
   ``deletion_random`` the mean drop for a random kept object, the deletion metric of Petsiuk et
-  al. (RISE, BMVC 2018) at the level of objects.
+  al. (RISE, BMVC 2018) at the level of objects;
+* for a model with a global module, over the explanations that are on, predicted, and have any
+  cause in the frame (a box, or a lane marking's curve: "solid line on the left"), ``cell_hit1``:
+  the 7x7 scene cell whose occlusion lowers the logit most (:meth:`OIAModule.cell_evidence`) holds
+  part of a cause (a cause box overlaps it, or a cause curve passes through it), beside
+  ``cell_hit1_random``, the share of the 49 cells that do.
 
 :class:`GroundingScore` logs them at ``oia test`` as ``test/grounding_<name>`` (means over the
-scored explanations, ``test/grounding_count`` of them, and ``test/grounding_hit1_<key>`` per
-explanation); nothing is logged for a model without object slots or a data root without causes.
+scored explanations, ``test/grounding_count`` and ``test/grounding_cell_count`` of them, and
+``test/grounding_hit1_<key>`` / ``cell_hit1_<key>`` per explanation); nothing is logged for a model
+with neither object slots nor a global module, or on a data root without causes.
 """
 
 from __future__ import annotations
@@ -34,6 +40,29 @@ from oia_lightning.labels import EXPLANATION_KEYS
 PREFIX = "test/grounding_"
 IOU = 0.5
 NAMES = ("hit1", "hit3", "hit1_random", "hit1_score", "deletion_top", "deletion_random")
+CELL_NAMES = ("cell_hit1", "cell_hit1_random")
+ALL = NAMES + CELL_NAMES
+
+
+def cause_cells(cause: Cause, grid: tuple[int, int], size: tuple[int, int], samples: int = 64) -> set[int]:
+    """The cells (``row * w + column``) of an h x w ``grid`` over a frame of ``size`` (H, W) pixels
+    that hold part of ``cause``: a cause box overlaps them, or a cause curve passes through them
+    (each segment sampled at ``samples`` points)."""
+    (gh, gw), (height, width) = grid, size
+    cells: set[int] = set()
+
+    def cell(x: float, y: float) -> tuple[int, int]:
+        return min(max(int(y / height * gh), 0), gh - 1), min(max(int(x / width * gw), 0), gw - 1)
+
+    for x1, y1, x2, y2 in cause.boxes:
+        (r0, c0), (r1, c1) = cell(x1, y1), cell(x2, y2)
+        cells |= {r * gw + c for r in range(r0, r1 + 1) for c in range(c0, c1 + 1)}
+    for curve in cause.lanes:
+        for (xa, ya), (xb, yb) in zip(curve, curve[1:]):
+            for t in torch.linspace(0, 1, samples).tolist():
+                r, c = cell(xa + t * (xb - xa), ya + t * (yb - ya))
+                cells.add(r * gw + c)
+    return cells
 
 
 def explanation_scores(
@@ -60,21 +89,34 @@ def frame_scores(row: Mapping, causes: Mapping[str, Cause | None], iou: float = 
     """Every scored explanation of one prediction row (``OIAModule.prediction_rows``, with its
     evidence and true labels) against the frame's causes: ``[(key, explanation_scores)]``. The
     row's boxes are mapped from the model's input pixels to the frame's, as ``oia predict`` does."""
-    kept = row.get("evidence_objects")
-    if kept is None or len(kept) == 0 or row.get("true_explanations") is None:
+    if row.get("true_explanations") is None:
         return []
-    boxes = row["boxes"][kept].float()
-    if row.get("orig_size") is not None and row.get("input_size") is not None:
-        (oh, ow), (ih, iw) = row["orig_size"].tolist(), row["input_size"].tolist()
-        boxes = boxes * torch.tensor([ow / iw, oh / ih, ow / iw, oh / ih])
+    kept = row.get("evidence_objects")
+    objects = kept is not None and len(kept) > 0
+    if objects:
+        boxes = row["boxes"][kept].float()
+        if row.get("orig_size") is not None and row.get("input_size") is not None:
+            (oh, ow), (ih, iw) = row["orig_size"].tolist(), row["input_size"].tolist()
+            boxes = boxes * torch.tensor([ow / iw, oh / ih, ow / iw, oh / ih])
+    size = row.get("orig_size") if row.get("orig_size") is not None else row.get("input_size")
+    cells = row.get("cell_evidence") is not None and size is not None
     logits = row["explanation_logits"]
     out = []
     for j, key in enumerate(EXPLANATION_KEYS):
         cause = causes.get(key)
-        if cause is None or not cause.boxes or row["true_explanations"][j] < 0.5 or not bool(row["explanation_decisions"][j]):
+        if cause is None or row["true_explanations"][j] < 0.5 or not bool(row["explanation_decisions"][j]):
             continue
-        out.append((key, explanation_scores(boxes, row["scores"][kept], row["evidence"][:, j], float(logits[j]),
-                                            torch.tensor(cause.boxes), iou)))
+        values: dict[str, float] = {}
+        if objects and cause.boxes:
+            values.update(explanation_scores(boxes, row["scores"][kept], row["evidence"][:, j], float(logits[j]),
+                                             torch.tensor(cause.boxes), iou))
+        if cells and (cause.boxes or cause.lanes):
+            grid = tuple(int(v) for v in row["cell_grid"])
+            holding = cause_cells(cause, grid, tuple(int(v) for v in size.tolist()))
+            top = int(torch.argmax(row["cell_evidence"][:, j]))
+            values.update(cell_hit1=float(top in holding), cell_hit1_random=len(holding) / (grid[0] * grid[1]))
+        if values:
+            out.append((key, values))
     return out
 
 
@@ -88,9 +130,11 @@ class GroundingScore(Callback):
 
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.causes = None
-        self.sums = torch.zeros(len(EXPLANATION_KEYS), len(NAMES) + 1, dtype=torch.float64)  # + the count
+        self.sums = torch.zeros(len(EXPLANATION_KEYS), len(ALL), dtype=torch.float64)
+        self.counts = torch.zeros(len(EXPLANATION_KEYS), len(ALL), dtype=torch.float64)
         root = getattr(trainer.datamodule, "root", None)
-        if not getattr(pl_module, "has_object_slots", False) or root is None:
+        self.cells = getattr(pl_module, "global_module", None) is not None
+        if not (getattr(pl_module, "has_object_slots", False) or self.cells) or root is None:
             return
         path = causes_path(root, "test")
         if not path.is_file():
@@ -102,26 +146,34 @@ class GroundingScore(Callback):
         if self.causes is None or outputs is None or not hasattr(outputs, "selection"):
             return
         padding = batch.get("padding")
-        for i, row in enumerate(pl_module.prediction_rows(outputs, batch)):
+        for i, row in enumerate(pl_module.prediction_rows(outputs, batch, cells=self.cells)):
             if padding is not None and bool(padding[i]):
                 continue  # DDP's repeated frames: counted once
             for key, values in frame_scores(row, self.causes.get(row["file_name"], {}), self.iou):
                 j = EXPLANATION_KEYS.index(key)
-                self.sums[j, :-1] += torch.tensor([values[n] for n in NAMES], dtype=torch.float64)
-                self.sums[j, -1] += 1
+                for n, name in enumerate(ALL):
+                    if name in values:
+                        self.sums[j, n] += values[name]
+                        self.counts[j, n] += 1
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if self.causes is None:
             return
-        sums = self.sums.to(pl_module.device)
+        both = torch.stack([self.sums, self.counts]).to(pl_module.device)
         if trainer.world_size > 1:
-            sums = trainer.strategy.reduce(sums, reduce_op="sum")
-        sums = sums.cpu()
-        total = sums.sum(0)
-        count = float(total[-1])
-        values = {f"{PREFIX}count": count}
-        if count > 0:
-            values.update({f"{PREFIX}{name}": float(total[n] / count) for n, name in enumerate(NAMES)})
-            values.update({f"{PREFIX}hit1_{key}": float(sums[j, 0] / sums[j, -1])
-                           for j, key in enumerate(EXPLANATION_KEYS) if sums[j, -1] > 0})
+            both = trainer.strategy.reduce(both, reduce_op="sum")
+        sums, counts = both.cpu()
+        total, n_total = sums.sum(0), counts.sum(0)
+        values = {}
+        for first, label in ((NAMES[0], "count"), (CELL_NAMES[0], "cell_count")):
+            values[f"{PREFIX}{label}"] = float(n_total[ALL.index(first)])
+        for n, name in enumerate(ALL):
+            if n_total[n] > 0:
+                values[f"{PREFIX}{name}"] = float(total[n] / n_total[n])
+        for name in ("hit1", "cell_hit1"):
+            n = ALL.index(name)
+            values.update({f"{PREFIX}{name}_{key}": float(sums[j, n] / counts[j, n])
+                           for j, key in enumerate(EXPLANATION_KEYS) if counts[j, n] > 0})
+        if not self.cells:
+            del values[f"{PREFIX}cell_count"]
         pl_module.log_dict(values, sync_dist=False)

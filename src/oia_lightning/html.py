@@ -5,7 +5,8 @@ MLflow artifact. The page holds every prediction record (the JSONL's, :func:`oia
 prediction_record`) and shows a grid of frames with their predicted actions (and, on labelled
 frames, whether all four are right); filters by a label (predicted or true) and by right / wrong;
 a click opens the frame large with each predicted explanation's strongest evidence box drawn in its
-own colour beside its sentence. The filters also read the address's fragment, so a link keeps them:
+own colour beside its sentence (and, for a model with a global module, the scene cell it leans on
+most, shaded). The filters also read the address's fragment, so a link keeps them:
 ``index.html#label=s_traffic_light&outcome=wrong``.
 """
 
@@ -150,6 +151,15 @@ function open_(i) {
     shapes.push(`<rect class="evidence" data-explanation="${key}" x="${o.box[0] - pad}" y="${o.box[1] - pad}" width="${o.box[2] - o.box[0] + 2 * pad}" height="${o.box[3] - o.box[1] + 2 * pad}" fill="none" stroke="${c}" stroke-width="2" stroke-dasharray="4 2"/>`);
     shapes.push(`<text x="${o.box[0]}" y="${o.box[3] + 9}" font-size="9" fill="${c}" font-weight="bold">${String.fromCharCode(97 + n)}</text>`);
   });
+  if (r.cells && r.cell_grid) {  // the scene cell each predicted explanation leans on most, lightly filled
+    const [gh, gw] = r.cell_grid;
+    r.predicted_explanations.forEach((key, n) => {
+      const top = (r.cells[key] || [])[0];
+      if (!top || top.weight <= 0) return;
+      const c = DATA.colours[n % DATA.colours.length], [row, col] = top.cell;
+      shapes.push(`<rect class="cell" data-explanation="${key}" x="${col * w / gw}" y="${row * h / gh}" width="${w / gw}" height="${h / gh}" fill="${c}" fill-opacity="0.18" stroke="${c}" stroke-width="0.5"/>`);
+    });
+  }
   svg.innerHTML = shapes.join("");
   const truth = new Set(r.true_explanations || []), labelled = !!r.true_explanations;
   const cls = k => !labelled ? "" : (truth.has(k) ? "tp" : "fp");
@@ -163,7 +173,7 @@ function open_(i) {
   document.getElementById("details").innerHTML = `<h3>${r.file_name}</h3><p>${r.text}</p>` +
     `<p><b>Actions</b>: ${Object.entries(r.actions).map(([k, p]) => `${NAMES[k]} ${p.toFixed(2)}`).join(", ")}` +
     (r.true_actions ? `<br><b>True</b>: ${r.true_actions.map(k => NAMES[k]).join(", ") || "none"}` : "") + `</p>` +
-    `<b>Explanations</b> (dashed: the object each leans on most)<ul>${lines.join("") || "<li>none predicted</li>"}${missed.join("")}</ul>` +
+    `<b>Explanations</b> (dashed: the object each leans on most; shaded: its scene cell)<ul>${lines.join("") || "<li>none predicted</li>"}${missed.join("")}</ul>` +
     `<p><small>Click anywhere outside to close.</small></p>`;
   document.getElementById("view").classList.add("open");
 }

@@ -156,6 +156,7 @@ GROUNDING_COLUMNS = (
     ("random hit@1", "test/grounding_hit1_random"), ("detector-score hit@1", "test/grounding_hit1_score"),
     ("deletion top", "test/grounding_deletion_top"), ("deletion random", "test/grounding_deletion_random"),
     ("scored", "test/grounding_count"), ("ECE", "test/ece_all"), ("ECE val T", "test_calibrated/ece_all"),
+    ("cell hit@1", "test/grounding_cell_hit1"), ("cell random", "test/grounding_cell_hit1_random"),
 )
 
 
@@ -192,8 +193,10 @@ GROUNDING_NOTE = (
     "*detector-score hit@1*: the kept object the detector scores highest. *deletion top* / *random*: the "
     "explanation's probability drop when its top evidence object (a random kept object) is removed, the "
     "deletion metric of RISE (Petsiuk et al., BMVC 2018). *ECE*: expected calibration error of all 25 labels' "
-    "probabilities (15 bins); *ECE val T*: after a temperature per kind fitted on val. Rows without object "
-    "slots have no grounding (–)."
+    "probabilities (15 bins); *ECE val T*: after a temperature per kind fitted on val. *cell hit@1*: over the "
+    "explanations with any cause in the frame (a box, or a lane marking's curve), the 7x7 scene cell whose "
+    "occlusion lowers the logit most holds part of a cause; *cell random*: the share of cells that do. Rows "
+    "without object slots have no object grounding, rows without a global module no cell grounding (–)."
 )
 
 

@@ -10,14 +10,15 @@ frames, every frame of the split listed, each with the explanations that are on:
         "s_traffic_light": {"objects": [{"id": "12", "category": "traffic light",
                                          "box2d": {"x1": 180.2, "y1": 40.0, "x2": 188.9, "y2": 61.3}}],
                             "lanes": []},
-        "no_l_solid_line": {"objects": [], "lanes": [{"id": "7", "category": "single white"}]},
+        "no_l_solid_line": {"objects": [], "lanes": [{"id": "7", "category": "single white",
+                                                      "vertices": [[150.2, 80.4], [12.0, 223.0]]}]},
         "f_road_clear": null}}]
 
 * ``objects``: the drawn things that make it true, each with its BDD100K box label ``id`` in
   ``labels/det_20/det_{split}.json`` and that box (pixels); a cone, crate or barrier ("obstacle:
   others") has no BDD100K class, hence ``"id": null`` and its drawn box;
-* ``lanes``: the lane markings (ids in ``labels/lane/polygons/lane_{split}.json``) that make it
-  true: the solid or double line towards a side lane;
+* ``lanes``: the lane markings (ids in ``labels/lane/polygons/lane_{split}.json``, with their
+  curve's vertices, pixels) that make it true: the solid or double line towards a side lane;
 * ``null``: the explanation has no single cause: an absence ("the road is clear", "no lane on the
   left") or the painted turn arrow, which has no label.
 
@@ -50,23 +51,25 @@ def causes_path(root: str | os.PathLike[str], split: str) -> Path:
 @dataclass(frozen=True)
 class Cause:
     """The causes of one explanation in one frame: the boxes (pixels) of the objects that make it
-    true, their BDD100K label ids (None: no BDD100K class), and the ids of the lane markings."""
+    true, their BDD100K label ids (None: no BDD100K class), and the ids and curves (vertices in
+    pixels) of the lane markings."""
 
     boxes: tuple[Box, ...] = ()
     object_ids: tuple[str | None, ...] = ()
     lane_ids: tuple[str, ...] = ()
+    lanes: tuple[tuple[tuple[float, float], ...], ...] = ()
 
 
 def cause_entries(
     reasons: Mapping[str, Sequence[str]],
     objects: Sequence[tuple[str, str | None, str | None, Box]],
-    lanes: Sequence[tuple[str, str, str]],
+    lanes: Sequence[tuple[str, str, str, Sequence[Sequence[float]]]],
 ) -> dict:
     """One frame's ``"explanations"`` object (the format above).
 
     ``reasons``: each explanation that is on, with the sources that make it true (empty: no single
     cause); ``objects``: the frame's drawn boxes as ``(source, label id or None, category, box)``;
-    ``lanes``: its lane labels as ``(source, id, category)``. A source that drew several boxes (a
+    ``lanes``: its lane labels as ``(source, id, category, vertices)``. A source that drew several boxes (a
     rider and its bicycle) gives each of them.
     """
     entries: dict = {}
@@ -81,7 +84,8 @@ def cause_entries(
             "objects": [{"id": label_id, "category": category,
                          "box2d": {"x1": box[0], "y1": box[1], "x2": box[2], "y2": box[3]}}
                         for source, label_id, category, box in objects if source in sources],
-            "lanes": [{"id": lane_id, "category": category} for source, lane_id, category in lanes if source in sources],
+            "lanes": [{"id": lane_id, "category": category, "vertices": [list(v) for v in vertices]}
+                      for source, lane_id, category, vertices in lanes if source in sources],
         }
     return entries
 
@@ -95,6 +99,16 @@ def _box(where: str, item: object) -> Box:
     if not all(math.isfinite(v) for v in values) or values[2] < values[0] or values[3] < values[1]:
         raise DatasetError(f"{where}: box2d {box!r} is not a box (x1 <= x2, y1 <= y2, finite).")
     return values  # type: ignore[return-value]
+
+
+def _vertices(where: str, vertices: object) -> tuple[tuple[float, float], ...]:
+    try:
+        points = tuple((float(x), float(y)) for x, y in vertices)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: 'vertices' must be a list of [x, y] numbers, got {vertices!r}.") from None
+    if not all(math.isfinite(v) for p in points for v in p):
+        raise DatasetError(f"{where}: 'vertices' must be finite, got {vertices!r}.")
+    return points
 
 
 def read_causes(path: str | os.PathLike[str]) -> dict[str, dict[str, Cause | None]]:
@@ -134,11 +148,12 @@ def read_causes(path: str | os.PathLike[str]) -> dict[str, dict[str, Cause | Non
                     raise DatasetError(f"{at}: objects[{j}]: 'id' is {label_id!r}, expected a string or null.")
                 ids.append(label_id)
             boxes = tuple(_box(f"{at}: objects[{j}]", item) for j, item in enumerate(objects))
-            lane_ids = []
+            lane_ids, curves = [], []
             for j, item in enumerate(lanes):
                 if not isinstance(item, dict) or not isinstance(item.get("id"), str):
                     raise DatasetError(f"{at}: lanes[{j}]: expected an object with an 'id' string.")
                 lane_ids.append(item["id"])
-            causes[key] = Cause(boxes, tuple(ids), tuple(lane_ids))
+                curves.append(_vertices(f"{at}: lanes[{j}]", item.get("vertices", [])))
+            causes[key] = Cause(boxes, tuple(ids), tuple(lane_ids), tuple(curves))
         frames[frame["name"]] = causes
     return frames

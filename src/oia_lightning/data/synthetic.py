@@ -1581,7 +1581,8 @@ def generate(
                 lanes = lane_markings(scene, height, width, first_id=lane_id, sources=lane_sources)
                 lane_id += len(lanes)
                 lane_frames.append({"name": name, "labels": lanes})
-                marked = [(src, lane["id"], lane["category"]) for src, lane in zip(lane_sources, lanes, strict=True)]
+                marked = [(src, lane["id"], lane["category"], lane["poly2d"][0]["vertices"])
+                          for src, lane in zip(lane_sources, lanes, strict=True)]
                 cause_frames.append({"name": name, "explanations": cause_entries(why, drawn, marked)})
                 bar.update(1)
 

@@ -263,12 +263,16 @@ class OIAModule(LightningModule):
 
     def forward(self, batch: dict) -> OIAOutput:
         feats = self.encode(batch)
-        scene = self.scene(feats)
+        return self.decide(feats, self.scene(feats), batch.get("file_name"))
+
+    def decide(self, feats: BackboneOutput, scene: Tensor | None, file_names: list[str] | None = None) -> OIAOutput:
+        """Everything after the scene: select the objects (with the scene), add their geometry, and
+        the head's logits."""
         if self.selector is None:
             actions, explanations = self.head(scene if scene is not None else feats.global_features)
             return OIAOutput(actions, explanations, feats)
         if getattr(self.selector, "takes_file_names", False):  # e.g. RandomSelector: draws seeded by the frames' names
-            selection = self.selector(feats.object_features, scene, file_names=batch.get("file_name"))
+            selection = self.selector(feats.object_features, scene, file_names=file_names)
         else:
             selection = self.selector(feats.object_features, scene)
         if self.geometry is not None:
@@ -443,6 +447,24 @@ class OIAModule(LightningModule):
         return torch.stack(deltas, dim=1) * sel.mask[..., None]
 
     @torch.no_grad()
+    def cell_evidence(self, out: OIAOutput, file_names: list[str] | None = None) -> Tensor | None:
+        """(B, h*w, 21): what each cell of the scene map (the global module's 7x7, with the scene
+        branch's) does to each explanation, by occlusion: the logit minus the logit with that cell
+        zeroed in every channel, everything after the scene run again (the selector too, as it
+        scores objects with the scene). ``None`` without a global module."""
+        if self.global_module is None:
+            return None
+        scene = out.selection.scene if out.selection is not None and out.selection.scene is not None else self.scene(out.features)
+        base = out.explanation_logits.float()
+        h, w = scene.shape[-2:]
+        deltas = []
+        for cell in range(h * w):
+            hidden = scene.clone()
+            hidden[:, :, cell // w, cell % w] = 0
+            deltas.append(base - self.decide(out.features, hidden, file_names).explanation_logits.float())
+        return torch.stack(deltas, dim=1)
+
+    @torch.no_grad()
     def object_attention(self, out: OIAOutput) -> Tensor | None:
         """(B, k, 21): for a head that attends over its objects (``LabelQueryHead``), each
         explanation query's attention on each kept object (zero in empty slots); else ``None``."""
@@ -456,10 +478,12 @@ class OIAModule(LightningModule):
         """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""
         if not batch["file_name"]:  # every image of the batch was unreadable (the writer says which)
             return []
-        return self.prediction_rows(self(batch), batch)
+        return self.prediction_rows(self(batch), batch, cells=True)
 
-    def prediction_rows(self, out: OIAOutput, batch: dict) -> list[dict]:
-        """``out`` of ``batch`` as one dict per image (see :meth:`predict_step`)."""
+    def prediction_rows(self, out: OIAOutput, batch: dict, cells: bool = False) -> list[dict]:
+        """``out`` of ``batch`` as one dict per image (see :meth:`predict_step`); ``cells``: with each
+        image's :meth:`cell_evidence` (``cell_evidence`` (h*w, 21), ``cell_grid`` (h, w)), as
+        ``oia predict`` writes."""
         a = self.action_probabilities(out).cpu()
         logits_e = out.explanation_logits.float().cpu()
         e = torch.sigmoid(logits_e)
@@ -469,6 +493,8 @@ class OIAModule(LightningModule):
         decided_e = predicted_labels(out.explanation_logits).cpu()
         evidence = self.object_evidence(out) if out.features.boxes else None
         attention = self.object_attention(out) if evidence is not None else None
+        cell_evidence = self.cell_evidence(out, batch.get("file_name")) if cells else None
+        grid = None if cell_evidence is None else (self.global_module.pool_size,) * 2
         rows = []
         for i, name in enumerate(batch["file_name"]):
             row = {"file_name": name, "actions": a[i], "explanations": e[i], "explanation_logits": logits_e[i],
@@ -483,6 +509,8 @@ class OIAModule(LightningModule):
                 row["evidence"] = evidence[i][out.selection.mask[i]].cpu()
             if attention is not None:  # per kept object (rank order), each explanation query's attention on it
                 row["attention"] = attention[i][out.selection.mask[i]].cpu()
+            if cell_evidence is not None:
+                row["cell_evidence"], row["cell_grid"] = cell_evidence[i].cpu(), grid
             if out.selection is not None:
                 sel = out.selection
                 row["selected"] = sel.indices[i][sel.mask[i]].cpu()

@@ -170,7 +170,7 @@ def test_predict_needs_an_output_and_a_readable_thresholds_file(trained, in_tmp_
 
 def test_test_logs_figures_to_the_run(trained, in_tmp_cwd):
     base, run_id = trained
-    cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "2"])
+    cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "2", "--grounding_cells", "true"])
     c = tracking.client()
     names = {a.path for a in c.list_artifacts(run_id, TEST_FIGURES_DIR)}
     expected = {f"{TEST_FIGURES_DIR}/{n}.png" for n in ("f1_per_class", "pr_curves", "label_frequency")}

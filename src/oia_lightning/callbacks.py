@@ -54,6 +54,9 @@ def add_predict_arguments(parser) -> None:
 def add_test_arguments(parser) -> None:
     """The ``oia test`` options (added to the test subcommand's parser only)."""
     parser.add_argument("--num_renders", type=int, default=8, help="rendered test images logged to the MLflow run")
+    parser.add_argument("--grounding_cells", type=bool, default=False,
+                        help="also score the scene cells' grounding (test/grounding_cell_...; 49 more runs of the "
+                             "trainable part a batch)")
 
 
 # ----------------------------------------------------------------------------- helpers

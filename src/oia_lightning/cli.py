@@ -414,7 +414,7 @@ class OIACLI(LightningCLI):
             )
         if sub == "test" and isinstance(self.model, OIAModule):
             callbacks.append(TestFigures(logger, cfg.num_renders))
-            callbacks += [GroundingScore(), Calibration(logger)]
+            callbacks += [GroundingScore(cells=cfg.grounding_cells), Calibration(logger)]
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)

@@ -12,7 +12,8 @@ object is removed), and:
 * ``deletion_top``: the explanation's probability drop when its top evidence object is removed, and
   ``deletion_random`` the mean drop for a random kept object, the deletion metric of Petsiuk et
   al. (RISE, BMVC 2018) at the level of objects;
-* for a model with a global module, over the explanations that are on, predicted, and have any
+* with ``oia test --grounding_cells true``, for a model with a global module, over the explanations
+  that are on, predicted, and have any
   cause in the frame (a box, or a lane marking's curve: "solid line on the left"), ``cell_hit1``:
   the 7x7 scene cell whose occlusion lowers the logit most (:meth:`OIAModule.cell_evidence`) holds
   part of a cause (a cause box overlaps it, or a cause curve passes through it), beside
@@ -122,10 +123,13 @@ def frame_scores(row: Mapping, causes: Mapping[str, Cause | None], iou: float = 
 
 class GroundingScore(Callback):
     """At ``oia test``: the grounding score of the test split (module docstring), when the data root
-    has a cause file for it and the model has object slots. Sums are reduced over DDP ranks."""
+    has a cause file for it and the model has object slots; with ``cells`` (``oia test
+    --grounding_cells true``) also the scene cells' (49 more runs of the trainable part a batch: at
+    demo scale about a minute more a test on 2 cores). Sums are reduced over DDP ranks."""
 
-    def __init__(self, iou: float = IOU) -> None:
+    def __init__(self, iou: float = IOU, cells: bool = False) -> None:
         self.iou = iou
+        self.with_cells = cells
         self.causes: dict[str, dict[str, Cause | None]] | None = None
 
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
@@ -133,7 +137,7 @@ class GroundingScore(Callback):
         self.sums = torch.zeros(len(EXPLANATION_KEYS), len(ALL), dtype=torch.float64)
         self.counts = torch.zeros(len(EXPLANATION_KEYS), len(ALL), dtype=torch.float64)
         root = getattr(trainer.datamodule, "root", None)
-        self.cells = getattr(pl_module, "global_module", None) is not None
+        self.cells = self.with_cells and getattr(pl_module, "global_module", None) is not None
         if not (getattr(pl_module, "has_object_slots", False) or self.cells) or root is None:
             return
         path = causes_path(root, "test")

@@ -9,12 +9,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from oia_lightning.explain import EVIDENCE_COLOURS
 from oia_lightning.labels import ACTIONS, EXPLANATIONS
 
 _ACTION = {a.key: a.sentence for a in ACTIONS}
 _SENTENCE = {e.key: e.sentence for e in EXPLANATIONS}
-#: BGR colours of the evidence boxes, one per explanation shown (the renders' colours).
-_COLOURS = ((229, 136, 30), (170, 36, 142), (123, 137, 0), (30, 81, 244), (171, 73, 57))
+#: BGR colours of the evidence boxes, one per explanation shown (the renders' and the page's).
+_COLOURS = tuple((int(c[5:7], 16), int(c[3:5], 16), int(c[1:3], 16)) for c in EVIDENCE_COLOURS)
 TOP_EXPLANATIONS = 3
 
 

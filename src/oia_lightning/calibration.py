@@ -29,6 +29,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer
 from torch import Tensor
 
 from oia_lightning.labels import EXPLANATIONS, Group
+from oia_lightning.thresholds import val_outputs
 
 BINS = 15
 TEMPERATURE_PREFIX = "val_temperature"
@@ -122,22 +123,14 @@ class Calibration(Callback):
         dm = trainer.datamodule
         if dm is None or not hasattr(dm, "split_loader"):
             return
-        dm.setup("validate")
-        was_training = pl_module.training
-        pl_module.eval()
         logits: dict[str, list[Tensor]] = {"action": [], "explanation": [], "action_t": [], "explanation_t": []}
-        for i, batch in enumerate(dm.split_loader("val")):
-            batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
-            a, e = self._logits(pl_module, pl_module(batch))
+        for out, batch in val_outputs(trainer, pl_module):
+            a, e = self._logits(pl_module, out)
             if a is not None:
                 logits["action"].append(a.cpu())
                 logits["action_t"].append(batch["actions"].cpu())
             logits["explanation"].append(e.cpu())
             logits["explanation_t"].append(batch["explanations"].cpu())
-            limit = trainer.limit_val_batches
-            if isinstance(limit, int) and i + 1 >= limit:
-                break
-        pl_module.train(was_training)
         for kind in ("action", "explanation"):
             if logits[kind]:
                 self.temperatures[kind] = fit_temperature(torch.cat(logits[kind]), torch.cat(logits[f"{kind}_t"]))

@@ -24,6 +24,8 @@ from oia_lightning.labels import ACTION_KEYS, ACTIONS, EXPLANATION_KEYS, EXPLANA
 
 DEFAULT_THRESHOLD = 0.5  # sigmoid(logit) > 0.5, as the metrics decide
 CELLS = 3  # scene cells listed per explanation
+#: One colour per explanation shown with its evidence (renders, the page, the annotated video), in order.
+EVIDENCE_COLOURS = ("#1e88e5", "#8e24aa", "#00897b", "#f4511e", "#3949ab", "#6d4c41", "#d81b60", "#7cb342")
 
 # The explanations that argue for each action, and against it ("... is not possible").
 _FOR_ACTION = {"forward": Group.FORWARD, "stop": Group.STOP, "left": Group.LEFT, "right": Group.RIGHT}

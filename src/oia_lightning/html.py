@@ -20,11 +20,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from oia_lightning.explain import EVIDENCE_COLOURS
 from oia_lightning.labels import ACTIONS, EXPLANATIONS
 
 IMAGES = "images"
 JPEG_QUALITY = 88
-COLOURS = ("#1e88e5", "#8e24aa", "#00897b", "#f4511e", "#3949ab", "#6d4c41", "#d81b60", "#7cb342")
 
 
 def _image_name(file_name: str) -> str:
@@ -54,7 +54,7 @@ class Page:
 
     def write(self) -> Path:
         path = self.folder / "index.html"
-        data = json.dumps({"records": self.records, "colours": COLOURS,
+        data = json.dumps({"records": self.records, "colours": EVIDENCE_COLOURS,
                            "actions": {a.key: a.sentence for a in ACTIONS},
                            "explanations": {e.key: e.sentence for e in EXPLANATIONS}}, allow_nan=False)
         page = _TEMPLATE.replace("__TITLE__", html.escape(self.title)).replace("__DATA__", data.replace("</", "<\\/"))

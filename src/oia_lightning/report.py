@@ -107,8 +107,10 @@ def _seed_key(seed: str) -> tuple[int, str]:
     return (int(seed), seed) if seed.lstrip("-").isdigit() else (sys.maxsize, seed)
 
 
-def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: str = "test") -> RowResult:
-    """Aggregate the runs of ``row.ablation`` (finished ones only) into one table row."""
+def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: str = "test",
+               scores: dict | None = None) -> RowResult:
+    """Aggregate the runs of ``row.ablation`` (finished ones only) into one table row. ``scores``
+    keeps the runs' checkpoint scores between calls (a row is in several tables)."""
     mine = [r for r in runs if r.data.tags.get(ABLATION_TAG) == row.ablation]
     finished: dict[str, object] = {}
     flags = []
@@ -138,7 +140,11 @@ def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: st
             per_class[key] = Cell([r.data.metrics[metric] for r in finished.values() if metric in r.data.metrics], None)
     monitors = {r.data.tags.get(MONITOR_TAG, "val/action_mf1") for r in finished.values()}
     monitor = monitors.pop() if len(monitors) == 1 else ""
-    val = Cell([v for r in finished.values() if (v := checkpoint_score(r, monitor)) is not None], None) if monitor else None
+    scores = {} if scores is None else scores
+    for r in finished.values():
+        if monitor and (r.info.run_id, monitor) not in scores:
+            scores[r.info.run_id, monitor] = checkpoint_score(r, monitor)
+    val = Cell([v for r in finished.values() if (v := scores[r.info.run_id, monitor]) is not None], None) if monitor else None
     return RowResult(row, sorted(finished, key=_seed_key), cells, flags, per_class, val, monitor)
 
 
@@ -332,11 +338,12 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
     csv_records: list[dict] = []
     charted: list[tuple[paper.Table, list[RowResult]]] = []
     wanted = [t for t in paper.TABLES if tables is None or t.number in tables]
+    scores: dict = {}  # (run id, monitor) -> its checkpoint's val score, read once
     for prefix, what in METRIC_SETS.items():
         if prefix != "test":
             md += [f"## With thresholds tuned on val (`{prefix}/...`)", "", f"Same runs and checkpoints; {what}.", ""]
         for table in wanted:
-            results = [row_result(row, runs, seeds, prefix) for row in table.rows]
+            results = [row_result(row, runs, seeds, prefix, scores) for row in table.rows]
             csv_records += csv_rows(table, results, prefix)
             if prefix == "test":
                 charted.append((table, results))

@@ -15,6 +15,8 @@ thresholds stay 0.5 (tuning them would turn it back into a multi-label predictor
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from typing import Any
 
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
@@ -28,6 +30,26 @@ from oia_lightning.metrics import MultilabelF1Scores
 GRID = tuple(round(0.05 * i, 2) for i in range(1, 20))
 TUNED_PREFIX = "test_tuned"
 ARTIFACT = "thresholds_val.json"
+
+
+def val_outputs(trainer: Trainer, pl_module: LightningModule) -> Iterator[tuple[Any, dict]]:
+    """The model's outputs on the whole val split, batch by batch (``(output, batch)`` on the
+    module's device; eval mode, restored after; ``limit_val_batches`` as an int honoured): on every
+    rank the whole split, not the rank's share a DDP evaluation gets."""
+    dm = trainer.datamodule
+    dm.setup("validate")
+    was_training = pl_module.training
+    pl_module.eval()
+    try:
+        loader = dm.split_loader("val") if hasattr(dm, "split_loader") else dm.val_dataloader()
+        limit = trainer.limit_val_batches
+        for i, batch in enumerate(loader):
+            batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
+            yield pl_module(batch), batch
+            if isinstance(limit, int) and i + 1 >= limit:
+                break
+    finally:
+        pl_module.train(was_training)
 
 
 def tune_thresholds(probabilities: Tensor, targets: Tensor, grid: tuple[float, ...] = GRID) -> Tensor:
@@ -71,24 +93,14 @@ class ValTunedThresholds(Callback):
         if dm is None:
             rank_zero_warn("ValTunedThresholds needs a data module with a val split; no tuned metrics are logged.")
             return
-        dm.setup("validate")
-        was_training = pl_module.training
-        pl_module.eval()
         logits: dict[str, list[Tensor]] = {"action": [], "explanation": []}
         targets: dict[str, list[Tensor]] = {"action": [], "explanation": []}
-        # The whole split on every rank (not the rank's share a DDP evaluation gets).
-        loader = dm.split_loader("val") if hasattr(dm, "split_loader") else dm.val_dataloader()
-        for i, batch in enumerate(loader):
-            batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
-            a, e = self._scores(pl_module, pl_module(batch))
+        for out, batch in val_outputs(trainer, pl_module):
+            a, e = self._scores(pl_module, out)
             logits["action"].append(a.float().cpu())
             logits["explanation"].append(e.float().cpu())
             targets["action"].append(batch["actions"].cpu())
             targets["explanation"].append(batch["explanations"].cpu())
-            limit = trainer.limit_val_batches
-            if isinstance(limit, int) and i + 1 >= limit:
-                break
-        pl_module.train(was_training)
         softmax_actions = getattr(pl_module, "action_loss", "bce") == "softmax"
         for kind in ("action", "explanation"):
             probs, true = torch.sigmoid(torch.cat(logits[kind])), torch.cat(targets[kind])

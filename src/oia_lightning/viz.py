@@ -25,6 +25,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 
+from oia_lightning.explain import EVIDENCE_COLOURS
 from oia_lightning.labels import ACTION_KEYS, ACTIONS, EXPLANATION_KEYS, EXPLANATIONS, GROUP_HEADINGS
 
 TRUE_POSITIVE = "#2e7d32"
@@ -79,9 +80,6 @@ def _draw_objects(ax, objects: Sequence[dict], width: int, height: int) -> None:
                 bbox={"boxstyle": "square,pad=0.15", "facecolor": SELECTED, "edgecolor": "none"},
                 clip_on=True,
             )
-
-
-EVIDENCE_COLOURS = ("#1e88e5", "#8e24aa", "#00897b", "#f4511e", "#3949ab", "#6d4c41", "#d81b60", "#7cb342")
 
 
 def top_evidence(record: dict) -> list[tuple[str, str, int, float]]:

@@ -1,7 +1,7 @@
 """Lightning's DDP on CPU (gloo): two processes train into one MLflow run, both read the feature
-cache, validate/test score every sample exactly once (the same F1s and loss as one process on the
-same checkpoint, on splits of odd size), ``hard: true`` trains, and a non-finite loss on one rank
-stops every rank with the step named."""
+cache, validate/test score every sample exactly once (the same F1s, loss, test ECE and grounding
+score as one process on the same checkpoint, on splits of odd size), ``hard: true`` trains, and a
+non-finite loss on one rank stops every rank with the step named."""
 
 from __future__ import annotations
 
@@ -100,7 +100,11 @@ def test_two_processes_score_every_sample_once(ddp_args, in_tmp_cwd):
 
     one_val = _stage_metrics(dict(cli_main(["validate", *common]).trainer.callback_metrics), "val")
     one_test = _stage_metrics(dict(cli_main(["test", *common]).trainer.callback_metrics), "test")
-    assert set(one_val) == set(ddp_val) and len(one_test) == len(one_val) and "val/loss" in one_val
+    assert set(one_val) == set(ddp_val) and "val/loss" in one_val
+    # Test: the same F1s and loss as val, and the calibration and grounding scores beside them.
+    quality = {k for k in one_test if k.startswith(("test/ece_", "test/grounding_"))}
+    assert {"test/ece_all", "test/ece_explanations", "test/grounding_count"} <= quality
+    assert {k.replace("test/", "val/", 1) for k in set(one_test) - quality} == set(one_val)
     assert len({round(v, 4) for v in one_test.values()}) > 3  # real numbers, not all zeros
     # Every F1 and the loss: each sample once, the padding nowhere, a short batch weighed by its samples.
     assert ddp_val == pytest.approx(one_val, abs=1e-5)
@@ -111,6 +115,7 @@ def test_two_processes_score_every_sample_once(ddp_args, in_tmp_cwd):
     assert len(runs) == before + 1  # one run for the two processes
     ddp_test = _stage_metrics(runs[-1].data.metrics, "test")
     assert set(ddp_test) == set(one_test) and "test/loss" in one_test
+    # The ECE too: every rank's share gathered, the padding dropped.
     assert ddp_test == pytest.approx(one_test, abs=1e-5)
 
 

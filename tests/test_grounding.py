@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from oia_lightning.calibration import expected_calibration_error, fit_temperature, group_errors, reliability
+from oia_lightning.calibration import Calibration, expected_calibration_error, fit_temperature, group_errors, reliability
 from oia_lightning.data.causes import Cause
 from oia_lightning.grounding import explanation_scores, frame_scores
 from oia_lightning.labels import EXPLANATION_KEYS
@@ -128,6 +128,39 @@ def test_group_errors_name_every_group_and_leave_out_a_softmax_head_s_actions() 
     assert set(with_actions) == {"ece_actions", "ece_explanations", "ece_all", "ece_F", "ece_S", "ece_L", "ece_R",
                                  "ece_not_L", "ece_not_R"}
     assert "ece_actions" not in group_errors(None, e)
+
+
+class _Logged(SimpleNamespace):
+    """A module with the one attribute and the one method the callback uses."""
+
+    def log_dict(self, values, sync_dist=False) -> None:
+        self.values = values
+
+
+def _test_ece(batches: list[dict], world_size: int = 1) -> dict[str, float]:
+    callback, module = Calibration(), _Logged(action_loss="bce", all_gather=lambda t: t[None])
+    trainer = SimpleNamespace(datamodule=None, world_size=world_size, is_global_zero=True)
+    callback.on_test_start(trainer, module)
+    for i, batch in enumerate(batches):
+        out = SimpleNamespace(action_logits=batch["a"], explanation_logits=batch["e"])
+        callback.on_test_batch_end(trainer, module, out, {"actions": batch["ta"], "explanations": batch["te"],
+                                                           **({"padding": batch["padding"]} if "padding" in batch else {})}, i)
+    callback.on_test_epoch_end(trainer, module)
+    return module.values
+
+
+def test_the_test_ece_counts_every_frame_once_and_ddp_padding_never() -> None:
+    g = torch.Generator().manual_seed(0)
+    frames = {"a": torch.randn(6, 4, generator=g), "e": torch.randn(6, 21, generator=g) * 3,
+              "ta": (torch.rand(6, 4, generator=g) > 0.5).float(), "te": (torch.rand(6, 21, generator=g) > 0.5).float()}
+    whole = _test_ece([frames])
+    halves = _test_ece([{k: v[:4] for k, v in frames.items()}, {k: v[4:] for k, v in frames.items()}])
+    # A padded copy of two frames with their labels flipped: only the padding flag keeps them out.
+    padded = {k: torch.cat([v, 1 - v[:2] if k.startswith("t") else v[:2]]) for k, v in frames.items()}
+    padded["padding"] = torch.tensor([False] * 6 + [True] * 2)
+    for other in (halves, _test_ece([padded]), _test_ece([padded], world_size=2)):
+        assert other == pytest.approx(whole)
+    assert whole["test/ece_all"] > 0.1 and set(whole) >= {"test/ece_actions", "test_calibrated/ece_all"}
 
 
 def test_label_queries_attention_is_the_decoder_s_own_pass_and_skips_empty_slots() -> None:

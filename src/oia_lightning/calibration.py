@@ -105,7 +105,8 @@ def group_errors(actions: tuple[Tensor, Tensor] | None, explanations: tuple[Tens
 class Calibration(Callback):
     """At ``oia test``: the ECE of the test split before and after temperatures fitted on val, and
     the reliability diagram (module docstring). ``logger``: where the figure goes (an MLflow logger
-    with ``run_id``; None: no figure). Single process: under DDP each rank scores its share."""
+    with ``run_id``; None: no figure). Under DDP every rank's share is gathered, DDP's padding
+    dropped, so that the whole test split is scored once, as by one process."""
 
     def __init__(self, logger=None, bins: int = BINS) -> None:
         self.logger = logger
@@ -119,7 +120,8 @@ class Calibration(Callback):
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.temperatures: dict[str, float] = {"action": 1.0, "explanation": 1.0}
-        self.collected: dict[str, list[Tensor]] = {"action": [], "explanation": [], "action_t": [], "explanation_t": []}
+        self.collected: dict[str, list[Tensor]] = {"action": [], "explanation": [], "action_t": [], "explanation_t": [],
+                                                   "keep": []}
         dm = trainer.datamodule
         if dm is None or not hasattr(dm, "split_loader"):
             return
@@ -138,31 +140,41 @@ class Calibration(Callback):
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         if outputs is None or not hasattr(outputs, "explanation_logits"):
             return
-        keep = ~batch["padding"] if "padding" in batch else slice(None)  # DDP's padding: counted once
         a, e = self._logits(pl_module, outputs)
         if a is not None:
-            self.collected["action"].append(a[keep].cpu())
-            self.collected["action_t"].append(batch["actions"][keep].cpu())
-        self.collected["explanation"].append(e[keep].cpu())
-        self.collected["explanation_t"].append(batch["explanations"][keep].cpu())
+            self.collected["action"].append(a)
+            self.collected["action_t"].append(batch["actions"])
+        self.collected["explanation"].append(e)
+        self.collected["explanation_t"].append(batch["explanations"])
+        padding = batch.get("padding")
+        self.collected["keep"].append(torch.ones(len(e), dtype=torch.bool, device=e.device) if padding is None else ~padding)
 
-    def _pairs(self, temperature: bool) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor]]:
+    def _gathered(self, trainer: Trainer, pl_module: LightningModule) -> dict[str, Tensor]:
+        """The collected tensors of every rank (each rank holds as many samples: DDP's padding makes
+        them equal), the padding dropped, on the CPU."""
+        out = {kind: torch.cat(parts) for kind, parts in self.collected.items() if parts}
+        if trainer.world_size > 1:
+            out = {kind: pl_module.all_gather(t).flatten(0, 1) for kind, t in out.items()}
+        keep = out.pop("keep")
+        return {kind: t[keep].cpu() for kind, t in out.items()}
+
+    def _pairs(self, scores: dict[str, Tensor], temperature: bool) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor]]:
         def pair(kind: str) -> tuple[Tensor, Tensor] | None:
-            if not self.collected[kind]:
+            if kind not in scores:
                 return None
             t = self.temperatures[kind] if temperature else 1.0
-            return torch.sigmoid(torch.cat(self.collected[kind]) / t), torch.cat(self.collected[f"{kind}_t"])
+            return torch.sigmoid(scores[kind] / t), scores[f"{kind}_t"]
 
         return pair("action"), pair("explanation")
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not self.collected["explanation"]:
             return
-        raw, calibrated = self._pairs(False), self._pairs(True)
+        scores = self._gathered(trainer, pl_module)
+        raw, calibrated = self._pairs(scores, False), self._pairs(scores, True)
         values = {f"test/{k}": v for k, v in group_errors(*raw, self.bins).items()}
         values.update({f"{CALIBRATED_PREFIX}/{k}": v for k, v in group_errors(*calibrated, self.bins).items()})
-        values.update({f"{TEMPERATURE_PREFIX}/{kind}": t for kind, t in self.temperatures.items()
-                       if self.collected[kind]})
+        values.update({f"{TEMPERATURE_PREFIX}/{kind}": t for kind, t in self.temperatures.items() if kind in scores})
         pl_module.log_dict(values, sync_dist=False)
         logger = self.logger
         if trainer.is_global_zero and logger is not None and hasattr(logger, "run_id"):

@@ -13,7 +13,8 @@ import pytest
 
 from oia_lightning.data import synthetic as syn
 from oia_lightning.data.lanes import LANE_CATEGORIES, LANE_CLASSES, LaneMarking, lane_labels_path, read_lane_labels
-from oia_lightning.data.synthetic import Agent, Road, Scene, SideLane, lane_markings
+from oia_lightning.data.synthetic import Agent, Road, Scene, SideLane, lane_markings, rendering, writing
+from oia_lightning.data.synthetic.painter import Painter
 
 SIZES = {"train": 3, "val": 3, "test": 3}
 H, W = 224, 384
@@ -45,7 +46,7 @@ def unmarked(scene: Scene, monkeypatch) -> np.ndarray:
     """``scene`` rendered (noise=False) without its road markings (and without its arrow; the scene
     must have no bonnet, which draws from the rng after the markings)."""
     with monkeypatch.context() as m:
-        m.setattr(syn, "_draw_markings", lambda p, rng: None)
+        m.setattr(rendering, "draw_markings", lambda p, rng: None)
         return syn.render(scene, H, W, noise=False)[0]
 
 
@@ -94,7 +95,7 @@ def test_lane_files_for_every_split(generated):
 def test_frames_without_markings_are_listed(tmp_path, monkeypatch):
     sample_scene = syn.sample_scene
     bare = lambda rng: replace(sample_scene(rng), road=Road(edge_lines=False), agents=())  # noqa: E731
-    monkeypatch.setattr(syn, "sample_scene", bare)
+    monkeypatch.setattr(writing, "sample_scene", bare)  # where sample_image looks it up
     syn.generate(tmp_path, train=2, val=1, test=0, height=32, width=48, seed=0, progress=False)
     for split, n in (("train", 2), ("val", 1), ("test", 0)):
         frames = json.loads(lane_labels_path(tmp_path, split).read_text(encoding="utf-8"))
@@ -172,7 +173,7 @@ def test_stop_line_and_crosswalk_are_vertical(monkeypatch):
     assert m_stop.vertices[0][1] > m_near.vertices[0][1] > m_far.vertices[0][1]  # stop line nearest
     # The stop line spans the ego lane (no left lane) and the right lane, out of the frame on the
     # right (clipped), on painted pixels.
-    p = syn._Painter(Scene(road=road), H, W)
+    p = Painter(Scene(road=road), H, W)
     assert m_stop.vertices[0][0] == pytest.approx(p.uv((-road.lane_width / 2, 0.0, 8.225))[0], abs=1e-3)
     assert m_stop.vertices[1][0] == W - 1 < p.uv((1.5 * road.lane_width, 0.0, 8.225))[0]
     assert m_stop.vertices[0][1] == pytest.approx(p.uv((0.0, 0.0, 8.225))[1], abs=1e-3)

@@ -206,3 +206,44 @@ def test_oia_help_lists_every_command(capsys):
     with pytest.raises(SystemExit) as exit_info:
         main([])
     assert exit_info.value.code == 2 and "commands:" in capsys.readouterr().out
+
+
+class _RunsCode:
+    """Unpickling it would run code: writes a file named ``ran``."""
+
+    def __reduce__(self):
+        return (open, ("ran", "w"))
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_unread(tiny_root, mlflow_store, in_tmp_cwd, monkeypatch):
+    import functools
+
+    import torch
+    from lightning.pytorch import Trainer
+
+    config = in_tmp_cwd / "unsafe.yaml"
+    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: unsafe-test\n")
+    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"])
+    state = torch.load(tracking.checkpoint_dir(fit.trainer.logger.run_id) / "last.ckpt", weights_only=True)
+    state.pop(tracking.RUN_ID_KEY, None)
+    torch.save({**state, "extra": _RunsCode()}, in_tmp_cwd / "unsafe.ckpt")
+    for command in ("test", "predict"):
+        with pytest.raises(Exception, match="Weights only load failed"):
+            cli_main([command, *base, "--ckpt_path", str(in_tmp_cwd / "unsafe.ckpt"),
+                      *(["--output", "p.jsonl"] if command == "predict" else [])])
+        assert not (in_tmp_cwd / "ran").exists()
+    # Lightning's own load of the checkpoint is weights-only too; predict keeps no predictions in memory.
+    seen = {}
+
+    def recording(command: str):
+        @functools.wraps(getattr(Trainer, command))  # the CLI reads the method's parameters
+        def record(self, **kwargs) -> None:
+            seen[command] = kwargs
+        return record
+
+    for command in ("test", "predict"):
+        monkeypatch.setattr(Trainer, command, recording(command))
+        cli_main([command, *base, "--ckpt_path", "last", *(["--output", "p.jsonl"] if command == "predict" else [])])
+    assert seen["test"]["weights_only"] is True and seen["predict"]["weights_only"] is True
+    assert seen["predict"]["return_predictions"] is False

@@ -31,6 +31,7 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from oia_lightning import precision, threads, tracking
+from oia_lightning.compat import check_cli_hooks
 from oia_lightning.calibration import Calibration
 from oia_lightning.callbacks import LearningRates, PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
 from oia_lightning.data.bdd_oia import DatasetError
@@ -192,6 +193,9 @@ def _describe_difference(saved: dict, current: dict) -> str:
 
 
 # ------------------------------------------------------------------------------ CLI
+check_cli_hooks(LightningCLI)  # the two private methods OIACLI overrides (oia_lightning.compat)
+
+
 class OIACLI(LightningCLI):
     """The Lightning CLI with MLflow tracking, resume into the same run, and safe checkpoint loading."""
 
@@ -342,19 +346,22 @@ class OIACLI(LightningCLI):
     def _command(self) -> str:
         return "oia " + ("" if isinstance(self.model, OIAModule) else "detector ") + self.subcommand
 
-    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
-        kwargs = super()._prepare_subcommand_kwargs(subcommand)
-        kwargs["weights_only"] = True  # a downloaded checkpoint must not be able to run code
-        if subcommand == "predict" and kwargs.get("return_predictions") is None:
-            kwargs["return_predictions"] = False  # the writer has them; the CLI would only hold them in memory
-        return kwargs
+    # LightningCLI's public before_<subcommand> hooks run just before it reads the subcommand's
+    # arguments (those of Trainer.fit and the like) from ``config_init``.
+    def _safe_subcommand_arguments(self) -> None:
+        cfg = self.config_init[self.subcommand]
+        cfg["weights_only"] = True  # a downloaded checkpoint must not be able to run code
+        if self.subcommand == "predict" and cfg.get("return_predictions") is None:
+            cfg["return_predictions"] = False  # the writer has them; the CLI would only hold them in memory
+
+    before_fit = before_validate = before_test = before_predict = _safe_subcommand_arguments
 
     # --- tracking ---------------------------------------------------------------------
     def instantiate_trainer(self, **kwargs: Any) -> Trainer:
         sub = self.subcommand
         cfg = self.config[sub]
         trainer_cfg = cfg.trainer
-        existing = self._get(self.config_init, "trainer", default={}).get("callbacks") or []
+        existing = (self.config_init[sub].get("trainer") or {}).get("callbacks") or []
         if sub == "predict":
             if not (cfg.output or cfg.render or cfg.feature_maps or cfg.html):
                 raise UsageError("oia predict writes nothing without --output FILE.jsonl, --render DIR, --html DIR "

@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 import torch
 
+from oia_lightning.compat import shared_empty
 from oia_lightning.labels import ACTION_FLIP, EXPLANATION_FLIP
 
 #: The ``augment`` option: a list of ``{"name": <albumentations class>, **arguments}`` mappings.
@@ -138,8 +139,7 @@ def stack_images(images: Sequence[torch.Tensor]) -> torch.Tensor:
     made in shared memory, so handing it to the training process copies nothing more."""
     first = images[0]
     if torch.utils.data.get_worker_info() is not None:
-        storage = first._typed_storage()._new_shared(len(images) * first.numel(), device=first.device)
-        out = first.new(storage).resize_(len(images), *first.shape)
+        out = shared_empty(first, (len(images), *first.shape))
     else:
         out = torch.empty((len(images), *first.shape), dtype=first.dtype)
     for dst, image in zip(out, images):

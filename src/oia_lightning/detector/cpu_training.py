@@ -21,7 +21,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 from torchvision.ops import MultiScaleRoIAlign, roi_align
-from torchvision.ops.poolers import _convert_to_roi_format, _filter_input, _setup_scales  # MultiScaleRoIAlign's own steps
+
+from oia_lightning.compat import roi_align_inputs
 
 __all__ = ["Float32DepthwiseConv2d", "SparseBackwardRoIAlign", "prepare_for_cpu_training", "roi_align_matrix"]
 
@@ -109,10 +110,7 @@ class SparseBackwardRoIAlign(MultiScaleRoIAlign):
     """
 
     def forward(self, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]) -> Tensor:
-        features = _filter_input(x, self.featmap_names)
-        if self.scales is None or self.map_levels is None:
-            self.scales, self.map_levels = _setup_scales(features, image_shapes, self.canonical_scale, self.canonical_level)
-        rois = _convert_to_roi_format(boxes)
+        features, rois = roi_align_inputs(self, x, boxes, image_shapes)
         size = tuple(self.output_size)
         if len(features) == 1:
             return _roi_align(features[0], rois, size, self.scales[0], self.sampling_ratio)

@@ -33,11 +33,11 @@ from typing import Any, Literal
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
-from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from torch import Tensor, nn
 from torchmetrics.detection import MeanAveragePrecision
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 
+from oia_lightning.compat import cli_hyperparameters
 from oia_lightning.detector.cpu_training import prepare_for_cpu_training
 from oia_lightning.detector.heads import LaneHead, LaneIoU, LightColourHead, lane_cells
 from oia_lightning.detector.labels import LIGHT_CLASS
@@ -173,7 +173,7 @@ class DetectorModule(LightningModule):
         # As in OIAModule: under the CLI the hparams are the parsed config; from Python, the
         # callables are not hyper-parameters.
         callables = ["optimizer", "lr_scheduler"]
-        self.save_hyperparameters(ignore=None if _given_hyperparameters.get() is not None else callables, logger=False)
+        self.save_hyperparameters(ignore=None if cli_hyperparameters() is not None else callables, logger=False)
         self.architecture = architecture
         self.classes = list(DETECTION_CLASSES)
         self.detector = build_detector(

@@ -21,11 +21,11 @@ from typing import Literal
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
-from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from oia_lightning.compat import cli_hyperparameters
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
 from oia_lightning.models.backbones import BackboneOutput, backbone_key
@@ -150,7 +150,7 @@ class OIAModule(LightningModule):
         # kept whole so a checkpoint records its architecture; built from Python, modules and
         # callables are not hyper-parameters. Parameters are logged by the tracking callback.
         components = ["backbone", "head", "global_module", "selector", "geometry", "scene_branch", "optimizer", "lr_scheduler"]
-        self.save_hyperparameters(ignore=None if _given_hyperparameters.get() is not None else components, logger=False)
+        self.save_hyperparameters(ignore=None if cli_hyperparameters() is not None else components, logger=False)
         self.backbone = backbone
         self.global_module = global_module
         self.selector = selector

@@ -69,6 +69,7 @@ from oia_lightning.data.features import (
     shard_dir,
     split_dir,
 )
+from oia_lightning.errors import KNOWN_ERRORS
 from oia_lightning.models.backbones import BackboneOutput, file_sha256
 
 DEFAULT_SHARD_SIZE = 32
@@ -412,8 +413,6 @@ def main(argv: list[str] | None = None) -> int:
     args, config_args = parser.parse_known_args(argv)
     if not any(a == "--config" or a.startswith("--config=") for a in config_args):
         parser.error("--config FILE is required (the config that trains)")
-    from oia_lightning.cli import _KNOWN_ERRORS
-
     try:
         folder = ensure_cache(
             config_args,
@@ -426,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
             overwrite=args.overwrite,
             progress=not args.no_progress,
         )
-    except (*_KNOWN_ERRORS, CacheError) as err:
+    except (*KNOWN_ERRORS, CacheError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     print(f"Feature cache in {folder}. Train from it with:  oia fit {' '.join(config_args)} --data.features {folder}")

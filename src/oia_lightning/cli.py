@@ -33,11 +33,10 @@ from lightning.pytorch.cli import LightningCLI
 from oia_lightning import precision, threads, tracking
 from oia_lightning.calibration import Calibration
 from oia_lightning.callbacks import LearningRates, PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
-from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.grounding import GroundingScore
-from oia_lightning.models.backbones import UncacheableBackbone, WeightsError
-from oia_lightning.models.oia_module import DETECTOR_KEY, DetectorMismatchError, NonFiniteLossError, OIAModule
+from oia_lightning.models.oia_module import DETECTOR_KEY, OIAModule
 
 BASE_KEY = "base"
 CHECKPOINT_ALIASES = ("last", "best")
@@ -46,10 +45,6 @@ CHECKPOINT_RUN_TAG = "oia.checkpoint_run"  # on a validate run: the training run
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
 # (The frozen detector's weights and seed are checked by the model: see OIAModule.check_detector.)
 _NON_ARCHITECTURE_KEYS = {"weights", "precision", "seed"}
-
-
-class UsageError(Exception):
-    """A mistake in how a command was called; the message says what to do."""
 
 
 # --------------------------------------------------------------------------- configs
@@ -449,8 +444,6 @@ def cli_main(
     )
 
 
-_KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, UncacheableBackbone, NonFiniteLossError, DetectorMismatchError)
-
 # `oia <group> ...` commands beside the Lightning subcommands; each module has `main(argv) -> int`.
 _COMMAND_GROUPS = {
     "data": "oia_lightning.data.commands",
@@ -496,7 +489,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(module.main(argv[1:]))
     try:
         cli_main(argv)
-    except _KNOWN_ERRORS as err:
+    except KNOWN_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from oia_lightning.errors import DatasetError
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
@@ -42,10 +43,6 @@ DROP_BAD_LABEL = "bad label"
 DROP_DUPLICATE = "duplicate"
 
 Severity = Literal["error", "warning"]
-
-
-class DatasetError(ValueError):
-    """The data cannot be read; the message names the file and, where known, the record."""
 
 
 @dataclass(frozen=True)

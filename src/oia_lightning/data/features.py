@@ -26,7 +26,8 @@ import torch
 from torch import Tensor, nn
 
 from oia_lightning.data.bdd_oia import DatasetError, Sample
-from oia_lightning.models.backbones import BackboneOutput, UncacheableBackbone, _plain, backbone_key, file_sha256
+from oia_lightning.errors import UncacheableBackbone
+from oia_lightning.models.backbones import BackboneOutput, _plain, backbone_key, file_sha256
 
 FORMAT_VERSION = 1
 DTYPES = ("float16", "float32")

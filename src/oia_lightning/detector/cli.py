@@ -19,9 +19,10 @@ import sys
 from pathlib import Path
 
 from oia_lightning import tracking
-from oia_lightning.cli import _KNOWN_ERRORS, OIACLI, UsageError, cli_main
+from oia_lightning.cli import OIACLI, cli_main
 from oia_lightning.detector.datamodule import DetectionDataModule
 from oia_lightning.detector.module import DetectorModule, export_checkpoint, save_export
+from oia_lightning.errors import KNOWN_ERRORS, UsageError
 
 LIGHTNING_SUBCOMMANDS = ("fit", "validate", "test")
 CHECKPOINT_MONITOR = "val/map_50"
@@ -108,7 +109,7 @@ def main(argv: list[str]) -> int:
             fit(args, out)
         else:
             detector_cli([sub, *rest])
-    except _KNOWN_ERRORS as err:
+    except KNOWN_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     return 0

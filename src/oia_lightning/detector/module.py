@@ -41,16 +41,15 @@ from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 from oia_lightning.detector.cpu_training import prepare_for_cpu_training
 from oia_lightning.detector.heads import LaneHead, LaneIoU, LightColourHead, lane_cells
 from oia_lightning.detector.labels import LIGHT_CLASS
+from oia_lightning.errors import NonFiniteLossError, WeightsError
 from oia_lightning.labels import DETECTION_CLASSES
 from oia_lightning.models.backbones import (
     DetectorArchitecture,
-    WeightsError,
     _NoResizeTransform,
     build_torchvision_model,
     global_level,
     to_float_images,
 )
-from oia_lightning.models.oia_module import NonFiniteLossError
 
 STATE_PREFIX = "detector."
 HEADS_PREFIX = "heads."

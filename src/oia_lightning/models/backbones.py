@@ -38,6 +38,7 @@ from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
+from oia_lightning.errors import UncacheableBackbone, WeightsError
 from oia_lightning.labels import DETECTION_CLASSES
 
 DetectorArchitecture = Literal[
@@ -49,14 +50,6 @@ DetectorArchitecture = Literal[
 
 # torchvision's COCO detectors predict 91 classes (0 = background).
 COCO_NUM_CLASSES = 91
-
-
-class WeightsError(RuntimeError):
-    """Weights could not be had or do not fit the architecture; the message says what to do."""
-
-
-class UncacheableBackbone(ValueError):
-    """A backbone whose outputs cannot be keyed (it trains, or does not hold its settings)."""
 
 
 _OBJECT_FIELDS = ("object_features", "boxes", "scores", "classes")
@@ -556,7 +549,7 @@ class OracleObjects:
         return []
 
     def __init__(self, source: str) -> None:
-        from oia_lightning.data.bdd_oia import DatasetError
+        from oia_lightning.errors import DatasetError
         from oia_lightning.detector.labels import find_image_dir, read_detection_labels
 
         files = self.label_files(source)

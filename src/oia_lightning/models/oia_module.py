@@ -26,6 +26,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from oia_lightning.errors import DetectorMismatchError, NonFiniteLossError
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
 from oia_lightning.models.backbones import BackboneOutput, backbone_key
@@ -42,14 +43,6 @@ _NO_STEP = float("inf")
 LOSS_TERMS = ("action_loss", "explanation_loss")
 # Where a checkpoint records the frozen detector its heads were trained on (see detector_record).
 DETECTOR_KEY = "oia_detector"
-
-
-class NonFiniteLossError(RuntimeError):
-    """Training produced a NaN or infinite loss; the message names the step."""
-
-
-class DetectorMismatchError(RuntimeError):
-    """A checkpoint is loaded with another detector than the one it was trained on."""
 
 
 def detector_record(backbone: nn.Module) -> dict | None:

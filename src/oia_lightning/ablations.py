@@ -223,7 +223,7 @@ class Suite:
         """What the detector configs' weights are: a file's name and sha256 prefix, or "random"."""
         if self._detector_id is None:
             if self.detector and Path(self.detector).is_file():
-                from oia_lightning.models.backbones import file_sha256
+                from oia_lightning.models.weights import file_sha256
 
                 self._detector_id = f"{Path(self.detector).name}:{file_sha256(self.detector)[:12]}"
             else:
@@ -566,7 +566,7 @@ def box_label_coverage(label_root: Path, data_root: Path | None = None) -> tuple
     writes it), or one such JSON file, read as the oracle rows read them (:class:`OracleObjects`);
     frames are matched by file name. Malformed label files are reported as the oracle run would."""
     from oia_lightning.data.bdd_oia import available_splits, read_split
-    from oia_lightning.models.backbones import OracleObjects
+    from oia_lightning.data.object_labels import OracleObjects
 
     data_root = label_root if data_root is None else data_root
     names = set(OracleObjects(str(label_root)).frames) if OracleObjects.label_files(str(label_root)) else set()

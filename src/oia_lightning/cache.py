@@ -4,7 +4,7 @@
     oia fit   --config configs/top10.yaml --data.features DIR
 
 The same config (and command-line overrides) that trains builds the cache. Per image it holds
-what the trainable part needs, the :class:`~oia_lightning.models.backbones.BackboneOutput`:
+what the trainable part needs, the :class:`~oia_lightning.models.outputs.BackboneOutput`:
 the global feature map and the N detected objects' ROI features (float16 by default), boxes,
 scores and classes. Reads are memory-mapped, so memory does not grow with the dataset. This module
 builds a cache; :mod:`oia_lightning.data.features` reads it.
@@ -70,7 +70,8 @@ from oia_lightning.data.features import (
     split_dir,
 )
 from oia_lightning.errors import KNOWN_ERRORS
-from oia_lightning.models.backbones import BackboneOutput, file_sha256
+from oia_lightning.models.outputs import BackboneOutput
+from oia_lightning.models.weights import file_sha256
 
 DEFAULT_SHARD_SIZE = 32
 DEFAULT_ROOT = Path("data") / "cache"

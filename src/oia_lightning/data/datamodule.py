@@ -18,7 +18,7 @@ A batch is a dict:
   :class:`EvalShardSampler`).
 
 With ``features`` (a folder made by ``oia cache``) the splits' batches carry ``"features"``, the
-frozen backbone's cached :class:`~oia_lightning.models.backbones.BackboneOutput` (float16), in
+frozen backbone's cached :class:`~oia_lightning.models.outputs.BackboneOutput` (float16), in
 place of ``"image"``: nothing is decoded and the model skips its backbone.
 """
 

@@ -4,7 +4,7 @@ The cache is built by ``oia cache`` (:mod:`oia_lightning.cache`, which documents
 layout); this module is what training reads. :class:`FeatureCache` opens a folder and checks
 that it fits the config (its key); :class:`CachedSplit` serves one split's images by file name
 from memory-mapped shards, each shard opened once per process; :func:`collate_features` makes a
-batch's :class:`~oia_lightning.models.backbones.BackboneOutput` with every object field in one
+batch's :class:`~oia_lightning.models.outputs.BackboneOutput` with every object field in one
 tensor (so that pinning and the copy to a GPU are one operation per field, not per image);
 :class:`ResidentSplit` holds a whole split in (GPU) memory and serves batches by index there.
 """
@@ -27,7 +27,8 @@ from torch import Tensor, nn
 
 from oia_lightning.data.bdd_oia import DatasetError, Sample
 from oia_lightning.errors import UncacheableBackbone
-from oia_lightning.models.backbones import BackboneOutput, _plain, backbone_key, file_sha256
+from oia_lightning.models.outputs import BackboneOutput
+from oia_lightning.models.weights import backbone_key, file_sha256, plain_value
 
 FORMAT_VERSION = 1
 DTYPES = ("float16", "float32")
@@ -52,7 +53,7 @@ def cache_key(backbone: nn.Module, image_size: Sequence[int] | None, dtype: str 
         key = backbone_key(backbone)
     except UncacheableBackbone as err:
         raise CacheError(str(err)) from err
-    return {"format": FORMAT_VERSION, "backbone": key, "image_size": _plain(list(image_size)) if image_size is not None else None, "dtype": dtype}
+    return {"format": FORMAT_VERSION, "backbone": key, "image_size": plain_value(list(image_size)) if image_size is not None else None, "dtype": dtype}
 
 
 def key_digest(key: dict) -> str:
@@ -287,7 +288,7 @@ class FeatureCache:
         )
 
     def check_image_size(self, image_size: Sequence[int] | None) -> None:
-        current = _plain(list(image_size)) if image_size is not None else None
+        current = plain_value(list(image_size)) if image_size is not None else None
         if current != self.key["image_size"]:
             self._refuse("image size", [f"image_size: cache {self.key['image_size']}, config {current}"])
 

@@ -8,7 +8,7 @@ Each head is a config switch of ``oia detector fit`` with its own loss weight:
   RoI Align features the OIA model pools for its objects) and predicts its colour
   (``LIGHT_COLOURS``: none, red, green, yellow);
 * :class:`LaneHead` reads the feature map the OIA model's global module reads (the level
-  :func:`~oia_lightning.models.backbones.global_level` picks) and predicts, per cell, which
+  :func:`~oia_lightning.models.detector_backbone.global_level` picks) and predicts, per cell, which
   lane-marking classes (``LANE_CLASSES``: solid / dashed on the left and on the right, crossing)
   pass through it.
 

@@ -43,13 +43,9 @@ from oia_lightning.detector.heads import LaneHead, LaneIoU, LightColourHead, lan
 from oia_lightning.detector.labels import LIGHT_CLASS
 from oia_lightning.errors import NonFiniteLossError, WeightsError
 from oia_lightning.labels import DETECTION_CLASSES
-from oia_lightning.models.backbones import (
-    DetectorArchitecture,
-    _NoResizeTransform,
-    build_torchvision_model,
-    global_level,
-    to_float_images,
-)
+from oia_lightning.models.detector_backbone import DetectorArchitecture, NoResizeTransform, global_level
+from oia_lightning.models.outputs import to_float_images
+from oia_lightning.models.weights import build_torchvision_model
 
 STATE_PREFIX = "detector."
 HEADS_PREFIX = "heads."
@@ -110,7 +106,7 @@ def build_detector(
             model.roi_heads.box_predictor = FastRCNNPredictor(predictor.cls_score.in_features, len(classes) + 1)
     if min_size is None:
         t = model.transform
-        model.transform = _NoResizeTransform(t.image_mean, t.image_std, t.size_divisible)
+        model.transform = NoResizeTransform(t.image_mean, t.image_std, t.size_divisible)
     return model
 
 

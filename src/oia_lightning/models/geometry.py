@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from oia_lightning.models.backbones import BackboneOutput
+from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import Selection, gather_slots, pad_objects
 
 #: Per-box inputs: x1, y1, x2, y2, centre x, centre y, width, height (each over the image's

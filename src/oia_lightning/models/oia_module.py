@@ -29,9 +29,10 @@ from torch.nn import functional as F
 from oia_lightning.errors import DetectorMismatchError, NonFiniteLossError
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
-from oia_lightning.models.backbones import BackboneOutput, backbone_key
 from oia_lightning.models.heads import GlobalHead
+from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
+from oia_lightning.models.weights import backbone_key
 
 
 

@@ -1,5 +1,5 @@
 """The package's imports form layers: no module imports one that (directly or not) imports it back,
-and the data and model layers never import a command."""
+the data and model layers never import a command, and no module imports another's private names."""
 
 from __future__ import annotations
 
@@ -52,6 +52,22 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
+def _private_imports(source: str) -> list[str]:
+    """``from oia_lightning.X import _name`` (or a relative ``from .X import _name``) anywhere in
+    ``source``, also inside functions: ``"line: module._name"`` each. Dunder names are public."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if not isinstance(node, ast.ImportFrom):
+            continue
+        module = node.module or ""
+        if not (node.level or module == "oia_lightning" or module.startswith("oia_lightning.")):
+            continue
+        for alias in node.names:
+            if alias.name.startswith("_") and not (alias.name.startswith("__") and alias.name.endswith("__")):
+                found.append(f"{node.lineno}: {'.' * node.level}{module}.{alias.name}")
+    return found
+
+
 def test_no_import_circles():
     graph = _imports()
     assert {"cache", "data.features", "runs", "report", "ablations"} <= set(graph)  # the scan sees the package
@@ -66,3 +82,20 @@ def test_data_and_models_never_import_a_command():
 
 def test_the_finders_cycle_check_finds_a_circle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == [["a", "b", "c", "a"]]
+
+
+def test_no_module_imports_another_modules_private_name():
+    """A name with a leading underscore is its module's own: what another module needs is public
+    (and named so), wherever it lives."""
+    files = sorted(PACKAGE.rglob("*.py"))
+    assert len(files) > 40  # the scan sees the package
+    found = {str(f.relative_to(PACKAGE)): hits for f in files if (hits := _private_imports(f.read_text()))}
+    assert found == {}
+
+
+def test_the_private_import_check_finds_one_inside_a_function():
+    source = "from oia_lightning.cli import main\n\ndef f():\n    from oia_lightning.models import backbones, _x as y\n"
+    assert _private_imports(source) == ["4: oia_lightning.models._x"]
+    assert _private_imports("from .weights import _is_path\nfrom torch import _C\nfrom oia_lightning import __version__\n") == [
+        "1: .weights._is_path"
+    ]

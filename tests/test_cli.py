@@ -26,7 +26,7 @@ def _tiny(config: str, root) -> list[str]:
 
 def test_every_config_is_shipped():
     expected = {"top10", "top5", "random10", "local_only", "global_only", "baseline_resnet101", "local_selector", "demo"}
-    expected |= {f"lambda_{x}" for x in ("0", "0.01", "0.1", "1", "inf")}
+    expected |= {f"lambda_{x}" for x in ("0", "0.01", "0.1", "inf")}  # lambda = 1 is top10 itself
     assert expected <= {n.removesuffix(".yaml") for n in SHIPPED}
 
 

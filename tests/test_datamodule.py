@@ -29,7 +29,6 @@ def test_batch_shapes_and_dtypes(tmp_path):
     assert batch["explanations"].dtype == torch.float32 and batch["explanations"].shape == (3, NUM_EXPLANATIONS)
     assert batch["orig_size"].dtype == torch.long and batch["orig_size"].tolist() == [[H, W]] * 3
     assert len(batch["file_name"]) == 3 and all(n.endswith(".jpg") for n in batch["file_name"])
-    assert (dm.num_actions, dm.num_explanations) == (NUM_ACTIONS, NUM_EXPLANATIONS)
     assert len(dm.dataset("val")) == 4
 
 

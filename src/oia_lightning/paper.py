@@ -2,8 +2,8 @@
 
 Every row names an *ablation*: a config in ``configs/`` (``configs/<ablation>.yaml``). The suite
 runner trains each ablation once per seed; a row that appears in several tables (the full model,
-``top10``) reuses the same runs. lambda = 1 in Table 3 *is* the full model (``configs/lambda_1.yaml``
-equals ``configs/top10.yaml``), so its row shows the ``top10`` runs.
+``top10``) reuses the same runs. lambda = 1 in Table 3 *is* the full model, so its row shows the
+``top10`` runs (there is no separate config for it).
 
 The published numbers are the paper's test-split results (facts sheet, section 4), on the real
 BDD-OIA data; ``None`` where the paper prints none.
@@ -69,7 +69,6 @@ class Table:
 #: global features; random and top-5 change only the selection.
 CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "top10": ("top10", ()),
-    "lambda_1": ("top10", ()),
     "lambda_0": ("top10", ("model.explanation_weight",)),
     "lambda_0.01": ("top10", ("model.explanation_weight",)),
     "lambda_0.1": ("top10", ("model.explanation_weight",)),

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
-import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.loggers import MLFlowLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
@@ -194,11 +193,6 @@ def run_exists(run_id: str) -> bool:
     except MlflowException:
         return False
     return True
-
-
-def checkpoint_run_id(path: str | Path) -> str | None:
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    return ckpt.get(RUN_ID_KEY)
 
 
 class OIAMLFlowLogger(MLFlowLogger):

@@ -56,7 +56,7 @@ from oia_lightning.data.transforms import (
     seed_worker,
     stack_images,
 )
-from oia_lightning.labels import ACTION_FLIP, ACTIONS, NUM_ACTIONS, NUM_EXPLANATIONS
+from oia_lightning.labels import ACTION_FLIP, ACTIONS
 from oia_lightning.threads import single_threaded_workers
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -375,14 +375,6 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         self._resident: dict[str, ResidentSplit] = {}
         if self.feature_cache is not None:
             self.feature_cache.check_image_size(image_size)
-
-    @property
-    def num_actions(self) -> int:
-        return NUM_ACTIONS
-
-    @property
-    def num_explanations(self) -> int:
-        return NUM_EXPLANATIONS
 
     def setup(self, stage: str | None = None) -> None:
         """Read the labels the stage needs (all available splits when ``stage`` is None)."""

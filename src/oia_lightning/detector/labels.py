@@ -102,11 +102,6 @@ class DetectionSplit:
     def num_boxes(self) -> int:
         return sum(len(f.boxes) for f in self.frames)
 
-    def class_counts(self) -> dict[str, int]:
-        """Boxes per class name, in ``DETECTION_CLASSES`` order."""
-        n = Counter(c for f in self.frames for c in f.classes)
-        return {name: n[i + 1] for i, name in enumerate(DETECTION_CLASSES)}
-
     def summary(self) -> str:
         """One line: frames and boxes kept, then each kind of change or drop with its count."""
         negatives = sum(1 for f in self.frames if not f.boxes)

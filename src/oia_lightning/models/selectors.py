@@ -44,10 +44,6 @@ class Selection:
     object_mask: Tensor | None = None
     scene: Tensor | None = None
 
-    @property
-    def k(self) -> int:
-        return self.features.shape[1]
-
     def image_scores(self, i: int) -> Tensor | None:
         """(N_i,) selection scores of image ``i``'s objects (``None`` without scores)."""
         if self.scores is None:

@@ -80,6 +80,15 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     assert "test/action_mf1" in tracking.client().get_run(run_id).data.metrics
 
 
+def test_a_checkpoint_recording_the_heads_retired_label_counts_is_the_same_model():
+    """Checkpoints from before the heads lost ``num_actions``/``num_explanations`` record them."""
+    from oia_lightning.cli import _architecture
+
+    head = {"class_path": "oia_lightning.models.heads.OIAHead", "init_args": {"hidden": 256, "dropout": 0.2}}
+    older = {"head": {**head, "init_args": {**head["init_args"], "num_actions": 4, "num_explanations": 21}}}
+    assert _architecture(older) == _architecture({"head": head})
+
+
 def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_cwd, capsys):
     config = in_tmp_cwd / "mismatch.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: mismatch-test\n")

@@ -45,6 +45,9 @@ CHECKPOINT_RUN_TAG = "oia.checkpoint_run"  # on a validate run: the training run
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
 # (The frozen detector's weights and seed are checked by the model: see OIAModule.check_detector.)
 _NON_ARCHITECTURE_KEYS = {"weights", "precision", "seed"}
+# Arguments the components no longer take, which older checkpoints still record (the heads'
+# label counts, which were always the labels' own).
+_RETIRED_KEYS = {"num_actions", "num_explanations"}
 
 
 # --------------------------------------------------------------------------- configs
@@ -162,7 +165,8 @@ def _architecture(model_config: dict) -> dict:
     for part in ARCHITECTURE_PARTS:
         value = model_config.get(part)
         if isinstance(value, dict):
-            init = {k: v for k, v in (value.get("init_args") or {}).items() if k not in _NON_ARCHITECTURE_KEYS}
+            skip = _NON_ARCHITECTURE_KEYS | _RETIRED_KEYS
+            init = {k: v for k, v in (value.get("init_args") or {}).items() if k not in skip}
             value = {"class_path": value.get("class_path"), "init_args": init}
         arch[part] = value
     for key in DECISION_KEYS:

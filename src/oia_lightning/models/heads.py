@@ -1,6 +1,7 @@
 """Heads: from selected objects (or the scene alone) to action and explanation logits.
 
-Every head returns ``(action_logits (B, num_actions), explanation_logits (B, num_explanations))``.
+Every head returns ``(action_logits (B, 4), explanation_logits (B, 21))``: a logit per label of
+:mod:`oia_lightning.labels` (``NUM_ACTIONS``, ``NUM_EXPLANATIONS``).
 Channel counts left ``None`` follow the inputs (the OIA module calls ``build``).
 
 * :class:`OIAHead`: the paper's head on the k selected object-scene tensors;
@@ -26,7 +27,7 @@ class OIAHead(nn.Module):
 
     Each (C, 7, 7) tensor is average-pooled to C, mapped by a shared linear C->``hidden`` with
     ReLU and dropout; the k vectors are flattened (k * hidden). Action branch: linear ->
-    ``action_hidden`` -> ``num_actions``; explanation branch: linear -> ``num_explanations``.
+    ``action_hidden`` -> 4 actions; explanation branch: linear -> 21 explanations.
     Empty slots (an image with fewer than k objects) contribute zeros.
 
     ``forward(selection)``: ``selection.features`` (B, k, C, 7, 7), ``selection.mask`` (B, k).
@@ -39,15 +40,11 @@ class OIAHead(nn.Module):
         hidden: int = 256,
         action_hidden: int = 64,
         dropout: float = 0.2,
-        num_actions: int = NUM_ACTIONS,
-        num_explanations: int = NUM_EXPLANATIONS,
     ) -> None:
         super().__init__()
         self.hidden = hidden
         self.action_hidden = action_hidden
         self.dropout = dropout
-        self.num_actions = num_actions
-        self.num_explanations = num_explanations
         self.in_channels = in_channels
         self.num_objects = num_objects
         self.object_mlp: nn.Module | None = None
@@ -68,8 +65,8 @@ class OIAHead(nn.Module):
         self.object_mlp = nn.Sequential(nn.Linear(in_channels, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout))
         flat = num_objects * self.hidden + self._build_extra(scene_channels, scene_size)
         # As released: no non-linearity between the two action layers.
-        self.action_branch = nn.Sequential(nn.Linear(flat, self.action_hidden), nn.Linear(self.action_hidden, self.num_actions))
-        self.explanation_branch = nn.Linear(flat, self.num_explanations)
+        self.action_branch = nn.Sequential(nn.Linear(flat, self.action_hidden), nn.Linear(self.action_hidden, NUM_ACTIONS))
+        self.explanation_branch = nn.Linear(flat, NUM_EXPLANATIONS)
 
     def _build_extra(self, scene_channels: int, scene_size: int) -> int:
         """Layers of a subclass that adds to the flattened slots; returns how many features it adds."""
@@ -104,10 +101,8 @@ class LayoutOIAHead(OIAHead):
         dropout: float = 0.2,
         scene_reduce: int = 16,
         scene_hidden: int = 256,
-        num_actions: int = NUM_ACTIONS,
-        num_explanations: int = NUM_EXPLANATIONS,
     ) -> None:
-        super().__init__(hidden=hidden, action_hidden=action_hidden, dropout=dropout, num_actions=num_actions, num_explanations=num_explanations)
+        super().__init__(hidden=hidden, action_hidden=action_hidden, dropout=dropout)
         self.scene_reduce = scene_reduce
         self.scene_hidden = scene_hidden
 
@@ -138,7 +133,7 @@ class LabelQueryHead(nn.Module):
       box, class and score are already in it); empty slots are masked out;
     * scene tokens: the global module's output (B, C_g, h, w) position by position, linear
       C_g -> ``d_model``, plus a learned embedding of each of the h*w positions;
-    * ``num_actions + num_explanations`` (25) learned queries pass a
+    * ``NUM_ACTIONS + NUM_EXPLANATIONS`` (25) learned queries pass a
       :class:`torch.nn.TransformerDecoder` (``layers`` layers, ``heads`` heads; self-attention
       among the labels, cross-attention to the tokens); query i gives label i's logit.
 
@@ -152,8 +147,6 @@ class LabelQueryHead(nn.Module):
         layers: int = 2,
         feedforward: int = 512,
         dropout: float = 0.1,
-        num_actions: int = NUM_ACTIONS,
-        num_explanations: int = NUM_EXPLANATIONS,
     ) -> None:
         super().__init__()
         self.d_model = d_model
@@ -161,8 +154,6 @@ class LabelQueryHead(nn.Module):
         self.layers = layers
         self.feedforward = feedforward
         self.dropout = dropout
-        self.num_actions = num_actions
-        self.num_explanations = num_explanations
         self.object_proj: nn.Module | None = None
 
     def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
@@ -170,7 +161,7 @@ class LabelQueryHead(nn.Module):
             return
         if not scene_channels or not scene_size:
             raise ValueError("LabelQueryHead attends over the scene's positions: it needs a global module")
-        d, n_labels = self.d_model, self.num_actions + self.num_explanations
+        d, n_labels = self.d_model, NUM_ACTIONS + NUM_EXPLANATIONS
         self.object_proj = nn.Linear(in_channels, d)
         self.scene_proj = nn.Linear(scene_channels, d)
         self.scene_position = nn.Parameter(torch.randn(scene_size, d) * 0.02)
@@ -194,7 +185,7 @@ class LabelQueryHead(nn.Module):
 
     def _readout(self, out: Tensor) -> tuple[Tensor, Tensor]:
         logits = (out * self.readout_weight).sum(-1) + self.readout_bias
-        return logits[:, : self.num_actions], logits[:, self.num_actions :]
+        return logits[:, :NUM_ACTIONS], logits[:, NUM_ACTIONS:]
 
     def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
         memory, padding = self._tokens(selection)
@@ -237,16 +228,12 @@ class GlobalHead(nn.Module):
         dropout: float = 0.2,
         pool: Literal["avg", "flatten"] = "avg",
         action_hidden: int | None = None,
-        num_actions: int = NUM_ACTIONS,
-        num_explanations: int = NUM_EXPLANATIONS,
     ) -> None:
         super().__init__()
         self.hidden = hidden
         self.dropout = dropout
         self.pool = pool
         self.action_hidden = action_hidden
-        self.num_actions = num_actions
-        self.num_explanations = num_explanations
         self.in_channels = in_channels
         self.trunk: nn.Module | None = None
         if in_channels is not None:
@@ -264,10 +251,10 @@ class GlobalHead(nn.Module):
             self.trunk = nn.Sequential(nn.Linear(width, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout))
             out = self.hidden
         if self.action_hidden is None:
-            self.action_branch = nn.Linear(out, self.num_actions)
+            self.action_branch = nn.Linear(out, NUM_ACTIONS)
         else:
-            self.action_branch = nn.Sequential(nn.Linear(out, self.action_hidden), nn.Linear(self.action_hidden, self.num_actions))
-        self.explanation_branch = nn.Linear(out, self.num_explanations)
+            self.action_branch = nn.Sequential(nn.Linear(out, self.action_hidden), nn.Linear(self.action_hidden, NUM_ACTIONS))
+        self.explanation_branch = nn.Linear(out, NUM_EXPLANATIONS)
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:
         x = features.flatten(1) if self.pool == "flatten" else features.mean(dim=(-2, -1))

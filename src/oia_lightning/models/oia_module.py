@@ -466,7 +466,7 @@ class OIAModule(LightningModule):
             return None
         weights, _ = self.head.attention(out.selection)
         k = out.selection.features.shape[1]
-        return weights[:, self.head.num_actions :, :k].transpose(1, 2) * out.selection.mask[..., None]
+        return weights[:, NUM_ACTIONS:, :k].transpose(1, 2) * out.selection.mask[..., None]
 
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
         """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""

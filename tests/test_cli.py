@@ -26,7 +26,7 @@ def _tiny(config: str, root) -> list[str]:
 
 def test_every_config_is_shipped():
     expected = {"top10", "top5", "random10", "local_only", "global_only", "baseline_resnet101", "local_selector", "demo"}
-    expected |= {f"lambda_{x}" for x in ("0", "0.01", "0.1", "1", "inf")}
+    expected |= {f"lambda_{x}" for x in ("0", "0.01", "0.1", "inf")}  # lambda = 1 is top10 itself
     assert expected <= {n.removesuffix(".yaml") for n in SHIPPED}
 
 
@@ -78,6 +78,15 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     # test on the best checkpoint of that run logs into the same run
     cli_main(["test", *base, "--ckpt_path", "best"])
     assert "test/action_mf1" in tracking.client().get_run(run_id).data.metrics
+
+
+def test_a_checkpoint_recording_the_heads_retired_label_counts_is_the_same_model():
+    """Checkpoints from before the heads lost ``num_actions``/``num_explanations`` record them."""
+    from oia_lightning.cli import _architecture
+
+    head = {"class_path": "oia_lightning.models.heads.OIAHead", "init_args": {"hidden": 256, "dropout": 0.2}}
+    older = {"head": {**head, "init_args": {**head["init_args"], "num_actions": 4, "num_explanations": 21}}}
+    assert _architecture(older) == _architecture({"head": head})
 
 
 def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_cwd, capsys):

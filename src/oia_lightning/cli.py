@@ -34,11 +34,10 @@ from oia_lightning import precision, threads, tracking
 from oia_lightning.compat import check_cli_hooks
 from oia_lightning.calibration import Calibration
 from oia_lightning.callbacks import LearningRates, PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
-from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.grounding import GroundingScore
-from oia_lightning.models.backbones import UncacheableBackbone, WeightsError
-from oia_lightning.models.oia_module import DETECTOR_KEY, DetectorMismatchError, NonFiniteLossError, OIAModule
+from oia_lightning.models.oia_module import DETECTOR_KEY, OIAModule
 
 BASE_KEY = "base"
 CHECKPOINT_ALIASES = ("last", "best")
@@ -47,10 +46,9 @@ CHECKPOINT_RUN_TAG = "oia.checkpoint_run"  # on a validate run: the training run
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
 # (The frozen detector's weights and seed are checked by the model: see OIAModule.check_detector.)
 _NON_ARCHITECTURE_KEYS = {"weights", "precision", "seed"}
-
-
-class UsageError(Exception):
-    """A mistake in how a command was called; the message says what to do."""
+# Arguments the components no longer take, which older checkpoints still record (the heads'
+# label counts, which were always the labels' own).
+_RETIRED_KEYS = {"num_actions", "num_explanations"}
 
 
 # --------------------------------------------------------------------------- configs
@@ -168,7 +166,8 @@ def _architecture(model_config: dict) -> dict:
     for part in ARCHITECTURE_PARTS:
         value = model_config.get(part)
         if isinstance(value, dict):
-            init = {k: v for k, v in (value.get("init_args") or {}).items() if k not in _NON_ARCHITECTURE_KEYS}
+            skip = _NON_ARCHITECTURE_KEYS | _RETIRED_KEYS
+            init = {k: v for k, v in (value.get("init_args") or {}).items() if k not in skip}
             value = {"class_path": value.get("class_path"), "init_args": init}
         arch[part] = value
     for key in DECISION_KEYS:
@@ -456,8 +455,6 @@ def cli_main(
     )
 
 
-_KNOWN_ERRORS = (UsageError, DatasetError, WeightsError, UncacheableBackbone, NonFiniteLossError, DetectorMismatchError)
-
 # `oia <group> ...` commands beside the Lightning subcommands; each module has `main(argv) -> int`.
 _COMMAND_GROUPS = {
     "data": "oia_lightning.data.commands",
@@ -503,7 +500,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(module.main(argv[1:]))
     try:
         cli_main(argv)
-    except _KNOWN_ERRORS as err:
+    except KNOWN_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
 

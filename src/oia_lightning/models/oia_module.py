@@ -26,11 +26,13 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from oia_lightning.compat import cli_hyperparameters
+from oia_lightning.errors import DetectorMismatchError, NonFiniteLossError
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
-from oia_lightning.models.backbones import BackboneOutput, backbone_key
 from oia_lightning.models.heads import GlobalHead
+from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
+from oia_lightning.models.weights import backbone_key
 
 
 
@@ -42,14 +44,6 @@ _NO_STEP = float("inf")
 LOSS_TERMS = ("action_loss", "explanation_loss")
 # Where a checkpoint records the frozen detector its heads were trained on (see detector_record).
 DETECTOR_KEY = "oia_detector"
-
-
-class NonFiniteLossError(RuntimeError):
-    """Training produced a NaN or infinite loss; the message names the step."""
-
-
-class DetectorMismatchError(RuntimeError):
-    """A checkpoint is loaded with another detector than the one it was trained on."""
 
 
 def detector_record(backbone: nn.Module) -> dict | None:
@@ -472,7 +466,7 @@ class OIAModule(LightningModule):
             return None
         weights, _ = self.head.attention(out.selection)
         k = out.selection.features.shape[1]
-        return weights[:, self.head.num_actions :, :k].transpose(1, 2) * out.selection.mask[..., None]
+        return weights[:, NUM_ACTIONS:, :k].transpose(1, 2) * out.selection.mask[..., None]
 
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
         """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""

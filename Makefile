@@ -15,7 +15,7 @@ SYNTH_ARGS ?=
 
 export NO_ALBUMENTATIONS_UPDATE := 1
 
-.PHONY: install demo test test-all ui bench bench-gpu ablations paper clean-demo
+.PHONY: install demo test test-all lint format ui bench bench-gpu ablations paper clean-demo
 
 install: $(DEV_STAMP)
 
@@ -44,6 +44,15 @@ test: $(DEV_STAMP)
 
 test-all: $(DEV_STAMP)
 	$(PY) -m pytest -q -m ''
+
+# ruff's checks and its formatter's verdict (configured in pyproject.toml); `make format` applies both fixes.
+lint: $(DEV_STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: $(DEV_STAMP)
+	$(VENV)/bin/ruff check --fix .
+	$(VENV)/bin/ruff format .
 
 # Where the time goes at 720x1280 (data, cache, training, predict, the suite's detector passes):
 # benchmarks/results/latest.json and a table. BENCH_ARGS=--quick for a smoke run.

@@ -45,12 +45,18 @@ HOOKS = HERE / "hooks"
 # The paper's full model on native frames with a random ResNet-50-FPN detector; no workers, so
 # that every benchmark's work happens in the process it measures.
 MODEL = [
-    "--config", str(CONFIGS / "top10.yaml"),
-    "--model.backbone.init_args.weights", "null",
-    "--data.image_size", "null",
-    "--data.batch_size", "2",
-    "--data.num_workers", "0",
-    "--trainer.accelerator", "cpu",
+    "--config",
+    str(CONFIGS / "top10.yaml"),
+    "--model.backbone.init_args.weights",
+    "null",
+    "--data.image_size",
+    "null",
+    "--data.batch_size",
+    "2",
+    "--data.num_workers",
+    "0",
+    "--trainer.accelerator",
+    "cpu",
 ]
 SIZES = {"full": {"train": 6, "val": 2, "test": 4}, "quick": {"train": 4, "val": 2, "test": 3}}
 # The shortened suite: small random detector, tiny frames, one seed, one short epoch per run.
@@ -58,11 +64,22 @@ SUITE_DATA = {"train": 16, "val": 8, "test": 8, "height": 96, "width": 160}
 DETECTOR_DATA = {"train": 24, "val": 2, "test": 2, "height": 224, "width": 384}  # the demo's frames
 SUITE_ABLATIONS = ["top10", "top5", "random10", "local_selector", "lambda_0"]
 SUITE_EXTRA = [
-    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
-    "--model.backbone.init_args.weights", "null",
-    "--model.backbone.init_args.max_objects", "12",
-    "--data.batch_size", "4", "--data.num_workers", "0", "--trainer.accelerator", "cpu",
-    "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2",
+    "--model.backbone.init_args.architecture",
+    "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "--model.backbone.init_args.weights",
+    "null",
+    "--model.backbone.init_args.max_objects",
+    "12",
+    "--data.batch_size",
+    "4",
+    "--data.num_workers",
+    "0",
+    "--trainer.accelerator",
+    "cpu",
+    "--trainer.max_epochs",
+    "1",
+    "--trainer.limit_train_batches",
+    "2",
 ]
 
 
@@ -137,9 +154,17 @@ def _trainer(steps: int, timer: StepTimer, precision: str | None = None):
     from lightning.pytorch import Trainer
 
     return Trainer(
-        accelerator="cpu", devices=1, max_steps=steps, limit_val_batches=0, num_sanity_val_steps=0,
-        logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-        callbacks=[timer], precision=precision or "32-true",
+        accelerator="cpu",
+        devices=1,
+        max_steps=steps,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[timer],
+        precision=precision or "32-true",
     )
 
 
@@ -237,9 +262,13 @@ def bench_cache(work: Path, rounds: int) -> dict:
                 if r:
                     times[mode].append(time.perf_counter() - t)
     return {
-        "images_per_s": n / seconds, "images": n, "bytes_per_image": _size(folder) / n,
-        "detector_seconds": times, "fast_precision": fast,
-        "fast_channels_last_speedup": statistics.median(times["float32"]) / statistics.median(times["fast_channels_last"]),
+        "images_per_s": n / seconds,
+        "images": n,
+        "bytes_per_image": _size(folder) / n,
+        "detector_seconds": times,
+        "fast_precision": fast,
+        "fast_channels_last_speedup": statistics.median(times["float32"])
+        / statistics.median(times["fast_channels_last"]),
     }
 
 
@@ -253,8 +282,12 @@ def bench_train_inline(work: Path, steps: int, skip: int) -> dict:
     timer = StepTimer()
     _trainer(steps, timer).fit(model, datamodule=dm)
     rate, seconds = _rate(timer, skip)
-    return {"images_per_s": rate, "step_seconds": seconds, "step_images": timer.images[skip:],
-            "objects_per_image": model.backbone.max_objects}
+    return {
+        "images_per_s": rate,
+        "step_seconds": seconds,
+        "step_images": timer.images[skip:],
+        "objects_per_image": model.backbone.max_objects,
+    }
 
 
 def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> dict:
@@ -278,8 +311,12 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
     timer = StepTimer()
     _trainer(3 * epoch, timer).fit(model, datamodule=dm)
     rss = [r["VmRSS"] for r in timer.rss]
-    memory = {"epochs": 3, "steps_per_epoch": epoch, "rss_mb": rss,
-              "growth_mb_epoch_1_to_3": rss[-1] - rss[epoch]}  # after the first epoch's allocations
+    memory = {
+        "epochs": 3,
+        "steps_per_epoch": epoch,
+        "rss_mb": rss,
+        "growth_mb_epoch_1_to_3": rss[-1] - rss[epoch],
+    }  # after the first epoch's allocations
 
     rates: dict[str, list[float]] = {m: [] for m in modes}
     seconds: dict[str, list[list[float]]] = {m: [] for m in modes}
@@ -313,7 +350,14 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
     return out
 
 
-DEMO = ["--config", str(CONFIGS / "demo.yaml"), "--model.backbone.init_args.weights", "null", "--trainer.accelerator", "cpu"]
+DEMO = [
+    "--config",
+    str(CONFIGS / "demo.yaml"),
+    "--model.backbone.init_args.weights",
+    "null",
+    "--trainer.accelerator",
+    "cpu",
+]
 
 
 def _demo_batches(work: Path, batch: int, count: int):
@@ -335,15 +379,21 @@ def _demo_batches(work: Path, batch: int, count: int):
         counts = torch.randint(0, bb.max_objects + 1, (batch,), generator=g).tolist()
         obj = [torch.randn(n, bb.object_channels, 7, 7, generator=g) * scale for n in counts]
         features = BackboneOutput(
-            torch.randn(batch, *probe.global_features.shape[1:], generator=g) * scale, obj,
-            [torch.rand(n, 4, generator=g) * 200 for n in counts], [torch.rand(n, generator=g) for n in counts],
-            [torch.randint(1, 10, (n,), generator=g) for n in counts], torch.tensor([[224, 384]] * batch),
+            torch.randn(batch, *probe.global_features.shape[1:], generator=g) * scale,
+            obj,
+            [torch.rand(n, 4, generator=g) * 200 for n in counts],
+            [torch.rand(n, generator=g) for n in counts],
+            [torch.randint(1, 10, (n,), generator=g) for n in counts],
+            torch.tensor([[224, 384]] * batch),
         )
-        batches.append({
-            "features": features, "file_name": [f"{i}.jpg" for i in range(batch)],
-            "actions": torch.randint(0, 2, (batch, 4), generator=g).float(),
-            "explanations": torch.randint(0, 2, (batch, 21), generator=g).float(),
-        })
+        batches.append(
+            {
+                "features": features,
+                "file_name": [f"{i}.jpg" for i in range(batch)],
+                "actions": torch.randint(0, 2, (batch, 4), generator=g).float(),
+                "explanations": torch.randint(0, 2, (batch, 21), generator=g).float(),
+            }
+        )
     return model, batches
 
 
@@ -406,11 +456,15 @@ def bench_trainable(work: Path, rounds: int, steps: int, batch: int = 128) -> di
         seconds["batched"].append(run(batched))
     step = {k: statistics.median(v) for k, v in seconds.items()}
     return {
-        "batch": batch, "objects_per_image_max": model.backbone.max_objects, "k": model.selector.k,
-        "per_image_images_per_s": batch / step["per_image"], "batched_images_per_s": batch / step["batched"],
+        "batch": batch,
+        "objects_per_image_max": model.backbone.max_objects,
+        "k": model.selector.k,
+        "per_image_images_per_s": batch / step["per_image"],
+        "batched_images_per_s": batch / step["batched"],
         "speedup": step["per_image"] / step["batched"],
         "per_image_overhead_ms_per_image": 1000 * (step["per_image"] - step["batched"]) / batch,
-        "round_step_seconds": seconds, "outputs_max_abs_difference": max_diff,
+        "round_step_seconds": seconds,
+        "outputs_max_abs_difference": max_diff,
     }
 
 
@@ -437,7 +491,9 @@ def bench_fused_optimizer(work: Path, rounds: int, steps: int, batch: int = 16) 
     detector_step: dict[str, list[float]] = {m: [] for m in optimizers}
     for _ in range(rounds):
         for name in optimizers:
-            step[name].append(statistics.median(_step_times(model, optimizers[name], batches)[1:]))  # the first warms up
+            step[name].append(
+                statistics.median(_step_times(model, optimizers[name], batches)[1:])
+            )  # the first warms up
             times = []
             for _ in range(steps):
                 start = time.perf_counter()
@@ -446,13 +502,26 @@ def bench_fused_optimizer(work: Path, rounds: int, steps: int, batch: int = 16) 
             detector_step[name].append(statistics.median(times[1:]))
     median = {m: statistics.median(v) for m, v in step.items()}
     detector_median = {m: statistics.median(v) for m, v in detector_step.items()}
-    return {"batch": batch, "round_step_seconds": step, "step_seconds": median, "speedup": median["default"] / median["fused"],
-            "detector_optimizer_step_seconds": detector_median,
-            "detector_optimizer_speedup": detector_median["default"] / detector_median["fused"],
-            "trainable_parameters": sum(p.numel() for p in params), "detector_parameters": sum(p.numel() for p in detector)}
+    return {
+        "batch": batch,
+        "round_step_seconds": step,
+        "step_seconds": median,
+        "speedup": median["default"] / median["fused"],
+        "detector_optimizer_step_seconds": detector_median,
+        "detector_optimizer_speedup": detector_median["default"] / detector_median["fused"],
+        "trainable_parameters": sum(p.numel() for p in params),
+        "detector_parameters": sum(p.numel() for p in detector),
+    }
 
 
-BRANCH = ["--config", str(CONFIGS / "demo_branch.yaml"), "--model.backbone.init_args.weights", "null", "--trainer.accelerator", "cpu"]
+BRANCH = [
+    "--config",
+    str(CONFIGS / "demo_branch.yaml"),
+    "--model.backbone.init_args.weights",
+    "null",
+    "--trainer.accelerator",
+    "cpu",
+]
 
 
 def bench_scene_branch(work: Path, steps: int, batch: int = 16, branch: bool = True) -> dict:
@@ -478,7 +547,9 @@ def bench_scene_branch(work: Path, steps: int, batch: int = 16, branch: bool = T
 def _fit_rate(work: Path, steps: int) -> float:
     """Images/s of the demo config's training (Lightning, DataLoader workers as configured) from
     its feature cache, over the steps after the first epoch's."""
-    model, dm = _components([*DEMO, "--data.root", str(work / "detector-frames"), "--data.features", str(work / "demo-cache")])
+    model, dm = _components(
+        [*DEMO, "--data.root", str(work / "detector-frames"), "--data.features", str(work / "demo-cache")]
+    )
     from oia_lightning import threads
 
     threads.configure()  # as `oia fit` sets it
@@ -498,15 +569,26 @@ def bench_two_at_once(work: Path, steps: int) -> dict:
     cache.build(folder, model.backbone, dm, splits=["train", "val"], progress=False)  # once: later builds find it whole
 
     def launch(n: int) -> list[float]:
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", "fit_rate", "--work", str(work), "--steps", str(steps)]
-        procs = [subprocess.Popen(cmd, cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(n)]
+        cmd = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--one",
+            "fit_rate",
+            "--work",
+            str(work),
+            "--steps",
+            str(steps),
+        ]
+        procs = [
+            subprocess.Popen(cmd, cwd=work, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(n)
+        ]
         rates = []
         for proc in procs:
             out, err = proc.communicate()
             line = next((x for x in out.splitlines() if x.startswith("BENCH-RESULT ")), None)
             if proc.returncode != 0 or line is None:
                 raise RuntimeError(f"fit_rate failed:\n{err[-3000:]}")
-            rates.append(json.loads(line[len("BENCH-RESULT "):])["images_per_s"])
+            rates.append(json.loads(line[len("BENCH-RESULT ") :])["images_per_s"])
         return rates
 
     solo = launch(1)
@@ -514,8 +596,11 @@ def bench_two_at_once(work: Path, steps: int) -> dict:
     solo += launch(1)
     reference = statistics.median(solo)
     return {
-        "solo_images_per_s": solo, "pair_images_per_s": pair, "ratios": [r / reference for r in pair],
-        "two_at_once_ratio": min(pair) / reference, "steps": steps,
+        "solo_images_per_s": solo,
+        "pair_images_per_s": pair,
+        "ratios": [r / reference for r in pair],
+        "two_at_once_ratio": min(pair) / reference,
+        "steps": steps,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
     }
 
@@ -557,8 +642,13 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
                 if r:
                     times[name].append(time.perf_counter() - t)
     median = {m: statistics.median(v) for m, v in times.items()}
-    return {"step_seconds": times, "median_step_seconds": median, "batch_size": batch_size, "bf16": bf16,
-            "speedup": median["torchvision"] / median["prepared"]}
+    return {
+        "step_seconds": times,
+        "median_step_seconds": median,
+        "batch_size": batch_size,
+        "bf16": bf16,
+        "speedup": median["torchvision"] / median["prepared"],
+    }
 
 
 def bench_predict(work: Path, skip: int) -> dict:
@@ -566,8 +656,18 @@ def bench_predict(work: Path, skip: int) -> dict:
     sys.path.insert(0, str(HERE))
     from oia_lightning.cli import cli_main
 
-    args = [*MODEL, "--data.root", str(work / "frames"), "--data.batch_size", "1", "--data.predict_split", "test",
-            "--output", str(work / "predictions.jsonl"), "--trainer.callbacks+=bench.StepTimer"]
+    args = [
+        *MODEL,
+        "--data.root",
+        str(work / "frames"),
+        "--data.batch_size",
+        "1",
+        "--data.predict_split",
+        "test",
+        "--output",
+        str(work / "predictions.jsonl"),
+        "--trainer.callbacks+=bench.StepTimer",
+    ]
     cli = cli_main(["predict", *args])
     timer = next(c for c in cli.trainer.callbacks if type(c).__name__ == "StepTimer")
     intervals = [b - a for a, b in zip(timer.times, timer.times[1:])][skip:]
@@ -585,17 +685,39 @@ def bench_suite(work: Path, quick: bool) -> dict:
     counts = work / "detector-passes.jsonl"
     counts.unlink(missing_ok=True)
     shutil.rmtree(work / "data" / "cache", ignore_errors=True)  # the suite builds its cache itself
-    env = {**os.environ, "OIA_COUNT_DETECTOR_PASSES": str(counts), "NO_ALBUMENTATIONS_UPDATE": "1",
-           "PYTHONPATH": os.pathsep.join([str(HOOKS), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-           "MLFLOW_TRACKING_URI": f"sqlite:///{work / 'suite-mlflow.db'}"}
+    env = {
+        **os.environ,
+        "OIA_COUNT_DETECTOR_PASSES": str(counts),
+        "NO_ALBUMENTATIONS_UPDATE": "1",
+        "PYTHONPATH": os.pathsep.join([str(HOOKS), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+        "MLFLOW_TRACKING_URI": f"sqlite:///{work / 'suite-mlflow.db'}",
+    }
     ablations = SUITE_ABLATIONS[:3] if quick else SUITE_ABLATIONS
-    cmd = [sys.executable, "-m", "oia_lightning.ablations", "--data", str(root), "--seeds", "0", "--only", *ablations,
-           "--experiment", "bench-suite", "--suite", f"bench-{int(time.time())}", "--no-report", "--", *SUITE_EXTRA]
+    cmd = [
+        sys.executable,
+        "-m",
+        "oia_lightning.ablations",
+        "--data",
+        str(root),
+        "--seeds",
+        "0",
+        "--only",
+        *ablations,
+        "--experiment",
+        "bench-suite",
+        "--suite",
+        f"bench-{int(time.time())}",
+        "--no-report",
+        "--",
+        *SUITE_EXTRA,
+    ]
     start = time.perf_counter()
     proc = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True)
     seconds = time.perf_counter() - start
     if proc.returncode != 0:
-        raise RuntimeError(f"the ablation suite failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+        raise RuntimeError(
+            f"the ablation suite failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+        )
     passes: dict[str, int] = {}
     processes, peak = 0, 0.0
     for line in counts.read_text().splitlines():
@@ -650,10 +772,16 @@ def machine() -> dict:
     from oia_lightning.precision import cpu_name
 
     cpu = cpu_name()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
     return {
-        "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(), "platform": platform.platform(),
-        "python": platform.python_version(), "torch": torch.__version__,
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
         "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
         "git_commit": commit,
     }
@@ -682,40 +810,80 @@ def table(r: dict) -> str:
     fast = r.get("fast_precision", {}).get("trainer", "bf16-mixed")
     rows = [
         ("data: bare cv2.imdecode, images/s per worker", f("decode_images_per_s", 1), ""),
-        ("data: decode + transform + collate, images/s per worker", f("pipeline_images_per_s", 1),
-         f"{r['pipeline_vs_decode']:.2f} x bare decode"),
+        (
+            "data: decode + transform + collate, images/s per worker",
+            f("pipeline_images_per_s", 1),
+            f"{r['pipeline_vs_decode']:.2f} x bare decode",
+        ),
         ("cache: detector pass (oia cache), images/s", f("cache_extract_images_per_s", 3), ""),
-        (f"detector alone, {fast} + channels_last vs float32 (speed-up)", f("detector_fast_channels_last_speedup", 2), ""),
+        (
+            f"detector alone, {fast} + channels_last vs float32 (speed-up)",
+            f("detector_fast_channels_last_speedup", 2),
+            "",
+        ),
         ("train: detector inline, images/s", f("train_inline_images_per_s", 3), ""),
-        ("train: from the feature cache, images/s", f("train_cached_images_per_s", 3),
-         f"{r['cached_vs_inline']:.2f} x inline"),
-        ("train: batches already in memory (the limit), images/s", f("train_in_memory_images_per_s", 3),
-         f"cached = {r['cached_vs_in_memory']:.2f} x this"),
+        (
+            "train: from the feature cache, images/s",
+            f("train_cached_images_per_s", 3),
+            f"{r['cached_vs_inline']:.2f} x inline",
+        ),
+        (
+            "train: batches already in memory (the limit), images/s",
+            f("train_in_memory_images_per_s", 3),
+            f"cached = {r['cached_vs_in_memory']:.2f} x this",
+        ),
         ("train: cached loader's time per step, share of the step", f("cached_fetch_share_of_step", 4), ""),
-        (f"trainable part, demo widths, batch {r['details'].get('trainable', {}).get('batch', '-')}: per-image selection, images/s",
-         f("train_per_image_images_per_s", 1), ""),
-        ("trainable part, batched selection, images/s", f("train_batched_images_per_s", 1),
-         f"{r['train_batched_vs_per_image']:.2f} x per-image" if r.get("train_batched_vs_per_image") else ""),
-        ("trainable part, per-image path's Python overhead, ms per image", f("train_per_image_overhead_ms_per_image", 3), ""),
+        (
+            f"trainable part, demo widths, batch {r['details'].get('trainable', {}).get('batch', '-')}: per-image selection, images/s",
+            f("train_per_image_images_per_s", 1),
+            "",
+        ),
+        (
+            "trainable part, batched selection, images/s",
+            f("train_batched_images_per_s", 1),
+            f"{r['train_batched_vs_per_image']:.2f} x per-image" if r.get("train_batched_vs_per_image") else "",
+        ),
+        (
+            "trainable part, per-image path's Python overhead, ms per image",
+            f("train_per_image_overhead_ms_per_image", 3),
+            "",
+        ),
         ("two demo trainings at once, each one's images/s over one alone (min)", f("train_two_at_once_ratio", 2), ""),
-        ("demo training step, batch 16, fused Adam (configs/top10.yaml), s",
-         f"{r['fused_step_s']['fused']:.3f}" if r.get("fused_step_s") else "-",
-         f"{r['fused_speedup']:.2f} x unfused; detector's AdamW step alone {r['fused_detector_optimizer_speedup']:.2f} x"
-         if r.get("fused_speedup") else ""),
+        (
+            "demo training step, batch 16, fused Adam (configs/top10.yaml), s",
+            f"{r['fused_step_s']['fused']:.3f}" if r.get("fused_step_s") else "-",
+            f"{r['fused_speedup']:.2f} x unfused; detector's AdamW step alone {r['fused_detector_optimizer_speedup']:.2f} x"
+            if r.get("fused_speedup")
+            else "",
+        ),
         ("train: RSS growth over epochs 2-3 from the cache, MB", f("cached_rss_growth_mb", 0), ""),
-        (f"train: in memory, {fast} + channels_last, images/s", f("train_in_memory_fast_channels_last_images_per_s", 3),
-         f"{r['in_memory_fast_speedup']:.2f} x float32"),
-        (f"detector training (demo's, {fast}), s per step of 8, faster CPU kernels",
-         f"{r['detector_train_step_s']['prepared']:.3f}" if r.get("detector_train_step_s") else "-",
-         f"{r['detector_train_speedup']:.2f} x torchvision's" if r.get("detector_train_speedup") else ""),
+        (
+            f"train: in memory, {fast} + channels_last, images/s",
+            f("train_in_memory_fast_channels_last_images_per_s", 3),
+            f"{r['in_memory_fast_speedup']:.2f} x float32",
+        ),
+        (
+            f"detector training (demo's, {fast}), s per step of 8, faster CPU kernels",
+            f"{r['detector_train_step_s']['prepared']:.3f}" if r.get("detector_train_step_s") else "-",
+            f"{r['detector_train_speedup']:.2f} x torchvision's" if r.get("detector_train_speedup") else "",
+        ),
         ("predict: per-frame latency, batch 1, detector included, ms (p50)", f("predict_latency_ms_p50", 0), ""),
-        ("demo epoch from the cache, scene layout model (frozen scene), s", f("scene_frozen_epoch_s", 1),
-         f"peak RSS {f('scene_frozen_peak_rss_mb', 0)} MB"),
-        ("demo epoch from the cache, + trainable scene branch, s", f("scene_branch_epoch_s", 1),
-         (f"{r['scene_branch_epoch_vs_frozen']:.2f} x frozen; " if r.get("scene_branch_epoch_vs_frozen") else "")
-         + f"peak RSS {f('scene_branch_peak_rss_mb', 0)} MB"),
-        ("suite: detector passes per image per cache key", f("suite_detector_passes_per_image", 2),
-         f"{r['suite']['runs']} runs, {r['suite']['cache_keys']} key(s)" if r.get("suite") else ""),
+        (
+            "demo epoch from the cache, scene layout model (frozen scene), s",
+            f("scene_frozen_epoch_s", 1),
+            f"peak RSS {f('scene_frozen_peak_rss_mb', 0)} MB",
+        ),
+        (
+            "demo epoch from the cache, + trainable scene branch, s",
+            f("scene_branch_epoch_s", 1),
+            (f"{r['scene_branch_epoch_vs_frozen']:.2f} x frozen; " if r.get("scene_branch_epoch_vs_frozen") else "")
+            + f"peak RSS {f('scene_branch_peak_rss_mb', 0)} MB",
+        ),
+        (
+            "suite: detector passes per image per cache key",
+            f("suite_detector_passes_per_image", 2),
+            f"{r['suite']['runs']} runs, {r['suite']['cache_keys']} key(s)" if r.get("suite") else "",
+        ),
     ]
     width = max(len(a) for a, _, _ in rows)
     lines = [f"{'benchmark':<{width}}  {'value':>9}  ratio", "-" * (width + 30)]
@@ -727,10 +895,16 @@ def table(r: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default=str(HERE / "results" / "latest.json"))
-    parser.add_argument("--work", default=str(HERE / "results" / "work"), help="frames, caches and stores made for the benchmarks")
+    parser.add_argument(
+        "--work", default=str(HERE / "results" / "work"), help="frames, caches and stores made for the benchmarks"
+    )
     parser.add_argument("--quick", action="store_true", help="fewer frames and steps (a smoke run)")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch threads per benchmark process (default: torch's, one per core); 1 is steadier on a shared machine")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads per benchmark process (default: torch's, one per core); 1 is steadier on a shared machine",
+    )
     parser.add_argument("--only", nargs="+", help="run only these benchmarks (the JSON then lacks the others)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one benchmark in this process
     parser.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)  # internal: fit_rate's steps
@@ -756,28 +930,49 @@ def main(argv: list[str] | None = None) -> int:
     start = time.time()
     load_start = os.getloadavg()
     prepare(work, args.quick)
-    order = ["data", "cache", "train_inline", "train_cached", "trainable", "fused_optimizer", "two_at_once", "detector_train", "predict",
-             "scene_frozen", "scene_branch", "suite"]
+    order = [
+        "data",
+        "cache",
+        "train_inline",
+        "train_cached",
+        "trainable",
+        "fused_optimizer",
+        "two_at_once",
+        "detector_train",
+        "predict",
+        "scene_frozen",
+        "scene_branch",
+        "suite",
+    ]
     results: dict[str, dict] = {}
     for name in order:
         if args.only and name not in args.only:
             continue
         t = time.time()
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--work", str(work)] + (["--quick"] if args.quick else [])
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--one", name, "--work", str(work)] + (
+            ["--quick"] if args.quick else []
+        )
         cmd += ["--threads", str(args.threads)] if args.threads else []
         proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
         line = next((x for x in proc.stdout.splitlines() if x.startswith("BENCH-RESULT ")), None)
         if proc.returncode != 0 or line is None:
             print(f"{name}: FAILED\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}", file=sys.stderr)
             return 1
-        results[name] = json.loads(line[len("BENCH-RESULT "):])
+        results[name] = json.loads(line[len("BENCH-RESULT ") :])
         print(f"{name}: {time.time() - t:.0f} s", flush=True)
 
-    flags = " ".join((["--quick"] if args.quick else []) + ([f"--threads {args.threads}"] if args.threads else [])
-                     + ([f"--only {' '.join(args.only)}"] if args.only else []))
-    r: dict = {"machine": machine(), "quick": args.quick, "threads": args.threads,
-               "fast_precision": {"trainer": chosen, "why": why},
-               "command": "make bench" + (f" BENCH_ARGS='{flags}'" if flags else "")}
+    flags = " ".join(
+        (["--quick"] if args.quick else [])
+        + ([f"--threads {args.threads}"] if args.threads else [])
+        + ([f"--only {' '.join(args.only)}"] if args.only else [])
+    )
+    r: dict = {
+        "machine": machine(),
+        "quick": args.quick,
+        "threads": args.threads,
+        "fast_precision": {"trainer": chosen, "why": why},
+        "command": "make bench" + (f" BENCH_ARGS='{flags}'" if flags else ""),
+    }
     get = lambda name, key: results.get(name, {}).get(key)  # noqa: E731
     r.update(
         decode_images_per_s=get("data", "decode_images_per_s"),
@@ -787,7 +982,9 @@ def main(argv: list[str] | None = None) -> int:
         train_inline_images_per_s=get("train_inline", "images_per_s"),
         train_cached_images_per_s=get("train_cached", "cached_images_per_s"),
         train_in_memory_images_per_s=get("train_cached", "in_memory_images_per_s"),
-        train_in_memory_fast_channels_last_images_per_s=get("train_cached", "in_memory_fast_channels_last_images_per_s"),
+        train_in_memory_fast_channels_last_images_per_s=get(
+            "train_cached", "in_memory_fast_channels_last_images_per_s"
+        ),
         cached_fetch_share_of_step=get("train_cached", "cached_fetch_share_of_step"),
         cached_rss_growth_mb=get("train_cached", "cached_rss_growth_mb"),
         train_per_image_images_per_s=get("trainable", "per_image_images_per_s"),

@@ -66,18 +66,26 @@ PAPER_FRAME = (720, 1280)
 
 # The paper's full model with a random ResNet-50-FPN detector on native frames, bf16 where it helps.
 MODEL = [
-    "--config", str(CONFIGS / "top10.yaml"),
-    "--model.backbone.init_args.weights", "null",
-    "--model.backbone.init_args.precision", "bf16",
-    "--model.channels_last", "true",
-    "--data.image_size", "null",
-    "--data.num_workers", "0",
+    "--config",
+    str(CONFIGS / "top10.yaml"),
+    "--model.backbone.init_args.weights",
+    "null",
+    "--model.backbone.init_args.precision",
+    "bf16",
+    "--model.channels_last",
+    "true",
+    "--data.image_size",
+    "null",
+    "--data.num_workers",
+    "0",
 ]
 PRECISION = "bf16-mixed"
 # --quick: the tests' small random detector (tests/conftest.py TINY_DETECTOR).
 TINY_DETECTOR = [
-    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
-    "--model.backbone.init_args.max_objects", "12",
+    "--model.backbone.init_args.architecture",
+    "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "--model.backbone.init_args.max_objects",
+    "12",
 ]
 
 
@@ -106,16 +114,44 @@ class Settings:
 
 
 FULL = Settings(
-    height=PAPER_FRAME[0], width=PAPER_FRAME[1], frames={"train": 96, "val": 2, "test": 24},
-    extract_batch=8, extract_workers=6, detector_rounds=3, batch_sizes=(32, 64, 128, 256), warmup=5, steps=20, precision_batch=64,
-    rate_frames={"train": 2048, "val": 64}, loader_workers=8, predict_skip=4,
-    fit_frames={"train": PAPER_TRAIN, "val": PAPER_VAL}, fit_epochs=50, fit_batch=64, templates=8, model=tuple(MODEL),
+    height=PAPER_FRAME[0],
+    width=PAPER_FRAME[1],
+    frames={"train": 96, "val": 2, "test": 24},
+    extract_batch=8,
+    extract_workers=6,
+    detector_rounds=3,
+    batch_sizes=(32, 64, 128, 256),
+    warmup=5,
+    steps=20,
+    precision_batch=64,
+    rate_frames={"train": 2048, "val": 64},
+    loader_workers=8,
+    predict_skip=4,
+    fit_frames={"train": PAPER_TRAIN, "val": PAPER_VAL},
+    fit_epochs=50,
+    fit_batch=64,
+    templates=8,
+    model=tuple(MODEL),
 )
 QUICK = Settings(
-    height=96, width=160, frames={"train": 8, "val": 2, "test": 6},
-    extract_batch=2, extract_workers=0, detector_rounds=1, batch_sizes=(2, 4), warmup=1, steps=3, precision_batch=2,
-    rate_frames={"train": 16, "val": 4}, loader_workers=0, predict_skip=1,
-    fit_frames={"train": 64, "val": 16}, fit_epochs=2, fit_batch=8, templates=2, model=tuple(MODEL + TINY_DETECTOR),
+    height=96,
+    width=160,
+    frames={"train": 8, "val": 2, "test": 6},
+    extract_batch=2,
+    extract_workers=0,
+    detector_rounds=1,
+    batch_sizes=(2, 4),
+    warmup=1,
+    steps=3,
+    precision_batch=2,
+    rate_frames={"train": 16, "val": 4},
+    loader_workers=0,
+    predict_skip=1,
+    fit_frames={"train": 64, "val": 16},
+    fit_epochs=2,
+    fit_batch=8,
+    templates=2,
+    model=tuple(MODEL + TINY_DETECTOR),
 )
 
 
@@ -215,8 +251,14 @@ class EpochTimer(Callback):
         return time.perf_counter()
 
     def on_train_epoch_start(self, trainer, module) -> None:
-        self.epochs.append({"epoch": trainer.current_epoch, "start": self._now(trainer), "batches": 0,
-                            "expected_batches": trainer.num_training_batches})
+        self.epochs.append(
+            {
+                "epoch": trainer.current_epoch,
+                "start": self._now(trainer),
+                "batches": 0,
+                "expected_batches": trainer.num_training_batches,
+            }
+        )
 
     def on_train_batch_end(self, *args) -> None:
         self.epochs[-1]["batches"] += 1
@@ -273,9 +315,17 @@ def _trainer(steps: int, timer: StepTimer, accelerator: str, precision: str):
     from lightning.pytorch import Trainer
 
     return Trainer(
-        accelerator=accelerator, devices=1, max_steps=steps, limit_val_batches=0, num_sanity_val_steps=0,
-        logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
-        callbacks=[timer], precision=precision,
+        accelerator=accelerator,
+        devices=1,
+        max_steps=steps,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[timer],
+        precision=precision,
     )
 
 
@@ -307,8 +357,17 @@ def build_real_cache(work: Path, s: Settings, device) -> dict:
     if folder.exists():
         shutil.rmtree(folder)
     accelerator = "gpu" if device.type == "cuda" else "cpu"
-    model, dm = _components([*_model_args(s, accelerator), "--data.root", str(work / "frames"),
-                             "--data.batch_size", str(s.extract_batch), "--data.num_workers", str(s.extract_workers)])
+    model, dm = _components(
+        [
+            *_model_args(s, accelerator),
+            "--data.root",
+            str(work / "frames"),
+            "--data.batch_size",
+            str(s.extract_batch),
+            "--data.num_workers",
+            str(s.extract_workers),
+        ]
+    )
     det = model.backbone.to(device)
     frames = torch.zeros(s.extract_batch, 3, s.height, s.width, dtype=torch.uint8, device=device)
     with torch.inference_mode():
@@ -331,8 +390,17 @@ def build_real_cache(work: Path, s: Settings, device) -> dict:
     steady = None
     if len(calls) >= 4:
         steady = sum(k for _, k in calls[2:-1]) / (calls[-1][0] - calls[2][0])
-    return {"model": model, "dm": dm, "folder": folder, "images": n, "seconds": seconds, "images_per_s": n / seconds,
-            "steady_images_per_s": steady, "detector_calls": len(calls), "peak_gpu_mb": memory.peak_mb}
+    return {
+        "model": model,
+        "dm": dm,
+        "folder": folder,
+        "images": n,
+        "seconds": seconds,
+        "images_per_s": n / seconds,
+        "steady_images_per_s": steady,
+        "detector_calls": len(calls),
+        "peak_gpu_mb": memory.peak_mb,
+    }
 
 
 def template_cache(work: Path, s: Settings, device) -> Path:
@@ -355,13 +423,17 @@ def _write_labels(root: Path, split: str, names: list[str], rng, height: int, wi
         (images / name).touch()
     actions = rng.integers(0, 2, (len(names), 4))
     reasons = rng.integers(0, 2, (len(names), 21))
-    (root / f"{split}_25k_images_actions.json").write_text(json.dumps({
-        "images": [{"file_name": n, "id": i, "width": width, "height": height} for i, n in enumerate(names)],
-        "annotations": [{"id": i, "category": [int(v) for v in a]} for i, a in enumerate(actions)],
-    }))
-    (root / f"{split}_25k_images_reasons.json").write_text(json.dumps(
-        [{"file_name": n, "reason": [int(v) for v in r]} for n, r in zip(names, reasons, strict=True)]
-    ))
+    (root / f"{split}_25k_images_actions.json").write_text(
+        json.dumps(
+            {
+                "images": [{"file_name": n, "id": i, "width": width, "height": height} for i, n in enumerate(names)],
+                "annotations": [{"id": i, "category": [int(v) for v in a]} for i, a in enumerate(actions)],
+            }
+        )
+    )
+    (root / f"{split}_25k_images_reasons.json").write_text(
+        json.dumps([{"file_name": n, "reason": [int(v) for v in r]} for n, r in zip(names, reasons, strict=True)])
+    )
 
 
 def _template_shard(pool: Path, rows: int, index: int, shapes: dict, rng) -> Path:
@@ -381,14 +453,17 @@ def _template_shard(pool: Path, rows: int, index: int, shapes: dict, rng) -> Pat
         n = int(rng.integers(lo, hi + 1))
         x = np.sort(rng.uniform(0, width, (n, 2)), axis=1)
         y = np.sort(rng.uniform(0, height, (n, 2)), axis=1)
-        records.append({
-            "file_name": f"template-{i}.jpg", "orig_size": [height, width],
-            "global": rng.standard_normal(shapes["global"], dtype=np.float32),
-            "objects": rng.standard_normal((n, *shapes["objects"]), dtype=np.float32),
-            "boxes": np.stack([x[:, 0], y[:, 0], x[:, 1], y[:, 1]], axis=1).astype(np.float32),
-            "scores": np.sort(rng.uniform(0.4, 1.0, n))[::-1].astype(np.float32),
-            "classes": rng.integers(1, 11, n),
-        })
+        records.append(
+            {
+                "file_name": f"template-{i}.jpg",
+                "orig_size": [height, width],
+                "global": rng.standard_normal(shapes["global"], dtype=np.float32),
+                "objects": rng.standard_normal((n, *shapes["objects"]), dtype=np.float32),
+                "boxes": np.stack([x[:, 0], y[:, 0], x[:, 1], y[:, 1]], axis=1).astype(np.float32),
+                "scores": np.sort(rng.uniform(0.4, 1.0, n))[::-1].astype(np.float32),
+                "classes": rng.integers(1, 11, n),
+            }
+        )
     cache._write_shard(path, records, shapes["dtype"])
     return path
 
@@ -441,25 +516,47 @@ def generated_cache(work: Path, name: str, s: Settings, device, frames: dict) ->
         pool.mkdir(parents=True, exist_ok=True)
         size = cache.DEFAULT_SHARD_SIZE
         folder.mkdir(parents=True)
-        cache._write_json(folder / KEY_FILE, {"key": key, "command": f"benchmarks/gpu.py: generated features of the shapes of {template}"})
+        cache._write_json(
+            folder / KEY_FILE,
+            {"key": key, "command": f"benchmarks/gpu.py: generated features of the shapes of {template}"},
+        )
         rng = np.random.default_rng(0)
         for split, n in frames.items():
             names = [f"{split}-{i:06d}.jpg" for i in range(n)]
             _write_labels(root, split, names, rng, *shapes["orig_size"])
             split_dir(folder, split).mkdir(parents=True)
-            cache._write_json(split_dir(folder, split) / PLAN_FILE,
-                              {"shard_size": size, "images": [{"file_name": f, "bytes": 0} for f in names]})
+            cache._write_json(
+                split_dir(folder, split) / PLAN_FILE,
+                {"shard_size": size, "images": [{"file_name": f, "bytes": 0} for f in names]},
+            )
             for index in range(math.ceil(n / size)):
                 part = names[index * size : (index + 1) * size]
-                shard = _template_shard(pool, len(part), index % s.templates, shapes, np.random.default_rng([len(part), index % s.templates]))
+                shard = _template_shard(
+                    pool,
+                    len(part),
+                    index % s.templates,
+                    shapes,
+                    np.random.default_rng([len(part), index % s.templates]),
+                )
                 _link_shard(shard, shard_dir(folder, split, index), part, shapes["orig_size"])
         done.write_text(json.dumps(spec))
     objects = {}
     for split in frames:
         offsets = [np.load(p / "offsets.npy") for p in sorted(split_dir(folder, split).glob("shard-*"))]
         counts = np.concatenate([np.diff(o) for o in offsets])
-        objects[split] = {"frames": len(counts), "mean": float(counts.mean()), "min": int(counts.min()), "max": int(counts.max())}
-    return {"root": root, "folder": folder, "shapes": shapes, "objects": objects, "seconds": time.perf_counter() - start}
+        objects[split] = {
+            "frames": len(counts),
+            "mean": float(counts.mean()),
+            "min": int(counts.min()),
+            "max": int(counts.max()),
+        }
+    return {
+        "root": root,
+        "folder": folder,
+        "shapes": shapes,
+        "objects": objects,
+        "seconds": time.perf_counter() - start,
+    }
 
 
 def resident_bytes(frames: int, objects_per_frame: float, shapes: dict) -> float:
@@ -503,7 +600,8 @@ def bench_cache(work: Path, s: Settings, device) -> dict:
         "global_shape": manifest["arrays"]["global"]["shape"][1:],
         "object_shape": manifest["arrays"]["objects"]["shape"][1:],
         "objects_per_image": manifest["arrays"]["objects"]["shape"][0] / len(manifest["file_names"]),
-        "batch_size": s.extract_batch, "workers": s.extract_workers,
+        "batch_size": s.extract_batch,
+        "workers": s.extract_workers,
         "detector_batch_seconds": times,
         "detector_bf16_speedup": statistics.median(times["float32"]) / statistics.median(times["bf16_channels_last"]),
     }
@@ -522,7 +620,9 @@ def _loader_workers(s: Settings, batch_bytes: float) -> int:
     return workers
 
 
-def _train_run(args: list[str], steps: int, warmup: int, accelerator: str, precision: str, device, resident: bool) -> dict:
+def _train_run(
+    args: list[str], steps: int, warmup: int, accelerator: str, precision: str, device, resident: bool
+) -> dict:
     """One Lightning training run from a cache: images/s (of the median step after warm-up), peak memory."""
     model, dm = _components(args)
     timer = StepTimer()
@@ -568,15 +668,23 @@ def bench_train(work: Path, s: Settings, device, strict: bool) -> dict:
     for batch in s.batch_sizes:
         for source in runs:  # side by side at each size
             runs[source][str(batch)] = run(source, batch)
-    precision = {"bf16-mixed": runs["resident"].get(str(s.precision_batch)) or run("resident", s.precision_batch),
-                 "32-true": run("resident", s.precision_batch, "32-true")}
+    precision = {
+        "bf16-mixed": runs["resident"].get(str(s.precision_batch)) or run("resident", s.precision_batch),
+        "32-true": run("resident", s.precision_batch, "32-true"),
+    }
     rates = {p: r.get("images_per_s") for p, r in precision.items()}
     return {
         **runs,
-        "precision": {"batch_size": s.precision_batch, "32-true": precision["32-true"],
-                      "bf16_speedup": rates["bf16-mixed"] / rates["32-true"] if all(rates.values()) else None},
-        "objects": gen["objects"], "shapes": gen["shapes"], "generate_seconds": gen["seconds"],
-        "warmup_steps": s.warmup, "measured_steps": s.steps,
+        "precision": {
+            "batch_size": s.precision_batch,
+            "32-true": precision["32-true"],
+            "bf16_speedup": rates["bf16-mixed"] / rates["32-true"] if all(rates.values()) else None,
+        },
+        "objects": gen["objects"],
+        "shapes": gen["shapes"],
+        "generate_seconds": gen["seconds"],
+        "warmup_steps": s.warmup,
+        "measured_steps": s.steps,
     }
 
 
@@ -586,14 +694,30 @@ def bench_predict(work: Path, s: Settings, device) -> dict:
     from oia_lightning.cli import cli_main
 
     accelerator = "gpu" if device.type == "cuda" else "cpu"
-    args = [*_model_args(s, accelerator), "--data.root", str(work / "frames"), "--data.batch_size", "1",
-            "--data.predict_split", "test", "--output", str(work / "predictions.jsonl"), "--trainer.callbacks+=gpu.StepTimer"]
+    args = [
+        *_model_args(s, accelerator),
+        "--data.root",
+        str(work / "frames"),
+        "--data.batch_size",
+        "1",
+        "--data.predict_split",
+        "test",
+        "--output",
+        str(work / "predictions.jsonl"),
+        "--trainer.callbacks+=gpu.StepTimer",
+    ]
     with GpuMemory(device) as memory:
         cli = cli_main(["predict", *args])
     timer = next(c for c in cli.trainer.callbacks if type(c).__name__ == "StepTimer")
     ms = [1000 * x for x in timer.seconds(s.predict_skip)]
-    return {"latency_ms_p50": statistics.median(ms), "latency_ms_p95": _percentile(ms, 95), "latency_ms_max": max(ms),
-            "frames": len(ms), "warmup_frames": s.predict_skip, "peak_gpu_mb": memory.peak_mb}
+    return {
+        "latency_ms_p50": statistics.median(ms),
+        "latency_ms_p95": _percentile(ms, 95),
+        "latency_ms_max": max(ms),
+        "frames": len(ms),
+        "warmup_frames": s.predict_skip,
+        "peak_gpu_mb": memory.peak_mb,
+    }
 
 
 def bench_fit(work: Path, s: Settings, device, epochs: int, batch: int, max_minutes: float | None) -> dict:
@@ -604,10 +728,26 @@ def bench_fit(work: Path, s: Settings, device, epochs: int, batch: int, max_minu
 
     gen = generated_cache(work, "fit", s, device, s.fit_frames)
     accelerator = "gpu" if device.type == "cuda" else "cpu"
-    args = [*_model_args(s, accelerator), "--data.root", str(gen["root"]), "--data.features", str(gen["folder"]),
-            "--data.features_device", device.type, "--data.batch_size", str(batch),
-            "--trainer.max_epochs", str(epochs), "--trainer.enable_progress_bar", "false",
-            "--trainer.enable_model_summary", "false", "--experiment", "bench-gpu", "--trainer.callbacks+=gpu.EpochTimer"]
+    args = [
+        *_model_args(s, accelerator),
+        "--data.root",
+        str(gen["root"]),
+        "--data.features",
+        str(gen["folder"]),
+        "--data.features_device",
+        device.type,
+        "--data.batch_size",
+        str(batch),
+        "--trainer.max_epochs",
+        str(epochs),
+        "--trainer.enable_progress_bar",
+        "false",
+        "--trainer.enable_model_summary",
+        "false",
+        "--experiment",
+        "bench-gpu",
+        "--trainer.callbacks+=gpu.EpochTimer",
+    ]
     if max_minutes:
         seconds = int(max_minutes * 60)
         args += ["--trainer.max_time", f"00:{seconds // 3600:02d}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"]
@@ -620,27 +760,49 @@ def bench_fit(work: Path, s: Settings, device, epochs: int, batch: int, max_minu
     epochs_out = []
     for i, e in enumerate(timer.epochs):
         nxt = timer.epochs[i + 1]["start"] if i + 1 < len(timer.epochs) else timer.end
-        row = {"epoch": e["epoch"], "seconds": nxt - e["start"], "batches": e["batches"],
-               "complete": e["batches"] == e["expected_batches"] and "val_end" in e}
+        row = {
+            "epoch": e["epoch"],
+            "seconds": nxt - e["start"],
+            "batches": e["batches"],
+            "complete": e["batches"] == e["expected_batches"] and "val_end" in e,
+        }
         if "val_start" in e:
             row["train_seconds"] = e["val_start"] - e["start"]
         if "val_end" in e:
             row["val_seconds"] = e["val_end"] - e["val_start"]
-            row["after_val_seconds"] = nxt - e["val_end"]  # checkpoints (the random detector is saved with them), logging
+            row["after_val_seconds"] = (
+                nxt - e["val_end"]
+            )  # checkpoints (the random detector is saved with them), logging
         epochs_out.append(row)
     done = [e for e in epochs_out if e["complete"]]
-    setup = timer.epochs[0]["start"] - start if timer.epochs else None  # build, hold the splits on the device, sanity check
+    setup = (
+        timer.epochs[0]["start"] - start if timer.epochs else None
+    )  # build, hold the splits on the device, sanity check
     out = {
-        "epochs_target": epochs, "epochs_completed": len(done), "complete": len(done) == epochs, "batch_size": batch,
-        "max_minutes": max_minutes, "wall_seconds": wall, "setup_seconds": setup, "epochs": epochs_out,
+        "epochs_target": epochs,
+        "epochs_completed": len(done),
+        "complete": len(done) == epochs,
+        "batch_size": batch,
+        "max_minutes": max_minutes,
+        "wall_seconds": wall,
+        "setup_seconds": setup,
+        "epochs": epochs_out,
         "median_epoch_seconds": statistics.median(e["seconds"] for e in done) if done else None,
         "median_val_seconds": statistics.median(e["val_seconds"] for e in done) if done else None,
-        "train_images_per_s": len(done) * s.fit_frames["train"] / sum(e["train_seconds"] for e in done) if done else None,
-        "frames": s.fit_frames, "objects": gen["objects"], "shapes": gen["shapes"], "generate_seconds": gen["seconds"],
+        "train_images_per_s": len(done) * s.fit_frames["train"] / sum(e["train_seconds"] for e in done)
+        if done
+        else None,
+        "frames": s.fit_frames,
+        "objects": gen["objects"],
+        "shapes": gen["shapes"],
+        "generate_seconds": gen["seconds"],
         "resident_gb": {split: dm.resident_split(split).nbytes / 1e9 for split in ("train", "val")},
         # The formula the README's sizes come from, at these frames' object counts: it must match.
-        "resident_formula_gb": {split: resident_bytes(o["frames"], o["mean"], gen["shapes"]) / 1e9 for split, o in gen["objects"].items()},
-        "peak_gpu_mb": memory.peak_mb, "precision": PRECISION,
+        "resident_formula_gb": {
+            split: resident_bytes(o["frames"], o["mean"], gen["shapes"]) / 1e9 for split, o in gen["objects"].items()
+        },
+        "peak_gpu_mb": memory.peak_mb,
+        "precision": PRECISION,
     }
     out["resident_formula_matches"] = all(
         math.isclose(out["resident_formula_gb"][split], gb, rel_tol=1e-9) for split, gb in out["resident_gb"].items()
@@ -662,8 +824,14 @@ def run_one(name: str, work: Path, s: Settings, device, args) -> dict:
         "cache": lambda: bench_cache(work, s, device),
         "train": lambda: bench_train(work, s, device, strict=args.quick),
         "predict": lambda: bench_predict(work, s, device),
-        "fit": lambda: bench_fit(work, s, device, args.fit_epochs or s.fit_epochs, args.fit_batch_size or s.fit_batch,
-                                 None if args.quick else args.fit_max_minutes),
+        "fit": lambda: bench_fit(
+            work,
+            s,
+            device,
+            args.fit_epochs or s.fit_epochs,
+            args.fit_batch_size or s.fit_batch,
+            None if args.quick else args.fit_max_minutes,
+        ),
     }
     start = time.perf_counter()
     result = benches[name]()
@@ -693,10 +861,14 @@ def summary(results: dict, s: Settings) -> dict:
         "cache_extract_steady_images_per_s": get("cache", "steady_images_per_s"),
         "cache_peak_gpu_mb": get("cache", "peak_gpu_mb"),
         "detector_bf16_speedup": get("cache", "detector_bf16_speedup"),
-        "train_images_per_s": {src: {b: get("train", src, str(b), "images_per_s") for b in s.batch_sizes}
-                               for src in ("resident", "memory_mapped")},
-        "train_peak_gpu_mb": {src: {b: get("train", src, str(b), "peak_gpu_mb") for b in s.batch_sizes}
-                              for src in ("resident", "memory_mapped")},
+        "train_images_per_s": {
+            src: {b: get("train", src, str(b), "images_per_s") for b in s.batch_sizes}
+            for src in ("resident", "memory_mapped")
+        },
+        "train_peak_gpu_mb": {
+            src: {b: get("train", src, str(b), "peak_gpu_mb") for b in s.batch_sizes}
+            for src in ("resident", "memory_mapped")
+        },
         "train_bf16_speedup": get("train", "precision", "bf16_speedup"),
         "predict_latency_ms_p50": get("predict", "latency_ms_p50"),
         "predict_latency_ms_p95": get("predict", "latency_ms_p95"),
@@ -710,19 +882,29 @@ def summary(results: dict, s: Settings) -> dict:
         measured = fit["complete"]
         fit_seconds = fit["wall_seconds"] if measured else fit.get("projected_wall_seconds")
         out["fit"] = {
-            "epochs": fit["epochs_target"], "epochs_completed": fit["epochs_completed"], "measured": measured,
-            "batch_size": fit["batch_size"], "median_epoch_seconds": fit["median_epoch_seconds"],
-            "median_val_seconds": fit["median_val_seconds"], "setup_seconds": fit["setup_seconds"],
-            "fit_seconds": fit_seconds, "extraction_frames": frames, "extraction_seconds_estimated": extraction,
+            "epochs": fit["epochs_target"],
+            "epochs_completed": fit["epochs_completed"],
+            "measured": measured,
+            "batch_size": fit["batch_size"],
+            "median_epoch_seconds": fit["median_epoch_seconds"],
+            "median_val_seconds": fit["median_val_seconds"],
+            "setup_seconds": fit["setup_seconds"],
+            "fit_seconds": fit_seconds,
+            "extraction_frames": frames,
+            "extraction_seconds_estimated": extraction,
             "total_seconds": fit_seconds + extraction if fit_seconds is not None and extraction is not None else None,
-            "peak_gpu_mb": fit["peak_gpu_mb"], "resident_gb": fit["resident_gb"],
+            "peak_gpu_mb": fit["peak_gpu_mb"],
+            "resident_gb": fit["resident_gb"],
         }
     shapes = _dig(results.get("train"), ("shapes",)) or _dig(fit, ("shapes",))
     if shapes:
         # The GPU-held cache of BDD-OIA's train + val splits with this detector, from the formula.
         frames = PAPER_TRAIN + PAPER_VAL
         out["paper_scale_resident_gb"] = {
-            "frames": frames, "global_shape": shapes["global"], "object_shape": shapes["objects"], "dtype": shapes["dtype"],
+            "frames": frames,
+            "global_shape": shapes["global"],
+            "object_shape": shapes["objects"],
+            "dtype": shapes["dtype"],
             f"{shapes['counts'][1]}_objects": resident_bytes(frames, shapes["counts"][1], shapes) / 1e9,
             "mean_of_uniform_counts": resident_bytes(frames, sum(shapes["counts"]) / 2, shapes) / 1e9,
         }
@@ -742,8 +924,12 @@ def table(r: dict, s: Settings) -> str:
         return "-" if v is None else f"{v:.{digits}f}"
 
     rows = [
-        ("cache: oia cache, detector on the device, images/s (steady)", f(r["cache_extract_steady_images_per_s"]),
-         f(r["cache_peak_gpu_mb"], 0), f"whole build {f(r['cache_extract_images_per_s'])}, batches of {s.extract_batch}"),
+        (
+            "cache: oia cache, detector on the device, images/s (steady)",
+            f(r["cache_extract_steady_images_per_s"]),
+            f(r["cache_peak_gpu_mb"], 0),
+            f"whole build {f(r['cache_extract_images_per_s'])}, batches of {s.extract_batch}",
+        ),
         ("detector alone, bf16 + channels_last vs float32 (speed-up)", f(r["detector_bf16_speedup"], 2), "", ""),
     ]
     for src, label in (("resident", "held on the device"), ("memory_mapped", "memory-mapped")):
@@ -756,28 +942,52 @@ def table(r: dict, s: Settings) -> str:
                 note = f"mean {f(run['mean_images_per_s'])}; {where}"
             else:
                 note = ""
-            rows.append((f"train: cache {label}, batch {b}, images/s", f(r["train_images_per_s"][src][b]),
-                         f(r["train_peak_gpu_mb"][src][b], 0), note))
+            rows.append(
+                (
+                    f"train: cache {label}, batch {b}, images/s",
+                    f(r["train_images_per_s"][src][b]),
+                    f(r["train_peak_gpu_mb"][src][b], 0),
+                    note,
+                )
+            )
     rows += [
         (f"train: bf16-mixed vs 32-true, batch {s.precision_batch} (speed-up)", f(r["train_bf16_speedup"], 2), "", ""),
-        ("predict: per-frame latency, batch 1, detector included, ms p50", f(r["predict_latency_ms_p50"]),
-         f(r["predict_peak_gpu_mb"], 0), f"p95 {f(r['predict_latency_ms_p95'])}"),
+        (
+            "predict: per-frame latency, batch 1, detector included, ms p50",
+            f(r["predict_latency_ms_p50"]),
+            f(r["predict_peak_gpu_mb"], 0),
+            f"p95 {f(r['predict_latency_ms_p95'])}",
+        ),
     ]
     fit = r.get("fit")
     if fit:
         how = "measured" if fit["measured"] else f"projected from {fit['epochs_completed']} epochs"
         rows += [
-            (f"fit: {fit['epochs']} epochs, batch {fit['batch_size']}, median s per epoch", f(fit["median_epoch_seconds"], 2),
-             f(fit["peak_gpu_mb"], 0), f"validation {f(fit['median_val_seconds'], 2)} s of it"),
+            (
+                f"fit: {fit['epochs']} epochs, batch {fit['batch_size']}, median s per epoch",
+                f(fit["median_epoch_seconds"], 2),
+                f(fit["peak_gpu_mb"], 0),
+                f"validation {f(fit['median_val_seconds'], 2)} s of it",
+            ),
             ("fit: wall time, s", f(fit["fit_seconds"], 0), "", f"{how}; setup {f(fit['setup_seconds'], 0)} s"),
-            (f"fit: + extraction of its {fit['extraction_frames']} frames (estimated), s", f(fit["total_seconds"], 0), "",
-             f"extraction {f(fit['extraction_seconds_estimated'], 0)} s"),
+            (
+                f"fit: + extraction of its {fit['extraction_frames']} frames (estimated), s",
+                f(fit["total_seconds"], 0),
+                "",
+                f"extraction {f(fit['extraction_seconds_estimated'], 0)} s",
+            ),
         ]
     paper = r.get("paper_scale_resident_gb")
     if paper:
         most = next(k for k in paper if k.endswith("_objects"))
-        rows.append((f"cache held on a GPU at BDD-OIA's size ({paper['frames']} frames), GB", f(paper[most], 1), "",
-                     f"{most.replace('_', ' ')} per frame; {f(paper['mean_of_uniform_counts'], 1)} at the mean count"))
+        rows.append(
+            (
+                f"cache held on a GPU at BDD-OIA's size ({paper['frames']} frames), GB",
+                f(paper[most], 1),
+                "",
+                f"{most.replace('_', ' ')} per frame; {f(paper['mean_of_uniform_counts'], 1)} at the mean count",
+            )
+        )
     width = max(len(a) for a, *_ in rows)
     lines = [f"{'benchmark':<{width}}  {'value':>9}  {'peak MB':>8}  note", "-" * (width + 40)]
     lines += [f"{a:<{width}}  {b:>9}  {c:>8}  {d}" for a, b, c, d in rows]
@@ -786,29 +996,48 @@ def table(r: dict, s: Settings) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", help="results file (default: benchmarks/results/gpu.json, gpu-quick.json with --quick)")
-    parser.add_argument("--work", help="frames and caches made for the benchmarks (default: benchmarks/results/gpu-work[-quick])")
+    parser.add_argument(
+        "--out", help="results file (default: benchmarks/results/gpu.json, gpu-quick.json with --quick)"
+    )
+    parser.add_argument(
+        "--work", help="frames and caches made for the benchmarks (default: benchmarks/results/gpu-work[-quick])"
+    )
     parser.add_argument("--quick", action="store_true", help="tiny sizes on the CPU (a smoke run; no GPU needed)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="where to run (default: cuda; cpu with --quick)")
     parser.add_argument("--skip-fit", action="store_true", help="leave out the 50-epoch fit")
-    parser.add_argument("--fit-max-minutes", type=float, default=3.0,
-                        help="stop the fit after this much training and project the rest (0: no limit; default %(default)s)")
+    parser.add_argument(
+        "--fit-max-minutes",
+        type=float,
+        default=3.0,
+        help="stop the fit after this much training and project the rest (0: no limit; default %(default)s)",
+    )
     parser.add_argument("--fit-epochs", type=int, help="epochs of the fit (default: 50; 2 with --quick)")
     parser.add_argument("--fit-batch-size", type=int, help="batch size of the fit (default: 64; 8 with --quick)")
-    parser.add_argument("--only", nargs="+", choices=("cache", "train", "predict", "fit"), help="run only these benchmarks")
+    parser.add_argument(
+        "--only", nargs="+", choices=("cache", "train", "predict", "fit"), help="run only these benchmarks"
+    )
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run these benchmarks (a,b,...) in this process
     args = parser.parse_args(argv)
     import torch
 
     device_name = args.device or ("cpu" if args.quick else "cuda")
     if device_name == "cuda" and not torch.cuda.is_available():
-        hint = "" if args.quick else " For the smoke run on a CPU: make bench-gpu BENCH_ARGS=--quick (python benchmarks/gpu.py --quick)."
-        print(f"error: benchmarks/gpu.py needs a CUDA GPU and torch sees none (torch {torch.__version__}).{hint}", file=sys.stderr)
+        hint = (
+            ""
+            if args.quick
+            else " For the smoke run on a CPU: make bench-gpu BENCH_ARGS=--quick (python benchmarks/gpu.py --quick)."
+        )
+        print(
+            f"error: benchmarks/gpu.py needs a CUDA GPU and torch sees none (torch {torch.__version__}).{hint}",
+            file=sys.stderr,
+        )
         return 2
     if device_name == "cpu" and not args.quick:
         print("error: the full GPU benchmark runs on a GPU: use --quick for the CPU smoke run.", file=sys.stderr)
         return 2
-    device = torch.device(device_name, 0) if device_name == "cuda" else torch.device("cpu")  # set_device needs the index
+    device = (
+        torch.device(device_name, 0) if device_name == "cuda" else torch.device("cpu")
+    )  # set_device needs the index
     s = QUICK if args.quick else FULL
     suffix = "-quick" if args.quick else ""
     work = Path(args.work or HERE / "results" / f"gpu-work{suffix}").resolve()
@@ -835,24 +1064,42 @@ def main(argv: list[str] | None = None) -> int:
         proc = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
         for line in proc.stdout.splitlines():
             if line.startswith("BENCH-RESULT "):
-                name, _, payload = line[len("BENCH-RESULT "):].partition(" ")
+                name, _, payload = line[len("BENCH-RESULT ") :].partition(" ")
                 results[name] = res = json.loads(payload)
-                errors = [f"{src} {b}" for src in ("resident", "memory_mapped") for b, v in res.get(src, {}).items() if "error" in v]
+                errors = [
+                    f"{src} {b}"
+                    for src in ("resident", "memory_mapped")
+                    for b, v in res.get(src, {}).items()
+                    if "error" in v
+                ]
                 failed += [f"{name} {e}" for e in errors]
                 if res.get("resident_formula_matches") is False:
                     failed.append(f"{name}: the resident size formula differs from ResidentSplit.nbytes")
-                print(f"{name}: {res['seconds']:.0f} s" + (f" (failed: {', '.join(errors)})" if errors else ""), flush=True)
+                print(
+                    f"{name}: {res['seconds']:.0f} s" + (f" (failed: {', '.join(errors)})" if errors else ""),
+                    flush=True,
+                )
         for name in group:
             if name not in results:
-                print(f"{name}: FAILED (exit {proc.returncode})\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}", file=sys.stderr)
+                print(
+                    f"{name}: FAILED (exit {proc.returncode})\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}",
+                    file=sys.stderr,
+                )
                 results[name] = {"error": f"exit {proc.returncode}", "stderr": proc.stderr[-4000:]}
                 failed.append(name)
 
-    r: dict = {"machine": machine(), "quick": args.quick, "device": device_name, "settings": asdict(s),
-               "command": "make bench-gpu" + (f" BENCH_ARGS='{' '.join(passed)}'" if passed else "")}
+    r: dict = {
+        "machine": machine(),
+        "quick": args.quick,
+        "device": device_name,
+        "settings": asdict(s),
+        "command": "make bench-gpu" + (f" BENCH_ARGS='{' '.join(passed)}'" if passed else ""),
+    }
     if device.type == "cuda":
         props = torch.cuda.get_device_properties(device)
-        r["machine"].update(gpu=torch.cuda.get_device_name(device), gpu_memory_gb=props.total_memory / 1e9, cuda=torch.version.cuda)
+        r["machine"].update(
+            gpu=torch.cuda.get_device_name(device), gpu_memory_gb=props.total_memory / 1e9, cuda=torch.version.cuda
+        )
     r.update(summary(results, s))
     r["peak_rss_mb"] = {name: res.get("peak_rss_mb") for name, res in results.items()}
     r["details"] = results

@@ -13,9 +13,12 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 # Overrides that make any shipped config tiny: a small random detector, few objects, small batches.
 TINY_DETECTOR = [
-    "--model.backbone.init_args.architecture", "fasterrcnn_mobilenet_v3_large_320_fpn",
-    "--model.backbone.init_args.weights", "null",
-    "--model.backbone.init_args.max_objects", "12",
+    "--model.backbone.init_args.architecture",
+    "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "--model.backbone.init_args.weights",
+    "null",
+    "--model.backbone.init_args.max_objects",
+    "12",
 ]
 TINY_DATA = ["--data.batch_size", "2", "--data.num_workers", "0", "--trainer.accelerator", "cpu"]
 

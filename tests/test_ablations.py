@@ -76,13 +76,15 @@ class FakeCLI:
 
 
 def _suite(experiment, tmp_path):
-    return Suite(suite="s", experiment=experiment, data=tmp_path, demo=False, configs=CONFIGS, log_dir=tmp_path / "logs")
+    return Suite(
+        suite="s", experiment=experiment, data=tmp_path, demo=False, configs=CONFIGS, log_dir=tmp_path / "logs"
+    )
 
 
 def test_plan_from_hand_made_runs(mlflow_store, in_tmp_cwd):
     exp = _experiment()
     done = _run(exp, "top10", 0, metrics=[runs.DONE_METRIC])
-    assert plan_run(runs.find_runs(exp, "s", "top10", 0)) .action == "skip"
+    assert plan_run(runs.find_runs(exp, "s", "top10", 0)).action == "skip"
 
     fitted = _run(exp, "top10", 1, checkpoints=["best.ckpt", "last.ckpt"], tags={FIT_DONE_TAG: "true"})
     plan = plan_run(runs.find_runs(exp, "s", "top10", 1))
@@ -125,7 +127,9 @@ def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
         ("fit", "top5-s0", killed_ckpt),  # continued from its last checkpoint, same run
         ("test", "top5-s0", str(tracking.checkpoint_dir(killed) / "best.ckpt")),
     ]
-    assert by_job["top10", 0].run_id == done and by_job["top10", 1].run_id == fitted and by_job["top5", 0].run_id == killed
+    assert (
+        by_job["top10", 0].run_id == done and by_job["top10", 1].run_id == fitted and by_job["top5", 0].run_id == killed
+    )
     # the failing fit is reported; the suite went on to the next run
     assert not by_job["lambda_0", 0].ok and "fit failed" in by_job["lambda_0", 0].detail
     assert by_job["lambda_0", 1].ok and cli.calls[-1][:2] == ("test", "lambda_0-s1")
@@ -185,13 +189,27 @@ def test_fit_done_is_marked_and_test_failure_reported(mlflow_store, in_tmp_cwd):
 
 
 def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
-    suite = Suite(suite="s", experiment="e", data=tmp_path, demo=True, epochs=2, detector="det.pt",
-                  extra=["--trainer.limit_train_batches", "2"], configs=CONFIGS)
+    suite = Suite(
+        suite="s",
+        experiment="e",
+        data=tmp_path,
+        demo=True,
+        epochs=2,
+        detector="det.pt",
+        extra=["--trainer.limit_train_batches", "2"],
+        configs=CONFIGS,
+    )
     fit = suite.fit_command("top5", 3)
     assert fit[0] == "fit" and fit[-2:] == ["--trainer.limit_train_batches", "2"]  # EXTRA last: it wins
     tags = json.loads(fit[fit.index("--tags") + 1])
-    assert tags == {"suite": "s", "ablation": "top5", "seed": "3", "checkpoint_monitor": "val/action_mf1", "data": "synthetic",
-                    "detector": "det.pt"}
+    assert tags == {
+        "suite": "s",
+        "ablation": "top5",
+        "seed": "3",
+        "checkpoint_monitor": "val/action_mf1",
+        "data": "synthetic",
+        "detector": "det.pt",
+    }
     assert fit[fit.index("--seed_everything") + 1] == "3"
     assert fit[fit.index("--model.backbone.init_args.weights") + 1] == "det.pt"
     assert fit[fit.index("--trainer.max_epochs") + 1] == "2"
@@ -203,13 +221,19 @@ def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
     assert "detector" not in json.loads(base[base.index("--tags") + 1])
     detector = tmp_path / "det.pt"
     detector.write_bytes(b"weights")
-    tagged = Suite(suite="s", experiment="e", data=tmp_path, demo=True, detector=str(detector), configs=CONFIGS).tags("top10", 0)
+    tagged = Suite(suite="s", experiment="e", data=tmp_path, demo=True, detector=str(detector), configs=CONFIGS).tags(
+        "top10", 0
+    )
     assert tagged["detector"] == "det.pt:" + hashlib.sha256(b"weights").hexdigest()[:12]
     # explanations only: the checkpoint is picked on explanations
     inf = suite.fit_command("lambda_inf", 0)
     assert inf[inf.index("--checkpoint_monitor") + 1] == "val/explanation_f1_all"
     test = suite.test_command("top5", 3, Path("x/best.ckpt"))
-    assert test[0] == "test" and test[-2:] == ["--ckpt_path", "x/best.ckpt"] and any("ValTunedThresholds" in a for a in test)
+    assert (
+        test[0] == "test"
+        and test[-2:] == ["--ckpt_path", "x/best.ckpt"]
+        and any("ValTunedThresholds" in a for a in test)
+    )
 
 
 def test_one_runner_per_suite(in_tmp_cwd):
@@ -226,7 +250,15 @@ def test_one_runner_per_suite(in_tmp_cwd):
 def test_tables_cover_the_paper_and_configs_exist():
     names = ablations.paper.ablations()
     assert names[:5] == ["lambda_0", "lambda_0.01", "lambda_0.1", "top10", "lambda_inf"]
-    assert {"local_only", "global_only", "random10", "top5", "baseline_resnet101", "local_selector", "single_action"} <= set(names)
+    assert {
+        "local_only",
+        "global_only",
+        "random10",
+        "top5",
+        "baseline_resnet101",
+        "local_selector",
+        "single_action",
+    } <= set(names)
     assert len(names) == len(set(names))  # top10 is trained once for every table it is in
     paper_rows = ablations.paper.ablations(tuple(t.number for t in ablations.paper.TABLES if t.in_paper))
     assert len(paper_rows) == 12
@@ -242,8 +274,16 @@ def test_real_smoke_suite_of_two_configs(tiny_root, mlflow_store, in_tmp_cwd):
 
     exp = _experiment()
     extra = [*TINY_DETECTOR, *TINY_DATA, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "2"]
-    suite = Suite(suite="smoke", experiment=exp, data=tiny_root, demo=False, extra=extra, configs=CONFIGS,
-                  log_dir=in_tmp_cwd / "logs", use_cache=False)
+    suite = Suite(
+        suite="smoke",
+        experiment=exp,
+        data=tiny_root,
+        demo=False,
+        extra=extra,
+        configs=CONFIGS,
+        log_dir=in_tmp_cwd / "logs",
+        use_cache=False,
+    )
     jobs = [("top10", 0), ("single_action", 0)]
     outcomes = run_suite(suite, jobs)
     assert all(o.ok for o in outcomes), [o.detail for o in outcomes]
@@ -290,13 +330,19 @@ def test_suite_skips_oracle_rows_on_a_root_without_box_labels(tiny_root, tmp_pat
     total = sum(n.values())
     suite, jobs = ablations.build_suite(ablations.parse_args(["--data", str(tiny_root), "--seeds", "0"]))
     assert oracle <= {a for a, _ in jobs} and suite.demo  # synthetic scenes elsewhere: demo scale
-    assert f"Oracle rows (top10_oracle, query_head_oracle): {total} of {total} frames have box labels" in capsys.readouterr().out
+    assert (
+        f"Oracle rows (top10_oracle, query_head_oracle): {total} of {total} frames have box labels"
+        in capsys.readouterr().out
+    )
     bare = _without_box_labels(tiny_root, tmp_path)
     suite, jobs = ablations.build_suite(ablations.parse_args(["--data", str(bare), "--seeds", "0", "1"]))
     assert not oracle & {a for a, _ in jobs} and len(jobs) == 2 * (len(ablations.paper.ablations()) - 2)
     out = capsys.readouterr().out
     assert "Oracle rows skipped (top10_oracle, query_head_oracle)" in out and f"0 of {total} frames" in out
-    assert ablations.box_label_coverage(tiny_root / "labels" / "det_20" / "det_val.json", tiny_root) == (n["val"], total)
+    assert ablations.box_label_coverage(tiny_root / "labels" / "det_20" / "det_val.json", tiny_root) == (
+        n["val"],
+        total,
+    )
 
 
 def test_scale_follows_the_data_unless_told(tiny_root):
@@ -309,9 +355,25 @@ def test_scale_follows_the_data_unless_told(tiny_root):
 def test_explanations_only_picks_its_checkpoint_on_explanations_with_oia_fit_alone(tiny_root, mlflow_store, in_tmp_cwd):
     from oia_lightning.cli import cli_main
 
-    args = ["fit", "--config", str(CONFIGS / "lambda_inf.yaml"), "--data.root", str(tiny_root), *TINY_DETECTOR, *TINY_DATA,
-            "--experiment", _experiment(), "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1",
-            "--trainer.limit_val_batches", "1", "--trainer.enable_progress_bar", "false"]
+    args = [
+        "fit",
+        "--config",
+        str(CONFIGS / "lambda_inf.yaml"),
+        "--data.root",
+        str(tiny_root),
+        *TINY_DETECTOR,
+        *TINY_DATA,
+        "--experiment",
+        _experiment(),
+        "--trainer.max_epochs",
+        "1",
+        "--trainer.limit_train_batches",
+        "1",
+        "--trainer.limit_val_batches",
+        "1",
+        "--trainer.enable_progress_bar",
+        "false",
+    ]
     cli = cli_main(args)
     assert cli.trainer.checkpoint_callback.monitor == "val/explanation_f1_all"
     suite = Suite(suite="s", experiment="e", data=tiny_root, demo=True, configs=CONFIGS)
@@ -322,9 +384,32 @@ def test_an_oracle_checkpoint_tests_with_the_config_that_trained_it(tiny_root, m
     """The data root filled in for `object_labels` is the same when the checkpoint is checked."""
     from oia_lightning.cli import cli_main
 
-    common = ["--config", str(CONFIGS / "top10_oracle.yaml"), "--data.root", str(tiny_root), *TINY_DETECTOR, *TINY_DATA,
-              "--experiment", _experiment(), "--data.hflip", "0.0", "--trainer.enable_progress_bar", "false"]
-    fit = cli_main(["fit", *common, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"])
+    common = [
+        "--config",
+        str(CONFIGS / "top10_oracle.yaml"),
+        "--data.root",
+        str(tiny_root),
+        *TINY_DETECTOR,
+        *TINY_DATA,
+        "--experiment",
+        _experiment(),
+        "--data.hflip",
+        "0.0",
+        "--trainer.enable_progress_bar",
+        "false",
+    ]
+    fit = cli_main(
+        [
+            "fit",
+            *common,
+            "--trainer.max_epochs",
+            "1",
+            "--trainer.limit_train_batches",
+            "1",
+            "--trainer.limit_val_batches",
+            "1",
+        ]
+    )
     run_id = fit.trainer.logger.run_id
     test = cli_main(["test", *common, "--ckpt_path", f"run:{run_id}/best", "--trainer.limit_test_batches", "1"])
     assert test.model.backbone.object_labels == str(tiny_root)

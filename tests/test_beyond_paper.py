@@ -103,8 +103,12 @@ def _features(counts, boxes=None):
     objects = _objects(counts)
     boxes = boxes or [torch.rand(n, 4) * 50 for n in counts]
     return BackboneOutput(
-        torch.randn(len(counts), 4, 7, 7), objects, boxes, [torch.rand(n) for n in counts],
-        [torch.randint(1, 11, (n,)) for n in counts], torch.tensor([[64, 112]] * len(counts)),
+        torch.randn(len(counts), 4, 7, 7),
+        objects,
+        boxes,
+        [torch.rand(n) for n in counts],
+        [torch.randint(1, 11, (n,)) for n in counts],
+        torch.tensor([[64, 112]] * len(counts)),
     )
 
 
@@ -118,7 +122,9 @@ def test_geometry_moves_with_the_box_and_leaves_empty_slots_empty():
     with_geo = geo(sel(feats.object_features, feats.global_features), feats)
     added = (with_geo.features - plain.features)[..., 0, 0]  # (B, k, C): the same over 7x7
     assert added[0, :3].abs().sum(-1).min() > 0 and added[0, 3:].abs().sum() == 0 and added[1].abs().sum() == 0
-    moved = BackboneOutput(**{**feats.__dict__, "boxes": [feats.boxes[0] + torch.tensor([20.0, 0, 20.0, 0]), feats.boxes[1]]})
+    moved = BackboneOutput(
+        **{**feats.__dict__, "boxes": [feats.boxes[0] + torch.tensor([20.0, 0, 20.0, 0]), feats.boxes[1]]}
+    )
     shifted = geo(sel(feats.object_features, feats.global_features), moved)
     assert not torch.allclose(shifted.features[0, :3], with_geo.features[0, :3])
 
@@ -165,15 +171,28 @@ def test_beyond_paper_models_train_end_to_end(head, selector, geometry):
     torch.manual_seed(0)
     bb = FasterRCNNBackbone(TINY, weights=None, min_objects=3, max_objects=6)
     kwargs = {"d_model": 16, "heads": 2, "feedforward": 32} if head is LabelQueryHead else {}
-    model = OIAModule(bb, head(**kwargs), GlobalModule(hidden_channels=8, out_channels=4), selector(k=4),
-                      geometry=ObjectGeometry(hidden=8) if geometry else None)
-    batch = {"image": torch.randint(0, 255, (2, 3, 64, 96), dtype=torch.uint8), "file_name": ["a.jpg", "b.jpg"],
-             "actions": torch.ones(2, 4), "explanations": torch.zeros(2, 21)}
+    model = OIAModule(
+        bb,
+        head(**kwargs),
+        GlobalModule(hidden_channels=8, out_channels=4),
+        selector(k=4),
+        geometry=ObjectGeometry(hidden=8) if geometry else None,
+    )
+    batch = {
+        "image": torch.randint(0, 255, (2, 3, 64, 96), dtype=torch.uint8),
+        "file_name": ["a.jpg", "b.jpg"],
+        "actions": torch.ones(2, 4),
+        "explanations": torch.zeros(2, 21),
+    }
     loss = model.losses(model(batch), batch)["loss"]
     loss.backward()
     assert torch.isfinite(loss)
     for part in (model.head, model.geometry, model.selector, model.global_module):
-        assert all(p.grad is not None and p.grad.abs().sum() > 0 for name, p in part.named_parameters() if not name.endswith("score_net.4.bias"))
+        assert all(
+            p.grad is not None and p.grad.abs().sum() > 0
+            for name, p in part.named_parameters()
+            if not name.endswith("score_net.4.bias")
+        )
 
 
 # ------------------------------------------------------------------------ oracle objects
@@ -184,11 +203,14 @@ def labelled_root(tmp_path):
     for name in ("a.jpg", "b.jpg", "c.jpg"):
         cv2.imwrite(str(tmp_path / "data" / name), np.full((64, 96, 3), 128, np.uint8))
     frames = [
-        {"name": "a.jpg", "labels": [
-            {"category": "car", "box2d": {"x1": 10, "y1": 20, "x2": 30, "y2": 40}},
-            {"category": "traffic light", "box2d": {"x1": 50, "y1": 0, "x2": 90, "y2": 60}},
-            {"category": "lane/single white", "poly2d": []},
-        ]},
+        {
+            "name": "a.jpg",
+            "labels": [
+                {"category": "car", "box2d": {"x1": 10, "y1": 20, "x2": 30, "y2": 40}},
+                {"category": "traffic light", "box2d": {"x1": 50, "y1": 0, "x2": 90, "y2": 60}},
+                {"category": "lane/single white", "poly2d": []},
+            ],
+        },
         {"name": "b.jpg", "labels": []},
     ]
     (tmp_path / "labels" / "det_20").mkdir(parents=True)

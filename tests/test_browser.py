@@ -24,7 +24,9 @@ SERVER_START_S = 180  # the UI server imports MLflow's whole web app: tens of se
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(CHROMIUM is None, reason="no Chromium on PATH (Debian: apt-get install -y chromium; .ci/run installs it)"),
+    pytest.mark.skipif(
+        CHROMIUM is None, reason="no Chromium on PATH (Debian: apt-get install -y chromium; .ci/run installs it)"
+    ),
 ]
 
 
@@ -76,21 +78,47 @@ def test_the_ui_lists_both_runs_by_name(tmp_path, monkeypatch):
     log = tmp_path / "server.log"
     with open(log, "w") as out:
         server = subprocess.Popen(
-            [sys.executable, "-m", "mlflow", "ui", "--backend-store-uri", store,
-             "--default-artifact-root", str(tmp_path / "artifacts"), "--host", "127.0.0.1", "--port", str(port)],
-            stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+            [
+                sys.executable,
+                "-m",
+                "mlflow",
+                "ui",
+                "--backend-store-uri",
+                store,
+                "--default-artifact-root",
+                str(tmp_path / "artifacts"),
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+            ],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
         )
     try:
         _wait_until_up(f"http://127.0.0.1:{port}/health", server, log)
         # The UI is a JavaScript app: the virtual time budget lets it fetch and draw the runs.
         page = f"http://127.0.0.1:{port}/#/experiments/{experiment_id}/runs?workflowType=machine_learning"
         browser = subprocess.run(
-            [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path / 'profile'}",
-             "--virtual-time-budget=30000", "--dump-dom", page],
-            capture_output=True, text=True, timeout=240,
+            [
+                CHROMIUM,
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                f"--user-data-dir={tmp_path / 'profile'}",
+                "--virtual-time-budget=30000",
+                "--dump-dom",
+                page,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=240,
         )
         dom = browser.stdout
-        assert "mlflow" in dom.lower(), f"Chromium returned no page (exit {browser.returncode}): {browser.stderr[-2000:]}"
+        assert "mlflow" in dom.lower(), (
+            f"Chromium returned no page (exit {browser.returncode}): {browser.stderr[-2000:]}"
+        )
         for name in names:
             assert name in dom, f"run {name} not in the run list of {page}"
     finally:

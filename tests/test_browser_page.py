@@ -18,32 +18,71 @@ from oia_lightning.html import Page
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(CHROMIUM is None, reason="no Chromium on PATH (Debian: apt-get install -y chromium; .ci/run installs it)"),
+    pytest.mark.skipif(
+        CHROMIUM is None, reason="no Chromium on PATH (Debian: apt-get install -y chromium; .ci/run installs it)"
+    ),
 ]
 
 
 def _record(name: str, predicted: list[str], true: list[str], explanations: list[str]) -> dict:
-    objects = [{"box": [10.0, 10.0, 30.0, 40.0], "score": 0.9, "class": "traffic light", "selected": True, "rank": 1,
-                "selection_score": 1.0},
-               {"box": [50.0, 20.0, 90.0, 60.0], "score": 0.8, "class": "car", "selected": True, "rank": 2,
-                "selection_score": 0.5}]
-    return {"file_name": name, "image_size": [64, 112], "actions": {k: 0.9 if k in predicted else 0.1 for k in
-                                                                    ("forward", "stop", "left", "right")},
-            "explanations": {k: 0.8 for k in explanations}, "predicted_actions": predicted,
-            "predicted_explanations": explanations, "objects": objects,
-            "evidence": {k: [{"object": 0, "weight": 1.5}, {"object": 1, "weight": -0.2}] for k in explanations},
-            "cells": {k: [{"cell": [3, 4], "weight": 0.7}] for k in explanations}, "cell_grid": [7, 7],
-            "text": "Stop or slow down.", "true_actions": true, "true_explanations": explanations}
+    objects = [
+        {
+            "box": [10.0, 10.0, 30.0, 40.0],
+            "score": 0.9,
+            "class": "traffic light",
+            "selected": True,
+            "rank": 1,
+            "selection_score": 1.0,
+        },
+        {
+            "box": [50.0, 20.0, 90.0, 60.0],
+            "score": 0.8,
+            "class": "car",
+            "selected": True,
+            "rank": 2,
+            "selection_score": 0.5,
+        },
+    ]
+    return {
+        "file_name": name,
+        "image_size": [64, 112],
+        "actions": {k: 0.9 if k in predicted else 0.1 for k in ("forward", "stop", "left", "right")},
+        "explanations": {k: 0.8 for k in explanations},
+        "predicted_actions": predicted,
+        "predicted_explanations": explanations,
+        "objects": objects,
+        "evidence": {k: [{"object": 0, "weight": 1.5}, {"object": 1, "weight": -0.2}] for k in explanations},
+        "cells": {k: [{"cell": [3, 4], "weight": 0.7}] for k in explanations},
+        "cell_grid": [7, 7],
+        "text": "Stop or slow down.",
+        "true_actions": true,
+        "true_explanations": explanations,
+    }
 
 
 def _dom(url: str, tmp_path) -> str:
     browser = subprocess.run(
-        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         "--allow-file-access-from-files", "--virtual-time-budget=5000", "--dump-dom", url],
-        capture_output=True, text=True, timeout=180,
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--no-first-run",
+            f"--user-data-dir={tmp_path / 'profile'}",
+            "--allow-file-access-from-files",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            url,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=180,
     )
-    assert "<div id=\"grid\">" in browser.stdout, f"Chromium returned no page (exit {browser.returncode}): {browser.stderr[-2000:]}"
+    assert '<div id="grid">' in browser.stdout, (
+        f"Chromium returned no page (exit {browser.returncode}): {browser.stderr[-2000:]}"
+    )
     return browser.stdout
 
 

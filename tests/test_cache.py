@@ -52,7 +52,9 @@ class CountingBackbone(nn.Module):
         n = [1 + int(im.float().mean()) % self.max_objects for im in images]
         objs = [g[i, :, :1, :1].expand(k, 4, 7, 7) * torch.arange(1, k + 1).view(k, 1, 1, 1) for i, k in enumerate(n)]
         boxes = [torch.arange(4 * k, dtype=torch.float32).view(k, 4) for k in n]
-        return BackboneOutput(g, objs, boxes, [torch.linspace(1, 0.5, k) for k in n], [torch.ones(k, dtype=torch.long) for k in n])
+        return BackboneOutput(
+            g, objs, boxes, [torch.linspace(1, 0.5, k) for k in n], [torch.ones(k, dtype=torch.long) for k in n]
+        )
 
 
 def _dm(root, **kwargs) -> OIADataModule:
@@ -124,7 +126,9 @@ def cache_image(root, sample) -> torch.Tensor:
 
 
 def test_another_key_is_refused(tiny_root, tmp_path):
-    folder = cache.build(tmp_path / "c", CountingBackbone(max_objects=3), _dm(tiny_root), splits=["val"], progress=False)
+    folder = cache.build(
+        tmp_path / "c", CountingBackbone(max_objects=3), _dm(tiny_root), splits=["val"], progress=False
+    )
     other = CountingBackbone(max_objects=4)
     with pytest.raises(features.CacheError, match=r"another key.*max_objects: cache 3, config 4"):
         cache.build(folder, other, _dm(tiny_root), splits=["val"], progress=False)
@@ -173,7 +177,9 @@ def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):
     cache.build(folder, again, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
     assert again.images_seen == 0
 
-    fresh = cache.build(tmp_path / "fresh", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    fresh = cache.build(
+        tmp_path / "fresh", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False
+    )
     resumed, whole = _arrays(folder), _arrays(fresh)
     assert resumed.keys() == whole.keys()
     for name in whole:
@@ -181,7 +187,9 @@ def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):
 
 
 def test_truncated_or_corrupt_shards_are_rebuilt(tiny_root, tmp_path):
-    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    folder = cache.build(
+        tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False
+    )
     before = _arrays(folder)
     truncated = folder / "val" / "shard-00001" / "objects.npy"
     truncated.write_bytes(truncated.read_bytes()[:-40])
@@ -204,7 +212,9 @@ def test_truncated_or_corrupt_shards_are_rebuilt(tiny_root, tmp_path):
 
 
 def test_every_shard_is_opened_once_per_process(tiny_root, tmp_path, monkeypatch):
-    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=1, progress=False)
+    folder = cache.build(
+        tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=1, progress=False
+    )
     opened = []
     real = features._Shard.__init__
     monkeypatch.setattr(features._Shard, "__init__", lambda self, path: (opened.append(path.name), real(self, path))[1])
@@ -239,7 +249,9 @@ def test_features_refuse_augmentation(tiny_root, tmp_path):
 def test_cli_cache_then_validate_from_it(tiny_root, mlflow_store, in_tmp_cwd, capsys):
     args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     assert cache.main([*args, "--splits", "val", "--no_progress"]) == 0
-    folder = cache.default_folder(json.loads(next(in_tmp_cwd.glob("data/cache/*/key.json")).read_text())["key"], tiny_root)
+    folder = cache.default_folder(
+        json.loads(next(in_tmp_cwd.glob("data/cache/*/key.json")).read_text())["key"], tiny_root
+    )
     assert folder.is_dir() and "--data.features" in capsys.readouterr().out
     assert cache.ensure_cache(args, splits=["val"], progress=False) == folder  # found again, nothing to do
     # the command line of a run that already reads a cache builds the same one
@@ -265,7 +277,9 @@ def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_
     held = FileLock(cache.lock_path(folder))
     held.acquire()
     folder.mkdir()
-    cache._write_json(folder / features.KEY_FILE, {"key": features.cache_key(CountingBackbone(), None), "command": None})
+    cache._write_json(
+        folder / features.KEY_FILE, {"key": features.cache_key(CountingBackbone(), None), "command": None}
+    )
     live = folder / "val" / ".shard-00000.tmp-424242"
     live.mkdir(parents=True)
     (live / "global.npy").write_bytes(b"half written")
@@ -287,7 +301,9 @@ def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_
         time.sleep(0.05)
     assert f"waiting for the build of {folder}" in said and str(cache.lock_path(folder)) in said
     time.sleep(0.5)
-    assert thread.is_alive() and live.is_dir() and not (folder / "val" / features.PLAN_FILE).exists()  # it waits, touching nothing
+    assert (
+        thread.is_alive() and live.is_dir() and not (folder / "val" / features.PLAN_FILE).exists()
+    )  # it waits, touching nothing
     held.release()  # the first builder is gone: its leftovers are stale now
     thread.join(60)
     assert not thread.is_alive() and not errors
@@ -302,7 +318,9 @@ def test_shards_reach_the_disk_before_their_rename(tiny_root, tmp_path, monkeypa
     sync, replace = cache._fsync, os.replace
     monkeypatch.setattr(cache, "_fsync", lambda p: (events.append(("fsync", str(p))), sync(p))[1])
     monkeypatch.setattr(cache.os, "replace", lambda a, b: (events.append(("replace", f"{a} -> {b}")), replace(a, b))[1])
-    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    folder = cache.build(
+        tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False
+    )
     renames = [i for i, (kind, what) in enumerate(events) if kind == "replace" and "/.shard-" in what]
     assert len(renames) == len(list((folder / "val").glob("shard-*"))) >= 2
     for i in renames:
@@ -321,13 +339,23 @@ def test_predicted_boxes_are_mapped_back_to_the_original_frame_when_resized(tiny
 
     torch.manual_seed(0)
     backbone = FasterRCNNBackbone("fasterrcnn_mobilenet_v3_large_320_fpn", weights=None, max_objects=4, min_objects=4)
-    model = OIAModule(backbone, OIAHead(), GlobalModule(hidden_channels=8, out_channels=8), TopKSelector(k=2, hidden=(8, 4)))
+    model = OIAModule(
+        backbone, OIAHead(), GlobalModule(hidden_channels=8, out_channels=8), TopKSelector(k=2, hidden=(8, 4))
+    )
     model.eval()
     size = (32, 56)  # half of the scenes' 64x112
     folder = tmp_path / "cache"
     if cached:
-        cache.build(folder, backbone, OIADataModule(root=str(tiny_root), num_workers=0, image_size=size), splits=["test"], progress=False)
-    dm = OIADataModule(root=str(tiny_root), num_workers=0, batch_size=3, image_size=size, features=str(folder) if cached else None)
+        cache.build(
+            folder,
+            backbone,
+            OIADataModule(root=str(tiny_root), num_workers=0, image_size=size),
+            splits=["test"],
+            progress=False,
+        )
+    dm = OIADataModule(
+        root=str(tiny_root), num_workers=0, batch_size=3, image_size=size, features=str(folder) if cached else None
+    )
     dm.setup("predict")
     batch = next(iter(dm.predict_dataloader()))
     with torch.no_grad():

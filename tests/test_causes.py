@@ -20,15 +20,26 @@ H, W = 224, 384
 def frame_causes(scene: Scene) -> dict[str, Cause | None]:
     """``scene``'s cause entries as the writer makes them, read back as :func:`read_causes` does."""
     boxes = syn.render(scene, H, W, noise=False)[1]
-    drawn = [(b.source, None if b.category is None else f"b{i}", b.category, (b.x1, b.y1, b.x2, b.y2))
-             for i, b in enumerate(boxes)]
+    drawn = [
+        (b.source, None if b.category is None else f"b{i}", b.category, (b.x1, b.y1, b.x2, b.y2))
+        for i, b in enumerate(boxes)
+    ]
     sources: list[str] = []
     lanes = syn.lane_markings(scene, H, W, sources=sources)
-    marked = [(s, lane["id"], lane["category"], lane["poly2d"][0]["vertices"]) for s, lane in zip(sources, lanes, strict=True)]
-    return {key: None if e is None else Cause(tuple(tuple(o["box2d"].values()) for o in e["objects"]),
-                                              tuple(o["id"] for o in e["objects"]), tuple(x["id"] for x in e["lanes"]),
-                                              tuple(tuple(map(tuple, x["vertices"])) for x in e["lanes"]))
-            for key, e in cause_entries(reasons_for(scene), drawn, marked).items()}
+    marked = [
+        (s, lane["id"], lane["category"], lane["poly2d"][0]["vertices"]) for s, lane in zip(sources, lanes, strict=True)
+    ]
+    return {
+        key: None
+        if e is None
+        else Cause(
+            tuple(tuple(o["box2d"].values()) for o in e["objects"]),
+            tuple(o["id"] for o in e["objects"]),
+            tuple(x["id"] for x in e["lanes"]),
+            tuple(tuple(map(tuple, x["vertices"])) for x in e["lanes"]),
+        )
+        for key, e in cause_entries(reasons_for(scene), drawn, marked).items()
+    }
 
 
 def box_of(scene: Scene, source: str) -> list[tuple[float, ...]]:
@@ -84,8 +95,9 @@ def test_a_rider_gives_both_boxes_an_obstacle_has_no_label_id_and_a_blocked_lane
 def test_every_scene_s_causes_are_exactly_its_explanations() -> None:
     for i in range(300):
         scene = syn.sample_image(0, "train", i).scene
-        assert [k for k in EXPLANATION_KEYS if k in reasons_for(scene)] == \
-            [k for k, v in zip(EXPLANATION_KEYS, syn.labels_for(scene)[1], strict=True) if v]
+        assert [k for k in EXPLANATION_KEYS if k in reasons_for(scene)] == [
+            k for k, v in zip(EXPLANATION_KEYS, syn.labels_for(scene)[1], strict=True) if v
+        ]
 
 
 # --- The written file --------------------------------------------------------------------------
@@ -101,10 +113,15 @@ def generated(tmp_path_factory) -> Path:
 def test_the_file_lists_every_frame_and_matches_the_reasons_boxes_and_lanes(generated: Path) -> None:
     for split in ("train", "test"):
         causes = read_causes(causes_path(generated, split))
-        reasons = {r["file_name"]: r["reason"] for r in json.loads((generated / f"{split}_25k_images_reasons.json").read_text())}
+        reasons = {
+            r["file_name"]: r["reason"]
+            for r in json.loads((generated / f"{split}_25k_images_reasons.json").read_text())
+        }
         assert set(causes) == set(reasons)
-        boxes = {f["name"]: {lab["id"]: lab for lab in f["labels"]}
-                 for f in json.loads(syn.detection_labels_path(generated, split).read_text())}
+        boxes = {
+            f["name"]: {lab["id"]: lab for lab in f["labels"]}
+            for f in json.loads(syn.detection_labels_path(generated, split).read_text())
+        }
         lane_file = json.loads(lane_labels_path(generated, split).read_text())
         lanes = {f["name"]: {lab["id"] for lab in f["labels"]} for f in lane_file}
         curves = {f["name"]: {lab["id"]: lab["poly2d"][0]["vertices"] for lab in f["labels"]} for f in lane_file}
@@ -131,11 +148,15 @@ def test_the_file_lists_every_frame_and_matches_the_reasons_boxes_and_lanes(gene
         ('[{"explanations": {}}]', "frame 0: expected an object with a 'name'"),
         ('[{"name": "a.jpg", "explanations": {"stop_now": null}}]', "a.jpg: stop_now: not an explanation key"),
         ('[{"name": "a.jpg", "explanations": {"s_traffic_light": {"objects": []}}}]', "'objects' and 'lanes' lists"),
-        ('[{"name": "a.jpg", "explanations": {"s_traffic_light": {"objects": [{"id": "1", "box2d": {"x1": 3}}], "lanes": []}}}]',
-         "a.jpg: s_traffic_light: objects[0]: expected 'box2d'"),
+        (
+            '[{"name": "a.jpg", "explanations": {"s_traffic_light": {"objects": [{"id": "1", "box2d": {"x1": 3}}], "lanes": []}}}]',
+            "a.jpg: s_traffic_light: objects[0]: expected 'box2d'",
+        ),
         ('[{"name": "a.jpg", "explanations": {"no_l_solid_line": {"objects": [], "lanes": [{"id": 7}]}}}]', "lanes[0]"),
-        ('[{"name": "a.jpg", "explanations": {"no_l_solid_line": {"objects": [], "lanes": [{"id": "7", "vertices": [[1, "x"]]}]}}}]',
-         "lanes[0]: 'vertices' must be"),
+        (
+            '[{"name": "a.jpg", "explanations": {"no_l_solid_line": {"objects": [], "lanes": [{"id": "7", "vertices": [[1, "x"]]}]}}}]',
+            "lanes[0]: 'vertices' must be",
+        ),
     ],
 )
 def test_a_malformed_file_is_named_with_its_frame_and_explanation(tmp_path: Path, content: str, message: str) -> None:

@@ -30,8 +30,12 @@ def detector_files(tmp_path_factory):
 
 def _model(weights, seed: int = 0) -> OIAModule:
     torch.manual_seed(seed)
-    return OIAModule(FasterRCNNBackbone(TINY, weights=None if weights is None else str(weights), seed=seed),
-                     OIAHead(), GlobalModule(), TopKSelector(k=3))
+    return OIAModule(
+        FasterRCNNBackbone(TINY, weights=None if weights is None else str(weights), seed=seed),
+        OIAHead(),
+        GlobalModule(),
+        TopKSelector(k=3),
+    )
 
 
 def _saved(model: OIAModule) -> dict:
@@ -59,7 +63,9 @@ def test_checkpoint_is_rebuilt_from_its_detector_file(detector_files):
 def test_another_detector_file_is_refused_with_both_named(detector_files):
     ckpt = _saved(_model(detector_files["a"]))
     other = _model(detector_files["b"])
-    with pytest.raises(DetectorMismatchError, match=r"trained on .*a\.pt .*configured with .*b\.pt.*--allow_other_detector"):
+    with pytest.raises(
+        DetectorMismatchError, match=r"trained on .*a\.pt .*configured with .*b\.pt.*--allow_other_detector"
+    ):
         other.on_load_checkpoint(ckpt)
     other.allow_other_detector = True
     with pytest.warns(UserWarning, match=r"a\.pt.*b\.pt"):

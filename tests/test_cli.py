@@ -15,8 +15,14 @@ SHIPPED = sorted(p.name for p in CONFIGS.glob("*.yaml"))
 def _tiny(config: str, root) -> list[str]:
     args = ["--config", str(CONFIGS / config), "--data.root", str(root), *TINY_DATA]
     if config.startswith("baseline"):
-        return args + ["--model.backbone.init_args.architecture", "resnet18", "--model.backbone.init_args.weights", "null",
-                       "--model.backbone.init_args.input_size", "[64, 64]"]
+        return args + [
+            "--model.backbone.init_args.architecture",
+            "resnet18",
+            "--model.backbone.init_args.weights",
+            "null",
+            "--model.backbone.init_args.input_size",
+            "[64, 64]",
+        ]
     if "oracle" in config:  # oracle objects: the tiny scenes' own boxes
         args += ["--model.backbone.init_args.object_labels", str(root)]
     if config.startswith("query_head"):  # every object: the tiny detector keeps at most 12
@@ -25,7 +31,16 @@ def _tiny(config: str, root) -> list[str]:
 
 
 def test_every_config_is_shipped():
-    expected = {"top10", "top5", "random10", "local_only", "global_only", "baseline_resnet101", "local_selector", "demo"}
+    expected = {
+        "top10",
+        "top5",
+        "random10",
+        "local_only",
+        "global_only",
+        "baseline_resnet101",
+        "local_selector",
+        "demo",
+    }
     expected |= {f"lambda_{x}" for x in ("0", "0.01", "0.1", "inf")}  # lambda = 1 is top10 itself
     assert expected <= {n.removesuffix(".yaml") for n in SHIPPED}
 
@@ -43,9 +58,25 @@ def _history(run_id: str, key: str) -> list[tuple[int, float]]:
 def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "resume.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: resume-test\n")
-    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR, "--trainer.log_every_n_steps", "1"]
-    interrupted = base + ["--trainer.max_epochs", "3", "--trainer.callbacks+=cli_helpers.InterruptAt",
-                          "--trainer.callbacks.epoch", "1", "--trainer.callbacks.batch", "2"]
+    base = [
+        "--config",
+        str(config),
+        "--data.root",
+        str(tiny_root),
+        *TINY_DATA,
+        *TINY_DETECTOR,
+        "--trainer.log_every_n_steps",
+        "1",
+    ]
+    interrupted = base + [
+        "--trainer.max_epochs",
+        "3",
+        "--trainer.callbacks+=cli_helpers.InterruptAt",
+        "--trainer.callbacks.epoch",
+        "1",
+        "--trainer.callbacks.batch",
+        "2",
+    ]
     with pytest.raises(SystemExit):
         cli_main(["fit", *interrupted])
     (run,) = tracking.matching_runs("resume-test", tracking.run_identity([str(config)], str(tiny_root), 0))
@@ -59,7 +90,10 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     cli_main(["fit", *base, "--trainer.max_epochs", "4", "--ckpt_path", "last"])
     run = tracking.client().get_run(run_id)
     assert run.info.status == "FINISHED" and run.info.run_name == "resume-s0"  # a resumed run keeps its name
-    assert [r.info.run_id for r in tracking.matching_runs("resume-test", tracking.run_identity([str(config)], str(tiny_root), 0))] == [run_id]
+    assert [
+        r.info.run_id
+        for r in tracking.matching_runs("resume-test", tracking.run_identity([str(config)], str(tiny_root), 0))
+    ] == [run_id]
     for key in ("val/action_mf1", "train/loss", "val/explanation_f1_all"):
         steps = [s for s, _ in _history(run_id, key)]
         assert steps == [5, 11, 17, 23], (key, steps)  # one point per epoch, none lost or repeated
@@ -69,11 +103,19 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     assert sorted(steps) == sorted([*range(24), 6, 7]), steps  # epoch 1's batches 0-1 ran twice
     # The learning rate too, once an epoch at the losses' steps (demo.yaml: Adam at 0.001).
     assert [k for k in tracking.client().get_run(run_id).data.metrics if k.startswith("lr/")] == ["lr/Adam"]
-    assert [(s, round(v, 6)) for s, v in _history(run_id, "lr/Adam")] == [(5, 0.001), (11, 0.001), (17, 0.001), (23, 0.001)]
+    assert [(s, round(v, 6)) for s, v in _history(run_id, "lr/Adam")] == [
+        (5, 0.001),
+        (11, 0.001),
+        (17, 0.001),
+        (23, 0.001),
+    ]
 
     # The second resume changed max_epochs (3 -> 4): MLflow keeps the first value, a tag the new.
     run = tracking.client().get_run(run_id)
-    assert run.data.params["trainer.max_epochs"] == "3" and run.data.tags[f"{tracking.RESUMED_WITH_TAG}trainer.max_epochs"] == "4"
+    assert (
+        run.data.params["trainer.max_epochs"] == "3"
+        and run.data.tags[f"{tracking.RESUMED_WITH_TAG}trainer.max_epochs"] == "4"
+    )
 
     # test on the best checkpoint of that run logs into the same run
     cli_main(["test", *base, "--ckpt_path", "best"])
@@ -93,16 +135,32 @@ def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_
     config = in_tmp_cwd / "mismatch.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: mismatch-test\n")
     base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
-    cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"])
+    cli_main(
+        [
+            "fit",
+            *base,
+            "--trainer.max_epochs",
+            "1",
+            "--trainer.limit_train_batches",
+            "1",
+            "--trainer.limit_val_batches",
+            "1",
+        ]
+    )
     with pytest.raises(SystemExit) as exit_info:
         main(["test", *base, "--model.selector.init_args.k", "3", "--ckpt_path", "last"])
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
     assert "another model" in err and "selector.k" in err and "Traceback" not in err
     # The decision rule and the geometry module are part of the model too, named both ways.
-    for flag, value, named in (("--model.action_loss", "softmax", "action_loss: checkpoint bce, config softmax"),
-                               ("--model.geometry", "oia_lightning.models.geometry.ObjectGeometry",
-                                "geometry: checkpoint None, config oia_lightning.models.geometry.ObjectGeometry")):
+    for flag, value, named in (
+        ("--model.action_loss", "softmax", "action_loss: checkpoint bce, config softmax"),
+        (
+            "--model.geometry",
+            "oia_lightning.models.geometry.ObjectGeometry",
+            "geometry: checkpoint None, config oia_lightning.models.geometry.ObjectGeometry",
+        ),
+    ):
         with pytest.raises(SystemExit) as exit_info:
             main(["test", *base, flag, value, "--ckpt_path", "last"])
         err = capsys.readouterr().err
@@ -117,7 +175,9 @@ def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_
     assert exit_info.value.code == 1 and "Traceback" not in err
     assert "trained on" in err and "seed 0" in err and "seed 5" in err and "--allow_other_detector" in err
     assert len(_runs("mismatch-test")) == runs_before
-    cli = cli_main(["test", *base, "--model.backbone.init_args.seed", "5", "--ckpt_path", "last", "--allow_other_detector", "true"])
+    cli = cli_main(
+        ["test", *base, "--model.backbone.init_args.seed", "5", "--ckpt_path", "last", "--allow_other_detector", "true"]
+    )
     assert "test/action_mf1" in cli.trainer.callback_metrics
 
 
@@ -141,8 +201,19 @@ def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store,
     assert "val/action_mf1" in validate_run.data.metrics
     # test logs into the training run; interrupted, it leaves that run's status as it was.
     with pytest.raises(SystemExit):
-        cli_main(["test", "--config", "./alias.yaml", *common, "--ckpt_path", "best",
-                  "--trainer.callbacks+=cli_helpers.InterruptTestAt", "--trainer.callbacks.batch", "1"])
+        cli_main(
+            [
+                "test",
+                "--config",
+                "./alias.yaml",
+                *common,
+                "--ckpt_path",
+                "best",
+                "--trainer.callbacks+=cli_helpers.InterruptTestAt",
+                "--trainer.callbacks.batch",
+                "1",
+            ]
+        )
     fit_run = tracking.client().get_run(fit_id)
     assert fit_run.info.status == "FINISHED" and _history(fit_id, "val/action_mf1") == history
 
@@ -153,7 +224,9 @@ def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store,
     assert "no training run of config" in err and "seed 1" in err and "run:<run id>" in err
 
     # A second training run of the same experiment: `best` is ambiguous, `run:<id>` picks one.
-    second = cli_main(["fit", "--config", "alias.yaml", *common, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
+    second = cli_main(
+        ["fit", "--config", "alias.yaml", *common, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"]
+    )
     with pytest.raises(SystemExit):
         main(["test", "--config", "alias.yaml", *common, "--ckpt_path", "best"])
     err = capsys.readouterr().err
@@ -165,8 +238,15 @@ def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store,
 
 
 def test_nan_loss_stops_with_the_step(tiny_root, mlflow_store, in_tmp_cwd, capsys):
-    args = _tiny("demo.yaml", tiny_root) + ["--experiment", "nan-test", "--trainer.max_epochs", "2",
-                                           "--trainer.callbacks+=cli_helpers.PoisonLossAt", "--trainer.callbacks.step", "7"]
+    args = _tiny("demo.yaml", tiny_root) + [
+        "--experiment",
+        "nan-test",
+        "--trainer.max_epochs",
+        "2",
+        "--trainer.callbacks+=cli_helpers.PoisonLossAt",
+        "--trainer.callbacks.step",
+        "7",
+    ]
     with pytest.raises(SystemExit):
         main(["fit", *args])
     err = capsys.readouterr().err
@@ -196,8 +276,12 @@ def test_missing_data_root_is_one_sentence(tmp_path, mlflow_store, in_tmp_cwd, c
 def test_base_chain_and_interpolation(tmp_path):
     from oia_lightning.cli import load_config
 
-    (tmp_path / "a.yaml").write_text("model:\n  selector:\n    class_path: x.TopK\n    init_args: {k: 10, hard: false}\n")
-    (tmp_path / "b.yaml").write_text("base: a.yaml\nmodel:\n  selector:\n    class_path: x.Random\n    init_args: {k: 3}\n")
+    (tmp_path / "a.yaml").write_text(
+        "model:\n  selector:\n    class_path: x.TopK\n    init_args: {k: 10, hard: false}\n"
+    )
+    (tmp_path / "b.yaml").write_text(
+        "base: a.yaml\nmodel:\n  selector:\n    class_path: x.Random\n    init_args: {k: 3}\n"
+    )
     (tmp_path / "c.yaml").write_text("base: a.yaml\nk: 4\nmodel:\n  selector:\n    init_args: {k: '${k}'}\n")
     assert load_config(tmp_path / "b.yaml")["model"]["selector"] == {"class_path": "x.Random", "init_args": {"k": 3}}
     assert load_config(tmp_path / "c.yaml")["model"]["selector"]["init_args"] == {"k": "${k}", "hard": False}
@@ -233,14 +317,32 @@ def test_a_checkpoint_that_would_run_code_is_refused_unread(tiny_root, mlflow_st
     config = in_tmp_cwd / "unsafe.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: unsafe-test\n")
     base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
-    fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"])
+    fit = cli_main(
+        [
+            "fit",
+            *base,
+            "--trainer.max_epochs",
+            "1",
+            "--trainer.limit_train_batches",
+            "1",
+            "--trainer.limit_val_batches",
+            "1",
+        ]
+    )
     state = torch.load(tracking.checkpoint_dir(fit.trainer.logger.run_id) / "last.ckpt", weights_only=True)
     state.pop(tracking.RUN_ID_KEY, None)
     torch.save({**state, "extra": _RunsCode()}, in_tmp_cwd / "unsafe.ckpt")
     for command in ("test", "predict"):
         with pytest.raises(Exception, match="Weights only load failed"):
-            cli_main([command, *base, "--ckpt_path", str(in_tmp_cwd / "unsafe.ckpt"),
-                      *(["--output", "p.jsonl"] if command == "predict" else [])])
+            cli_main(
+                [
+                    command,
+                    *base,
+                    "--ckpt_path",
+                    str(in_tmp_cwd / "unsafe.ckpt"),
+                    *(["--output", "p.jsonl"] if command == "predict" else []),
+                ]
+            )
         assert not (in_tmp_cwd / "ran").exists()
     # Lightning's own load of the checkpoint is weights-only too; predict keeps no predictions in memory.
     seen = {}
@@ -249,6 +351,7 @@ def test_a_checkpoint_that_would_run_code_is_refused_unread(tiny_root, mlflow_st
         @functools.wraps(getattr(Trainer, command))  # the CLI reads the method's parameters
         def record(self, **kwargs) -> None:
             seen[command] = kwargs
+
         return record
 
     for command in ("test", "predict"):

@@ -41,7 +41,9 @@ def test_the_overridden_cli_methods_exist_with_the_parameters_the_overrides_take
 
     with pytest.raises(ImportError, match=r"_parse_ckpt_path\(\) is gone"):
         compat.check_cli_hooks(Gone)
-    with pytest.raises(ImportError, match=r"_prepare_subcommand_parser\(klass, subcommand, kwargs\) is now \(klass, name, kwargs\)"):
+    with pytest.raises(
+        ImportError, match=r"_prepare_subcommand_parser\(klass, subcommand, kwargs\) is now \(klass, name, kwargs\)"
+    ):
         compat.check_cli_hooks(Renamed)
 
 
@@ -61,15 +63,20 @@ def test_a_shared_empty_tensor_is_in_shared_memory_also_without_the_private_stor
 
 def test_roi_align_inputs_are_the_maps_the_pooler_reads_and_the_boxes_as_rois() -> None:
     g = torch.Generator().manual_seed(0)
-    x = {"0": torch.randn(2, 4, 32, 48, generator=g), "pool": torch.randn(2, 4, 4, 6, generator=g),
-         "1": torch.randn(2, 4, 16, 24, generator=g)}
+    x = {
+        "0": torch.randn(2, 4, 32, 48, generator=g),
+        "pool": torch.randn(2, 4, 4, 6, generator=g),
+        "1": torch.randn(2, 4, 16, 24, generator=g),
+    }
     boxes = [torch.tensor([[4.0, 4.0, 60.0, 40.0]]), torch.tensor([[0.0, 0.0, 20.0, 20.0], [10.0, 8.0, 90.0, 120.0]])]
     pooler = MultiScaleRoIAlign(["1", "0"], 7, 2)
     features, rois = compat.roi_align_inputs(pooler, x, boxes, [(128, 192)] * 2)
     assert [f.shape[-1] for f in features] == [48, 24]  # featmap_names kept, in the maps' own order
     assert rois.tolist() == [[0, 4, 4, 60, 40], [1, 0, 0, 20, 20], [1, 10, 8, 90, 120]]
     assert pooler.scales == [0.25, 0.125] and pooler.map_levels is not None
-    assert torch.equal(pooler(x, boxes, [(128, 192)] * 2), MultiScaleRoIAlign(["1", "0"], 7, 2)(x, boxes, [(128, 192)] * 2))
+    assert torch.equal(
+        pooler(x, boxes, [(128, 192)] * 2), MultiScaleRoIAlign(["1", "0"], 7, 2)(x, boxes, [(128, 192)] * 2)
+    )
 
 
 def _private_library_uses(tree: ast.AST) -> list[str]:
@@ -79,7 +86,11 @@ def _private_library_uses(tree: ast.AST) -> list[str]:
             private = [a.name for a in node.names if a.name.startswith("_")]
             if private or any(part.startswith("_") for part in node.module.split(".")):
                 found.append(f"from {node.module} import {', '.join(a.name for a in node.names)}")
-        elif isinstance(node, ast.Attribute) and node.attr in ("_typed_storage", "_new_shared", "_given_hyperparameters"):
+        elif isinstance(node, ast.Attribute) and node.attr in (
+            "_typed_storage",
+            "_new_shared",
+            "_given_hyperparameters",
+        ):
             found.append(node.attr)
     return found
 

@@ -25,7 +25,11 @@ def _with_defaults(value):
         cls = getattr(importlib.import_module(module), name)
         args = dict(value.get("init_args") or {})
         for arg, param in inspect.signature(cls.__init__).parameters.items():
-            if arg != "self" and param.default is not inspect.Parameter.empty and param.kind is param.POSITIONAL_OR_KEYWORD:
+            if (
+                arg != "self"
+                and param.default is not inspect.Parameter.empty
+                and param.kind is param.POSITIONAL_OR_KEYWORD
+            ):
                 args.setdefault(arg, param.default)
         return {"class_path": value["class_path"], "init_args": {k: _with_defaults(v) for k, v in args.items()}}
     if isinstance(value, dict):
@@ -92,7 +96,11 @@ def test_paper_rows_as_the_authors_predictors_define_them():
     # only global branch (predictor2_8_3_glob): the scene averaged to 1x1, 256 -> 128 -> 64 -> 4, 128 -> 21
     head = resolved("global_only")["model"]["head"]
     assert head["class_path"].endswith("GlobalHead")
-    assert (head["init_args"]["pool"], head["init_args"]["hidden"], head["init_args"]["action_hidden"]) == ("avg", 128, 64)
+    assert (head["init_args"]["pool"], head["init_args"]["hidden"], head["init_args"]["action_hidden"]) == (
+        "avg",
+        128,
+        64,
+    )
     # local selector (predictor2_8_3_local_selector): scores objects alone, head still gets the global features
     local_selector = resolved("local_selector")["model"]
     assert local_selector["selector"]["class_path"].endswith("LocalSelector")
@@ -100,5 +108,8 @@ def test_paper_rows_as_the_authors_predictors_define_them():
     # only local branch (predictor2_8_3_obj): no global module, 10 random objects, the full model's head
     local_only = resolved("local_only")["model"]
     assert local_only["global_module"] is None
-    assert local_only["selector"]["class_path"].endswith("RandomSelector") and local_only["selector"]["init_args"]["k"] == 10
+    assert (
+        local_only["selector"]["class_path"].endswith("RandomSelector")
+        and local_only["selector"]["init_args"]["k"] == 10
+    )
     assert local_only["head"] == resolved("top10")["model"]["head"]

@@ -94,14 +94,24 @@ def test_hflip_permutes_labels_with_the_image(tmp_path):
 
 def test_flip_labels_swaps_left_and_right_by_name():
     # Written out by hand: what a mirrored frame's labels say, key by key.
-    mirrored = {"left": "right", "l_front_car_turning": "r_front_car_turning", "l_on_turn_lane": "r_on_turn_lane",
-                "l_traffic_light_allows": "r_traffic_light_allows", "no_l_obstacle": "no_r_obstacle",
-                "no_l_lane": "no_r_lane", "no_l_solid_line": "no_r_solid_line"}
+    mirrored = {
+        "left": "right",
+        "l_front_car_turning": "r_front_car_turning",
+        "l_on_turn_lane": "r_on_turn_lane",
+        "l_traffic_light_allows": "r_traffic_light_allows",
+        "no_l_obstacle": "no_r_obstacle",
+        "no_l_lane": "no_r_lane",
+        "no_l_solid_line": "no_r_solid_line",
+    }
     mirrored |= {v: k for k, v in mirrored.items()}
     for keys, flip in ((ACTION_KEYS, ACTION_FLIP), (EXPLANATION_KEYS, EXPLANATION_FLIP)):
         for key in keys:
             one_hot = np.array([k == key for k in keys], dtype=np.float32)
-            a, e = (one_hot, np.zeros(NUM_EXPLANATIONS, np.float32)) if keys is ACTION_KEYS else (np.zeros(NUM_ACTIONS, np.float32), one_hot)
+            a, e = (
+                (one_hot, np.zeros(NUM_EXPLANATIONS, np.float32))
+                if keys is ACTION_KEYS
+                else (np.zeros(NUM_ACTIONS, np.float32), one_hot)
+            )
             fa, fe = flip_labels(a, e)
             flipped = fa if keys is ACTION_KEYS else fe
             assert [k for k, v in zip(keys, flipped) if v] == [mirrored.get(key, key)], key

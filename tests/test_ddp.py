@@ -25,18 +25,30 @@ DDP = ["--trainer.strategy", "ddp", "--trainer.devices", "2", "--trainer.acceler
 # MobileNet's are ~1e-7 and nearly the same for every image, so they cannot show a sample paired
 # with another's labels).
 IMAGE_DEPENDENT_DETECTOR = [
-    "--model.backbone.init_args.architecture", "fasterrcnn_resnet50_fpn",
-    "--model.backbone.init_args.weights", "null",
-    "--model.backbone.init_args.max_objects", "12",
+    "--model.backbone.init_args.architecture",
+    "fasterrcnn_resnet50_fpn",
+    "--model.backbone.init_args.weights",
+    "null",
+    "--model.backbone.init_args.max_objects",
+    "12",
 ]
 TESTS = Path(__file__).resolve().parent
 
 
 def _oia(args: list[str], cwd, expect_ok: bool = True, timeout: int = 900) -> subprocess.CompletedProcess:
     """`python -m oia_lightning.cli ARGS` in a fresh process (DDP relaunches that command per rank)."""
-    env = {k: v for k, v in os.environ.items() if k not in (tracking.RUN_ID_ENV, "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE")}
+    env = {
+        k: v for k, v in os.environ.items() if k not in (tracking.RUN_ID_ENV, "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE")
+    }
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(TESTS), env.get("PYTHONPATH")]))  # cli_helpers
-    proc = subprocess.run([sys.executable, "-m", "oia_lightning.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, "-m", "oia_lightning.cli", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     if expect_ok:
         assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-6000:]
     return proc
@@ -60,8 +72,18 @@ def odd_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def ddp_args(odd_root, mlflow_store, tmp_path_factory) -> list[str]:
-    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(odd_root), *TINY_DATA, *IMAGE_DEPENDENT_DETECTOR,
-            "--data.keep_confused", "true", "--model.selector.init_args.hard", "true"]
+    args = [
+        "--config",
+        str(CONFIGS / "demo.yaml"),
+        "--data.root",
+        str(odd_root),
+        *TINY_DATA,
+        *IMAGE_DEPENDENT_DETECTOR,
+        "--data.keep_confused",
+        "true",
+        "--model.selector.init_args.hard",
+        "true",
+    ]
     cwd = os.getcwd()
     os.chdir(tmp_path_factory.mktemp("cache"))
     try:
@@ -120,8 +142,19 @@ def test_two_processes_score_every_sample_once(ddp_args, in_tmp_cwd):
 
 
 def test_a_non_finite_loss_on_one_rank_stops_both(ddp_args, in_tmp_cwd):
-    args = [*ddp_args, "--experiment", "ddp-nan", *DDP, "--trainer.max_epochs", "2",
-            "--trainer.callbacks+=cli_helpers.PoisonLossAt", "--trainer.callbacks.step", "2", "--trainer.callbacks.rank", "1"]
+    args = [
+        *ddp_args,
+        "--experiment",
+        "ddp-nan",
+        *DDP,
+        "--trainer.max_epochs",
+        "2",
+        "--trainer.callbacks+=cli_helpers.PoisonLossAt",
+        "--trainer.callbacks.step",
+        "2",
+        "--trainer.callbacks.rank",
+        "1",
+    ]
     proc = _oia(["fit", *args], in_tmp_cwd, expect_ok=False, timeout=600)  # a hang would time out
     assert proc.returncode == 1, proc.stderr[-4000:]
     assert "error: The training loss became nan at step 2 on rank 1" in proc.stderr, proc.stderr[-4000:]

@@ -11,8 +11,16 @@ from conftest import CONFIGS
 
 from oia_lightning import demo, tracking
 
-TINY_MODELS = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--data.batch_size", "4",
-               "--data.num_workers", "0"]
+TINY_MODELS = [
+    "--trainer.max_epochs",
+    "1",
+    "--trainer.limit_train_batches",
+    "1",
+    "--data.batch_size",
+    "4",
+    "--data.num_workers",
+    "0",
+]
 
 
 @pytest.mark.slow
@@ -24,8 +32,23 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
         "data:\n  batch_size: 4\n  num_workers: 0\n"
     )
     detector = in_tmp_cwd / "det" / "demo.pt"
-    args = ["--data", str(tiny_root), "--config", str(CONFIGS / "demo.yaml"),
-            "--beyond", str(CONFIGS / "demo_beyond.yaml"), str(CONFIGS / "demo_branch.yaml"), "--detector", str(detector), "--detector-config", str(config), "--results", "out/demo.json", "--", *TINY_MODELS]
+    args = [
+        "--data",
+        str(tiny_root),
+        "--config",
+        str(CONFIGS / "demo.yaml"),
+        "--beyond",
+        str(CONFIGS / "demo_beyond.yaml"),
+        str(CONFIGS / "demo_branch.yaml"),
+        "--detector",
+        str(detector),
+        "--detector-config",
+        str(config),
+        "--results",
+        "out/demo.json",
+        "--",
+        *TINY_MODELS,
+    ]
     assert demo.main(args) == 0
     out = capsys.readouterr()
     assert "precision: auto -> " in out.err  # the detector config's auto, resolved and said
@@ -35,7 +58,9 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
     assert set(results["minutes"]) == {"detector", "cache", "models", "total"}
     assert results["cpu"] and results["cpu"] in out.out and results["precision"]["auto"] in ("32-true", "bf16-mixed")
     val, chosen = results["val_action_mf1"], results["chosen"]
-    assert set(val) == {"demo", "demo_beyond", "demo_branch"} and val[chosen] == max(val["demo_beyond"], val["demo_branch"])
+    assert set(val) == {"demo", "demo_beyond", "demo_branch"} and val[chosen] == max(
+        val["demo_beyond"], val["demo_branch"]
+    )
     assert set(results["models"]) == {"demo", chosen} and 0 <= results["models"][chosen]["action_mf1"] <= 1
     other = ({"demo_beyond", "demo_branch"} - {chosen}).pop()  # chosen on val: the other never saw the test split
     assert not any(k.startswith("test/") for k in tracking.client().get_run(results["runs"][other]).data.metrics)
@@ -47,5 +72,7 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
     assert demo.main(args) == 0
     again = json.loads((in_tmp_cwd / "out" / "demo.json").read_text())
     assert detector.stat().st_mtime_ns == before and again["detector"]["how"] == "kept"
-    assert all(again["detector"][k] == results["detector"][k] for k in ("val_map_50", "val_colour_acc", "val_lane_miou"))
+    assert all(
+        again["detector"][k] == results["detector"][k] for k in ("val_map_50", "val_colour_acc", "val_lane_miou")
+    )
     assert again["runs"]["demo"] != results["runs"]["demo"]

@@ -25,8 +25,14 @@ def parsed(args: list[str]) -> dict:
     """The config ``oia fit ARGS`` runs with (no config file names, no experiment name)."""
     expanded, _ = expand_configs(args)
     cli = _ParseOnly(
-        OIAModule, OIADataModule, args=expanded, run=False, parser_kwargs={"parser_mode": "omegaconf"},
-        save_config_callback=None, seed_everything_default=0, auto_configure_optimizers=False,
+        OIAModule,
+        OIADataModule,
+        args=expanded,
+        run=False,
+        parser_kwargs={"parser_mode": "omegaconf"},
+        save_config_callback=None,
+        seed_everything_default=0,
+        auto_configure_optimizers=False,
     )
     config = cli.config.as_dict()
     for key in ("config", "experiment"):
@@ -55,15 +61,24 @@ def test_the_demo_config_is_its_suite_row_at_demo_scale(demo_config):
     assert row in {"top10", "top10_layout", "top10_layout_branch"}
     from_suite = parsed(["--config", str(suite.config_path(row)), *suite.scale_args(row)])
     from_demo = parsed(["--config", str(CONFIGS / f"{demo_config}.yaml"), "--data.root", str(DEMO_DATA)])
-    differ = sorted(k for k in set(_leaves(from_demo)) | set(_leaves(from_suite))
-                    if _leaves(from_demo).get(k, "<absent>") != _leaves(from_suite).get(k, "<absent>"))
+    differ = sorted(
+        k
+        for k in set(_leaves(from_demo)) | set(_leaves(from_suite))
+        if _leaves(from_demo).get(k, "<absent>") != _leaves(from_suite).get(k, "<absent>")
+    )
     assert not differ, f"configs/{demo_config}.yaml and the suite's {row} at demo scale differ in {differ}"
 
 
 def test_the_scale_files_follow_the_components():
     suite = Suite(suite="s", experiment="e", data=DEMO_DATA, demo=True, configs=CONFIGS)
     names = lambda row: [f.name for f in suite.scale_files(row)]  # noqa: E731
-    assert names("top10") == ["run.yaml", "FasterRCNNBackbone.yaml", "GlobalModule.yaml", "TopKSelector.yaml", "OIAHead.yaml"]
+    assert names("top10") == [
+        "run.yaml",
+        "FasterRCNNBackbone.yaml",
+        "GlobalModule.yaml",
+        "TopKSelector.yaml",
+        "OIAHead.yaml",
+    ]
     assert names("baseline_resnet101") == ["run.yaml", "ResNetBackbone.yaml"]
     assert "AllObjectsSelector.yaml" in names("query_head") and "TopKSelector.yaml" not in names("query_head")
     assert Suite(suite="s", experiment="e", data=DEMO_DATA, demo=False, configs=CONFIGS).scale_files("top10") == []

@@ -27,8 +27,18 @@ from oia_lightning.models.backbones import FasterRCNNBackbone, WeightsError, set
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
 DETECTOR_CONFIGS = sorted((CONFIGS / "detector").glob("*.yaml"))
 TINY_RUN = [
-    "--model.architecture", TINY, "--model.weights", "null", "--model.weights_backbone", "null",
-    "--data.batch_size", "2", "--data.num_workers", "0", "--trainer.accelerator", "cpu",
+    "--model.architecture",
+    TINY,
+    "--model.weights",
+    "null",
+    "--model.weights_backbone",
+    "null",
+    "--data.batch_size",
+    "2",
+    "--data.num_workers",
+    "0",
+    "--trainer.accelerator",
+    "cpu",
 ]
 
 
@@ -50,25 +60,34 @@ def _box(x1, y1, x2, y2) -> dict:
 def bdd_root(tmp_path) -> Path:
     """A BDD100K-layout root (images/100k/train, labels/det_20/det_train.json) with every kind of bad box."""
     frames = [
-        {"name": "new.jpg", "labels": [
-            {"category": "pedestrian", "box2d": _box(1, 2, 5, 9)},
-            {"category": "bicycle", "box2d": _box(0, 0, 4, 4)},
-            {"category": "motorcycle", "box2d": _box(2, 2, 6, 6)},
-            {"category": "traffic light", "box2d": _box(3, 1, 4, 3)},
-        ]},
-        {"name": "old.jpg", "labels": [
-            {"category": "person", "box2d": _box(1, 2, 5, 9)},
-            {"category": "bike", "box2d": _box(0, 0, 4, 4)},
-            {"category": "motor", "box2d": _box(2, 2, 6, 6)},
-            {"category": "lane", "poly2d": [[0, 0], [5, 5]]},
-            {"category": "drivable area", "poly2d": [[0, 0], [5, 5]]},
-        ]},
-        {"name": "bad_boxes.jpg", "labels": [
-            {"category": "car", "box2d": _box(-5, 10, 40, 25)},  # clipped to (0, 10, 30, 20)
-            {"category": "car", "box2d": _box(7, 3, 7, 8)},  # zero width
-            {"category": "truck", "box2d": _box(50, 1, 60, 5)},  # outside: nothing left
-            {"category": "other vehicle", "box2d": _box(1, 1, 3, 3)},
-        ]},
+        {
+            "name": "new.jpg",
+            "labels": [
+                {"category": "pedestrian", "box2d": _box(1, 2, 5, 9)},
+                {"category": "bicycle", "box2d": _box(0, 0, 4, 4)},
+                {"category": "motorcycle", "box2d": _box(2, 2, 6, 6)},
+                {"category": "traffic light", "box2d": _box(3, 1, 4, 3)},
+            ],
+        },
+        {
+            "name": "old.jpg",
+            "labels": [
+                {"category": "person", "box2d": _box(1, 2, 5, 9)},
+                {"category": "bike", "box2d": _box(0, 0, 4, 4)},
+                {"category": "motor", "box2d": _box(2, 2, 6, 6)},
+                {"category": "lane", "poly2d": [[0, 0], [5, 5]]},
+                {"category": "drivable area", "poly2d": [[0, 0], [5, 5]]},
+            ],
+        },
+        {
+            "name": "bad_boxes.jpg",
+            "labels": [
+                {"category": "car", "box2d": _box(-5, 10, 40, 25)},  # clipped to (0, 10, 30, 20)
+                {"category": "car", "box2d": _box(7, 3, 7, 8)},  # zero width
+                {"category": "truck", "box2d": _box(50, 1, 60, 5)},  # outside: nothing left
+                {"category": "other vehicle", "box2d": _box(1, 1, 3, 3)},
+            ],
+        },
         {"name": "empty.jpg", "labels": []},
         {"name": "no_labels_key.jpg"},
         {"name": "null_labels.jpg", "labels": None},
@@ -102,8 +121,14 @@ def test_both_class_name_sets_and_bad_boxes(bdd_root):
     assert split.other_categories == {"lane": 1, "drivable area": 1, "other vehicle": 1}
     summary = split.summary()
     assert "6 frames (3 without objects), 8 boxes" in summary
-    for text in ("1 boxes clipped", "2 zero-area boxes dropped", "3 labels of other categories dropped",
-                 "1 lane", "1 frames without an image dropped", "1 duplicate frames dropped"):
+    for text in (
+        "1 boxes clipped",
+        "2 zero-area boxes dropped",
+        "3 labels of other categories dropped",
+        "1 lane",
+        "1 frames without an image dropped",
+        "1 duplicate frames dropped",
+    ):
         assert summary.count(text) == 1, (text, summary)
 
 
@@ -118,14 +143,18 @@ def _label_file(tmp_path: Path, content) -> Path:
 @pytest.mark.parametrize(
     ("content", "expected"),
     [
-        ("[{\"name\": \"a.jpg\",", "not valid JSON"),
+        ('[{"name": "a.jpg",', "not valid JSON"),
         ({"name": "a.jpg"}, "expected a list of frames"),
         ([{"labels": []}], r"frame 0: expected an object with a 'name'"),
         ([{"name": "a.jpg", "labels": {"category": "car"}}], r"frame 0 \(a.jpg\): 'labels' is dict"),
-        ([{"name": "a.jpg", "labels": []}, {"name": "b.jpg", "labels": [{"box2d": _box(1, 1, 2, 2)}]}],
-         r"frame 1 \(b.jpg\), label 0: expected an object with a 'category'"),
-        ([{"name": "a.jpg", "labels": [{"category": "car", "box2d": {"x1": 1, "y1": 1, "x2": "3", "y2": 4}}]}],
-         r"frame 0 \(a.jpg\), label 0: box2d.x2 is \"3\""),
+        (
+            [{"name": "a.jpg", "labels": []}, {"name": "b.jpg", "labels": [{"box2d": _box(1, 1, 2, 2)}]}],
+            r"frame 1 \(b.jpg\), label 0: expected an object with a 'category'",
+        ),
+        (
+            [{"name": "a.jpg", "labels": [{"category": "car", "box2d": {"x1": 1, "y1": 1, "x2": "3", "y2": 4}}]}],
+            r"frame 0 \(a.jpg\), label 0: box2d.x2 is \"3\"",
+        ),
         ([{"name": "a.jpg", "labels": [{"category": "car", "poly2d": []}]}], r"label 0: a 'car' label without a box2d"),
     ],
 )
@@ -196,8 +225,9 @@ def test_fast_dev_run_every_detector_config_and_export_loads_into_the_oia_backbo
     config, tiny_root, mlflow_store, in_tmp_cwd
 ):
     out = in_tmp_cwd / "detector.pt"
-    cli, written = fit(["--config", str(config), "--data.root", str(tiny_root), *TINY_RUN,
-                        "--trainer.fast_dev_run", "1"], str(out))
+    cli, written = fit(
+        ["--config", str(config), "--data.root", str(tiny_root), *TINY_RUN, "--trainer.fast_dev_run", "1"], str(out)
+    )
     assert cli.trainer.state.finished and written == [out]
 
     export = torch.load(out, map_location="cpu", weights_only=True)
@@ -218,9 +248,21 @@ def test_fast_dev_run_every_detector_config_and_export_loads_into_the_oia_backbo
 def test_fit_tracks_map_resumes_and_exports(tiny_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "det.yaml"
     config.write_text(f"base: {CONFIGS / 'detector' / 'demo.yaml'}\nexperiment: detector-test\n")
-    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_RUN,
-            "--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "2", "--trainer.check_val_every_n_epoch", "1",
-            "--trainer.log_every_n_steps", "1"]
+    base = [
+        "--config",
+        str(config),
+        "--data.root",
+        str(tiny_root),
+        *TINY_RUN,
+        "--trainer.limit_train_batches",
+        "2",
+        "--trainer.limit_val_batches",
+        "2",
+        "--trainer.check_val_every_n_epoch",
+        "1",
+        "--trainer.log_every_n_steps",
+        "1",
+    ]
     cli, written = fit([*base, "--trainer.max_epochs", "1"])
     run_id = cli.trainer.logger.run_id
     ckpt_dir = tracking.checkpoint_dir(run_id)
@@ -278,8 +320,11 @@ def test_anchor_sizes_replace_the_architectures_in_order():
 def _pool_inputs(dtype):
     """Strides 16 and 32 of a 448x768 frame (and a level not pooled from), boxes of every kind."""
     g = torch.Generator().manual_seed(0)
-    features = {"0": torch.randn(3, 16, 28, 48, generator=g), "1": torch.randn(3, 16, 14, 24, generator=g),
-                "pool": torch.randn(3, 16, 7, 12, generator=g)}  # "pool" is not pooled from (as torchvision)
+    features = {
+        "0": torch.randn(3, 16, 28, 48, generator=g),
+        "1": torch.randn(3, 16, 14, 24, generator=g),
+        "pool": torch.randn(3, 16, 7, 12, generator=g),
+    }  # "pool" is not pooled from (as torchvision)
     boxes = []
     for n in (9, 0, 5):  # an image without boxes
         xy = torch.rand(n, 2, generator=g) * torch.tensor([768.0, 448.0]) - 20

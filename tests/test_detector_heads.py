@@ -28,15 +28,32 @@ TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
 REAL_LANE_FRAME = {
     "name": "0000f77c-6257be58.jpg",
     "labels": [
-        {"id": "0", "category": "road curb",
-         "attributes": {"laneDirection": "parallel", "laneStyle": "solid", "laneTypes": "road curb"},
-         "poly2d": [{"vertices": [[503.674413, 373.137193], [357.797732, 374.672737]], "types": "LL", "closed": False}]},
-        {"id": "1", "category": "single white",
-         "attributes": {"laneDirection": "parallel", "laneStyle": "dashed", "laneTypes": "single white"},
-         "poly2d": [{"vertices": [[700.0, 400.0], [1200.0, 700.0]], "types": "LL", "closed": False}]},
-        {"id": "2", "category": "crosswalk",
-         "attributes": {"laneDirection": "vertical", "laneStyle": "solid", "laneTypes": "crosswalk"},
-         "poly2d": [{"vertices": [[100.0, 500.0], [300.0, 505.0], [600.0, 500.0], [900.0, 510.0]], "types": "LCCL", "closed": False}]},
+        {
+            "id": "0",
+            "category": "road curb",
+            "attributes": {"laneDirection": "parallel", "laneStyle": "solid", "laneTypes": "road curb"},
+            "poly2d": [
+                {"vertices": [[503.674413, 373.137193], [357.797732, 374.672737]], "types": "LL", "closed": False}
+            ],
+        },
+        {
+            "id": "1",
+            "category": "single white",
+            "attributes": {"laneDirection": "parallel", "laneStyle": "dashed", "laneTypes": "single white"},
+            "poly2d": [{"vertices": [[700.0, 400.0], [1200.0, 700.0]], "types": "LL", "closed": False}],
+        },
+        {
+            "id": "2",
+            "category": "crosswalk",
+            "attributes": {"laneDirection": "vertical", "laneStyle": "solid", "laneTypes": "crosswalk"},
+            "poly2d": [
+                {
+                    "vertices": [[100.0, 500.0], [300.0, 505.0], [600.0, 500.0], [900.0, 510.0]],
+                    "types": "LCCL",
+                    "closed": False,
+                }
+            ],
+        },
     ],
 }
 
@@ -50,16 +67,26 @@ def test_a_real_bdd100k_lane_frame_reads_into_its_classes(tmp_path):
     assert (curb.category, curb.style, curb.direction) == ("road curb", "solid", "parallel")
     assert len(crossing.vertices) == 4  # control points kept
     # Side: where the marking meets the bottom of the 1280-wide frame.
-    assert [LANE_CLASSES[m.lane_class(1280)] for m in (curb, dashed, crossing)] == ["solid_left", "dashed_right", "crossing"]
+    assert [LANE_CLASSES[m.lane_class(1280)] for m in (curb, dashed, crossing)] == [
+        "solid_left",
+        "dashed_right",
+        "crossing",
+    ]
 
 
-@pytest.mark.parametrize(("change", "message"), [
-    (lambda lab: lab.update(category="lane"), r"label 1: category 'lane' is not a BDD100K lane category"),
-    (lambda lab: lab["attributes"].update(laneStyle="dotted"), r"label 1: attributes.laneStyle is 'dotted'"),
-    (lambda lab: lab["attributes"].pop("laneDirection"), r"label 1: attributes.laneDirection is None"),
-    (lambda lab: lab.update(poly2d=[{"vertices": [[1.0, 2.0]]}]), r"label 1: poly2d\[0\] needs 'vertices' with at least two"),
-    (lambda lab: lab.update(poly2d=[{"vertices": [[1.0, float("nan")], [2, 3]]}]), r"label 1: poly2d\[0\] needs"),
-])
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda lab: lab.update(category="lane"), r"label 1: category 'lane' is not a BDD100K lane category"),
+        (lambda lab: lab["attributes"].update(laneStyle="dotted"), r"label 1: attributes.laneStyle is 'dotted'"),
+        (lambda lab: lab["attributes"].pop("laneDirection"), r"label 1: attributes.laneDirection is None"),
+        (
+            lambda lab: lab.update(poly2d=[{"vertices": [[1.0, 2.0]]}]),
+            r"label 1: poly2d\[0\] needs 'vertices' with at least two",
+        ),
+        (lambda lab: lab.update(poly2d=[{"vertices": [[1.0, float("nan")], [2, 3]]}]), r"label 1: poly2d\[0\] needs"),
+    ],
+)
 def test_a_malformed_lane_label_is_named(tmp_path, change, message):
     frame = json.loads(json.dumps(REAL_LANE_FRAME))
     change(frame["labels"][1])
@@ -75,11 +102,13 @@ def test_lane_targets_draw_each_marking_into_its_class_and_a_flip_swaps_sides():
     assert maps.shape == (64, 112, len(LANE_CLASSES)) and maps.dtype == np.uint8
     assert maps[..., 0].sum() > 40 and maps[..., 1:].sum() == 0
     assert maps[20, 40, 0] == 1 and maps[63, 112 - 5, 0] == 0
-    out = DetectionTransform(hflip=1.0)(np.zeros((64, 112, 3), np.uint8), np.zeros((0, 4), np.float32),
-                                        np.zeros(0, np.int64), lanes=maps)
+    out = DetectionTransform(hflip=1.0)(
+        np.zeros((64, 112, 3), np.uint8), np.zeros((0, 4), np.float32), np.zeros(0, np.int64), lanes=maps
+    )
     assert out.lanes[..., 0].sum() == 0 and out.lanes[20, 111 - 40, LANE_CLASSES.index("solid_right")] == 1
-    kept = DetectionTransform(hflip=0.0, image_size=(32, 56))(np.zeros((64, 112, 3), np.uint8), np.zeros((0, 4), np.float32),
-                                                              np.zeros(0, np.int64), lanes=maps)
+    kept = DetectionTransform(hflip=0.0, image_size=(32, 56))(
+        np.zeros((64, 112, 3), np.uint8), np.zeros((0, 4), np.float32), np.zeros(0, np.int64), lanes=maps
+    )
     assert kept.lanes.shape == (32, 56, len(LANE_CLASSES)) and kept.lanes[..., 0].sum() > 0
 
 
@@ -100,10 +129,17 @@ def test_lane_cells_mark_a_cell_with_any_marking_pixel_and_leave_out_the_padding
 
 def _det_frame(name: str, colour) -> dict:
     attributes = {} if colour is None else {"trafficLightColor": colour}
-    return {"name": name, "labels": [
-        {"category": "traffic light", "attributes": attributes, "box2d": {"x1": 1, "y1": 1, "x2": 5, "y2": 9}},
-        {"category": "car", "attributes": {"trafficLightColor": "G"}, "box2d": {"x1": 6, "y1": 2, "x2": 20, "y2": 12}},
-    ]}
+    return {
+        "name": name,
+        "labels": [
+            {"category": "traffic light", "attributes": attributes, "box2d": {"x1": 1, "y1": 1, "x2": 5, "y2": 9}},
+            {
+                "category": "car",
+                "attributes": {"trafficLightColor": "G"},
+                "box2d": {"x1": 6, "y1": 2, "x2": 20, "y2": 12},
+            },
+        ],
+    }
 
 
 def test_light_colours_read_in_both_spellings(tmp_path):
@@ -129,8 +165,12 @@ def _lane_file(root: Path, split: str, skip: int = 0) -> None:
     frames = json.loads((root / f"labels/det_20/det_{split}.json").read_text())
     path = lane_labels_path(root, split)
     path.parent.mkdir(parents=True, exist_ok=True)
-    line = {"id": "0", "category": "single white", "attributes": {"laneDirection": "parallel", "laneStyle": "solid"},
-            "poly2d": [{"vertices": [[50, 30], [5, 63]], "types": "LL", "closed": False}]}
+    line = {
+        "id": "0",
+        "category": "single white",
+        "attributes": {"laneDirection": "parallel", "laneStyle": "solid"},
+        "poly2d": [{"vertices": [[50, 30], [5, 63]], "types": "LL", "closed": False}],
+    }
     path.write_text(json.dumps([{"name": f["name"], "labels": [line]} for f in frames[skip:]]))
 
 
@@ -162,14 +202,45 @@ def test_frames_without_lane_labels_get_no_lane_maps(lane_root):
 def test_fit_with_both_heads_logs_their_metrics_and_the_export_records_them(lane_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "det.yaml"
     config.write_text(f"base: {CONFIGS / 'detector' / 'demo.yaml'}\nexperiment: detector-heads-test\n")
-    cli, written = fit([
-        "--config", str(config), "--data.root", str(lane_root), "--model.architecture", TINY, "--model.weights", "null",
-        "--model.weights_backbone", "null", "--data.batch_size", "4", "--data.num_workers", "0", "--trainer.accelerator", "cpu",
-        "--model.colour_weight", "1.0", "--model.lane_weight", "1.0", "--trainer.max_epochs", "1",
-        "--trainer.limit_train_batches", "3", "--trainer.check_val_every_n_epoch", "1",
-    ])
+    cli, written = fit(
+        [
+            "--config",
+            str(config),
+            "--data.root",
+            str(lane_root),
+            "--model.architecture",
+            TINY,
+            "--model.weights",
+            "null",
+            "--model.weights_backbone",
+            "null",
+            "--data.batch_size",
+            "4",
+            "--data.num_workers",
+            "0",
+            "--trainer.accelerator",
+            "cpu",
+            "--model.colour_weight",
+            "1.0",
+            "--model.lane_weight",
+            "1.0",
+            "--trainer.max_epochs",
+            "1",
+            "--trainer.limit_train_batches",
+            "3",
+            "--trainer.check_val_every_n_epoch",
+            "1",
+        ]
+    )
     metrics = tracking.client().get_run(cli.trainer.logger.run_id).data.metrics
-    assert {"val/map_50", "val/colour_acc", "val/lane_iou_solid_left", "val/lane_miou", "train/colour_loss", "train/lane_loss"} <= set(metrics)
+    assert {
+        "val/map_50",
+        "val/colour_acc",
+        "val/lane_iou_solid_left",
+        "val/lane_miou",
+        "train/colour_loss",
+        "train/lane_loss",
+    } <= set(metrics)
     assert 0.0 <= metrics["val/colour_acc"] <= 1.0 and 0.0 <= metrics["val/lane_miou"] <= 1.0
     export = torch.load(written[0], weights_only=True)
     assert sorted(export["heads"]) == ["colour", "lanes"]

@@ -8,8 +8,14 @@ import torch
 from oia_lightning.explain import Thresholds, class_name, explanation_text, prediction_record
 from oia_lightning.labels import ACTION_KEYS, ACTIONS, EXPLANATION_KEYS, EXPLANATIONS, GROUP_HEADINGS, Group
 
-_ACTION_OF = {Group.FORWARD: "forward", Group.STOP: "stop", Group.LEFT: "left", Group.RIGHT: "right",
-              Group.NOT_LEFT: "left", Group.NOT_RIGHT: "right"}
+_ACTION_OF = {
+    Group.FORWARD: "forward",
+    Group.STOP: "stop",
+    Group.LEFT: "left",
+    Group.RIGHT: "right",
+    Group.NOT_LEFT: "left",
+    Group.NOT_RIGHT: "right",
+}
 _SENTENCE_OF = {a.key: a.sentence for a in ACTIONS}
 
 
@@ -22,8 +28,10 @@ def test_every_explanation_reads_under_its_action(explanation):
         assert text == f"Stop or slow down. {GROUP_HEADINGS[explanation.group]}: {explanation.sentence}."
         # with X predicted it contradicts the action: still said, marked as such
         text = explanation_text([action], [explanation.key])
-        assert text == (f"{_SENTENCE_OF[action]}. Also predicted: {explanation.sentence} "
-                        f"({GROUP_HEADINGS[explanation.group].lower()}).")
+        assert text == (
+            f"{_SENTENCE_OF[action]}. Also predicted: {explanation.sentence} "
+            f"({GROUP_HEADINGS[explanation.group].lower()})."
+        )
     else:
         assert explanation_text([action], [explanation.key]) == f"{_SENTENCE_OF[action]}: {explanation.sentence}."
         # without its action the explanation is not dropped
@@ -34,8 +42,10 @@ def test_every_explanation_reads_under_its_action(explanation):
 
 def test_the_issue_example():
     text = explanation_text(["stop"], ["s_traffic_light", "s_obstacle_person", "no_l_solid_line"])
-    assert text == ("Stop or slow down: a pedestrian is in the way; the traffic light is red. "
-                    "Turn left is not possible: solid line on the left.")
+    assert text == (
+        "Stop or slow down: a pedestrian is in the way; the traffic light is red. "
+        "Turn left is not possible: solid line on the left."
+    )
 
 
 def test_every_explanation_is_said_once():
@@ -109,8 +119,9 @@ def test_record_with_labels_unknown_classes_and_no_selection():
     true_a = torch.tensor([1.0, 0.0, 0.0, 1.0])
     true_e = torch.zeros(21)
     true_e[EXPLANATION_KEYS.index("no_l_lane")] = 1
-    rec = prediction_record(_row(true_actions=true_a, true_explanations=true_e, selection_scores=None),
-                            classes=None, selects_objects=False)
+    rec = prediction_record(
+        _row(true_actions=true_a, true_explanations=true_e, selection_scores=None), classes=None, selects_objects=False
+    )
     assert rec["true_actions"] == ["forward", "right"] and rec["true_explanations"] == ["no_l_lane"]
     assert [o["class"] for o in rec["objects"]] == ["3", "9", "1"]
     assert not any(o["selected"] for o in rec["objects"]) and all(o["selection_score"] is None for o in rec["objects"])

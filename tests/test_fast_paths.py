@@ -101,7 +101,9 @@ def test_channels_last_model_gives_the_same_outputs():
     def model(channels_last):
         torch.manual_seed(0)
         det = FasterRCNNBackbone(TINY, weights=None, max_objects=8)
-        return OIAModule(det, OIAHead(dropout=0.0), GlobalModule(), TopKSelector(k=3), channels_last=channels_last).eval()
+        return OIAModule(
+            det, OIAHead(dropout=0.0), GlobalModule(), TopKSelector(k=3), channels_last=channels_last
+        ).eval()
 
     fast, plain = model(True), model(False)
     assert fast.global_module.layers[0].weight.is_contiguous(memory_format=torch.channels_last)
@@ -114,11 +116,15 @@ def test_channels_last_model_gives_the_same_outputs():
     feats = BackboneOutput(
         torch.randn(2, 256, 4, 6, generator=g),
         [torch.randn(n, 256, 7, 7, generator=g) for n in (5, 3)],
-        [torch.rand(n, 4) for n in (5, 3)], [torch.rand(n) for n in (5, 3)], [torch.ones(n, dtype=torch.long) for n in (5, 3)],
+        [torch.rand(n, 4) for n in (5, 3)],
+        [torch.rand(n) for n in (5, 3)],
+        [torch.ones(n, dtype=torch.long) for n in (5, 3)],
     )
     with torch.no_grad():
         a, b = fast({"features": feats}), plain({"features": feats})
-    assert (b.action_logits - b.action_logits.mean(0)).abs().max() > 5e-3  # the logits follow the image, well beyond the tolerance
+    assert (
+        b.action_logits - b.action_logits.mean(0)
+    ).abs().max() > 5e-3  # the logits follow the image, well beyond the tolerance
     _relative_close(a.action_logits, b.action_logits, 1e-4)
     _relative_close(a.explanation_logits, b.explanation_logits, 1e-4)
     _relative_close(a.selection.features, b.selection.features, 1e-4)

@@ -9,7 +9,13 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from oia_lightning.calibration import Calibration, expected_calibration_error, fit_temperature, group_errors, reliability
+from oia_lightning.calibration import (
+    Calibration,
+    expected_calibration_error,
+    fit_temperature,
+    group_errors,
+    reliability,
+)
 from oia_lightning.data.causes import Cause
 from oia_lightning.grounding import explanation_scores, frame_scores
 from oia_lightning.labels import EXPLANATION_KEYS
@@ -48,7 +54,9 @@ def test_the_evidence_of_a_slot_is_what_removing_it_does_to_each_logit() -> None
     _, logits = head(sel)
     module = SimpleNamespace(selector=object(), head=head, has_object_slots=True)
     evidence = OIAModule.object_evidence(module, OIAOutput(logits[:, :4], logits, None, sel))
-    expected = (features.mean(dim=(2, 3, 4))[..., None] * head.weights + head.bias) * mask[..., None]  # each slot's own term
+    expected = (features.mean(dim=(2, 3, 4))[..., None] * head.weights + head.bias) * mask[
+        ..., None
+    ]  # each slot's own term
     assert evidence.shape == (2, k, 21)
     torch.testing.assert_close(evidence, expected)
     assert (evidence[1, 2] == 0).all()
@@ -83,10 +91,17 @@ def _row(decided: list[int], true: list[int]) -> dict:
     evidence = torch.zeros(2, 21)
     evidence[:, RED] = torch.tensor([0.1, 3.0])  # kept object 1 (the light) argues for the red light
     return {
-        "file_name": "a.jpg", "explanations": torch.sigmoid(e), "explanation_logits": e, "explanation_decisions": decisions,
-        "true_explanations": truth, "boxes": torch.tensor([[5.0, 5, 10, 10], [20, 2, 24, 12], [0, 0, 1, 1]]),
-        "scores": torch.tensor([0.9, 0.8, 0.3]), "evidence_objects": torch.tensor([0, 1]), "evidence": evidence,
-        "orig_size": torch.tensor([40, 60]), "input_size": torch.tensor([20, 30]),  # the model saw half size
+        "file_name": "a.jpg",
+        "explanations": torch.sigmoid(e),
+        "explanation_logits": e,
+        "explanation_decisions": decisions,
+        "true_explanations": truth,
+        "boxes": torch.tensor([[5.0, 5, 10, 10], [20, 2, 24, 12], [0, 0, 1, 1]]),
+        "scores": torch.tensor([0.9, 0.8, 0.3]),
+        "evidence_objects": torch.tensor([0, 1]),
+        "evidence": evidence,
+        "orig_size": torch.tensor([40, 60]),
+        "input_size": torch.tensor([20, 30]),  # the model saw half size
     }
 
 
@@ -125,8 +140,17 @@ def test_the_val_temperature_undoes_an_overconfident_scale() -> None:
 def test_group_errors_name_every_group_and_leave_out_a_softmax_head_s_actions() -> None:
     e = (torch.rand(8, 21), torch.ones(8, 21))
     with_actions = group_errors((torch.rand(8, 4), torch.zeros(8, 4)), e)
-    assert set(with_actions) == {"ece_actions", "ece_explanations", "ece_all", "ece_F", "ece_S", "ece_L", "ece_R",
-                                 "ece_not_L", "ece_not_R"}
+    assert set(with_actions) == {
+        "ece_actions",
+        "ece_explanations",
+        "ece_all",
+        "ece_F",
+        "ece_S",
+        "ece_L",
+        "ece_R",
+        "ece_not_L",
+        "ece_not_R",
+    }
     assert "ece_actions" not in group_errors(None, e)
 
 
@@ -143,16 +167,29 @@ def _test_ece(batches: list[dict], world_size: int = 1) -> dict[str, float]:
     callback.on_test_start(trainer, module)
     for i, batch in enumerate(batches):
         out = SimpleNamespace(action_logits=batch["a"], explanation_logits=batch["e"])
-        callback.on_test_batch_end(trainer, module, out, {"actions": batch["ta"], "explanations": batch["te"],
-                                                           **({"padding": batch["padding"]} if "padding" in batch else {})}, i)
+        callback.on_test_batch_end(
+            trainer,
+            module,
+            out,
+            {
+                "actions": batch["ta"],
+                "explanations": batch["te"],
+                **({"padding": batch["padding"]} if "padding" in batch else {}),
+            },
+            i,
+        )
     callback.on_test_epoch_end(trainer, module)
     return module.values
 
 
 def test_the_test_ece_counts_every_frame_once_and_ddp_padding_never() -> None:
     g = torch.Generator().manual_seed(0)
-    frames = {"a": torch.randn(6, 4, generator=g), "e": torch.randn(6, 21, generator=g) * 3,
-              "ta": (torch.rand(6, 4, generator=g) > 0.5).float(), "te": (torch.rand(6, 21, generator=g) > 0.5).float()}
+    frames = {
+        "a": torch.randn(6, 4, generator=g),
+        "e": torch.randn(6, 21, generator=g) * 3,
+        "ta": (torch.rand(6, 4, generator=g) > 0.5).float(),
+        "te": (torch.rand(6, 21, generator=g) > 0.5).float(),
+    }
     whole = _test_ece([frames])
     halves = _test_ece([{k: v[:4] for k, v in frames.items()}, {k: v[4:] for k, v in frames.items()}])
     # A padded copy of two frames with their labels flipped: only the padding flag keeps them out.
@@ -171,8 +208,12 @@ def test_label_queries_attention_is_the_decoder_s_own_pass_and_skips_empty_slots
     head.build(in_channels=6, num_objects=3, scene_channels=5, scene_size=49)
     head.eval()
     mask = torch.tensor([[True, True, True], [True, False, False]])
-    sel = Selection(torch.rand(2, 3, 6, 7, 7) * mask[..., None, None, None], mask, torch.tensor([[0, 1, 2], [0, -1, -1]]),
-                    scene=torch.rand(2, 5, 7, 7))
+    sel = Selection(
+        torch.rand(2, 3, 6, 7, 7) * mask[..., None, None, None],
+        mask,
+        torch.tensor([[0, 1, 2], [0, -1, -1]]),
+        scene=torch.rand(2, 5, 7, 7),
+    )
     weights, (actions, explanations) = head.attention(sel)
     want_a, want_e = head(sel)
     torch.testing.assert_close(actions, want_a)
@@ -184,8 +225,15 @@ def test_label_queries_attention_is_the_decoder_s_own_pass_and_skips_empty_slots
     per_object = OIAModule.object_attention(module, OIAOutput(want_a, want_e, None, sel))
     assert per_object.shape == (2, 3, 21)
     torch.testing.assert_close(per_object[0], weights[0, 4:, :3].T)
-    assert OIAModule.object_attention(SimpleNamespace(selector=object(), head=SumHead(torch.zeros(3, 21), torch.zeros(3, 21)),
-                                                      has_object_slots=True), OIAOutput(want_a, want_e, None, sel)) is None
+    assert (
+        OIAModule.object_attention(
+            SimpleNamespace(
+                selector=object(), head=SumHead(torch.zeros(3, 21), torch.zeros(3, 21)), has_object_slots=True
+            ),
+            OIAOutput(want_a, want_e, None, sel),
+        )
+        is None
+    )
 
 
 def test_a_record_ranks_the_objects_by_evidence_and_by_attention_for_each_predicted_explanation() -> None:
@@ -196,10 +244,17 @@ def test_a_record_ranks_the_objects_by_evidence_and_by_attention_for_each_predic
     evidence, attention = torch.zeros(2, 21), torch.zeros(2, 21)
     evidence[:, RED] = torch.tensor([0.2, 1.5])  # object 2 matters more when removed
     attention[:, RED] = torch.tensor([0.6, 0.1])  # but object 0 is looked at more
-    row = {"file_name": "a.jpg", "actions": torch.full((4,), 0.2), "explanations": e,
-           "boxes": torch.tensor([[0.0, 0, 5, 5], [1, 1, 2, 2], [3, 3, 9, 9]]), "scores": torch.tensor([0.9, 0.5, 0.4]),
-           "classes": torch.tensor([1, 2, 3]), "evidence_objects": torch.tensor([0, 2]), "evidence": evidence,
-           "attention": attention}
+    row = {
+        "file_name": "a.jpg",
+        "actions": torch.full((4,), 0.2),
+        "explanations": e,
+        "boxes": torch.tensor([[0.0, 0, 5, 5], [1, 1, 2, 2], [3, 3, 9, 9]]),
+        "scores": torch.tensor([0.9, 0.5, 0.4]),
+        "classes": torch.tensor([1, 2, 3]),
+        "evidence_objects": torch.tensor([0, 2]),
+        "evidence": evidence,
+        "attention": attention,
+    }
     record = prediction_record(row)
     assert record["predicted_explanations"] == ["s_traffic_light"]
     assert record["evidence"] == {"s_traffic_light": [{"object": 2, "weight": 1.5}, {"object": 0, "weight": 0.2}]}
@@ -218,8 +273,17 @@ def test_the_evidence_of_a_scene_cell_is_what_zeroing_it_does_after_the_scene() 
 
     module = SimpleNamespace(global_module=object(), decide=decide, scene=lambda feats: scene)
     base = decide(None, scene)
-    out = OIAOutput(base.action_logits, base.explanation_logits, None, Selection(torch.zeros(2, 1, 1, 7, 7), torch.ones(2, 1, dtype=torch.bool),
-                                                                                 torch.zeros(2, 1, dtype=torch.long), scene=scene))
+    out = OIAOutput(
+        base.action_logits,
+        base.explanation_logits,
+        None,
+        Selection(
+            torch.zeros(2, 1, 1, 7, 7),
+            torch.ones(2, 1, dtype=torch.bool),
+            torch.zeros(2, 1, dtype=torch.long),
+            scene=scene,
+        ),
+    )
     cells = OIAModule.cell_evidence(module, out)
     torch.testing.assert_close(cells, torch.einsum("bcn,cnk->bnk", scene.flatten(2), weights))
     module.global_module = None
@@ -241,9 +305,13 @@ def test_a_frame_scores_the_top_cell_against_a_lane_cause() -> None:
     cells = torch.zeros(49, 21)
     cells[7 * 6 + 0, LEFT_SOLID] = 2.0  # bottom-left cell, where the left line is
     row["cell_evidence"] = cells
-    line = Cause(lane_ids=("3",), lanes=(((25.0, 20.0), (0.0, 39.0)),))  # in the 40x60 frame, from mid-left to bottom-left
+    line = Cause(
+        lane_ids=("3",), lanes=(((25.0, 20.0), (0.0, 39.0)),)
+    )  # in the 40x60 frame, from mid-left to bottom-left
     scored = dict(frame_scores(row, {"no_l_solid_line": line}))
-    assert scored["no_l_solid_line"]["cell_hit1"] == 1.0 and "hit1" not in scored["no_l_solid_line"]  # no box: no object score
+    assert (
+        scored["no_l_solid_line"]["cell_hit1"] == 1.0 and "hit1" not in scored["no_l_solid_line"]
+    )  # no box: no object score
     assert 0 < scored["no_l_solid_line"]["cell_hit1_random"] < 0.3
     cells[7 * 0 + 6, LEFT_SOLID] = 3.0  # the top-right cell wins: a miss
     assert dict(frame_scores(row, {"no_l_solid_line": line}))["no_l_solid_line"]["cell_hit1"] == 0.0

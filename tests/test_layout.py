@@ -15,7 +15,10 @@ COMMANDS = {"cli", "cache", "ablations", "report", "demo", "data.commands", "det
 
 def _imports() -> dict[str, set[str]]:
     """{module: package modules it imports anywhere in it (also inside functions)}."""
-    files = {".".join(f.relative_to(PACKAGE).with_suffix("").parts).removesuffix(".__init__"): f for f in PACKAGE.rglob("*.py")}
+    files = {
+        ".".join(f.relative_to(PACKAGE).with_suffix("").parts).removesuffix(".__init__"): f
+        for f in PACKAGE.rglob("*.py")
+    }
     graph: dict[str, set[str]] = {m: set() for m in files}
     for module, file in files.items():
         for node in ast.walk(ast.parse(file.read_text())):
@@ -23,7 +26,11 @@ def _imports() -> dict[str, set[str]]:
                 base = node.module.removeprefix("oia_lightning").lstrip(".")
                 names = [base] + [f"{base}.{a.name}".lstrip(".") for a in node.names]
             elif isinstance(node, ast.Import):
-                names = [a.name.removeprefix("oia_lightning").lstrip(".") for a in node.names if a.name.startswith("oia_lightning")]
+                names = [
+                    a.name.removeprefix("oia_lightning").lstrip(".")
+                    for a in node.names
+                    if a.name.startswith("oia_lightning")
+                ]
             else:
                 continue
             graph[module] |= {n for n in names if n in files and n not in (module, "__init__", "")}
@@ -96,6 +103,6 @@ def test_no_module_imports_another_modules_private_name():
 def test_the_private_import_check_finds_one_inside_a_function():
     source = "from oia_lightning.cli import main\n\ndef f():\n    from oia_lightning.models import backbones, _x as y\n"
     assert _private_imports(source) == ["4: oia_lightning.models._x"]
-    assert _private_imports("from .weights import _is_path\nfrom torch import _C\nfrom oia_lightning import __version__\n") == [
-        "1: .weights._is_path"
-    ]
+    assert _private_imports(
+        "from .weights import _is_path\nfrom torch import _C\nfrom oia_lightning import __version__\n"
+    ) == ["1: .weights._is_path"]

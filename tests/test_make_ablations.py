@@ -15,8 +15,10 @@ from conftest import synthetic_root
 from oia_lightning import paper
 
 REPO = Path(__file__).resolve().parents[1]
-ONE_BATCH = ("--trainer.limit_train_batches 1 --trainer.limit_val_batches 1 --trainer.limit_test_batches 1 "
-             "--data.batch_size 4 --data.num_workers 0")
+ONE_BATCH = (
+    "--trainer.limit_train_batches 1 --trainer.limit_val_batches 1 --trainer.limit_test_batches 1 "
+    "--data.batch_size 4 --data.num_workers 0"
+)
 
 
 def _make(cwd: Path, store: str, *args: str) -> subprocess.CompletedProcess:
@@ -24,8 +26,19 @@ def _make(cwd: Path, store: str, *args: str) -> subprocess.CompletedProcess:
     writes its cache, logs, lock and report), into the tracking store ``store``."""
     env = {**os.environ, "MLFLOW_TRACKING_URI": store}
     env.pop("MAKEFLAGS", None)
-    cmd = ["make", "--no-print-directory", "-f", str(REPO / "Makefile"), f"VENV={REPO / '.venv'}", "ablations",
-           "SEEDS=0", "EPOCHS=1", "JOBS=2", f"EXTRA={ONE_BATCH}", *args]
+    cmd = [
+        "make",
+        "--no-print-directory",
+        "-f",
+        str(REPO / "Makefile"),
+        f"VENV={REPO / '.venv'}",
+        "ablations",
+        "SEEDS=0",
+        "EPOCHS=1",
+        "JOBS=2",
+        f"EXTRA={ONE_BATCH}",
+        *args,
+    ]
     return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=1800)
 
 

@@ -7,7 +7,13 @@ import pytest
 import torch
 from sklearn.metrics import f1_score
 
-from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, all_positive_baseline, majority_baseline, predicted_labels
+from oia_lightning.metrics import (
+    MultilabelF1Scores,
+    SplitMeans,
+    all_positive_baseline,
+    majority_baseline,
+    predicted_labels,
+)
 
 
 def _sklearn(pred: np.ndarray, true: np.ndarray) -> dict:
@@ -86,7 +92,10 @@ def test_constant_baselines_match_sklearn():
     test = torch.from_numpy(rng.random((40, 5)) < [0.9, 0.6, 0.4, 0.1, 0.5]).float()
     test[:, 3] = 0  # a label never present: its F1 is 0
     majority = (train.mean(0) > 0.5).numpy().astype(int)
-    for result, predicted in ((majority_baseline(train, test), majority), (all_positive_baseline(test), np.ones(5, int))):
+    for result, predicted in (
+        (majority_baseline(train, test), majority),
+        (all_positive_baseline(test), np.ones(5, int)),
+    ):
         preds = np.tile(predicted, (len(test), 1))
         expected = f1_score(test.numpy(), preds, average=None, zero_division=0)
         assert np.allclose(result["per_class"].numpy(), expected, atol=1e-6)
@@ -187,8 +196,14 @@ def test_split_means_weigh_every_sample_once_and_sum_across_ranks():
     assert one.compute()["loss"].item() == 7.0
     # DDP's gather, faked as above: rank 0 holds 2 samples (sum 4), rank 1 one (sum 5) and a term with none.
     other: dict[int, torch.Tensor] = {}
-    ranks = [SplitMeans(("loss", "empty"), dist_sync_fn=lambda s, group=None: [s, other[id(s)]], distributed_available_fn=lambda: True),
-             SplitMeans(("loss", "empty"))]
+    ranks = [
+        SplitMeans(
+            ("loss", "empty"),
+            dist_sync_fn=lambda s, group=None: [s, other[id(s)]],
+            distributed_available_fn=lambda: True,
+        ),
+        SplitMeans(("loss", "empty")),
+    ]
     ranks[0].update({"loss": _term(4.0, 2), "empty": _term(0.0, 0)})
     ranks[1].update({"loss": _term(5.0, 1), "empty": _term(0.0, 0)})
     other.update({id(ranks[0].metric_state[k]): ranks[1].metric_state[k] for k in ranks[0].metric_state})

@@ -311,7 +311,9 @@ def test_resnet_baseline_shapes():
 def _eval_batches(split: dict, world: int, batch_size: int) -> list[dict]:
     """``split``'s evaluation batches on every rank (in turn), dealt and padded as under DDP."""
     n = len(split["file_name"])
-    shares = [list(range(n))] if world == 1 else [list(EvalShardSampler(range(n), world, rank)) for rank in range(world)]
+    shares = (
+        [list(range(n))] if world == 1 else [list(EvalShardSampler(range(n), world, rank)) for rank in range(world)]
+    )
     batches = []
     for positions in shares:
         for start in range(0, len(positions), batch_size):
@@ -329,11 +331,16 @@ def _eval_batches(split: dict, world: int, batch_size: int) -> list[dict]:
 def test_evaluation_loss_is_the_split_objective_whatever_the_batches(action_loss, world, batch_size):
     # 7 images: short last batches, a padded batch and (4 ranks of batch 1) batches of padding alone.
     torch.manual_seed(0)
-    model = OIAModule(ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None),
-                      action_loss=action_loss).eval()
-    split = {"image": torch.randint(0, 255, (7, 3, 32, 32), dtype=torch.uint8), "file_name": [f"{i}.jpg" for i in range(7)],
-             "actions": (torch.rand(7, 4) > 0.5).float(), "explanations": (torch.rand(7, 21) > 0.7).float(),
-             "single_action": torch.tensor([0, 1, -1, 2, 3, -1, 1])}
+    model = OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), action_loss=action_loss
+    ).eval()
+    split = {
+        "image": torch.randint(0, 255, (7, 3, 32, 32), dtype=torch.uint8),
+        "file_name": [f"{i}.jpg" for i in range(7)],
+        "actions": (torch.rand(7, 4) > 0.5).float(),
+        "explanations": (torch.rand(7, 21) > 0.7).float(),
+        "single_action": torch.tensor([0, 1, -1, 2, 3, -1, 1]),
+    }
     with torch.no_grad():
         whole = model.losses(model(split), split)["loss"]
         for i, batch in enumerate(_eval_batches(split, world, batch_size)):
@@ -381,7 +388,9 @@ def test_proposals_bound_what_the_box_head_scores():
     det.detector.roi_heads.box_head.register_forward_hook(lambda m, args, out: scored.append(out.shape[0]))
     det(torch.randint(0, 255, (2, 3, 64, 112), dtype=torch.uint8))
     assert scored == [14]  # 7 proposals for each of the 2 images
-    assert det.detector.rpn.training is False and det.detector.rpn._post_nms_top_n["training"] == 2000  # training untouched
+    assert (
+        det.detector.rpn.training is False and det.detector.rpn._post_nms_top_n["training"] == 2000
+    )  # training untouched
     default = FasterRCNNBackbone(TINY, weights=None, max_objects=100, min_objects=1)
     assert default.detector.rpn.post_nms_top_n() == 150  # the architecture's own
     with pytest.raises(ValueError, match="proposals"):
@@ -392,8 +401,12 @@ def test_a_frame_outputs_do_not_depend_on_its_batch_mates_sizes():
     """Frames of different sizes in one batch (`oia predict` on a mixed folder): each frame's
     detections, scene and predictions are those it has alone."""
     torch.manual_seed(0)
-    model = OIAModule(FasterRCNNBackbone(TINY, weights=None, max_objects=6, min_objects=3), OIAHead(),
-                      GlobalModule(hidden_channels=16, out_channels=8), TopKSelector(k=2, hidden=(8, 4))).eval()
+    model = OIAModule(
+        FasterRCNNBackbone(TINY, weights=None, max_objects=6, min_objects=3),
+        OIAHead(),
+        GlobalModule(hidden_channels=16, out_channels=8),
+        TopKSelector(k=2, hidden=(8, 4)),
+    ).eval()
     g = torch.Generator().manual_seed(1)
     small = torch.randint(0, 255, (3, 64, 112), dtype=torch.uint8, generator=g)
     large = torch.randint(0, 255, (3, 96, 192), dtype=torch.uint8, generator=g)
@@ -403,9 +416,15 @@ def test_a_frame_outputs_do_not_depend_on_its_batch_mates_sizes():
     assert mixed.features.global_sizes.tolist() == [[2, 4], [3, 6], [2, 4]]
     scenes = model.scene(mixed.features)
     for i, one in enumerate(alone):
-        torch.testing.assert_close(mixed.features.global_features[i, :, :2 + (i == 1), :4 + 2 * (i == 1)],
-                                   one.features.global_features[0], rtol=1e-4, atol=1e-5)  # the frame's own map
-        torch.testing.assert_close(scenes[i], model.scene(one.features)[0], rtol=1e-4, atol=1e-6)  # pooled over it alone
+        torch.testing.assert_close(
+            mixed.features.global_features[i, :, : 2 + (i == 1), : 4 + 2 * (i == 1)],
+            one.features.global_features[0],
+            rtol=1e-4,
+            atol=1e-5,
+        )  # the frame's own map
+        torch.testing.assert_close(
+            scenes[i], model.scene(one.features)[0], rtol=1e-4, atol=1e-6
+        )  # pooled over it alone
         torch.testing.assert_close(mixed.action_logits[i], one.action_logits[0], rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(mixed.explanation_logits[i], one.explanation_logits[0], rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(mixed.features.boxes[i], one.features.boxes[0], rtol=1e-4, atol=1e-4)

@@ -15,7 +15,13 @@ from oia_lightning import paper
 FACTS = Path(__file__).resolve().parents[1].parent / "shared" / "docs" / "BDD-OIA-FACTS.md"
 
 # The facts sheet names Table 3's rows by lambda and Table 6's by output; the ablation each is.
-TABLE3_ROWS = {"0": "lambda_0", "0.01": "lambda_0.01", "0.1": "lambda_0.1", "1": "top10", "infinity (explanations only)": "lambda_inf"}
+TABLE3_ROWS = {
+    "0": "lambda_0",
+    "0.01": "lambda_0.01",
+    "0.1": "lambda_0.1",
+    "1": "top10",
+    "infinity (explanations only)": "lambda_inf",
+}
 TABLE6_ROWS = {"single action": "single_action", "multiple action": "top10"}
 
 

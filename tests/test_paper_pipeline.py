@@ -31,8 +31,14 @@ def test_the_plan_runs_the_paper_settings_and_quick_stays_apart():
     assert full.detector_args()[:4] == ["--config", pipeline.DETECTOR_CONFIG, "--data.root", "bdd"]
 
     quick = _plan("--bdd100k", "bdd", "--quick")
-    assert quick.seeds == (0,) and quick.epochs == 1 and quick.suite != full.suite and quick.experiment != full.experiment
-    assert quick.detector != full.detector and quick.out != full.out and quick.detector_experiment != full.detector_experiment
+    assert (
+        quick.seeds == (0,) and quick.epochs == 1 and quick.suite != full.suite and quick.experiment != full.experiment
+    )
+    assert (
+        quick.detector != full.detector
+        and quick.out != full.out
+        and quick.detector_experiment != full.detector_experiment
+    )
     assert "--offline" in quick.suite_args() and "null" in quick.detector_args()  # no download anywhere
 
     given = _plan("--detector", "det.pt", "--seeds", "4", "--tables", "3")
@@ -54,9 +60,15 @@ def test_a_kept_or_given_detector_is_not_trained_again(tmp_path, monkeypatch):
 
 def test_offline_suite_rows_get_random_weights_instead_of_a_download(tmp_path):
     offline = ablations.Suite(suite="s", experiment="e", data=tmp_path, demo=False, offline=True, configs=CONFIGS)
-    weights = lambda suite, row: [a for i, a in enumerate(suite.scale_args(row)) if i and suite.scale_args(row)[i - 1] == "--model.backbone.init_args.weights"]  # noqa: E731
+    weights = lambda suite, row: [
+        a
+        for i, a in enumerate(suite.scale_args(row))
+        if i and suite.scale_args(row)[i - 1] == "--model.backbone.init_args.weights"
+    ]  # noqa: E731
     assert weights(offline, "baseline_resnet101") == ["null"] and weights(offline, "top10") == ["null"]
-    with_detector = ablations.Suite(suite="s", experiment="e", data=tmp_path, demo=False, offline=True, detector="d.pt", configs=CONFIGS)
+    with_detector = ablations.Suite(
+        suite="s", experiment="e", data=tmp_path, demo=False, offline=True, detector="d.pt", configs=CONFIGS
+    )
     assert weights(with_detector, "top10") == ["d.pt"] and weights(with_detector, "baseline_resnet101") == ["null"]
     online = ablations.Suite(suite="s", experiment="e", data=tmp_path, demo=False, configs=CONFIGS)
     assert weights(online, "baseline_resnet101") == []
@@ -83,7 +95,9 @@ def test_make_paper_quick_end_to_end_on_the_real_layouts(tmp_path):
     from oia_lightning.data.synthetic import generate
 
     oia = generate(tmp_path / "bdd-oia", train=6, val=3, test=3, height=720, width=1280, seed=1, progress=False)["root"]
-    scenes = generate(tmp_path / "scenes", train=4, val=2, test=0, height=720, width=1280, seed=2, progress=False)["root"]
+    scenes = generate(tmp_path / "scenes", train=4, val=2, test=0, height=720, width=1280, seed=2, progress=False)[
+        "root"
+    ]
     bdd = _bdd100k(tmp_path / "bdd100k", Path(scenes))
     work = tmp_path / "work"
     work.mkdir()
@@ -92,8 +106,18 @@ def test_make_paper_quick_end_to_end_on_the_real_layouts(tmp_path):
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     env = {**os.environ, "MLFLOW_TRACKING_URI": store}
     env.pop("MAKEFLAGS", None)
-    cmd = ["make", "--no-print-directory", "-f", str(REPO / "Makefile"), f"VENV={REPO / '.venv'}", "paper",
-           f"DATA_ROOT={oia}", f"BDD100K_ROOT={bdd}", "QUICK=1", "JOBS=2"]
+    cmd = [
+        "make",
+        "--no-print-directory",
+        "-f",
+        str(REPO / "Makefile"),
+        f"VENV={REPO / '.venv'}",
+        "paper",
+        f"DATA_ROOT={oia}",
+        f"BDD100K_ROOT={bdd}",
+        "QUICK=1",
+        "JOBS=2",
+    ]
     first = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=3000)
     log = first.stdout + first.stderr
     assert first.returncode == 0, log[-5000:]

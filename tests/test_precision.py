@@ -88,5 +88,7 @@ def test_the_accelerator_in_force_decides(monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *_, **__: True)
     args, _ = expand_configs(["--trainer.precision", "auto", "--trainer.accelerator", "cpu"])
     assert args[1] == "32-true"
-    args, _ = expand_configs(["--trainer.accelerator", "cpu", "--trainer.accelerator", "gpu", "--trainer.precision", "auto"])
+    args, _ = expand_configs(
+        ["--trainer.accelerator", "cpu", "--trainer.accelerator", "gpu", "--trainer.precision", "auto"]
+    )
     assert args[-1] == "bf16-mixed"

@@ -19,8 +19,20 @@ from oia_lightning.data.bdd_oia import read_split
 from oia_lightning.data.transforms import decode_image
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 
-RECORD_KEYS = {"file_name", "image_size", "actions", "explanations", "predicted_actions", "predicted_explanations",
-               "objects", "evidence", "cells", "cell_grid", "text", "thresholds"}
+RECORD_KEYS = {
+    "file_name",
+    "image_size",
+    "actions",
+    "explanations",
+    "predicted_actions",
+    "predicted_explanations",
+    "objects",
+    "evidence",
+    "cells",
+    "cell_grid",
+    "text",
+    "thresholds",
+}
 OBJECT_KEYS = {"box", "score", "class", "selected", "rank", "selection_score"}
 
 
@@ -79,8 +91,20 @@ def _check_record(rec, labelled: bool):
 def test_predict_split_jsonl_and_renders(trained, tiny_root, in_tmp_cwd):
     base, _ = trained
     out, renders = in_tmp_cwd / "pred.jsonl", in_tmp_cwd / "renders"
-    cli_main(["predict", *base, "--ckpt_path", "last", "--output", str(out), "--render", str(renders),
-              "--feature_maps", str(in_tmp_cwd / "maps.png")])
+    cli_main(
+        [
+            "predict",
+            *base,
+            "--ckpt_path",
+            "last",
+            "--output",
+            str(out),
+            "--render",
+            str(renders),
+            "--feature_maps",
+            str(in_tmp_cwd / "maps.png"),
+        ]
+    )
     records = _read(out)
     assert len(records) == 6  # the test split
     truth = {s.file_name: s for s in read_split(tiny_root, "test").samples}
@@ -119,7 +143,9 @@ def test_resized_input_and_explicit_thresholds(trained, in_tmp_cwd):
     thresholds = in_tmp_cwd / "val_thresholds.json"
     thresholds.write_text(json.dumps({"actions": dict.fromkeys(ACTION_KEYS, 0.001), "no_r_lane": 0.999}))
     out = in_tmp_cwd / "resized.jsonl"
-    cli_main(["predict", *base, "--data.image_size", "[128, 224]", "--output", str(out), "--thresholds", str(thresholds)])
+    cli_main(
+        ["predict", *base, "--data.image_size", "[128, 224]", "--output", str(out), "--thresholds", str(thresholds)]
+    )
     records = _read(out)
     assert len(records) == 6
     for rec in records:
@@ -139,8 +165,17 @@ def test_interrupted_predict_leaves_valid_jsonl(trained, in_tmp_cwd):
     base, _ = trained
     out = in_tmp_cwd / "cut.jsonl"
     with pytest.raises(SystemExit):
-        cli_main(["predict", *base, "--output", str(out), "--trainer.callbacks+=cli_helpers.InterruptPredictAt",
-                  "--trainer.callbacks.batch", "2"])
+        cli_main(
+            [
+                "predict",
+                *base,
+                "--output",
+                str(out),
+                "--trainer.callbacks+=cli_helpers.InterruptPredictAt",
+                "--trainer.callbacks.batch",
+                "2",
+            ]
+        )
     lines = out.read_text().splitlines(keepends=True)
     assert len(lines) == 4  # batches 0 and 1 of 2 images, then Ctrl-C
     assert all(line.endswith("\n") and json.loads(line)["file_name"] for line in lines)
@@ -179,9 +214,17 @@ def test_test_logs_figures_to_the_run(trained, in_tmp_cwd):
     # Calibration and grounding: logged on every `oia test` of a model with object slots, on scenes with causes.
     assert f"{TEST_FIGURES_DIR}/reliability.png" in names
     metrics = c.get_run(run_id).data.metrics
-    assert {"test/ece_all", "test/ece_actions", "test/ece_explanations", "test/ece_not_L", "test_calibrated/ece_all",
-            "val_temperature/action", "val_temperature/explanation", "test/grounding_count",
-            "test/grounding_cell_count"} <= set(metrics)
+    assert {
+        "test/ece_all",
+        "test/ece_actions",
+        "test/ece_explanations",
+        "test/ece_not_L",
+        "test_calibrated/ece_all",
+        "val_temperature/action",
+        "val_temperature/explanation",
+        "test/grounding_count",
+        "test/grounding_cell_count",
+    } <= set(metrics)
     assert 0 <= metrics["test/ece_all"] <= 1 and metrics["val_temperature/explanation"] > 0
 
 
@@ -248,8 +291,16 @@ def _dashcam_folder(folder, tiny_root):
     (folder / "m_readme.txt").write_text("frames from the dashcam\n")
     (folder / ".DS_Store").write_bytes(b"\0")
     (folder / "sub").mkdir()
-    return ["a_frame.jpg", "b_UPPER.JPG", "f_phone.jpg", "g_gray.png", "h_rgba.png", "i_deep.png", "j_tiny.png",
-            "k_portrait.jpg"]
+    return [
+        "a_frame.jpg",
+        "b_UPPER.JPG",
+        "f_phone.jpg",
+        "g_gray.png",
+        "h_rgba.png",
+        "i_deep.png",
+        "j_tiny.png",
+        "k_portrait.jpg",
+    ]
 
 
 def test_predict_a_folder_of_every_kind_of_file(trained, tiny_root, in_tmp_cwd, capsys, caplog):
@@ -257,8 +308,20 @@ def test_predict_a_folder_of_every_kind_of_file(trained, tiny_root, in_tmp_cwd, 
     good = _dashcam_folder(in_tmp_cwd / "dashcam", tiny_root)
     out, renders = in_tmp_cwd / "dashcam.jsonl", in_tmp_cwd / "renders"
     # Batches of 2: c_empty and d_truncated make a batch with no image at all.
-    main(["predict", *base, "--data.images", str(in_tmp_cwd / "dashcam"), "--data.batch_size", "2",
-          "--output", str(out), "--render", str(renders)])  # returns: no SystemExit
+    main(
+        [
+            "predict",
+            *base,
+            "--data.images",
+            str(in_tmp_cwd / "dashcam"),
+            "--data.batch_size",
+            "2",
+            "--output",
+            str(out),
+            "--render",
+            str(renders),
+        ]
+    )  # returns: no SystemExit
     err = capsys.readouterr().err
     records = _read(out)
     assert [r["file_name"] for r in records] == good
@@ -268,7 +331,10 @@ def test_predict_a_folder_of_every_kind_of_file(trained, tiny_root, in_tmp_cwd, 
     assert all(sizes[n] == (64, 112) for n in ("a_frame.jpg", "b_UPPER.JPG", "g_gray.png", "h_rgba.png", "i_deep.png"))
     for rec in records:
         h, w = rec["image_size"]
-        assert all(0 <= o["box"][0] <= o["box"][2] <= w + 0.5 and 0 <= o["box"][1] <= o["box"][3] <= h + 0.5 for o in rec["objects"])
+        assert all(
+            0 <= o["box"][0] <= o["box"][2] <= w + 0.5 and 0 <= o["box"][1] <= o["box"][3] <= h + 0.5
+            for o in rec["objects"]
+        )
     assert sorted(p.name for p in renders.glob("*.png")) == sorted(f"{n.rsplit('.', 1)[0]}.png" for n in good)
     assert cv2.imread(str(renders / "f_phone.png")) is not None
 
@@ -284,8 +350,10 @@ def test_predict_a_folder_of_every_kind_of_file(trained, tiny_root, in_tmp_cwd, 
     for name, reason in skipped.items():
         assert sum(f"skipped {name}: {reason}" in line for line in lines) == 1, (name, lines)
     assert ".DS_Store" not in err and "sub" not in "".join(lines) and "IHDR" not in err  # nor OpenCV's own line
-    assert ("8 images, 5 skipped (2 cannot be decoded as an image, 1 not a .jpg, .jpeg, .png file, 1 empty file, "
-            "1 truncated JPEG)") in caplog.text  # the summary, logged as Lightning logs
+    assert (
+        "8 images, 5 skipped (2 cannot be decoded as an image, 1 not a .jpg, .jpeg, .png file, 1 empty file, "
+        "1 truncated JPEG)"
+    ) in caplog.text  # the summary, logged as Lightning logs
     assert "Traceback" not in err
 
 
@@ -321,8 +389,21 @@ def test_fit_stops_at_an_unreadable_frame_naming_it(workers, tiny_root, mlflow_s
     config = in_tmp_cwd / "bad.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: bad-frame\n")
     with pytest.raises(SystemExit) as exit_info:
-        main(["fit", "--config", str(config), "--data.root", str(root), *TINY_DATA, *TINY_DETECTOR,
-              "--data.num_workers", str(workers), "--trainer.max_epochs", "1"])
+        main(
+            [
+                "fit",
+                "--config",
+                str(config),
+                "--data.root",
+                str(root),
+                *TINY_DATA,
+                *TINY_DETECTOR,
+                "--data.num_workers",
+                str(workers),
+                "--trainer.max_epochs",
+                "1",
+            ]
+        )
     err = capsys.readouterr().err
     assert exit_info.value.code == 1 and "Traceback" not in err
     assert f"error: {victim.file_name}: truncated JPEG" in err and f"oia data check --root {root}" in err
@@ -333,7 +414,9 @@ def test_predict_writes_a_page_with_every_frame_and_its_evidence(trained, in_tmp
     folder = in_tmp_cwd / "page"
     cli_main(["predict", *base, "--ckpt_path", "last", "--html", str(folder)])
     text = (folder / "index.html").read_text()
-    data = json.loads(text.split('<script id="data" type="application/json">')[1].split("</script>")[0].replace("<\\/", "</"))
+    data = json.loads(
+        text.split('<script id="data" type="application/json">')[1].split("</script>")[0].replace("<\\/", "</")
+    )
     assert len(data["records"]) == 6 and all(r["evidence"] is not None for r in data["records"])
     for r in data["records"]:
         assert (folder / r["image"]).is_file() and cv2.imread(str(folder / r["image"])) is not None
@@ -355,8 +438,20 @@ def test_predict_a_video_every_nth_frame_to_jsonl_and_an_annotated_mp4(trained, 
     base, _ = trained
     _clip(in_tmp_cwd / "drive.mp4", 7)
     out = in_tmp_cwd / "drive.jsonl"
-    cli_main(["predict", *base, "--ckpt_path", "last", "--data.images", str(in_tmp_cwd / "drive.mp4"),
-              "--data.frame_step", "3", "--output", str(out)])
+    cli_main(
+        [
+            "predict",
+            *base,
+            "--ckpt_path",
+            "last",
+            "--data.images",
+            str(in_tmp_cwd / "drive.mp4"),
+            "--data.frame_step",
+            "3",
+            "--output",
+            str(out),
+        ]
+    )
     records = _read(out)
     assert [r["frame_index"] for r in records] == [0, 3, 6]
     assert [r["time_s"] for r in records] == [0.0, 0.3, 0.6]
@@ -373,7 +468,18 @@ def test_a_video_opencv_cannot_open_or_that_ends_early_is_named(trained, in_tmp_
     bad = in_tmp_cwd / "broken.mp4"
     bad.write_bytes(b"not a video at all")
     with pytest.raises(SystemExit):
-        main(["predict", *base, "--ckpt_path", "last", "--data.images", str(bad), "--output", str(in_tmp_cwd / "b.jsonl")])
+        main(
+            [
+                "predict",
+                *base,
+                "--ckpt_path",
+                "last",
+                "--data.images",
+                str(bad),
+                "--output",
+                str(in_tmp_cwd / "b.jsonl"),
+            ]
+        )
     assert f"{bad}: OpenCV cannot open it as a video" in capsys.readouterr().err
 
     clip = in_tmp_cwd / "short.avi"

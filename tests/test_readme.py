@@ -26,15 +26,24 @@ def test_readme_reads_the_recorded_demo_run_right():
     readme = " ".join((REPO / "README.md").read_text().split("## From the real data")[0].split())  # reflow-proof
     chosen = results["models"][results["chosen"]]
     assert f"action mF1 {chosen['action_mf1']:.3f} is {0.80 - chosen['action_mf1']:.3f} below 0.80" in readme
-    assert f"explanation mF1 {chosen['explanation_mf1']:.3f} is {0.45 - chosen['explanation_mf1']:.3f} below 0.45" in readme
+    assert (
+        f"explanation mF1 {chosen['explanation_mf1']:.3f} is {0.45 - chosen['explanation_mf1']:.3f} below 0.45"
+        in readme
+    )
     detector = results["detector"]
-    assert f"val mAP@0.5 {detector['val_map_50']:.3f}" in readme and f"light colour accuracy {detector['val_colour_acc']:.3f}" in readme
+    assert (
+        f"val mAP@0.5 {detector['val_map_50']:.3f}" in readme
+        and f"light colour accuracy {detector['val_colour_acc']:.3f}" in readme
+    )
     assert f'"the light is red" test F1 {chosen["explanation_f1_s_traffic_light"]:.3f}' in readme
     minutes = results["minutes"]
     assert f"({minutes['detector']:.1f} of the {minutes['total']:.1f} minutes)" in readme
     paper, beyond = results["models"][next(iter(results["models"]))], chosen
-    for key, words in (("grounding_hit1", "overlaps a cause in"), ("grounding_hit1_random", "random kept object"),
-                       ("grounding_hit1_score", "surest box")):
+    for key, words in (
+        ("grounding_hit1", "overlaps a cause in"),
+        ("grounding_hit1_random", "random kept object"),
+        ("grounding_hit1_score", "surest box"),
+    ):
         assert f"{100 * paper[key]:.1f}%" in readme and f"{100 * beyond[key]:.1f}%" in readme and words in readme, key
     assert f"(ECE {paper['ece_all']:.3f} and {beyond['ece_all']:.3f}" in readme
 
@@ -43,7 +52,9 @@ def test_summary_is_what_the_demo_prints():
     results = json.loads(RECORDED.read_text())
     text = demo.summary(results)
     first = text.splitlines()[0]
-    assert first.startswith(f"Demo finished in {results['minutes']['total']:.1f} min (") and first.endswith(f"on {results['cpu']}.")
+    assert first.startswith(f"Demo finished in {results['minutes']['total']:.1f} min (") and first.endswith(
+        f"on {results['cpu']}."
+    )
     for name, model in results["models"].items():
         assert f"{model['action_mf1']:.3f}" in text and name in text
 
@@ -56,9 +67,13 @@ def test_readme_shows_the_measured_cost_of_the_scene_branch():
     docs = (REPO / "docs" / "training.md").read_text()
     section = docs.split("**A scene branch that learns.**")[1].split("**Oracle objects.**")[0]
     assert r["command"] in section and r["machine"]["cpu"] in section
-    for value in (f"{r['scene_frozen_epoch_s']:.1f} s", f"{r['scene_branch_epoch_s']:.1f} s",
-                  f"{r['scene_branch_epoch_vs_frozen']:.1f}x", f"{r['scene_frozen_peak_rss_mb']:.0f} MB",
-                  f"{r['scene_branch_peak_rss_mb']:.0f} MB"):
+    for value in (
+        f"{r['scene_frozen_epoch_s']:.1f} s",
+        f"{r['scene_branch_epoch_s']:.1f} s",
+        f"{r['scene_branch_epoch_vs_frozen']:.1f}x",
+        f"{r['scene_frozen_peak_rss_mb']:.0f} MB",
+        f"{r['scene_branch_peak_rss_mb']:.0f} MB",
+    ):
         assert value in section, value
 
 
@@ -89,10 +104,16 @@ def test_the_suite_findings_are_the_recorded_report():
     assert set(shown) == set(rows), "every row of the report, and only those"
     for ablation, cells in shown.items():
         r, p = rows[ablation], per_class[ablation]
-        expected = [r["n_seeds"], _cell(r["val mean"], r["val std"]), _cell(r["act mF1 mean"], r["act mF1 std"]),
-                    _cell(r["L mean"]), _cell(r["R mean"]),
-                    _cell(r["expl mF1 mean"], r["expl mF1 std"]),
-                    f"{_cell(p['no_l_solid_line mean'])} / {_cell(p['no_r_solid_line mean'])}", _cell(p["s_traffic_light mean"])]
+        expected = [
+            r["n_seeds"],
+            _cell(r["val mean"], r["val std"]),
+            _cell(r["act mF1 mean"], r["act mF1 std"]),
+            _cell(r["L mean"]),
+            _cell(r["R mean"]),
+            _cell(r["expl mF1 mean"], r["expl mF1 std"]),
+            f"{_cell(p['no_l_solid_line mean'])} / {_cell(p['no_r_solid_line mean'])}",
+            _cell(p["s_traffic_light mean"]),
+        ]
         assert [c.replace("**", "") for c in cells] == expected, ablation
 
 
@@ -107,10 +128,22 @@ def test_the_readme_quotes_the_recorded_suite():
     chosen = max(objects, key=lambda a: float(rows[a]["val mean"]))
     best, resnet = rows[chosen], rows["baseline_resnet101"]
     assert best["n_seeds"] == resnet["n_seeds"] == "3" and "three seeds" in readme
-    assert f"(`{chosen}`, val action mF1 {_cell(best['val mean'], best['val std'])}), scores " \
-           f"{_cell(best['act mF1 mean'], best['act mF1 std'])} test action mF1" in readme
+    assert (
+        f"(`{chosen}`, val action mF1 {_cell(best['val mean'], best['val std'])}), scores "
+        f"{_cell(best['act mF1 mean'], best['act mF1 std'])} test action mF1" in readme
+    )
     assert f"ResNet baseline ({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})" in readme
-    paper_rows = ("lambda_0", "lambda_0.01", "lambda_0.1", "top10", "local_only", "global_only", "random10", "top5", "local_selector")
+    paper_rows = (
+        "lambda_0",
+        "lambda_0.01",
+        "lambda_0.1",
+        "top10",
+        "local_only",
+        "global_only",
+        "random10",
+        "top5",
+        "local_selector",
+    )
     means = [float(rows[a]["act mF1 mean"]) for a in paper_rows]
     assert f"({min(means):.3f}-{max(means):.3f})" in readme
 
@@ -124,9 +157,12 @@ def test_speed_page_quotes_the_fused_optimizer_benchmark():
     section = (REPO / "docs" / "speed.md").read_text().split("**The fused optimizer.**")[1].split("## On a GPU")[0]
     section = " ".join(section.split())
     assert r["machine"]["cpu"] in section
-    for value in (f"{1000 * d['detector_optimizer_step_seconds']['fused']:.0f} ms fused",
-                  f"{1000 * d['detector_optimizer_step_seconds']['default']:.0f} ms", f"({d['detector_optimizer_speedup']:.1f}x)",
-                  f"{d['step_seconds']['fused']:.3f} s against {d['step_seconds']['default']:.3f} s ({d['speedup']:.2f}x)"):
+    for value in (
+        f"{1000 * d['detector_optimizer_step_seconds']['fused']:.0f} ms fused",
+        f"{1000 * d['detector_optimizer_step_seconds']['default']:.0f} ms",
+        f"({d['detector_optimizer_speedup']:.1f}x)",
+        f"{d['step_seconds']['fused']:.3f} s against {d['step_seconds']['default']:.3f} s ({d['speedup']:.2f}x)",
+    ):
         assert value in section, value
     # What the page says the configs do, they do.
     for config in ("top10.yaml", "detector/demo.yaml"):
@@ -156,11 +192,15 @@ def test_readme_names_every_experiment_the_commands_log_to():
     from oia_lightning import pipeline, runs
 
     readme = " ".join((REPO / "README.md").read_text().split())
-    names = {yaml.safe_load((REPO / "configs" / c).read_text())["experiment"]
-             for c in ("top10.yaml", "demo.yaml", "demo_beyond.yaml", "detector/demo.yaml", "detector/bdd100k.yaml")}
+    names = {
+        yaml.safe_load((REPO / "configs" / c).read_text())["experiment"]
+        for c in ("top10.yaml", "demo.yaml", "demo_beyond.yaml", "detector/demo.yaml", "detector/bdd100k.yaml")
+    }
     names.add(runs.DEFAULT_EXPERIMENT)
     for quick in (False, True):
-        plan = pipeline.make_plan(pipeline.build_parser().parse_args(["--data", "d", "--bdd100k", "b"] + (["--quick"] if quick else [])))
+        plan = pipeline.make_plan(
+            pipeline.build_parser().parse_args(["--data", "d", "--bdd100k", "b"] + (["--quick"] if quick else []))
+        )
         names |= {plan.detector_experiment.removesuffix("-quick"), plan.experiment.removesuffix("-quick")}
         if quick:
             assert plan.experiment.endswith("-quick") and "`-quick` with `QUICK=1`" in readme
@@ -171,8 +211,16 @@ def test_readme_names_every_experiment_the_commands_log_to():
 def test_readme_defines_the_grounding_and_calibration_numbers_with_their_sources():
     readme = " ".join((REPO / "README.md").read_text().split())
     section = readme.split("## Explanations you can check")[1].split("## ")[0]
-    for term in ("grounding hit@1", "random object", "detector's best", "deletion", "cell hit@1", "ECE", "IoU >= 0.5",
-                 "fitted on val"):
+    for term in (
+        "grounding hit@1",
+        "random object",
+        "detector's best",
+        "deletion",
+        "cell hit@1",
+        "ECE",
+        "IoU >= 0.5",
+        "fitted on val",
+    ):
         assert term in section, term
     assert "Zhang et al. (ECCV 2016)" in section and "Petsiuk et al. (RISE, BMVC 2018)" in section
 
@@ -184,7 +232,9 @@ def test_summary_shows_grounding_and_calibration_once_every_model_has_them():
             model.pop(key, None)
     assert "Grounding:" not in demo.summary(results)
     for n, model in enumerate(results["models"].values()):
-        model.update({key: 0.1 * (i + 1) + n / 100 for i, (_, key) in enumerate(demo.QUALITY_ROWS)}, grounding_count=40 + n)
+        model.update(
+            {key: 0.1 * (i + 1) + n / 100 for i, (_, key) in enumerate(demo.QUALITY_ROWS)}, grounding_count=40 + n
+        )
     text = demo.summary(results)
     assert "40 / 41 explanations scored" in text
     first, second = results["models"]
@@ -197,7 +247,9 @@ def test_the_readme_s_grounding_summary_is_the_recorded_report_s():
     import re
 
     report = (REPO / "docs" / "results" / "suite.md").read_text().split("## Grounding and calibration")[1]
-    rows = [[c.strip() for c in line.strip("|").split("|")] for line in report.splitlines() if re.match(r"\| .*\(`", line)]
+    rows = [
+        [c.strip() for c in line.strip("|").split("|")] for line in report.splitlines() if re.match(r"\| .*\(`", line)
+    ]
     hit1 = [float(r[2].split(" ")[0]) for r in rows if r[2] != "–"]
     ece = [float(r[9].split(" ")[0]) for r in rows]  # test ECE, as trained
     readme = " ".join((REPO / "README.md").read_text().split())

@@ -42,13 +42,30 @@ def store(mlflow_store, tmp_path_factory):
     _run(exp, "top5", 2, {"val/action_mf1": 0.3}, status="KILLED", tags=synthetic)  # unfinished
     _run(exp, "local_only", 0, _metrics(0.30), tags=synthetic)  # seeds 1 and 2 missing
     _run(exp, "top10", 0, _metrics(0.99), suite="other", tags={"detector": "b.pt:2"})  # another suite: never mixed in
-    per_class = {"test/explanation_f1_s_traffic_light": 0.9, "test/explanation_f1_no_l_solid_line": 0.4, "test/action_f1_left": 0.5}
-    grounding = {"test/grounding_hit1": 0.6, "test/grounding_hit3": 0.9, "test/grounding_hit1_random": 0.2,
-                 "test/grounding_hit1_score": 0.3, "test/grounding_deletion_top": 0.25, "test/grounding_deletion_random": 0.05,
-                 "test/grounding_count": 100, "test/ece_all": 0.08, "test_calibrated/ece_all": 0.03}
+    per_class = {
+        "test/explanation_f1_s_traffic_light": 0.9,
+        "test/explanation_f1_no_l_solid_line": 0.4,
+        "test/action_f1_left": 0.5,
+    }
+    grounding = {
+        "test/grounding_hit1": 0.6,
+        "test/grounding_hit3": 0.9,
+        "test/grounding_hit1_random": 0.2,
+        "test/grounding_hit1_score": 0.3,
+        "test/grounding_deletion_top": 0.25,
+        "test/grounding_deletion_random": 0.05,
+        "test/grounding_count": 100,
+        "test/ece_all": 0.08,
+        "test_calibrated/ece_all": 0.03,
+    }
     _run(exp, "top10_layout", 0, {**_metrics(0.45), **per_class, **grounding}, tags=synthetic)
-    _run(exp, "top10_layout", 1, {**_metrics(0.46), **{k: v + 0.1 for k, v in per_class.items()},
-                                  **{k: v + 0.1 for k, v in grounding.items()}}, tags=synthetic)
+    _run(
+        exp,
+        "top10_layout",
+        1,
+        {**_metrics(0.46), **{k: v + 0.1 for k, v in per_class.items()}, **{k: v + 0.1 for k, v in grounding.items()}},
+        tags=synthetic,
+    )
     return exp
 
 
@@ -68,7 +85,10 @@ def test_report_values_are_exact(store):
 
     md = rep.markdown
     # act mF1 is column 4: seeds 0.54, 0.64, 0.74 -> 0.640 +- 0.100; paper 0.718 -> -0.078
-    assert "| top-10 (full model) (`top10`) | 3 | 0.600 ± 0.100 | 0.610 ± 0.100 | 0.620 ± 0.100 | 0.630 ± 0.100 | 0.640 ± 0.100 |" in md
+    assert (
+        "| top-10 (full model) (`top10`) | 3 | 0.600 ± 0.100 | 0.610 ± 0.100 | 0.620 ± 0.100 | 0.630 ± 0.100 | 0.640 ± 0.100 |"
+        in md
+    )
     assert "| *paper* | | 0.829 | 0.781 | 0.630 | 0.634 | 0.718 | 0.734 | 0.208 | 0.422 |" in md
     assert "| *ours − paper* | | -0.229 | -0.171 | -0.010 | -0.004 | -0.078 | -0.084 | +0.452 | +0.248 |" in md
     # a row without a published number shows a dash, not a difference
@@ -103,9 +123,15 @@ def test_per_class_f1_are_means_over_the_finished_seeds(store):
     rows = list(csv.DictReader(io.StringIO(report.per_class_csv(report.build_report(store, "known").tables))))
     layout = next(r for r in rows if r["ablation"] == "top10_layout")
     assert layout["n_seeds"] == "2"
-    assert float(layout["s_traffic_light mean"]) == pytest.approx(0.95) and float(layout["no_l_solid_line mean"]) == pytest.approx(0.45)
-    assert float(layout["left mean"]) == pytest.approx(0.55) and float(layout["left std"]) == pytest.approx(statistics.stdev([0.5, 0.6]))
-    assert layout["s_obstacle_person mean"] == "" and float(layout["stop mean"]) == pytest.approx(0.465)  # unlogged: no number, not 0
+    assert float(layout["s_traffic_light mean"]) == pytest.approx(0.95) and float(
+        layout["no_l_solid_line mean"]
+    ) == pytest.approx(0.45)
+    assert float(layout["left mean"]) == pytest.approx(0.55) and float(layout["left std"]) == pytest.approx(
+        statistics.stdev([0.5, 0.6])
+    )
+    assert layout["s_obstacle_person mean"] == "" and float(layout["stop mean"]) == pytest.approx(
+        0.465
+    )  # unlogged: no number, not 0
     killed = next(r for r in rows if r["ablation"] == "top5")
     assert killed["n_seeds"] == "2"  # the unfinished seed adds nothing
 
@@ -140,12 +166,21 @@ def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
     from oia_lightning.viz import table_chart
 
     rep = report.build_report(store, "known")
-    assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{t.number}.png" for t in paper.TABLES] + ["grounding.png"]
+    assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{t.number}.png" for t in paper.TABLES] + [
+        "grounding.png"
+    ]
     table, results = next((t, r) for t, r in rep.tables if t.number == 3)  # rows with no published numbers
     assert [r.row.ablation for r in results] == [r.ablation for r in table.rows]
     # The bars are the numbers: each row's mean, then the paper's (NaN: no bar) per column.
     columns = ("F", "act mF1", "expl mF1")
-    rows = [("ours and paper", {"F": (0.6, 0.1), "act mF1": (0.64, None), "expl mF1": None}, {"F": 0.829, "act mF1": None}, 3)]
+    rows = [
+        (
+            "ours and paper",
+            {"F": (0.6, 0.1), "act mF1": (0.64, None), "expl mF1": None},
+            {"F": 0.829, "act mF1": None},
+            3,
+        )
+    ]
     ax = table_chart("t", columns, rows).axes[0]
     heights = [b.get_height() for b in ax.patches]
     assert heights == pytest.approx([0.6, 0.64, np.nan, 0.829, np.nan, np.nan], nan_ok=True)
@@ -157,8 +192,10 @@ def test_grounding_and_calibration_table_has_the_rows_that_logged_them(store, tm
     md = rep.markdown
     assert "## Grounding and calibration (not in the paper)" in md
     # seeds 0.6 / 0.7 -> 0.650 +- 0.071; scored 100 / 100.1 -> 100
-    assert ("| + scene layout (`top10_layout`) | 2 | 0.650 ± 0.071 | 0.950 ± 0.071 | 0.250 ± 0.071 | 0.350 ± 0.071 | "
-            "0.300 ± 0.071 | 0.100 ± 0.071 | 100 | 0.130 ± 0.071 | 0.080 ± 0.071 | – | – |") in md
+    assert (
+        "| + scene layout (`top10_layout`) | 2 | 0.650 ± 0.071 | 0.950 ± 0.071 | 0.250 ± 0.071 | 0.350 ± 0.071 | "
+        "0.300 ± 0.071 | 0.100 ± 0.071 | 100 | 0.130 ± 0.071 | 0.080 ± 0.071 | – | – |"
+    ) in md
     assert "(`top10`) | 3 | 0.6" not in md.split("## Grounding")[1]  # rows without grounding are left out
     assert "pointing game" in md and "RISE" in md
     path = next(p for p in report.write_figures(rep, tmp_path) if p.name == "grounding.png")
@@ -175,4 +212,6 @@ def test_the_csv_has_the_val_score_that_picked_each_row_s_checkpoints(store):
     rows = list(csv.DictReader(io.StringIO(report.build_report(exp, "known").csv)))
     full = next(r for r in rows if r["metrics"] == "test" and r["ablation"] == "top10")
     assert full["val monitor"] == "val/action_mf1"
-    assert float(full["val mean"]) == pytest.approx(0.6) and float(full["val std"]) == pytest.approx(statistics.stdev([0.7, 0.5]))
+    assert float(full["val mean"]) == pytest.approx(0.6) and float(full["val std"]) == pytest.approx(
+        statistics.stdev([0.7, 0.5])
+    )

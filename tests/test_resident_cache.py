@@ -19,7 +19,9 @@ from oia_lightning.models.backbones import BackboneOutput
 def _cached(tiny_root, tmp_path, scale=1.0, shard_size=2):
     backbone = CountingBackbone()
     backbone.scale = scale
-    folder = cache.build(tmp_path / f"c{scale}", backbone, _dm(tiny_root), splits=["val"], shard_size=shard_size, progress=False)
+    folder = cache.build(
+        tmp_path / f"c{scale}", backbone, _dm(tiny_root), splits=["val"], shard_size=shard_size, progress=False
+    )
     dm = _dm(tiny_root, features=str(folder))
     return dm.feature_cache.split("val"), dm.split_data("val").samples
 
@@ -47,7 +49,9 @@ def test_resident_batches_equal_the_memory_mapped_ones(tiny_root, tmp_path, scal
     _assert_same(batch["features"], want)
     assert batch["file_name"] == [samples[i].image_path.name for i in picks]
     torch.testing.assert_close(batch["actions"], torch.tensor([samples[i].actions for i in picks], dtype=torch.float32))
-    torch.testing.assert_close(batch["explanations"], torch.tensor([samples[i].explanations for i in picks], dtype=torch.float32))
+    torch.testing.assert_close(
+        batch["explanations"], torch.tensor([samples[i].explanations for i in picks], dtype=torch.float32)
+    )
 
 
 def test_a_split_that_does_not_fit_is_refused_with_both_sizes(tiny_root, tmp_path, monkeypatch):
@@ -81,8 +85,13 @@ def test_ddp_ranks_share_the_split_every_sample_scored_once(tiny_root, tmp_path)
         scored += [n for b in batches for n, pad in zip(b["file_name"], b["padding"].tolist()) if not pad]
     assert len(steps) == 1  # every rank runs the same number of batches
     assert sorted(scored) == sorted(s.image_path.name for s in samples)
-    train = [[n for b in ResidentLoader(resident, 2, shuffle=True, rank=r, world_size=world) for n in b["file_name"]] for r in range(world)]
-    assert len({len(t) for t in train}) == 1 and len(set(sum(train, []))) == len(sum(train, []))  # equal, disjoint shares
+    train = [
+        [n for b in ResidentLoader(resident, 2, shuffle=True, rank=r, world_size=world) for n in b["file_name"]]
+        for r in range(world)
+    ]
+    assert len({len(t) for t in train}) == 1 and len(set(sum(train, []))) == len(
+        sum(train, [])
+    )  # equal, disjoint shares
 
 
 def test_validate_from_the_resident_cache_gives_the_same_metrics(tiny_root, tmp_path):
@@ -121,8 +130,14 @@ def test_a_packed_batch_moves_and_pins_one_tensor_per_field(tiny_root, tmp_path,
     out = batch.to("cpu")
     assert len(moved) == 2 + 4  # the scene maps, the image sizes, and one per object field
     _assert_same(out, batch)
-    unpacked = BackboneOutput(batch.global_features, list(batch.object_features), list(batch.boxes), list(batch.scores),
-                              list(batch.classes), batch.image_sizes)
+    unpacked = BackboneOutput(
+        batch.global_features,
+        list(batch.object_features),
+        list(batch.boxes),
+        list(batch.scores),
+        list(batch.classes),
+        batch.image_sizes,
+    )
     moved.clear()
     _assert_same(unpacked.to("cpu"), batch)
     assert len(moved) == 2 + 4 * 4  # one per image and field

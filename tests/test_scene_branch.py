@@ -28,9 +28,14 @@ def _backbone(**kwargs) -> FasterRCNNBackbone:
 
 def _model(backbone, branch=True, **kwargs) -> OIAModule:
     torch.manual_seed(0)
-    return OIAModule(backbone, LayoutOIAHead(dropout=0.0), GlobalModule(hidden_channels=16, out_channels=8),
-                     TopKSelector(k=3, hidden=(8, 4)), scene_branch=SceneBranch((8, 8), out_channels=4) if branch else None,
-                     **kwargs)
+    return OIAModule(
+        backbone,
+        LayoutOIAHead(dropout=0.0),
+        GlobalModule(hidden_channels=16, out_channels=8),
+        TopKSelector(k=3, hidden=(8, 4)),
+        scene_branch=SceneBranch((8, 8), out_channels=4) if branch else None,
+        **kwargs,
+    )
 
 
 def test_the_backbone_reduces_each_frame_and_keys_only_a_set_size():
@@ -63,7 +68,9 @@ def test_the_branch_trains_at_its_own_learning_rate():
     groups = optimizer.param_groups
     assert [g["lr"] for g in groups] == [0.001, 0.01]
     assert {id(p) for p in groups[1]["params"]} == {id(p) for p in model.scene_branch.parameters()}
-    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len([p for p in model.parameters() if p.requires_grad])
+    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(
+        [p for p in model.parameters() if p.requires_grad]
+    )
     assert len(_model(_backbone(scene_image=[16, 28])).configure_optimizers()["optimizer"].param_groups) == 1
 
 

@@ -47,12 +47,16 @@ def test_label_file_is_served_and_flipped_with_the_image(tmp_path):
 
     plain = OIADataModule(str(root), num_workers=0, single_action_labels=str(labels)).dataset("train")
     flipped = OIADataModule(str(root), num_workers=0, hflip=1.0, single_action_labels=str(labels)).dataset("train")
-    by_name = {plain[i]["file_name"]: (plain[i]["single_action"], flipped[i]["single_action"]) for i in range(len(plain))}
+    by_name = {
+        plain[i]["file_name"]: (plain[i]["single_action"], flipped[i]["single_action"]) for i in range(len(plain))
+    }
     assert by_name[names[0]] == (_idx("left"), _idx("right"))  # mirrored with the frame
     assert by_name[names[1]] == (_idx("stop"), _idx("stop"))
     assert by_name[names[2]] == (-1, -1)  # not in the file: no action target
 
-    batch = next(iter(OIADataModule(str(root), batch_size=4, num_workers=0, single_action_labels=str(labels)).train_dataloader()))
+    batch = next(
+        iter(OIADataModule(str(root), batch_size=4, num_workers=0, single_action_labels=str(labels)).train_dataloader())
+    )
     assert batch["single_action"].dtype == torch.long and batch["single_action"].shape == (4,)
 
 
@@ -65,11 +69,15 @@ def test_bad_label_file_is_named(tmp_path):
 
 @pytest.fixture(scope="module")
 def softmax_model():
-    return OIAModule(ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), action_loss="softmax")
+    return OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), action_loss="softmax"
+    )
 
 
 def _batch(n=3):
-    acts = torch.tensor([actions("stop", "left"), actions("forward", "left"), actions("forward")], dtype=torch.float32)[:n]
+    acts = torch.tensor([actions("stop", "left"), actions("forward", "left"), actions("forward")], dtype=torch.float32)[
+        :n
+    ]
     why = torch.tensor([reasons(), reasons("l_on_turn_lane"), reasons()], dtype=torch.float32)[:n]
     return {"actions": acts, "explanations": why}
 
@@ -113,8 +121,12 @@ def _rows(action_loss: str, action_logits: list[float]):
     from oia_lightning.models.heads import GlobalHead
     from oia_lightning.models.oia_module import OIAModule, OIAOutput
 
-    model = OIAModule(ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), action_loss=action_loss)
-    out = OIAOutput(torch.tensor([action_logits]), torch.tensor([[1e-9] + [-3.0] * 20]), BackboneOutput(torch.zeros(1, 512, 1, 1)))
+    model = OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), action_loss=action_loss
+    )
+    out = OIAOutput(
+        torch.tensor([action_logits]), torch.tensor([[1e-9] + [-3.0] * 20]), BackboneOutput(torch.zeros(1, 512, 1, 1))
+    )
     (row,) = model.prediction_rows(out, {"file_name": ["a.jpg"]})
     return model, out, row
 
@@ -137,7 +149,12 @@ def test_predict_writes_the_softmax_heads_argmax_and_softmax():
 
     model, out, row = _rows("softmax", [2.0, 1.0, 3.0, -1.0])  # every sigmoid but R's is above 0.5
     record = prediction_record(row)
-    torch.testing.assert_close(torch.tensor(list(record["actions"].values())), torch.softmax(torch.tensor([2.0, 1.0, 3.0, -1.0]), 0), atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        torch.tensor(list(record["actions"].values())),
+        torch.softmax(torch.tensor([2.0, 1.0, 3.0, -1.0]), 0),
+        atol=1e-6,
+        rtol=0,
+    )
     assert record["predicted_actions"] == ["left"] == _scored(model, out)[0]
     assert record["text"].startswith("Turn or change lane left") and "Move forward" not in record["text"]
 

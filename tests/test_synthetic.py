@@ -41,8 +41,10 @@ def _load(path: Path):
 def keys(scene: Scene) -> tuple[set[str], set[str]]:
     """(actions, explanations) of a scene as sets of keys."""
     actions, explanations = labels_for(scene)
-    return ({k for k, v in zip(ACTION_KEYS, actions, strict=True) if v},
-            {k for k, v in zip(EXPLANATION_KEYS, explanations, strict=True) if v})
+    return (
+        {k for k, v in zip(ACTION_KEYS, actions, strict=True) if v},
+        {k for k, v in zip(EXPLANATION_KEYS, explanations, strict=True) if v},
+    )
 
 
 # --- Files ------------------------------------------------------------------------------
@@ -91,8 +93,12 @@ def test_reader_round_trip(root):
         data = bdd_oia.read_split(root, split)
         assert not data.errors
         actions = _load(root / f"{split}_25k_images_actions.json")
-        category = {img["file_name"]: ann["category"] for img in actions["images"]
-                    for ann in actions["annotations"] if ann["id"] == img["id"]}
+        category = {
+            img["file_name"]: ann["category"]
+            for img in actions["images"]
+            for ann in actions["annotations"]
+            if ann["id"] == img["id"]
+        }
         confused = {name for name, c in category.items() if c[NUM_ACTIONS]}
         assert len(data.samples) + len(confused) == n
         assert set(data.dropped.get("confuse", [])) == confused
@@ -331,8 +337,11 @@ def test_every_drawn_object_has_a_box_inside_the_image():
         for b in boxes:
             by_source.setdefault(b.source, []).append(b)
             assert 0 <= b.x1 < b.x2 <= 384 and 0 <= b.y1 < b.y2 <= 224
-        expected = {f"agent:{i}" for i in range(len(sc.agents))} | {f"sign:{i}" for i in range(len(sc.signs))} \
+        expected = (
+            {f"agent:{i}" for i in range(len(sc.agents))}
+            | {f"sign:{i}" for i in range(len(sc.signs))}
             | {f"light:{i}" for i in range(len(sc.lights))}
+        )
         assert set(by_source) == expected
         for i, agent in enumerate(sc.agents):
             categories = sorted(b.category or "" for b in by_source[f"agent:{i}"])

@@ -28,9 +28,16 @@ def generated(tmp_path_factory) -> tuple[Path, dict]:
 
 def markings(labels: list[dict]) -> list[LaneMarking]:
     """The labels as the lane reader sees them, one marking per curve."""
-    return [LaneMarking(lab["category"], lab["attributes"]["laneStyle"], lab["attributes"]["laneDirection"],
-                        tuple(map(tuple, curve["vertices"])))
-            for lab in labels for curve in lab["poly2d"]]
+    return [
+        LaneMarking(
+            lab["category"],
+            lab["attributes"]["laneStyle"],
+            lab["attributes"]["laneDirection"],
+            tuple(map(tuple, curve["vertices"])),
+        )
+        for lab in labels
+        for curve in lab["poly2d"]
+    ]
 
 
 def lane_class(m: LaneMarking) -> str:
@@ -76,8 +83,9 @@ def test_lane_files_for_every_split(generated):
             assert set(frame) == {"name", "labels"}
             # The labels are those of the scene drawn for (seed, split, index).
             expected = lane_markings(syn.sample_image(4, split, i).scene, H, W)
-            assert [{k: v for k, v in lab.items() if k != "id"} for lab in frame["labels"]] == \
-                [{k: v for k, v in lab.items() if k != "id"} for lab in expected]
+            assert [{k: v for k, v in lab.items() if k != "id"} for lab in frame["labels"]] == [
+                {k: v for k, v in lab.items() if k != "id"} for lab in expected
+            ]
             assert len(read[frame["name"]]) == len(frame["labels"])
             for lab in frame["labels"]:
                 ids.append(lab["id"])
@@ -145,13 +153,15 @@ def test_double_yellow_line_is_one_curve_between_the_pair(monkeypatch):
     (u0, v0), (u1, v1) = m.vertices
     v = round(v0 - 0.2 * (v0 - v1))
     u = u0 + (u1 - u0) * (v - v0) / (v1 - v0)
-    row = diff[v, max(0, round(u) - 15):round(u) + 16]
+    row = diff[v, max(0, round(u) - 15) : round(u) + 16]
     cols = np.flatnonzero(row > 40) + max(0, round(u) - 15)
     assert cols.size and cols.min() < u < cols.max()
     assert abs(cols.mean() - u) < 1.0
     assert diff[v, round(u)] < diff[v, cols].max()  # the gap between the two lines
-    assert lane_markings(replace(sc, road=replace(sc.road, left=SideLane("double", "white"))), H, W)[0][
-        "category"] == "double white"
+    assert (
+        lane_markings(replace(sc, road=replace(sc.road, left=SideLane("double", "white"))), H, W)[0]["category"]
+        == "double white"
+    )
 
 
 def test_stop_line_and_crosswalk_are_vertical(monkeypatch):
@@ -160,7 +170,10 @@ def test_stop_line_and_crosswalk_are_vertical(monkeypatch):
     line, stop, near, far = labels
     assert line["attributes"]["laneDirection"] == "parallel"
     assert stop["category"] == "single white" and stop["attributes"] == {
-        "laneDirection": "vertical", "laneStyle": "solid", "laneTypes": "single white"}
+        "laneDirection": "vertical",
+        "laneStyle": "solid",
+        "laneTypes": "single white",
+    }
     for edge in (near, far):
         assert edge["category"] == "crosswalk" and edge["attributes"]["laneStyle"] == "dashed"
         assert edge["attributes"]["laneDirection"] == "vertical"
@@ -193,8 +206,12 @@ def test_stop_line_and_crosswalk_are_vertical(monkeypatch):
 
 
 def test_vertices_lie_on_painted_pixels(monkeypatch):
-    sc = Scene(road=Road(left=SideLane("solid"), right=SideLane("dashed", "yellow"), asphalt=100),
-               camera_offset=0.3, vanishing_shift=0.02, horizon=0.47)
+    sc = Scene(
+        road=Road(left=SideLane("solid"), right=SideLane("dashed", "yellow"), asphalt=100),
+        camera_offset=0.3,
+        vanishing_shift=0.02,
+        horizon=0.47,
+    )
     diff = painted(sc, monkeypatch)
     ms = markings(lane_markings(sc, H, W))
     assert [m.style for m in ms] == ["solid", "solid", "solid", "dashed"]
@@ -263,8 +280,12 @@ def test_markings_out_of_frame_get_no_label():
 
 def test_labels_ignore_what_stands_on_the_road_and_scale_with_the_image():
     sc = syn.sample_scene(np.random.default_rng([0, 99, 3]))
-    sc = replace(sc, road=replace(sc.road, left=SideLane("double"), right=SideLane(), edge_lines=True,
-                                       stop_line=15.0, crosswalk=None))
+    sc = replace(
+        sc,
+        road=replace(
+            sc.road, left=SideLane("double"), right=SideLane(), edge_lines=True, stop_line=15.0, crosswalk=None
+        ),
+    )
     bare = replace(sc, agents=(Agent("bus", z=9.0),), hood=not sc.hood, detail_seed=sc.detail_seed + 1)
     small = lane_markings(sc, H, W, first_id=7)
     assert small == lane_markings(bare, H, W, first_id=7)

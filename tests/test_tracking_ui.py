@@ -28,19 +28,31 @@ def test_row_params_tell_every_row_apart():
         seen[key] = ablation
     # ... by what the paper's row names.
     assert rows["top10"] == {
-        "row.backbone": "fasterrcnn_resnet50_fpn", "row.objects": "detector", "row.global": "yes", "row.selector": "TopK",
-        "row.k": "10", "row.head": "OIA", "row.geometry": "no", "row.scene_branch": "no", "row.actions": "multi-label",
+        "row.backbone": "fasterrcnn_resnet50_fpn",
+        "row.objects": "detector",
+        "row.global": "yes",
+        "row.selector": "TopK",
+        "row.k": "10",
+        "row.head": "OIA",
+        "row.geometry": "no",
+        "row.scene_branch": "no",
+        "row.actions": "multi-label",
         "row.lambda": "1",
     }
     assert rows["top5"]["row.k"] == "5" and rows["random10"]["row.selector"] == "Random"
     assert [rows[f"lambda_{x}"]["row.lambda"] for x in ("0", "0.01", "0.1", "inf")] == ["0", "0.01", "0.1", "inf"]
     assert rows["local_only"]["row.global"] == "no" and rows["local_only"]["row.selector"] == "Random"
     assert rows["global_only"]["row.objects"] == "none" and rows["global_only"]["row.head"] == "Global"
-    assert rows["baseline_resnet101"]["row.backbone"] == "resnet101" and rows["baseline_resnet101"]["row.selector"] == "none"
+    assert (
+        rows["baseline_resnet101"]["row.backbone"] == "resnet101"
+        and rows["baseline_resnet101"]["row.selector"] == "none"
+    )
     assert rows["local_selector"]["row.selector"] == "Local" and rows["single_action"]["row.actions"] == "softmax"
     assert rows["top10_oracle"]["row.objects"] == "labels" and rows["top10_geometry"]["row.geometry"] == "yes"
     assert rows["top10_layout"]["row.head"] == "LayoutOIA" and rows["query_head"]["row.head"] == "LabelQuery"
-    assert rows["top10_branch"]["row.scene_branch"] == "plain" and rows["top10_layout_branch"]["row.head"] == "LayoutOIA"
+    assert (
+        rows["top10_branch"]["row.scene_branch"] == "plain" and rows["top10_layout_branch"]["row.head"] == "LayoutOIA"
+    )
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.
@@ -53,7 +65,11 @@ def test_dataset_digest_follows_the_label_files(tiny_root, tmp_path):
     from oia_lightning.data.datamodule import OIADataModule
 
     record = tracking.describe_dataset(OIADataModule(str(tiny_root)))
-    assert record.name == tiny_root.name and record.sizes == {"train": 11, "val": 6, "test": 6}  # one confused train sample dropped
+    assert record.name == tiny_root.name and record.sizes == {
+        "train": 11,
+        "val": 6,
+        "test": 6,
+    }  # one confused train sample dropped
     assert len(record.label_files) == 6  # actions and reasons of three splits
     copy = tmp_path / tiny_root.name
     shutil.copytree(tiny_root, copy)
@@ -76,7 +92,16 @@ def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_stor
     experiment = f"ui-{uuid.uuid4().hex[:8]}"
     config = in_tmp_cwd / "named.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: {experiment}\n")
-    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR, "--seed_everything", "3"]
+    base = [
+        "--config",
+        str(config),
+        "--data.root",
+        str(tiny_root),
+        *TINY_DATA,
+        *TINY_DETECTOR,
+        "--seed_everything",
+        "3",
+    ]
     fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
     run_id = fit.trainer.logger.run_id
     c = tracking.client()
@@ -86,7 +111,9 @@ def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_stor
     tags = run.data.tags
     assert tags["mlflow.source.name"] == "oia fit" and tags["mlflow.source.type"] == "LOCAL"
     assert len(tags.get("mlflow.source.git.commit", "")) == 40  # the code's checkout, from any folder
-    assert run.data.params["row.k"] == "10" and run.data.params["row.selector"] == "TopK"  # demo.yaml: top10 at demo scale
+    assert (
+        run.data.params["row.k"] == "10" and run.data.params["row.selector"] == "TopK"
+    )  # demo.yaml: top10 at demo scale
 
     (dataset,) = run.inputs.dataset_inputs
     assert dataset.dataset.name == tiny_root.name
@@ -133,7 +160,9 @@ def test_two_runs_logging_one_dataset_at_once_both_get_it(tiny_root, mlflow_stor
 
     def racing(self, run_id, datasets=None, **kwargs):
         if next(refusals, False):
-            raise MlflowException("(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id, datasets.name")
+            raise MlflowException(
+                "(sqlite3.IntegrityError) UNIQUE constraint failed: datasets.experiment_id, datasets.name"
+            )
         return real(self, run_id, datasets=datasets, **kwargs)
 
     monkeypatch.setattr(MlflowClient, "log_inputs", racing)

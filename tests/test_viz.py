@@ -18,18 +18,35 @@ def scene(tiny_root):
 
 def _record(height, width, labelled=True):
     objects = [
-        {"box": [5.0 + 8 * i, 10.0, 20.0 + 8 * i, 30.0], "score": 0.9 - 0.1 * i, "class": "car",
-         "selected": i < 3, "rank": i + 1 if i < 3 else None, "selection_score": 1.0 - i}
+        {
+            "box": [5.0 + 8 * i, 10.0, 20.0 + 8 * i, 30.0],
+            "score": 0.9 - 0.1 * i,
+            "class": "car",
+            "selected": i < 3,
+            "rank": i + 1 if i < 3 else None,
+            "selection_score": 1.0 - i,
+        }
         for i in range(7)
     ]
-    objects.append({"box": [0.0, 0.0, width, height], "score": 0.2, "class": "3", "selected": False,
-                    "rank": None, "selection_score": None})
+    objects.append(
+        {
+            "box": [0.0, 0.0, width, height],
+            "score": 0.2,
+            "class": "3",
+            "selected": False,
+            "rank": None,
+            "selection_score": None,
+        }
+    )
     rec = {
-        "file_name": "x.jpg", "image_size": [height, width],
+        "file_name": "x.jpg",
+        "image_size": [height, width],
         "actions": dict(zip(ACTION_KEYS, [0.9, 0.1, 0.7, 0.2])),
         "explanations": {k: 0.8 if k in ("f_road_clear", "no_r_lane") else 0.1 for k in EXPLANATION_KEYS},
-        "predicted_actions": ["forward", "left"], "predicted_explanations": ["f_road_clear", "no_r_lane"],
-        "objects": objects, "text": "Move forward: the road is clear. Turn or change lane left.",
+        "predicted_actions": ["forward", "left"],
+        "predicted_explanations": ["f_road_clear", "no_r_lane"],
+        "objects": objects,
+        "text": "Move forward: the road is clear. Turn or change lane left.",
     }
     if labelled:
         rec["true_actions"] = ["forward"]
@@ -67,13 +84,15 @@ def test_render_unlabelled(scene, tmp_path):
 def test_plots_write_pngs(scene, tmp_path):
     rng = np.random.default_rng(0)
     viz.feature_map_figure([("a", scene, rng.random((4, 7)), rng.random((7, 7)))] * 2, tmp_path / "fm.png")
-    viz.f1_bar_chart(dict(zip(ACTION_KEYS, rng.random(4))), dict(zip(EXPLANATION_KEYS, rng.random(21))),
-                     "t", tmp_path / "f1.png")
+    viz.f1_bar_chart(
+        dict(zip(ACTION_KEYS, rng.random(4))), dict(zip(EXPLANATION_KEYS, rng.random(21))), "t", tmp_path / "f1.png"
+    )
     targets = rng.random((30, 4)) > 0.5
     targets[:, 3] = False  # an action without positives still draws
     viz.pr_curves(np.clip(targets + rng.normal(0, 0.4, (30, 4)), 0, 1), targets, path=tmp_path / "pr.png")
-    viz.label_frequency_chart({"train": (30, [5, 4, 3, 2], list(range(21))), "test": (4, [1, 1, 0, 0], [1] * 21)},
-                              path=tmp_path / "freq.png")
+    viz.label_frequency_chart(
+        {"train": (30, [5, 4, 3, 2], list(range(21))), "test": (4, [1, 1, 0, 0], [1] * 21)}, path=tmp_path / "freq.png"
+    )
     for name in ("fm", "f1", "pr", "freq"):
         assert cv2.imread(str(tmp_path / f"{name}.png")) is not None, name
 

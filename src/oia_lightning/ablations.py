@@ -240,12 +240,18 @@ class Suite:
 
     def common_args(self, ablation: str, seed: int, features: bool = True) -> list[str]:
         return [
-            "--config", str(self.config_path(ablation)),
-            "--experiment", self.experiment,
-            "--run_name", f"{ablation}-s{seed}",
-            "--tags", json.dumps(self.tags(ablation, seed)),
-            "--seed_everything", str(seed),
-            "--checkpoint_monitor", self.monitor(ablation),
+            "--config",
+            str(self.config_path(ablation)),
+            "--experiment",
+            self.experiment,
+            "--run_name",
+            f"{ablation}-s{seed}",
+            "--tags",
+            json.dumps(self.tags(ablation, seed)),
+            "--seed_everything",
+            str(seed),
+            "--checkpoint_monitor",
+            self.monitor(ablation),
             *self.scale_args(ablation),
             *(self.feature_args(ablation) if features else []),
             *QUIET,
@@ -281,7 +287,10 @@ def run_cli(args: list[str], log: Path) -> int:
         env.pop(tracking.RUN_ID_ENV, None)  # never join the run of a parent process
         proc = subprocess.Popen(
             [sys.executable, "-m", "oia_lightning.cli", *args],
-            stdout=out, stderr=subprocess.STDOUT, env=env, pass_fds=() if _lock_fd is None else (_lock_fd,),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=env,
+            pass_fds=() if _lock_fd is None else (_lock_fd,),
         )
         if threading.current_thread() is not threading.main_thread():  # run_suite's SIGTERM handler stops it
             _live.add(proc)
@@ -344,7 +353,11 @@ def execute(suite: Suite, ablation: str, seed: int, dry_run: bool = False, runne
         out.action = plan.action if not dry_run else f"{plan.action} (dry run)"
         if dry_run and plan.action != "skip":
             cache = " [+ --data.features <cache>]" if suite.use_cache and suite.uses_detector(ablation) else ""
-            command = suite.fit_command(ablation, seed, plan.checkpoint, features=False) if plan.action != "test" else ["test", "..."]
+            command = (
+                suite.fit_command(ablation, seed, plan.checkpoint, features=False)
+                if plan.action != "test"
+                else ["test", "..."]
+            )
             notes.append(f"\n        oia {' '.join(command)}{cache}")
         out.detail = "; ".join(notes)
         return out
@@ -399,7 +412,9 @@ def suite_lock(experiment: str, suite: str):
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             f.seek(0)
-            raise SuiteError(f"another runner of suite {suite!r} (experiment {experiment!r}) is running: {f.read().strip()}") from None
+            raise SuiteError(
+                f"another runner of suite {suite!r} (experiment {experiment!r}) is running: {f.read().strip()}"
+            ) from None
         f.seek(0)
         f.truncate()
         f.write(f"pid {os.getpid()}\n")
@@ -432,9 +447,12 @@ def ensure_demo_data(root: Path) -> None:
     generate(root)
 
 
-def run_suite(suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli, parallel: int = 1) -> list[Outcome]:
+def run_suite(
+    suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli, parallel: int = 1
+) -> list[Outcome]:
     """Bring every (ablation, seed) of ``jobs`` to finished; ``parallel`` runs at a time (in order of
     ``jobs``; the feature caches are built first, one at a time)."""
+
     def one(i: int, ablation: str, seed: int) -> Outcome:
         print(f"[{i}/{len(jobs)}] {ablation} seed {seed} ...", flush=True)
         try:
@@ -442,8 +460,11 @@ def run_suite(suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, 
         except Exception as err:  # noqa: BLE001 - one broken run must not stop the suite
             out = Outcome(ablation, seed, "error", False, detail=f"{type(err).__name__}: {err}")
         state = "ok" if out.ok else "FAILED"
-        print(f"[{i}/{len(jobs)}] {ablation} seed {seed} {out.action}: {state} ({out.seconds / 60:.1f} min) "
-              f"run {out.run_id or '-'} {out.detail}", flush=True)
+        print(
+            f"[{i}/{len(jobs)}] {ablation} seed {seed} {out.action}: {state} ({out.seconds / 60:.1f} min) "
+            f"run {out.run_id or '-'} {out.detail}",
+            flush=True,
+        )
         if not out.ok and out.detail and "log " in out.detail:
             print(tail(suite.log_file(ablation, seed)), flush=True)
         return out
@@ -473,7 +494,9 @@ def summary(outcomes: list[Outcome], minutes: float) -> str:
     lines = [f"\nSuite finished in {minutes:.1f} min: {sum(o.ok for o in outcomes)}/{len(outcomes)} runs ok."]
     lines.append(f"  {'ablation':<20} {'seed':>4}  {'action':<18} {'result':<7} {'min':>5}  run")
     for o in outcomes:
-        lines.append(f"  {o.ablation:<20} {o.seed:>4}  {o.action:<18} {'ok' if o.ok else 'FAILED':<7} {o.seconds / 60:5.1f}  {o.run_id or '-'}")
+        lines.append(
+            f"  {o.ablation:<20} {o.seed:>4}  {o.action:<18} {'ok' if o.ok else 'FAILED':<7} {o.seconds / 60:5.1f}  {o.run_id or '-'}"
+        )
     failed = [o for o in outcomes if not o.ok]
     if failed:
         lines.append("Failed:")
@@ -482,31 +505,56 @@ def summary(outcomes: list[Outcome], minutes: float) -> str:
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="oia ablations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="oia ablations", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--data", default=None, help="BDD-OIA root; without it: demo scale on the synthetic scenes")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--suite", default=None, help="the suite tag (default: 'demo' on the synthetic scenes, else 'main')")
-    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
-    parser.add_argument("--tables", type=int, nargs="+", default=None,
-                        help=f"only these tables (default: all, {' '.join(str(t.number) for t in paper.TABLES)})")
     parser.add_argument(
-        "--scale", choices=("auto", "demo", "paper"), default="auto",
+        "--suite", default=None, help="the suite tag (default: 'demo' on the synthetic scenes, else 'main')"
+    )
+    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
+    parser.add_argument(
+        "--tables",
+        type=int,
+        nargs="+",
+        default=None,
+        help=f"only these tables (default: all, {' '.join(str(t.number) for t in paper.TABLES)})",
+    )
+    parser.add_argument(
+        "--scale",
+        choices=("auto", "demo", "paper"),
+        default="auto",
         help="demo: small models for a 2-core CPU; paper: the shipped configs as they are; "
         "auto (default): demo on synthetic scenes (and without --data), paper on real data",
     )
     parser.add_argument("--only", nargs="+", default=None, help="only these ablations (config names)")
-    parser.add_argument("--epochs", type=int, default=None, help=f"trainer.max_epochs (demo scale: {CONFIGS / DEMO_SCALE / DEMO_SCALE_RUN}'s)")
-    parser.add_argument("--detector", default=None, help="detector weights file for every detector backbone")
-    parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every run (no feature cache)")
-    parser.add_argument("--offline", action="store_true",
-                        help="random initial weights for every backbone that would download them (the ResNet baseline; "
-                        "detector rows without --detector)")
     parser.add_argument(
-        "--threads", type=int, default=None,
+        "--epochs",
+        type=int,
+        default=None,
+        help=f"trainer.max_epochs (demo scale: {CONFIGS / DEMO_SCALE / DEMO_SCALE_RUN}'s)",
+    )
+    parser.add_argument("--detector", default=None, help="detector weights file for every detector backbone")
+    parser.add_argument(
+        "--no-cache", action="store_true", help="run the detector inline in every run (no feature cache)"
+    )
+    parser.add_argument(
+        "--offline",
+        action="store_true",
+        help="random initial weights for every backbone that would download them (the ResNet baseline; "
+        "detector rows without --detector)",
+    )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
         help=f"CPU threads per run (OMP_NUM_THREADS; demo scale default: {DEMO_THREADS}, else torch's)",
     )
     parser.add_argument(
-        "--jobs", type=int, default=1,
+        "--jobs",
+        type=int,
+        default=1,
         help="runs at a time (each its own process; with --threads 1 on a 2-core CPU, 2 jobs finish a suite sooner)",
     )
     parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
@@ -526,7 +574,9 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
     if args.only:
         unknown = sorted(set(args.only) - set(paper.ablations()))
         if unknown:
-            raise SuiteError(f"unknown ablation(s) {', '.join(unknown)}; the suite's are {', '.join(paper.ablations())}")
+            raise SuiteError(
+                f"unknown ablation(s) {', '.join(unknown)}; the suite's are {', '.join(paper.ablations())}"
+            )
         ablations = [a for a in ablations if a in args.only]
     name = args.suite or ("demo" if args.data is None else "main")
     if not name or any(ch in name for ch in "'\"`\\") or name != name.strip():
@@ -550,11 +600,17 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
         root = suite.oracle_label_root()
         labelled, frames = box_label_coverage(root, data)
         if labelled == 0:
-            print(f"Oracle rows skipped ({', '.join(oracle)}): no frame of {data} has box labels in {root} "
-                  f"(labels/det_20/det_{{split}}.json; 0 of {frames} frames).", flush=True)
+            print(
+                f"Oracle rows skipped ({', '.join(oracle)}): no frame of {data} has box labels in {root} "
+                f"(labels/det_20/det_{{split}}.json; 0 of {frames} frames).",
+                flush=True,
+            )
             ablations = [a for a in ablations if a not in oracle]
         else:
-            print(f"Oracle rows ({', '.join(oracle)}): {labelled} of {frames} frames have box labels in {root}.", flush=True)
+            print(
+                f"Oracle rows ({', '.join(oracle)}): {labelled} of {frames} frames have box labels in {root}.",
+                flush=True,
+            )
     # Seed by seed: a suite stopped early has whole tables for its first seeds.
     return suite, [(a, s) for s in args.seeds for a in ablations]
 
@@ -586,22 +642,30 @@ def main(argv: list[str] | None = None) -> int:
         suite, jobs = build_suite(args)
         if suite.demo and not args.dry_run:
             ensure_demo_data(suite.data)
-        print(f"Suite {suite.suite!r}: {len(jobs)} runs into experiment {suite.experiment!r} of {tracking.tracking_uri()}", flush=True)
+        print(
+            f"Suite {suite.suite!r}: {len(jobs)} runs into experiment {suite.experiment!r} of {tracking.tracking_uri()}",
+            flush=True,
+        )
         if suite.demo:
             from oia_lightning.cli import load_config
 
             epochs = suite.epochs or load_config(suite.configs / DEMO_SCALE / DEMO_SCALE_RUN)["trainer"]["max_epochs"]
-            print(f"Demo scale ({suite.configs / DEMO_SCALE}) on {suite.data}, {epochs} epochs, detector "
-                  f"{suite.detector or 'random (no --detector and no ' + str(DEMO_DETECTOR_FILE) + '): its features carry almost nothing'}",
-                  flush=True)
+            print(
+                f"Demo scale ({suite.configs / DEMO_SCALE}) on {suite.data}, {epochs} epochs, detector "
+                f"{suite.detector or 'random (no --detector and no ' + str(DEMO_DETECTOR_FILE) + '): its features carry almost nothing'}",
+                flush=True,
+            )
         start = time.time()
         outcomes = run_suite(suite, jobs, args.dry_run, parallel=args.jobs)
     except SuiteError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("\nInterrupted: the run in progress kept its last checkpoint. Run the same command again to "
-              "continue; finished runs are skipped.", file=sys.stderr)
+        print(
+            "\nInterrupted: the run in progress kept its last checkpoint. Run the same command again to "
+            "continue; finished runs are skipped.",
+            file=sys.stderr,
+        )
         return 130
     print(summary(outcomes, (time.time() - start) / 60), flush=True)
     if not args.no_report and not args.dry_run:

@@ -40,18 +40,30 @@ def annotate_frame(image: np.ndarray, record: dict) -> np.ndarray:
         if ranked and ranked[0]["weight"] > 0:
             x1, y1, x2, y2 = (round(v) for v in record["objects"][ranked[0]["object"]]["box"])
             cv2.rectangle(frame, (x1, y1), (x2, y2), colour, thick)
-            cv2.putText(frame, chr(97 + n), (x1, min(y2 + round(14 * scale), h - 2)), cv2.FONT_HERSHEY_SIMPLEX,
-                        0.45 * scale, colour, thick, cv2.LINE_AA)
+            cv2.putText(
+                frame,
+                chr(97 + n),
+                (x1, min(y2 + round(14 * scale), h - 2)),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                0.45 * scale,
+                colour,
+                thick,
+                cv2.LINE_AA,
+            )
         lines.append((f"{chr(97 + n)} {_SENTENCE[key]} ({record['explanations'][key]:.2f})", colour))
     if "time_s" in record:
         lines.append((f"t = {record['time_s']:.2f} s", (200, 200, 200)))
     size, step = 0.45 * scale, round(18 * scale)
-    panel_w = max(cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, size, 1)[0][0] for text, _ in lines) + round(12 * scale)
+    panel_w = max(cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, size, 1)[0][0] for text, _ in lines) + round(
+        12 * scale
+    )
     overlay = frame.copy()
     cv2.rectangle(overlay, (0, 0), (min(panel_w, w), step * len(lines) + round(8 * scale)), (20, 20, 20), -1)
     frame = cv2.addWeighted(overlay, 0.6, frame, 0.4, 0)
     for n, (text, colour) in enumerate(lines):
-        cv2.putText(frame, text, (round(6 * scale), step * (n + 1)), cv2.FONT_HERSHEY_SIMPLEX, size, colour, 1, cv2.LINE_AA)
+        cv2.putText(
+            frame, text, (round(6 * scale), step * (n + 1)), cv2.FONT_HERSHEY_SIMPLEX, size, colour, 1, cv2.LINE_AA
+        )
     return frame
 
 

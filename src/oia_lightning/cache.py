@@ -76,6 +76,7 @@ from oia_lightning.models.weights import file_sha256
 DEFAULT_SHARD_SIZE = 32
 DEFAULT_ROOT = Path("data") / "cache"
 
+
 # ---------------------------------------------------------------------------- the shards
 def _encode(array: np.ndarray, dtype: str, where: Path) -> tuple[np.ndarray, int]:
     """``array`` in ``dtype``, and the power of two it was divided by first (0 unless needed).
@@ -93,7 +94,9 @@ def _encode(array: np.ndarray, dtype: str, where: Path) -> tuple[np.ndarray, int
         if dtype == "float32" or err <= 1e-3 * scale:
             return out, exponent
         exponent = int(np.floor(np.log2(scale)))
-    raise CacheError(f"Backbone outputs do not fit {dtype} in {where.parent.parent}: build the cache with --dtype float32.")
+    raise CacheError(
+        f"Backbone outputs do not fit {dtype} in {where.parent.parent}: build the cache with --dtype float32."
+    )
 
 
 def _fsync(path: Path) -> None:
@@ -131,10 +134,19 @@ def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
     for name, array in arrays.items():
         file = tmp / f"{name}.npy"
         np.save(file, array)
-        info[name] = {"shape": list(array.shape), "dtype": str(array.dtype), "bytes": file.stat().st_size, "sha256": file_sha256(file)}
+        info[name] = {
+            "shape": list(array.shape),
+            "dtype": str(array.dtype),
+            "bytes": file.stat().st_size,
+            "sha256": file_sha256(file),
+        }
         if exponents.get(name):
             info[name]["exponent"] = exponents[name]  # stored values are value / 2**exponent
-    manifest = {"file_names": [r["file_name"] for r in records], "orig_sizes": [r["orig_size"] for r in records], "arrays": info}
+    manifest = {
+        "file_names": [r["file_name"] for r in records],
+        "orig_sizes": [r["orig_size"] for r in records],
+        "arrays": info,
+    }
     (tmp / MANIFEST_FILE).write_text(json.dumps(manifest))
     # On disk before the rename: after a crash a shard in place is whole, never a name on empty files.
     for file in tmp.iterdir():
@@ -196,7 +208,9 @@ def _build_lock(folder: Path, command: str | None):
             holder = owner.read_text().strip()
         except OSError:
             holder = "another process"
-        print(f"cache: waiting for the build of {folder} by {holder} to finish (lock {path})", file=sys.stderr, flush=True)
+        print(
+            f"cache: waiting for the build of {folder} by {holder} to finish (lock {path})", file=sys.stderr, flush=True
+        )
         lock.acquire()
     try:
         owner.write_text(f"process {os.getpid()} on {socket.gethostname()}" + (f" ({command})" if command else ""))
@@ -234,11 +248,15 @@ def build(
     folder = Path(folder).expanduser()
     key = cache_key(backbone, datamodule.hparams.image_size, dtype)
     with _build_lock(folder, command):
-        _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, device, verify, overwrite, progress, command)
+        _build_locked(
+            folder, key, backbone, datamodule, splits, dtype, shard_size, device, verify, overwrite, progress, command
+        )
     return folder
 
 
-def _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, device, verify, overwrite, progress, command) -> None:
+def _build_locked(
+    folder, key, backbone, datamodule, splits, dtype, shard_size, device, verify, overwrite, progress, command
+) -> None:
     """:func:`build`, with the folder's lock held: whatever else is in the folder, no live builder writes it."""
     from torch.utils.data import DataLoader
     from tqdm.auto import tqdm
@@ -259,7 +277,9 @@ def _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, 
             shutil.rmtree(folder)
     elif folder.is_dir() and any(folder.iterdir()):
         if not overwrite:
-            raise CacheError(f"{folder} exists and is not a feature cache: use another --out, or --overwrite to replace it.")
+            raise CacheError(
+                f"{folder} exists and is not a feature cache: use another --out, or --overwrite to replace it."
+            )
         shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
     if not key_path.is_file():
@@ -319,7 +339,9 @@ def _build_locked(folder, key, backbone, datamodule, splits, dtype, shard_size, 
             for batch in loader:
                 check_readable(batch, datamodule.root)
                 images_in = batch["image"]
-                images_in = images_in.to(device) if isinstance(images_in, Tensor) else [im.to(device) for im in images_in]
+                images_in = (
+                    images_in.to(device) if isinstance(images_in, Tensor) else [im.to(device) for im in images_in]
+                )
                 buffer += _records(backbone(images_in, file_names=batch["file_name"]), batch)
                 bar.update(len(batch["file_name"]))
                 while shard_index is not None and len(buffer) >= len(shard_samples):
@@ -392,7 +414,17 @@ def ensure_cache(
     folder = Path(out) if out is not None else default_folder(key, datamodule.root)
     command = " ".join(["oia cache", *config_args] + (["--out", str(folder)] if out is not None else []))
     return build(
-        folder, model.backbone, datamodule, splits, dtype, shard_size, _device(device), verify, overwrite, progress, command
+        folder,
+        model.backbone,
+        datamodule,
+        splits,
+        dtype,
+        shard_size,
+        _device(device),
+        verify,
+        overwrite,
+        progress,
+        command,
     )
 
 
@@ -405,9 +437,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--out", help="cache folder (default: data/cache/<dataset>-<key digest>)")
     parser.add_argument("--splits", nargs="+", choices=SPLITS, help="splits to cache (default: all that exist)")
-    parser.add_argument("--dtype", choices=DTYPES, default="float16", help="storage dtype of the feature maps (default: %(default)s)")
-    parser.add_argument("--shard_size", type=int, default=DEFAULT_SHARD_SIZE, help="images per shard (default: %(default)s)")
-    parser.add_argument("--device", default="auto", help="where the backbone runs: auto, cpu, cuda, cuda:1, ... (default: %(default)s)")
+    parser.add_argument(
+        "--dtype", choices=DTYPES, default="float16", help="storage dtype of the feature maps (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--shard_size", type=int, default=DEFAULT_SHARD_SIZE, help="images per shard (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--device", default="auto", help="where the backbone runs: auto, cpu, cuda, cuda:1, ... (default: %(default)s)"
+    )
     parser.add_argument("--no_verify", action="store_true", help="check existing shards by size only, not by sha256")
     parser.add_argument("--overwrite", action="store_true", help="replace a cache with another key or of other images")
     parser.add_argument("--no_progress", action="store_true", help="no progress bar")

@@ -35,8 +35,14 @@ BINS = 15
 TEMPERATURE_PREFIX = "val_temperature"
 CALIBRATED_PREFIX = "test_calibrated"
 FIGURE = "reliability.png"
-_GROUP_NAME = {Group.FORWARD: "F", Group.STOP: "S", Group.LEFT: "L", Group.RIGHT: "R",
-               Group.NOT_LEFT: "not_L", Group.NOT_RIGHT: "not_R"}
+_GROUP_NAME = {
+    Group.FORWARD: "F",
+    Group.STOP: "S",
+    Group.LEFT: "L",
+    Group.RIGHT: "R",
+    Group.NOT_LEFT: "not_L",
+    Group.NOT_RIGHT: "not_R",
+}
 
 
 def reliability(probabilities: Tensor, targets: Tensor, bins: int = BINS) -> tuple[Tensor, Tensor, Tensor]:
@@ -87,7 +93,9 @@ def group_columns() -> dict[str, list[int]]:
     return {name: [i for i, e in enumerate(EXPLANATIONS) if e.group == group] for group, name in _GROUP_NAME.items()}
 
 
-def group_errors(actions: tuple[Tensor, Tensor] | None, explanations: tuple[Tensor, Tensor], bins: int = BINS) -> dict[str, float]:
+def group_errors(
+    actions: tuple[Tensor, Tensor] | None, explanations: tuple[Tensor, Tensor], bins: int = BINS
+) -> dict[str, float]:
     """``ece_<group>`` of (probabilities, targets) pairs: actions (None: left out), explanations."""
     p_e, t_e = explanations
     out = {"ece_explanations": expected_calibration_error(p_e, t_e, bins)}
@@ -120,8 +128,13 @@ class Calibration(Callback):
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.temperatures: dict[str, float] = {"action": 1.0, "explanation": 1.0}
-        self.collected: dict[str, list[Tensor]] = {"action": [], "explanation": [], "action_t": [], "explanation_t": [],
-                                                   "keep": []}
+        self.collected: dict[str, list[Tensor]] = {
+            "action": [],
+            "explanation": [],
+            "action_t": [],
+            "explanation_t": [],
+            "keep": [],
+        }
         dm = trainer.datamodule
         if dm is None or not hasattr(dm, "split_loader"):
             return
@@ -147,7 +160,9 @@ class Calibration(Callback):
         self.collected["explanation"].append(e)
         self.collected["explanation_t"].append(batch["explanations"])
         padding = batch.get("padding")
-        self.collected["keep"].append(torch.ones(len(e), dtype=torch.bool, device=e.device) if padding is None else ~padding)
+        self.collected["keep"].append(
+            torch.ones(len(e), dtype=torch.bool, device=e.device) if padding is None else ~padding
+        )
 
     def _gathered(self, trainer: Trainer, pl_module: LightningModule) -> dict[str, Tensor]:
         """The collected tensors of every rank (each rank holds as many samples: DDP's padding makes
@@ -158,7 +173,9 @@ class Calibration(Callback):
         keep = out.pop("keep")
         return {kind: t[keep].cpu() for kind, t in out.items()}
 
-    def _pairs(self, scores: dict[str, Tensor], temperature: bool) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor]]:
+    def _pairs(
+        self, scores: dict[str, Tensor], temperature: bool
+    ) -> tuple[tuple[Tensor, Tensor] | None, tuple[Tensor, Tensor]]:
         def pair(kind: str) -> tuple[Tensor, Tensor] | None:
             if kind not in scores:
                 return None

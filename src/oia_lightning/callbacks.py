@@ -36,16 +36,28 @@ TEST_FIGURES_DIR = "figures/test"
 
 def add_predict_arguments(parser) -> None:
     """The ``oia predict`` options (added to the predict subcommand's parser only)."""
-    parser.add_argument("--output", type=str | None, default=None, help="write one JSON object per image to this .jsonl file")
-    parser.add_argument("--render", type=str | None, default=None, help="write one rendered PNG per image into this folder")
-    parser.add_argument("--html", type=str | None, default=None,
-                        help="write a static page to browse the predictions into this folder (index.html and images/)")
     parser.add_argument(
-        "--thresholds", type=str | None, default=None,
+        "--output", type=str | None, default=None, help="write one JSON object per image to this .jsonl file"
+    )
+    parser.add_argument(
+        "--render", type=str | None, default=None, help="write one rendered PNG per image into this folder"
+    )
+    parser.add_argument(
+        "--html",
+        type=str | None,
+        default=None,
+        help="write a static page to browse the predictions into this folder (index.html and images/)",
+    )
+    parser.add_argument(
+        "--thresholds",
+        type=str | None,
+        default=None,
         help="JSON file of per-label thresholds tuned on val (default: 0.5 for every label, as the test metrics)",
     )
     parser.add_argument(
-        "--feature_maps", type=str | None, default=None,
+        "--feature_maps",
+        type=str | None,
+        default=None,
         help=f"write the feature-map figure (input, mean backbone map, mean global-module output) "
         f"of the first {FEATURE_MAP_IMAGES} images to this PNG",
     )
@@ -54,9 +66,13 @@ def add_predict_arguments(parser) -> None:
 def add_test_arguments(parser) -> None:
     """The ``oia test`` options (added to the test subcommand's parser only)."""
     parser.add_argument("--num_renders", type=int, default=8, help="rendered test images logged to the MLflow run")
-    parser.add_argument("--grounding_cells", type=bool, default=False,
-                        help="also score the scene cells' grounding (test/grounding_cell_...; 49 more runs of the "
-                             "trainable part a batch)")
+    parser.add_argument(
+        "--grounding_cells",
+        type=bool,
+        default=False,
+        help="also score the scene cells' grounding (test/grounding_cell_...; 49 more runs of the "
+        "trainable part a batch)",
+    )
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -233,7 +249,13 @@ class PredictionWriter(Callback):
             self._video = VideoOut(self._path(trainer).with_suffix(".mp4"), dataset.fps / dataset.step)
 
     def on_predict_batch_end(
-        self, trainer: Trainer, pl_module: LightningModule, outputs: Any, batch: Any, batch_idx: int, dataloader_idx: int = 0
+        self,
+        trainer: Trainer,
+        pl_module: LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
     ) -> None:
         self._skip(trainer, batch.get("unreadable", []))
         records = [prediction_record(row, self.thresholds, self._classes, self._selects) for row in outputs]
@@ -286,7 +308,9 @@ class PredictionWriter(Callback):
         threshold = "0.5" if self.thresholds.source == "default" else f"thresholds of {self.thresholds.source}"
         rank_zero_info(f"oia predict: {', '.join(done)} (labels predicted above {threshold}).")
         if self.count == 0 and self.skipped:
-            raise DatasetError(f"oia predict: none of the {len(self.skipped)} files could be read (each is named above).")
+            raise DatasetError(
+                f"oia predict: none of the {len(self.skipped)} files could be read (each is named above)."
+            )
 
     def on_exception(self, trainer: Trainer, pl_module: LightningModule, exception: BaseException) -> None:
         self._close(cut=True)
@@ -349,7 +373,13 @@ class TestFigures(Callback):
         self._paths = _image_paths(trainer, "test") if self.num_renders > 0 else {}
 
     def on_test_batch_end(
-        self, trainer: Trainer, pl_module: LightningModule, outputs: Any, batch: Any, batch_idx: int, dataloader_idx: int = 0
+        self,
+        trainer: Trainer,
+        pl_module: LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
     ) -> None:
         if not trainer.is_global_zero or outputs is None or not hasattr(outputs, "action_logits"):
             return

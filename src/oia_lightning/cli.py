@@ -33,7 +33,13 @@ from lightning.pytorch.cli import LightningCLI
 from oia_lightning import precision, threads, tracking
 from oia_lightning.compat import check_cli_hooks
 from oia_lightning.calibration import Calibration
-from oia_lightning.callbacks import LearningRates, PredictionWriter, TestFigures, add_predict_arguments, add_test_arguments
+from oia_lightning.callbacks import (
+    LearningRates,
+    PredictionWriter,
+    TestFigures,
+    add_predict_arguments,
+    add_test_arguments,
+)
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.grounding import GroundingScore
@@ -187,7 +193,9 @@ def _describe_difference(saved: dict, current: dict) -> str:
             continue
         for key in sorted(set(a["init_args"]) | set(b["init_args"])):
             if a["init_args"].get(key) != b["init_args"].get(key):
-                diffs.append(f"{part}.{key}: checkpoint {a['init_args'].get(key)!r}, config {b['init_args'].get(key)!r}")
+                diffs.append(
+                    f"{part}.{key}: checkpoint {a['init_args'].get(key)!r}, config {b['init_args'].get(key)!r}"
+                )
     return "; ".join(diffs)
 
 
@@ -208,12 +216,23 @@ class OIACLI(LightningCLI):
         super().__init__(*args, **kwargs)
 
     def add_arguments_to_parser(self, parser) -> None:
-        parser.add_argument("--experiment", type=str, default=tracking.DEFAULT_EXPERIMENT, help="MLflow experiment name")
-        parser.add_argument("--run_name", type=str | None, default=None, help="MLflow run name (default: <config stem>-s<seed>)")
-        parser.add_argument("--tags", type=dict[str, str], default={}, help="extra MLflow run tags")
-        parser.add_argument("--checkpoint_monitor", type=str, default=self.checkpoint_monitor, help="metric that picks the best checkpoint")
         parser.add_argument(
-            "--allow_other_detector", type=bool, default=False,
+            "--experiment", type=str, default=tracking.DEFAULT_EXPERIMENT, help="MLflow experiment name"
+        )
+        parser.add_argument(
+            "--run_name", type=str | None, default=None, help="MLflow run name (default: <config stem>-s<seed>)"
+        )
+        parser.add_argument("--tags", type=dict[str, str], default={}, help="extra MLflow run tags")
+        parser.add_argument(
+            "--checkpoint_monitor",
+            type=str,
+            default=self.checkpoint_monitor,
+            help="metric that picks the best checkpoint",
+        )
+        parser.add_argument(
+            "--allow_other_detector",
+            type=bool,
+            default=False,
             help="load a checkpoint with another frozen detector than the one it was trained on (refused otherwise)",
         )
 
@@ -276,7 +295,9 @@ class OIACLI(LightningCLI):
             run_id, _, alias = ckpt[len(RUN_PREFIX) :].partition("/")
             alias = alias or ("last" if sub == "fit" else "best")
             if alias not in CHECKPOINT_ALIASES:
-                raise UsageError(f"--ckpt_path {ckpt}: expected {RUN_PREFIX}<run id>, {RUN_PREFIX}<run id>/last or /best.")
+                raise UsageError(
+                    f"--ckpt_path {ckpt}: expected {RUN_PREFIX}<run id>, {RUN_PREFIX}<run id>/last or /best."
+                )
             if not tracking.run_exists(run_id):
                 raise UsageError(f"--ckpt_path {ckpt}: there is no run {run_id} in {tracking.tracking_uri()}.")
         else:
@@ -313,7 +334,9 @@ class OIACLI(LightningCLI):
         if init is not None and init.get("objects") == "labels" and not init.get("object_labels"):
             root = cfg.get("data.root")
             if not root:
-                raise UsageError("objects: labels needs model.backbone.init_args.object_labels or a data.root with box labels.")
+                raise UsageError(
+                    "objects: labels needs model.backbone.init_args.object_labels or a data.root with box labels."
+                )
             init.object_labels = str(root)
 
     def after_instantiate_classes(self) -> None:
@@ -363,8 +386,10 @@ class OIACLI(LightningCLI):
         existing = (self.config_init[sub].get("trainer") or {}).get("callbacks") or []
         if sub == "predict":
             if not (cfg.output or cfg.render or cfg.feature_maps or cfg.html):
-                raise UsageError("oia predict writes nothing without --output FILE.jsonl, --render DIR, --html DIR "
-                                 "or --feature_maps FILE.png.")
+                raise UsageError(
+                    "oia predict writes nothing without --output FILE.jsonl, --render DIR, --html DIR "
+                    "or --feature_maps FILE.png."
+                )
             try:
                 writer = PredictionWriter(cfg.output, cfg.render, cfg.thresholds, cfg.feature_maps, cfg.html)
             except ValueError as err:  # a bad thresholds file
@@ -394,13 +419,18 @@ class OIACLI(LightningCLI):
         if run_id is not None:
             os.environ[tracking.RUN_ID_ENV] = run_id
         logger = tracking.OIAMLFlowLogger(
-            experiment_name=cfg.experiment, tracking_uri=tracking.tracking_uri(), run_id=run_id, log_model=False,
+            experiment_name=cfg.experiment,
+            tracking_uri=tracking.tracking_uri(),
+            run_id=run_id,
+            log_model=False,
             keep_status=sub != "fit" and run_id == self.resume_run_id,
         )
         ckpt_dir = tracking.checkpoint_dir(run_id) if run_id is not None else None
         config_yaml = self._parser(sub).dump(cfg, skip_none=False)
         resolved = yaml.safe_load(config_yaml)
-        params = tracking.flatten_config({k: v for k, v in resolved.items() if k in ("model", "data", "trainer", "seed_everything")})
+        params = tracking.flatten_config(
+            {k: v for k, v in resolved.items() if k in ("model", "data", "trainer", "seed_everything")}
+        )
         params = {k: v for k, v in params.items() if v != "None" or not k.startswith("trainer.")}
         params.update(tracking.row_params(resolved.get("model") or {}))
         callbacks = [tracking.TrackingCallback(logger, config_yaml, params, ckpt_dir)]

@@ -54,12 +54,16 @@ def check_cli_hooks(cli_class: type) -> None:
         method = getattr(cli_class, name, None)
         found = None if method is None else tuple(inspect.signature(method).parameters)[1:]
         if found != params:
-            wrong.append(f"{name}({', '.join(params)})" + (" is gone" if method is None else f" is now ({', '.join(found)})"))
+            wrong.append(
+                f"{name}({', '.join(params)})" + (" is gone" if method is None else f" is now ({', '.join(found)})")
+            )
     if wrong:
         import lightning
 
-        raise ImportError(f"lightning {lightning.__version__}: LightningCLI.{'; '.join(wrong)}; "
-                          "oia_lightning.cli overrides it: install a lightning version pyproject.toml admits.")
+        raise ImportError(
+            f"lightning {lightning.__version__}: LightningCLI.{'; '.join(wrong)}; "
+            "oia_lightning.cli overrides it: install a lightning version pyproject.toml admits."
+        )
 
 
 def shared_empty(like: Tensor, shape: Sequence[int]) -> Tensor:
@@ -72,8 +76,9 @@ def shared_empty(like: Tensor, shape: Sequence[int]) -> Tensor:
     return torch.empty(tuple(shape), dtype=like.dtype).share_memory_()
 
 
-def roi_align_inputs(pooler, x: dict[str, Tensor], boxes: list[Tensor],
-                     image_shapes: list[tuple[int, int]]) -> tuple[list[Tensor], Tensor]:
+def roi_align_inputs(
+    pooler, x: dict[str, Tensor], boxes: list[Tensor], image_shapes: list[tuple[int, int]]
+) -> tuple[list[Tensor], Tensor]:
     """What ``pooler`` (a ``MultiScaleRoIAlign``) computes before its RoI Align: the feature maps it
     pools from (``featmap_names`` of ``x``, in order) and the boxes as (K, 5) RoIs (batch index,
     x1, y1, x2, y2); sets its ``scales`` and ``map_levels`` on the first call, as it does."""
@@ -81,6 +86,7 @@ def roi_align_inputs(pooler, x: dict[str, Tensor], boxes: list[Tensor],
 
     features = _filter_input(x, pooler.featmap_names)
     if pooler.scales is None or pooler.map_levels is None:
-        pooler.scales, pooler.map_levels = _setup_scales(features, image_shapes, pooler.canonical_scale,
-                                                         pooler.canonical_level)
+        pooler.scales, pooler.map_levels = _setup_scales(
+            features, image_shapes, pooler.canonical_scale, pooler.canonical_level
+        )
     return features, _convert_to_roi_format(boxes)

@@ -45,14 +45,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m oia_lightning.demo", description=__doc__)
     parser.add_argument("--data", default="data/synthetic", help="dataset folder (default: %(default)s)")
     parser.add_argument("--config", default="configs/demo.yaml", help="the paper's model (default: %(default)s)")
-    parser.add_argument("--beyond", nargs="*", default=list(DEMO_BEYOND),
-                        help="candidate models beyond the paper, the best on val shown (default: %(default)s; none: no flag value)")
-    parser.add_argument("--detector", default=DETECTOR,
-                        help="the frozen detector's weights, pre-trained with --detector-config when the file is absent "
-                        "(default: %(default)s; 'none': a random detector)")
-    parser.add_argument("--detector-config", default=DETECTOR_CONFIG, help="its pre-training config (default: %(default)s)")
+    parser.add_argument(
+        "--beyond",
+        nargs="*",
+        default=list(DEMO_BEYOND),
+        help="candidate models beyond the paper, the best on val shown (default: %(default)s; none: no flag value)",
+    )
+    parser.add_argument(
+        "--detector",
+        default=DETECTOR,
+        help="the frozen detector's weights, pre-trained with --detector-config when the file is absent "
+        "(default: %(default)s; 'none': a random detector)",
+    )
+    parser.add_argument(
+        "--detector-config", default=DETECTOR_CONFIG, help="its pre-training config (default: %(default)s)"
+    )
     parser.add_argument("--results", default=RESULTS, help="where the numbers go (default: %(default)s)")
-    parser.add_argument("--no-cache", action="store_true", help="run the detector inline in every epoch (no feature cache)")
+    parser.add_argument(
+        "--no-cache", action="store_true", help="run the detector inline in every epoch (no feature cache)"
+    )
     parser.add_argument("overrides", nargs="*", help="extra `oia fit` arguments for every model, after `--`")
     args = parser.parse_args(argv)
     configs = [args.config, *(c for c in args.beyond if c)]
@@ -104,11 +115,23 @@ def main(argv: list[str] | None = None) -> int:
         **{f"action F1 {k}": (base_a["per_class"][i], pos_a["per_class"][i]) for i, k in enumerate(ACTION_KEYS)},
     }
     results = {
-        "cpu": cpu, "precision": {"auto": fast, "why": why}, "minutes": minutes, "detector": detector,
-        "data": args.data, "test_images": len(test_a),
-        "models": {Path(c).stem: {**{k.removeprefix("test/"): v for k, v in metrics[c].items() if k.startswith("test/")},
-                                  **{f"calibrated_{k.split('/', 1)[1]}": v for k, v in metrics[c].items()
-                                     if k.startswith(f"{CALIBRATED_PREFIX}/")}} for c in shown},
+        "cpu": cpu,
+        "precision": {"auto": fast, "why": why},
+        "minutes": minutes,
+        "detector": detector,
+        "data": args.data,
+        "test_images": len(test_a),
+        "models": {
+            Path(c).stem: {
+                **{k.removeprefix("test/"): v for k, v in metrics[c].items() if k.startswith("test/")},
+                **{
+                    f"calibrated_{k.split('/', 1)[1]}": v
+                    for k, v in metrics[c].items()
+                    if k.startswith(f"{CALIBRATED_PREFIX}/")
+                },
+            }
+            for c in shown
+        },
         "runs": {Path(c).stem: r for c, r in runs.items()},
         "val_action_mf1": {Path(c).stem: v for c, v in val.items()},
         "chosen": None if chosen is None else Path(chosen).stem,
@@ -127,8 +150,10 @@ def main(argv: list[str] | None = None) -> int:
 
 #: The demo's table: (row, metric of the test run) in the order printed.
 TABLE_ROWS = (
-    ("action mF1", "action_mf1"), ("action F1_all", "action_f1_all"),
-    ("explanation mF1", "explanation_mf1"), ("explanation F1_all", "explanation_f1_all"),
+    ("action mF1", "action_mf1"),
+    ("action F1_all", "action_f1_all"),
+    ("explanation mF1", "explanation_mf1"),
+    ("explanation F1_all", "explanation_f1_all"),
     *((f"action F1 {k}", f"action_f1_{k}") for k in ACTION_KEYS),
 )
 
@@ -136,11 +161,16 @@ TABLE_ROWS = (
 #: Rows the demo prints when every model shown has them (a model with object slots, on scenes with
 #: causes): how its explanations ground (oia_lightning.grounding) and how calibrated it is.
 QUALITY_ROWS = (
-    ("grounding hit@1", "grounding_hit1"), ("  random object", "grounding_hit1_random"),
-    ("  detector's best", "grounding_hit1_score"), ("grounding hit@3", "grounding_hit3"),
-    ("deletion: top", "grounding_deletion_top"), ("  random object", "grounding_deletion_random"),
-    ("ECE (25 labels)", "ece_all"), ("  val temperature", "calibrated_ece_all"),
-    ("cell hit@1", "grounding_cell_hit1"), ("  random cell", "grounding_cell_hit1_random"),
+    ("grounding hit@1", "grounding_hit1"),
+    ("  random object", "grounding_hit1_random"),
+    ("  detector's best", "grounding_hit1_score"),
+    ("grounding hit@3", "grounding_hit3"),
+    ("deletion: top", "grounding_deletion_top"),
+    ("  random object", "grounding_deletion_random"),
+    ("ECE (25 labels)", "ece_all"),
+    ("  val temperature", "calibrated_ece_all"),
+    ("cell hit@1", "grounding_cell_hit1"),
+    ("  random cell", "grounding_cell_hit1_random"),
 )
 
 
@@ -151,8 +181,14 @@ def summary(results: dict) -> str:
     lines = [f"Demo finished in {minutes['total']:.1f} min ({stages}) on {results['cpu']}."]
     detector = results["detector"]
     if detector["file"]:
-        scores = [(name, detector.get(key)) for name, key in
-                  (("mAP@0.5", "val_map_50"), ("light colour accuracy", "val_colour_acc"), ("lane mIoU", "val_lane_miou"))]
+        scores = [
+            (name, detector.get(key))
+            for name, key in (
+                ("mAP@0.5", "val_map_50"),
+                ("light colour accuracy", "val_colour_acc"),
+                ("lane mIoU", "val_lane_miou"),
+            )
+        ]
         shown = ", ".join(f"{name} {value:.3f}" for name, value in scores if value is not None) or "mAP not recorded"
         lines.append(f"Detector {detector['file']} ({detector['how']}; val {shown}).")
     names = list(results["models"])
@@ -161,21 +197,30 @@ def summary(results: dict) -> str:
     if chosen:
         others = ", ".join(f"{n} {v:.3f}" for n, v in val.items() if n not in names)
         if others:
-            lines.append(f"Beyond the paper: {chosen}, the best val action mF1 of the candidates ({val[chosen]:.3f}; {others}).")
+            lines.append(
+                f"Beyond the paper: {chosen}, the best val action mF1 of the candidates ({val[chosen]:.3f}; {others})."
+            )
         else:
-            lines.append(f"Beyond the paper: {chosen} (val action mF1 {val[chosen]:.3f}; the paper's model {val[names[0]]:.3f}).")
+            lines.append(
+                f"Beyond the paper: {chosen} (val action mF1 {val[chosen]:.3f}; the paper's model {val[names[0]]:.3f})."
+            )
     lines.append(f"Test split of {results['data']} ({results['test_images']} images), best checkpoint on val,")
     lines.append("beside two constant predictions: each label's training-set majority, and every label always:")
     lines.append(f"  {'metric':<20} " + " ".join(f"{n:>{width}}" for n in names) + f" {'majority':>9} {'all on':>7}")
     for row, key in TABLE_ROWS:
         const = results["constants"][row]
-        lines.append(f"  {row:<20} " + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names)
-                     + f" {const['majority']:9.3f} {const['all_on']:7.3f}")
+        lines.append(
+            f"  {row:<20} "
+            + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names)
+            + f" {const['majority']:9.3f} {const['all_on']:7.3f}"
+        )
     quality = [(row, key) for row, key in QUALITY_ROWS if all(key in results["models"][n] for n in names)]
     if quality:
         scored = " / ".join(f"{results['models'][n].get('grounding_count', 0):.0f}" for n in names)
-        lines.append(f"Grounding: the object each true, predicted explanation leans on most (IoU >= 0.5 with a cause;"
-                     f" {scored} explanations scored), and calibration:")
+        lines.append(
+            f"Grounding: the object each true, predicted explanation leans on most (IoU >= 0.5 with a cause;"
+            f" {scored} explanations scored), and calibration:"
+        )
         for row, key in quality:
             lines.append(f"  {row:<20} " + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names))
     return "\n".join(lines)
@@ -188,9 +233,14 @@ def pretrain_detector(path: str, config: str, data: str) -> dict:
     from oia_lightning.detector import cli as detector_cli
 
     if Path(path).is_file():
-        print(f"Detector {path} kept from an earlier run (delete it, or `make clean-demo`, to pre-train it again).", flush=True)
+        print(
+            f"Detector {path} kept from an earlier run (delete it, or `make clean-demo`, to pre-train it again).",
+            flush=True,
+        )
         return {"file": path, "how": "kept", **_recorded(path)}
-    print(f"Pre-training the detector ({config}) on the boxes, light colours and lane markings of {data} ...", flush=True)
+    print(
+        f"Pre-training the detector ({config}) on the boxes, light colours and lane markings of {data} ...", flush=True
+    )
     cli, _ = detector_cli.fit(["--config", config, "--data.root", data], out=path)
     score = cli.trainer.checkpoint_callback.best_model_score
     record = {"config": config, "data": data, "val_map_50": None if score is None else float(score)}
@@ -199,7 +249,11 @@ def pretrain_detector(path: str, config: str, data: str) -> dict:
         value = cli.trainer.callback_metrics.get(metric)
         record[key] = None if value is None else float(value)
     Path(path + ".json").write_text(json.dumps(record) + "\n")
-    return {"file": path, "how": f"pre-trained with {config}", **{k: v for k, v in record.items() if k not in ("config", "data")}}
+    return {
+        "file": path,
+        "how": f"pre-trained with {config}",
+        **{k: v for k, v in record.items() if k not in ("config", "data")},
+    }
 
 
 #: The detector heads' val scores the demo reports (``oia_lightning.detector.heads``).

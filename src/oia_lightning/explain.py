@@ -72,7 +72,9 @@ class Thresholds:
         for key, value in flat.items():
             target = actions if key in actions else explanations if key in explanations else None
             if target is None:
-                raise ValueError(f"{path}: unknown label {key!r}; labels are {', '.join(ACTION_KEYS + EXPLANATION_KEYS)}")
+                raise ValueError(
+                    f"{path}: unknown label {key!r}; labels are {', '.join(ACTION_KEYS + EXPLANATION_KEYS)}"
+                )
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1:
                 raise ValueError(f"{path}: the threshold of {key} must be a number in (0, 1), got {value!r}")
             target[key] = float(value)
@@ -160,10 +162,7 @@ def _predicted(row: dict, thresholds: Thresholds, kind: str) -> list[str]:
 
 
 def prediction_record(
-    row: dict,
-    thresholds: Thresholds | None = None,
-    classes: Sequence[str] | None = None,
-    selects_objects: bool = True,
+    row: dict, thresholds: Thresholds | None = None, classes: Sequence[str] | None = None, selects_objects: bool = True
 ) -> dict:
     """One image's prediction as a JSON-ready dict.
 
@@ -226,9 +225,12 @@ def prediction_record(
                     "class": class_name(int(row["classes"][i]), classes),
                     "selected": i in rank,
                     "rank": rank.get(i),
-                    "selection_score": None if sel_scores is None or not math.isfinite(s := float(sel_scores[i])) else round(s, 4),
+                    "selection_score": None
+                    if sel_scores is None or not math.isfinite(s := float(sel_scores[i]))
+                    else round(s, 4),
                 }
             )
+
     def ranked(weights) -> dict:
         """For each predicted explanation, the kept objects ranked by their weight, highest first."""
         kept = [int(i) for i in row["evidence_objects"]]

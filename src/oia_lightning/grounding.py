@@ -86,7 +86,9 @@ def explanation_scores(
     }
 
 
-def frame_scores(row: Mapping, causes: Mapping[str, Cause | None], iou: float = IOU) -> list[tuple[str, dict[str, float]]]:
+def frame_scores(
+    row: Mapping, causes: Mapping[str, Cause | None], iou: float = IOU
+) -> list[tuple[str, dict[str, float]]]:
     """Every scored explanation of one prediction row (``OIAModule.prediction_rows``, with its
     evidence and true labels) against the frame's causes: ``[(key, explanation_scores)]``. The
     row's boxes are mapped from the model's input pixels to the frame's, as ``oia predict`` does."""
@@ -109,8 +111,11 @@ def frame_scores(row: Mapping, causes: Mapping[str, Cause | None], iou: float = 
             continue
         values: dict[str, float] = {}
         if objects and cause.boxes:
-            values.update(explanation_scores(boxes, row["scores"][kept], row["evidence"][:, j], float(logits[j]),
-                                             torch.tensor(cause.boxes), iou))
+            values.update(
+                explanation_scores(
+                    boxes, row["scores"][kept], row["evidence"][:, j], float(logits[j]), torch.tensor(cause.boxes), iou
+                )
+            )
         if cells and (cause.boxes or cause.lanes):
             grid = tuple(int(v) for v in row["cell_grid"])
             holding = cause_cells(cause, grid, tuple(int(v) for v in size.tolist()))
@@ -176,8 +181,13 @@ class GroundingScore(Callback):
                 values[f"{PREFIX}{name}"] = float(total[n] / n_total[n])
         for name in ("hit1", "cell_hit1"):
             n = ALL.index(name)
-            values.update({f"{PREFIX}{name}_{key}": float(sums[j, n] / counts[j, n])
-                           for j, key in enumerate(EXPLANATION_KEYS) if counts[j, n] > 0})
+            values.update(
+                {
+                    f"{PREFIX}{name}_{key}": float(sums[j, n] / counts[j, n])
+                    for j, key in enumerate(EXPLANATION_KEYS)
+                    if counts[j, n] > 0
+                }
+            )
         if not self.cells:
             del values[f"{PREFIX}cell_count"]
         pl_module.log_dict(values, sync_dist=False)

@@ -46,7 +46,9 @@ class Page:
         entry = {k: v for k, v in record.items() if k != "thresholds"}
         if image is not None:
             name = _image_name(record["file_name"])
-            ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+            ok, jpeg = cv2.imencode(
+                ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+            )
             if ok:
                 (self.folder / IMAGES / name).write_bytes(jpeg.tobytes())
                 entry["image"] = f"{IMAGES}/{name}"
@@ -54,9 +56,15 @@ class Page:
 
     def write(self) -> Path:
         path = self.folder / "index.html"
-        data = json.dumps({"records": self.records, "colours": EVIDENCE_COLOURS,
-                           "actions": {a.key: a.sentence for a in ACTIONS},
-                           "explanations": {e.key: e.sentence for e in EXPLANATIONS}}, allow_nan=False)
+        data = json.dumps(
+            {
+                "records": self.records,
+                "colours": EVIDENCE_COLOURS,
+                "actions": {a.key: a.sentence for a in ACTIONS},
+                "explanations": {e.key: e.sentence for e in EXPLANATIONS},
+            },
+            allow_nan=False,
+        )
         page = _TEMPLATE.replace("__TITLE__", html.escape(self.title)).replace("__DATA__", data.replace("</", "<\\/"))
         tmp = path.with_suffix(".html.tmp")
         tmp.write_text(page, encoding="utf-8")

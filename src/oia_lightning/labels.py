@@ -169,8 +169,4 @@ DETECTION_CLASSES: tuple[str, ...] = (
 )
 
 #: Names used by older BDD100K releases, mapped to the current ones.
-DETECTION_CLASS_ALIASES: dict[str, str] = {
-    "person": "pedestrian",
-    "bike": "bicycle",
-    "motor": "motorcycle",
-}
+DETECTION_CLASS_ALIASES: dict[str, str] = {"person": "pedestrian", "bike": "bicycle", "motor": "motorcycle"}

@@ -58,7 +58,11 @@ class Table:
 
     @property
     def heading(self) -> str:
-        return f"Table {self.number}: {self.title}" if self.in_paper else f"{self.title} (not in the paper; `--tables {self.number}`)"
+        return (
+            f"Table {self.number}: {self.title}"
+            if self.in_paper
+            else f"{self.title} (not in the paper; `--tables {self.number}`)"
+        )
 
 
 #: ablation -> (the config it is compared with, the config keys it may change). A key names a
@@ -90,7 +94,10 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "query_head": ("top10", ("model.selector", "model.geometry", "model.head")),
     # the scene branch: the reduced frames the backbone keeps for it, the branch, its learning rate
     "top10_branch": ("top10", ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr")),
-    "top10_layout_branch": ("top10_layout", ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr")),
+    "top10_layout_branch": (
+        "top10_layout",
+        ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr"),
+    ),
 }
 
 
@@ -127,8 +134,16 @@ TABLES: tuple[Table, ...] = (
         5,
         "Comparison with the baselines",
         (
-            Row("ResNet-101 baseline", "baseline_resnet101", _scores(0.755, 0.607, 0.098, 0.108, 0.392, 0.601, 0.180, 0.331)),
-            Row("local selector (Wang et al. 2019)", "local_selector", _scores(0.810, 0.762, 0.600, 0.624, 0.699, 0.711, 0.196, 0.406)),
+            Row(
+                "ResNet-101 baseline",
+                "baseline_resnet101",
+                _scores(0.755, 0.607, 0.098, 0.108, 0.392, 0.601, 0.180, 0.331),
+            ),
+            Row(
+                "local selector (Wang et al. 2019)",
+                "local_selector",
+                _scores(0.810, 0.762, 0.600, 0.624, 0.699, 0.711, 0.196, 0.406),
+            ),
             Row("full model (top-10)", "top10", FULL),
         ),
     ),
@@ -162,7 +177,11 @@ TABLES: tuple[Table, ...] = (
         "Beyond the paper: models that see where objects are",
         (
             Row("full model (top-10)", "top10", FULL),
-            Row("ResNet-101 baseline", "baseline_resnet101", _scores(0.755, 0.607, 0.098, 0.108, 0.392, 0.601, 0.180, 0.331)),
+            Row(
+                "ResNet-101 baseline",
+                "baseline_resnet101",
+                _scores(0.755, 0.607, 0.098, 0.108, 0.392, 0.601, 0.180, 0.331),
+            ),
             Row("+ object geometry", "top10_geometry", NONE),
             Row("+ scene layout", "top10_layout", NONE),
             Row("+ object geometry + scene layout", "top10_layout_geometry", NONE),

@@ -56,15 +56,38 @@ class Plan:
     quick: bool
 
     def detector_args(self) -> list[str]:
-        args = ["--config", self.detector_config, "--data.root", str(self.bdd100k), "--experiment", self.detector_experiment]
+        args = [
+            "--config",
+            self.detector_config,
+            "--data.root",
+            str(self.bdd100k),
+            "--experiment",
+            self.detector_experiment,
+        ]
         if self.quick:  # offline, one epoch (--epochs is the OIA runs'; otherwise the paper's schedule)
             args += ["--model.weights_backbone", "null", "--trainer.max_epochs", "1"]
         return args
 
     def suite_args(self) -> list[str]:
-        args = ["--data", str(self.data), "--scale", "paper", "--suite", self.suite, "--experiment", self.experiment,
-                "--detector", str(self.detector), "--seeds", *map(str, self.seeds), "--tables", *map(str, self.tables),
-                "--jobs", str(self.jobs), "--no-report"]
+        args = [
+            "--data",
+            str(self.data),
+            "--scale",
+            "paper",
+            "--suite",
+            self.suite,
+            "--experiment",
+            self.experiment,
+            "--detector",
+            str(self.detector),
+            "--seeds",
+            *map(str, self.seeds),
+            "--tables",
+            *map(str, self.tables),
+            "--jobs",
+            str(self.jobs),
+            "--no-report",
+        ]
         if self.epochs is not None:
             args += ["--epochs", str(self.epochs)]
         if self.quick:
@@ -76,7 +99,11 @@ def make_plan(args: argparse.Namespace) -> Plan:
     quick = bool(args.quick)
     if args.detector is None and args.bdd100k is None:
         raise SystemExit("error: oia paper needs --bdd100k DIR (BDD100K, to pre-train the detector) or --detector FILE")
-    detector = Path(args.detector) if args.detector else Path("data/detector") / ("bdd100k-quick.pt" if quick else "bdd100k.pt")
+    detector = (
+        Path(args.detector)
+        if args.detector
+        else Path("data/detector") / ("bdd100k-quick.pt" if quick else "bdd100k.pt")
+    )
     return Plan(
         data=Path(args.data).expanduser(),
         bdd100k=Path(args.bdd100k).expanduser() if args.bdd100k else None,
@@ -133,14 +160,20 @@ def ensure_detector(plan: Plan) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="oia paper", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="oia paper", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--data", required=True, help="the BDD-OIA root (lastframe layout)")
     parser.add_argument("--bdd100k", default=None, help="the BDD100K root (images/100k/{train,val}, labels/det_20)")
     parser.add_argument("--detector", default=None, help="a detector file: skip pre-training")
-    parser.add_argument("--detector-config", default=DETECTOR_CONFIG, help="the pre-training config (default: %(default)s)")
+    parser.add_argument(
+        "--detector-config", default=DETECTOR_CONFIG, help="the pre-training config (default: %(default)s)"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 (--quick: 0)")
     parser.add_argument("--tables", type=int, nargs="+", default=[3, 4, 5, 6], help="default: %(default)s")
-    parser.add_argument("--epochs", type=int, default=None, help="OIA epochs per run (default: the configs'; --quick: 1)")
+    parser.add_argument(
+        "--epochs", type=int, default=None, help="OIA epochs per run (default: the configs'; --quick: 1)"
+    )
     parser.add_argument("--jobs", type=int, default=1, help="runs at a time (default: %(default)s)")
     parser.add_argument("--suite", default=None, help="suite tag (default: paper, or paper-quick)")
     parser.add_argument("--out", default=None, help="report folder (default: outputs/paper, or outputs/paper-quick)")
@@ -153,9 +186,12 @@ def main(argv: list[str] | None = None) -> int:
     from oia_lightning import ablations
     from oia_lightning.data import commands as data_commands
 
-    print(f"oia paper: BDD-OIA {plan.data}, detector {plan.detector}, tables {' '.join(map(str, plan.tables))}, "
-          f"seeds {' '.join(map(str, plan.seeds))}{', quick (offline, 1 epoch)' if plan.quick else ''}; "
-          f"runs in {tracking.tracking_uri()}", flush=True)
+    print(
+        f"oia paper: BDD-OIA {plan.data}, detector {plan.detector}, tables {' '.join(map(str, plan.tables))}, "
+        f"seeds {' '.join(map(str, plan.seeds))}{', quick (offline, 1 epoch)' if plan.quick else ''}; "
+        f"runs in {tracking.tracking_uri()}",
+        flush=True,
+    )
     start = _step(1, "detector: pre-train on BDD100K's train boxes (val for mAP), export")
     _done(start, ensure_detector(plan))
 
@@ -176,8 +212,18 @@ def main(argv: list[str] | None = None) -> int:
 
     start = _step(4, f"report: {plan.out / 'report.md'}, with a CSV and a figure per table beside it")
     plan.out.mkdir(parents=True, exist_ok=True)
-    rc = report.main(["--experiment", plan.experiment, "--suite", plan.suite, "--tables", *map(str, plan.tables),
-                      "--out", str(plan.out / "report.md")])
+    rc = report.main(
+        [
+            "--experiment",
+            plan.experiment,
+            "--suite",
+            plan.suite,
+            "--tables",
+            *map(str, plan.tables),
+            "--out",
+            str(plan.out / "report.md"),
+        ]
+    )
     _done(start, f"{plan.out / 'report.md'}; browse the runs with `make ui`")
     return rc
 

@@ -107,8 +107,9 @@ def _seed_key(seed: str) -> tuple[int, str]:
     return (int(seed), seed) if seed.lstrip("-").isdigit() else (sys.maxsize, seed)
 
 
-def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: str = "test",
-               scores: dict | None = None) -> RowResult:
+def row_result(
+    row: paper.Row, runs: list, expected_seeds: list[str], prefix: str = "test", scores: dict | None = None
+) -> RowResult:
     """Aggregate the runs of ``row.ablation`` (finished ones only) into one table row. ``scores``
     keeps the runs' checkpoint scores between calls (a row is in several tables)."""
     mine = [r for r in runs if r.data.tags.get(ABLATION_TAG) == row.ablation]
@@ -131,7 +132,9 @@ def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: st
         flags.append(f"seed{'s' if len(missing) > 1 else ''} {', '.join(missing)}: missing (no run)")
     cells = {}
     for column, metric in paper.COLUMNS:
-        values = [r.data.metrics[f"{prefix}/{metric}"] for r in finished.values() if f"{prefix}/{metric}" in r.data.metrics]
+        values = [
+            r.data.metrics[f"{prefix}/{metric}"] for r in finished.values() if f"{prefix}/{metric}" in r.data.metrics
+        ]
         cells[column] = Cell(values, row.paper.get(column))
     per_class = {}
     for group, keys in (("action", ACTION_KEYS), ("explanation", EXPLANATION_KEYS)):
@@ -144,7 +147,11 @@ def row_result(row: paper.Row, runs: list, expected_seeds: list[str], prefix: st
     for r in finished.values():
         if monitor and (r.info.run_id, monitor) not in scores:
             scores[r.info.run_id, monitor] = checkpoint_score(r, monitor)
-    val = Cell([v for r in finished.values() if (v := scores[r.info.run_id, monitor]) is not None], None) if monitor else None
+    val = (
+        Cell([v for r in finished.values() if (v := scores[r.info.run_id, monitor]) is not None], None)
+        if monitor
+        else None
+    )
     return RowResult(row, sorted(finished, key=_seed_key), cells, flags, per_class, val, monitor)
 
 
@@ -158,11 +165,17 @@ def checkpoint_score(run, monitor: str) -> float | None:
 
 #: The grounding and calibration table (not in the paper): (column, test metric).
 GROUNDING_COLUMNS = (
-    ("hit@1", "test/grounding_hit1"), ("hit@3", "test/grounding_hit3"),
-    ("random hit@1", "test/grounding_hit1_random"), ("detector-score hit@1", "test/grounding_hit1_score"),
-    ("deletion top", "test/grounding_deletion_top"), ("deletion random", "test/grounding_deletion_random"),
-    ("scored", "test/grounding_count"), ("ECE", "test/ece_all"), ("ECE val T", "test_calibrated/ece_all"),
-    ("cell hit@1", "test/grounding_cell_hit1"), ("cell random", "test/grounding_cell_hit1_random"),
+    ("hit@1", "test/grounding_hit1"),
+    ("hit@3", "test/grounding_hit3"),
+    ("random hit@1", "test/grounding_hit1_random"),
+    ("detector-score hit@1", "test/grounding_hit1_score"),
+    ("deletion top", "test/grounding_deletion_top"),
+    ("deletion random", "test/grounding_deletion_random"),
+    ("scored", "test/grounding_count"),
+    ("ECE", "test/ece_all"),
+    ("ECE val T", "test_calibrated/ece_all"),
+    ("cell hit@1", "test/grounding_cell_hit1"),
+    ("cell random", "test/grounding_cell_hit1_random"),
 )
 
 
@@ -172,10 +185,16 @@ def grounding_results(runs: list, rows: list[paper.Row]) -> list[tuple[paper.Row
     out = []
     for row in dict((r.ablation, r) for r in rows).values():
         finished = {}
-        for r in sorted((r for r in runs if r.data.tags.get(ABLATION_TAG) == row.ablation and is_done(r)),
-                        key=lambda r: r.info.start_time or 0, reverse=True):
+        for r in sorted(
+            (r for r in runs if r.data.tags.get(ABLATION_TAG) == row.ablation and is_done(r)),
+            key=lambda r: r.info.start_time or 0,
+            reverse=True,
+        ):
             finished.setdefault(r.data.tags.get(SEED_TAG, "?"), r)
-        cells = {c: Cell([r.data.metrics[m] for r in finished.values() if m in r.data.metrics], None) for c, m in GROUNDING_COLUMNS}
+        cells = {
+            c: Cell([r.data.metrics[m] for r in finished.values() if m in r.data.metrics], None)
+            for c, m in GROUNDING_COLUMNS
+        }
         if any(cell.values for cell in cells.values()):
             out.append((row, len(finished), cells))
     return out
@@ -185,8 +204,10 @@ def grounding_markdown(results: list[tuple[paper.Row, int, dict[str, Cell]]]) ->
     header = ["config", "n", *(c for c, _ in GROUNDING_COLUMNS)]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row, n, cells in results:
-        values = [(f"{cells[c].mean:.0f}" if c == "scored" and cells[c].mean is not None else _mean_std(cells[c]))
-                  for c, _ in GROUNDING_COLUMNS]
+        values = [
+            (f"{cells[c].mean:.0f}" if c == "scored" and cells[c].mean is not None else _mean_std(cells[c]))
+            for c, _ in GROUNDING_COLUMNS
+        ]
         lines.append(f"| {row.label} (`{row.ablation}`) | {n} | " + " | ".join(values) + " |")
     return "\n".join(lines)
 
@@ -228,23 +249,41 @@ def markdown_table(results: list[RowResult], with_paper: bool = True) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for res in results:
         n = f"{len(res.seeds)}" + (" ⚠" if res.flags else "")
-        lines.append(f"| {res.row.label} (`{res.row.ablation}`) | {n} | " + " | ".join(_mean_std(res.cells[c]) for c in paper.COLUMN_NAMES) + " |")
+        lines.append(
+            f"| {res.row.label} (`{res.row.ablation}`) | {n} | "
+            + " | ".join(_mean_std(res.cells[c]) for c in paper.COLUMN_NAMES)
+            + " |"
+        )
         if with_paper and any(v is not None for v in res.row.paper.values()):
             lines.append("| *paper* | | " + " | ".join(_fmt(res.cells[c].paper) for c in paper.COLUMN_NAMES) + " |")
-            lines.append("| *ours − paper* | | " + " | ".join(_fmt(res.cells[c].delta, signed=True) for c in paper.COLUMN_NAMES) + " |")
+            lines.append(
+                "| *ours − paper* | | "
+                + " | ".join(_fmt(res.cells[c].delta, signed=True) for c in paper.COLUMN_NAMES)
+                + " |"
+            )
     return "\n".join(lines)
 
 
 def csv_rows(table: paper.Table, results: list[RowResult], prefix: str) -> list[dict]:
     out = []
     for res in results:
-        rec = {"metrics": prefix, "table": table.number, "row": res.row.label, "ablation": res.row.ablation,
-               "n_seeds": len(res.seeds), "seeds": " ".join(res.seeds), "flags": "; ".join(res.flags),
-               "val monitor": res.monitor, "val mean": res.val.mean if res.val else None,
-               "val std": res.val.std if res.val else None}
+        rec = {
+            "metrics": prefix,
+            "table": table.number,
+            "row": res.row.label,
+            "ablation": res.row.ablation,
+            "n_seeds": len(res.seeds),
+            "seeds": " ".join(res.seeds),
+            "flags": "; ".join(res.flags),
+            "val monitor": res.monitor,
+            "val mean": res.val.mean if res.val else None,
+            "val std": res.val.std if res.val else None,
+        }
         for c in paper.COLUMN_NAMES:
             cell = res.cells[c]
-            rec.update({f"{c} mean": cell.mean, f"{c} std": cell.std, f"{c} paper": cell.paper, f"{c} delta": cell.delta})
+            rec.update(
+                {f"{c} mean": cell.mean, f"{c} std": cell.std, f"{c} paper": cell.paper, f"{c} delta": cell.delta}
+            )
         out.append(rec)
     return out
 
@@ -281,13 +320,23 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
 
     paths = []
     for table, results in report.tables:
-        rows = [(res.row.label, {c: (cell.mean, cell.std) if cell.mean is not None else None for c, cell in res.cells.items()},
-                 res.row.paper, len(res.seeds)) for res in results]
+        rows = [
+            (
+                res.row.label,
+                {c: (cell.mean, cell.std) if cell.mean is not None else None for c, cell in res.cells.items()},
+                res.row.paper,
+                len(res.seeds),
+            )
+            for res in results
+        ]
         path = folder / f"{prefix}table{table.number}.png"
         table_chart(f"{table.heading.split(' (not in')[0]} (test split, threshold 0.5)", paper.COLUMN_NAMES, rows, path)
         paths.append(path)
-    rows = [(f"{row.ablation}", {c: cells[c].mean for c, _ in GROUNDING_COLUMNS}) for row, _, cells in report.grounding
-            if cells["hit@1"].values]
+    rows = [
+        (f"{row.ablation}", {c: cells[c].mean for c, _ in GROUNDING_COLUMNS})
+        for row, _, cells in report.grounding
+        if cells["hit@1"].values
+    ]
     if rows:
         from oia_lightning.viz import grounding_chart
 
@@ -301,12 +350,20 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
     runs = find_runs(experiment, suite)
     if not runs:
         known = _suites(experiment)
-        raise ReportError(f"no runs of suite {suite!r} in experiment {experiment!r}; suites there: {', '.join(known) or 'none'}")
+        raise ReportError(
+            f"no runs of suite {suite!r} in experiment {experiment!r}; suites there: {', '.join(known) or 'none'}"
+        )
     seeds = sorted({r.data.tags.get(SEED_TAG, "?") for r in runs}, key=_seed_key)
     synthetic = any(r.data.tags.get(DATA_TAG) == "synthetic" for r in runs)
     roots = sorted({r.data.params.get("data.root", "?") for r in runs})
     monitors = sorted({r.data.tags.get(MONITOR_TAG, "val/action_mf1") for r in runs})
-    labels_files = sorted({r.data.params.get("data.single_action_labels", "None") for r in runs if r.data.tags.get(ABLATION_TAG) == "single_action"})
+    labels_files = sorted(
+        {
+            r.data.params.get("data.single_action_labels", "None")
+            for r in runs
+            if r.data.tags.get(ABLATION_TAG) == "single_action"
+        }
+    )
     commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:10] for r in runs})
     detectors = sorted({r.data.tags[DETECTOR_TAG] for r in runs if DETECTOR_TAG in r.data.tags})
     done = [r for r in runs if is_done(r)]
@@ -314,26 +371,34 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
     run_time = f"{minutes:.0f} min" if minutes < 120 else f"{minutes / 60:.1f} h"
 
     md = [f"# The paper's tables: suite `{suite}`", ""]
-    md.append(f"Experiment `{experiment}` in `{tracking.tracking_uri()}`; {len(done)} of {len(runs)} runs finished, "
-              f"seeds {', '.join(seeds)}; {run_time} of run time in all; commit(s) {', '.join(commits)}; data {', '.join(roots)}.")
+    md.append(
+        f"Experiment `{experiment}` in `{tracking.tracking_uri()}`; {len(done)} of {len(runs)} runs finished, "
+        f"seeds {', '.join(seeds)}; {run_time} of run time in all; commit(s) {', '.join(commits)}; data {', '.join(roots)}."
+    )
     if detectors:
         md[-1] += f" Detector: {', '.join(f'`{d}`' for d in detectors)}."
     md.append("")
     if len(detectors) > 1:
-        md.append("> **Mixed detectors.** The runs of this suite used different detector weights; their numbers do not "
-                  "compare. Re-run the suite under a new name.")
+        md.append(
+            "> **Mixed detectors.** The runs of this suite used different detector weights; their numbers do not "
+            "compare. Re-run the suite under a new name."
+        )
         md.append("")
     if synthetic:
-        md.append("> **Synthetic data.** These runs are on the project's procedurally drawn scenes, not on BDD-OIA: "
-                  "the scenes, their label rules, the image size, the models' scale and the training budget all differ "
-                  "from the paper's. The paper's numbers are shown for reference only; a difference from them says "
-                  "nothing about the reproduction of the paper.")
+        md.append(
+            "> **Synthetic data.** These runs are on the project's procedurally drawn scenes, not on BDD-OIA: "
+            "the scenes, their label rules, the image size, the models' scale and the training budget all differ "
+            "from the paper's. The paper's numbers are shown for reference only; a difference from them says "
+            "nothing about the reproduction of the paper."
+        )
         md.append("")
-    md.append(f"**Protocol.** Every number is on the **test** split, evaluated once per run with the checkpoint of the "
-              f"epoch with the best {' / '.join(f'`{m}`' for m in monitors)} on **val** (the explanations-only model is "
-              f"picked by `val/explanation_f1_all`). Each cell: mean ± sample standard deviation over the finished "
-              f"seeds (n); one seed shows no ±. Under each row, *paper*: the paper's published test result "
-              f"(real BDD-OIA, CVPR 2020), and *ours − paper*. ⚠: some seeds unfinished or missing (listed under the table).")
+    md.append(
+        f"**Protocol.** Every number is on the **test** split, evaluated once per run with the checkpoint of the "
+        f"epoch with the best {' / '.join(f'`{m}`' for m in monitors)} on **val** (the explanations-only model is "
+        f"picked by `val/explanation_f1_all`). Each cell: mean ± sample standard deviation over the finished "
+        f"seeds (n); one seed shows no ±. Under each row, *paper*: the paper's published test result "
+        f"(real BDD-OIA, CVPR 2020), and *ours − paper*. ⚠: some seeds unfinished or missing (listed under the table)."
+    )
     md.append("")
     csv_records: list[dict] = []
     charted: list[tuple[paper.Table, list[RowResult]]] = []
@@ -355,16 +420,25 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
                 notes = [table.note] if table.note else []
                 if table.number == 6:
                     source = ", ".join(f for f in labels_files if f != "None")
-                    notes.append(f"Single-action labels: from {source}." if source else
-                                 f"Single-action labels: no label file; derived from the multi-label vectors by the rule: {SINGLE_ACTION_RULE}.")
+                    notes.append(
+                        f"Single-action labels: from {source}."
+                        if source
+                        else f"Single-action labels: no label file; derived from the multi-label vectors by the rule: {SINGLE_ACTION_RULE}."
+                    )
                 md += [f"*{n}*" for n in notes] + ([""] if notes else [])
             flags = [f"- `{r.row.ablation}` {f}" for r in results for f in r.flags]
             if flags and prefix == "test":
                 md += ["Unfinished or missing:", *dict.fromkeys(flags), ""]
     grounding = grounding_results(runs, [row for table in wanted for row in table.rows])
     if grounding:
-        md += ["## Grounding and calibration (not in the paper)", "", grounding_markdown(grounding), "",
-               GROUNDING_NOTE, ""]
+        md += [
+            "## Grounding and calibration (not in the paper)",
+            "",
+            grounding_markdown(grounding),
+            "",
+            GROUNDING_NOTE,
+            "",
+        ]
     buf = io.StringIO()
     if csv_records:
         writer = csv.DictWriter(buf, fieldnames=list(csv_records[0]))
@@ -377,11 +451,17 @@ def summary_run(experiment: str, suite: str) -> str:
     """The id of the suite's one summary run (made the first time)."""
     c = tracking.client()
     exp_id = tracking.get_or_create_experiment(experiment)
-    found = c.search_runs([exp_id], f"tags.{SUITE_TAG} = '{suite}' and tags.`{KIND_TAG}` = 'summary'", max_results=1,
-                          order_by=["attributes.start_time ASC"])
+    found = c.search_runs(
+        [exp_id],
+        f"tags.{SUITE_TAG} = '{suite}' and tags.`{KIND_TAG}` = 'summary'",
+        max_results=1,
+        order_by=["attributes.start_time ASC"],
+    )
     if found:
         return found[0].info.run_id
-    return tracking.create_run(experiment, f"report-{suite}", {SUITE_TAG: suite, KIND_TAG: "summary"}, source="oia report")
+    return tracking.create_run(
+        experiment, f"report-{suite}", {SUITE_TAG: suite, KIND_TAG: "summary"}, source="oia report"
+    )
 
 
 def log_report(experiment: str, suite: str, report: Report) -> str:
@@ -399,7 +479,9 @@ def log_report(experiment: str, suite: str, report: Report) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="oia report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="oia report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
     parser.add_argument("--suite", default=None, help="suite tag (default: the suite of the newest run)")
     parser.add_argument("--tables", type=int, nargs="+", default=None, help="only these tables (default: all)")
@@ -414,7 +496,10 @@ def main(argv: list[str] | None = None) -> int:
                 raise ReportError(f"experiment {args.experiment!r} has no suite runs; run `make ablations` first")
             suite = suites[0]
             if len(suites) > 1:
-                print(f"(suite {suite!r}, the newest; others: {', '.join(suites[1:])}; pick one with --suite)", file=sys.stderr)
+                print(
+                    f"(suite {suite!r}, the newest; others: {', '.join(suites[1:])}; pick one with --suite)",
+                    file=sys.stderr,
+                )
         report = build_report(args.experiment, suite, tuple(args.tables) if args.tables else None)
     except ReportError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -429,8 +514,11 @@ def main(argv: list[str] | None = None) -> int:
         per_class.write_text(per_class_csv(report.tables))
         figures = write_figures(report, out.parent, f"{out.stem}-")
         names = ", ".join(f.name for f in figures)
-        print(f"Written {out}, {out.with_suffix('.csv')}, {per_class.name} (each label's F1) and one figure per table "
-              f"beside them ({names})", file=sys.stderr)
+        print(
+            f"Written {out}, {out.with_suffix('.csv')}, {per_class.name} (each label's F1) and one figure per table "
+            f"beside them ({names})",
+            file=sys.stderr,
+        )
     if not args.no_log:
         run_id = log_report(args.experiment, suite, report)
         print(f"Logged as report.md of run {run_id} (suite {suite!r}, experiment {args.experiment!r})", file=sys.stderr)

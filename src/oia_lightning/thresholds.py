@@ -136,5 +136,10 @@ class ValTunedThresholds(Callback):
             "explanations": dict(zip(EXPLANATION_KEYS, self.thresholds["explanation"].tolist(), strict=True)),
         }
         logger = trainer.logger
-        if trainer.is_global_zero and logger is not None and hasattr(logger, "run_id") and hasattr(logger.experiment, "log_text"):
+        if (
+            trainer.is_global_zero
+            and logger is not None
+            and hasattr(logger, "run_id")
+            and hasattr(logger.experiment, "log_text")
+        ):
             logger.experiment.log_text(logger.run_id, json.dumps(record, indent=2), ARTIFACT)

@@ -82,7 +82,12 @@ def git_commit() -> str | None:
     """The commit of the code that runs (its checkout, whatever the working folder), or None."""
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True, cwd=Path(__file__).parent
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+            cwd=Path(__file__).parent,
         )
     except (OSError, subprocess.SubprocessError):
         return None
@@ -123,7 +128,12 @@ def create_run(experiment: str, run_name: str | None, tags: dict[str, str], sour
 
 def source_tags(source: str | None = None) -> dict[str, str]:
     """MLflow's source tags: the command as entry point and source name, and the git commit."""
-    from mlflow.utils.mlflow_tags import MLFLOW_GIT_COMMIT, MLFLOW_PROJECT_ENTRY_POINT, MLFLOW_SOURCE_NAME, MLFLOW_SOURCE_TYPE
+    from mlflow.utils.mlflow_tags import (
+        MLFLOW_GIT_COMMIT,
+        MLFLOW_PROJECT_ENTRY_POINT,
+        MLFLOW_SOURCE_NAME,
+        MLFLOW_SOURCE_TYPE,
+    )
 
     tags = {MLFLOW_SOURCE_TYPE: "LOCAL"}
     if source:
@@ -161,7 +171,11 @@ def search_runs(experiment: str, filter_string: str = "") -> list:
     runs, token = [], None
     while True:
         page = c.search_runs(
-            [exp.experiment_id], filter_string, order_by=["attributes.start_time DESC"], max_results=1000, page_token=token
+            [exp.experiment_id],
+            filter_string,
+            order_by=["attributes.start_time DESC"],
+            max_results=1000,
+            page_token=token,
         )
         runs += list(page)
         token = page.token
@@ -219,7 +233,9 @@ class TrackingCallback(Callback):
     """Logs the resolved config, flat parameters, tags and the dataset; stamps checkpoints with the run id;
     on Ctrl-C or SIGTERM leaves a resumable ``last.ckpt`` and marks the run KILLED."""
 
-    def __init__(self, logger: OIAMLFlowLogger, config_yaml: str, params: dict[str, str], checkpoint_dir: Path | None) -> None:
+    def __init__(
+        self, logger: OIAMLFlowLogger, config_yaml: str, params: dict[str, str], checkpoint_dir: Path | None
+    ) -> None:
         self.logger = logger
         self.config_yaml = config_yaml
         self.params = params
@@ -333,7 +349,8 @@ def row_params(model: dict) -> dict[str, str]:
         "row.head": head,
         "row.geometry": "yes" if isinstance(model.get("geometry"), dict) else "no",
         "row.scene_branch": _component(model, "scene_branch")[0].removesuffix("SceneBranch") or "plain"
-        if isinstance(model.get("scene_branch"), dict) else "no",
+        if isinstance(model.get("scene_branch"), dict)
+        else "no",
         "row.actions": "softmax" if model.get("action_loss") == "softmax" else "multi-label",
         "row.lambda": "inf" if math.isinf(lam) else f"{lam:g}",
     }
@@ -405,7 +422,9 @@ def log_dataset(run_id: str, record: DatasetRecord | None, stage: str) -> None:
         digest = record.digest
     except OSError:  # a label file gone since it was read: the run goes on without its dataset
         return
-    if any(d.dataset.name == record.name and d.dataset.digest == digest for d in c.get_run(run_id).inputs.dataset_inputs):
+    if any(
+        d.dataset.name == record.name and d.dataset.digest == digest for d in c.get_run(run_id).inputs.dataset_inputs
+    ):
         return
     dataset = Dataset(
         name=record.name,
@@ -426,7 +445,10 @@ def log_dataset(run_id: str, record: DatasetRecord | None, stage: str) -> None:
             return
         except Exception as err:  # noqa: BLE001 - the store's errors come as several types
             if attempt == DATASET_RETRIES - 1:
-                print(f"MLflow: the dataset input of run {run_id} was not logged ({type(err).__name__}: "
-                      f"{str(err).splitlines()[0][:200]})", file=sys.stderr)
+                print(
+                    f"MLflow: the dataset input of run {run_id} was not logged ({type(err).__name__}: "
+                    f"{str(err).splitlines()[0][:200]})",
+                    file=sys.stderr,
+                )
                 return
             time.sleep(0.2 * (attempt + 1))

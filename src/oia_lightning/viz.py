@@ -75,8 +75,14 @@ def _draw_objects(ax, objects: Sequence[dict], width: int, height: int) -> None:
             # The tag sits just above the box (inside it when the box touches the top edge).
             above = y1 > height * 0.06
             ax.text(
-                max(x1, 0), y1 if above else max(y1, 0), str(obj["rank"]),
-                color="white", fontsize=tag_size, fontweight="bold", va="bottom" if above else "top", ha="left",
+                max(x1, 0),
+                y1 if above else max(y1, 0),
+                str(obj["rank"]),
+                color="white",
+                fontsize=tag_size,
+                fontweight="bold",
+                va="bottom" if above else "top",
+                ha="left",
                 bbox={"boxstyle": "square,pad=0.15", "facecolor": SELECTED, "edgecolor": "none"},
                 clip_on=True,
             )
@@ -88,7 +94,9 @@ def top_evidence(record: dict) -> list[tuple[str, str, int, float]]:
     tops = []
     for key, ranked in record.get("evidence", {}).items():
         if ranked and ranked[0]["weight"] > 0:
-            tops.append((chr(ord("a") + len(tops)) if len(tops) < 26 else "*", key, ranked[0]["object"], ranked[0]["weight"]))
+            tops.append(
+                (chr(ord("a") + len(tops)) if len(tops) < 26 else "*", key, ranked[0]["object"], ranked[0]["weight"])
+            )
     return tops
 
 
@@ -99,10 +107,29 @@ def _draw_evidence(ax, record: dict, width: int, height: int) -> None:
         colour = EVIDENCE_COLOURS[n % len(EVIDENCE_COLOURS)]
         x1, y1, x2, y2 = record["objects"][index]["box"]
         inset = 1.5 * line * (n % 3)  # explanations sharing a box stay apart
-        ax.add_patch(Rectangle((x1 - inset, y1 - inset), x2 - x1 + 2 * inset, y2 - y1 + 2 * inset, fill=False,
-                               edgecolor=colour, linewidth=1.6 * line, linestyle="--"))
-        ax.text(x1 - inset + 9 * line * (n % 3), min(y2 + inset, height), tag, color="white", fontsize=8.5, fontweight="bold",
-                va="top", ha="left", clip_on=True, bbox={"boxstyle": "square,pad=0.12", "facecolor": colour, "edgecolor": "none"})
+        ax.add_patch(
+            Rectangle(
+                (x1 - inset, y1 - inset),
+                x2 - x1 + 2 * inset,
+                y2 - y1 + 2 * inset,
+                fill=False,
+                edgecolor=colour,
+                linewidth=1.6 * line,
+                linestyle="--",
+            )
+        )
+        ax.text(
+            x1 - inset + 9 * line * (n % 3),
+            min(y2 + inset, height),
+            tag,
+            color="white",
+            fontsize=8.5,
+            fontweight="bold",
+            va="top",
+            ha="left",
+            clip_on=True,
+            bbox={"boxstyle": "square,pad=0.12", "facecolor": colour, "edgecolor": "none"},
+        )
 
 
 def _panel_lines(record: dict) -> list[tuple[str, str, dict]]:
@@ -154,8 +181,13 @@ def _panel_lines(record: dict) -> list[tuple[str, str, dict]]:
         for n, (tag, key, index, weight) in enumerate(tops):
             obj = record["objects"][index]
             rank = f" #{obj['rank']}" if obj.get("rank") else ""
-            lines.append((f"  [{tag}] {_EXPLANATION[key].sentence}: {obj['class']}{rank} (logit -{weight:.2f} without it)",
-                          EVIDENCE_COLOURS[n % len(EVIDENCE_COLOURS)], {}))
+            lines.append(
+                (
+                    f"  [{tag}] {_EXPLANATION[key].sentence}: {obj['class']}{rank} (logit -{weight:.2f} without it)",
+                    EVIDENCE_COLOURS[n % len(EVIDENCE_COLOURS)],
+                    {},
+                )
+            )
     return lines
 
 
@@ -191,28 +223,39 @@ def render_prediction(image: np.ndarray, record: dict, path: str | os.PathLike[s
     y = 0.97
     for text, colour, options in lines:
         if text:
-            panel.text(0.02, y, text, color=colour, fontsize=options.pop("fontsize", 8.5), va="top", ha="left", **options)
+            panel.text(
+                0.02, y, text, color=colour, fontsize=options.pop("fontsize", 8.5), va="top", ha="left", **options
+            )
         y -= step
     # The sentence a person reads, wrapped, under the lists.
-    panel.text(0.03, y - step * 0.6, wrapped, fontsize=8.5, va="top", ha="left", color="black", linespacing=1.35,
-               bbox={"boxstyle": "round,pad=0.4", "facecolor": "#f5f5f5", "edgecolor": "#bdbdbd"})
-    legend = [Patch(facecolor=c, label=n) for c, n in (
-        (DETECTED, "detected"), (SELECTED, "selected (rank)"),
-    )]
+    panel.text(
+        0.03,
+        y - step * 0.6,
+        wrapped,
+        fontsize=8.5,
+        va="top",
+        ha="left",
+        color="black",
+        linespacing=1.35,
+        bbox={"boxstyle": "round,pad=0.4", "facecolor": "#f5f5f5", "edgecolor": "#bdbdbd"},
+    )
+    legend = [Patch(facecolor=c, label=n) for c, n in ((DETECTED, "detected"), (SELECTED, "selected (rank)"))]
     if top_evidence(record):
         legend.append(Patch(facecolor="white", edgecolor=EVIDENCE_COLOURS[0], linestyle="--", label="evidence [tag]"))
     if "true_actions" in record:
-        legend += [Patch(facecolor=c, label=n) for c, n in (
-            (TRUE_POSITIVE, "true positive"), (FALSE_POSITIVE, "false positive"), (MISSED, "missed"))]
-    fig.legend(handles=legend, loc="lower left", ncol=len(legend), fontsize=7.5, frameon=False,
-               bbox_to_anchor=(left, 0.0))
+        legend += [
+            Patch(facecolor=c, label=n)
+            for c, n in ((TRUE_POSITIVE, "true positive"), (FALSE_POSITIVE, "false positive"), (MISSED, "missed"))
+        ]
+    fig.legend(
+        handles=legend, loc="lower left", ncol=len(legend), fontsize=7.5, frameon=False, bbox_to_anchor=(left, 0.0)
+    )
     return save(fig, path)
 
 
 # ------------------------------------------------------------------------ feature maps
 def feature_map_figure(
-    items: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]],
-    path: str | os.PathLike[str] | None = None,
+    items: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]], path: str | os.PathLike[str] | None = None
 ) -> Figure:
     """Input, mean backbone feature map and mean global-module output, side by side, one row per image.
 
@@ -241,20 +284,32 @@ def feature_map_figure(
                 continue
             # Shown over the image's extent (a 7x7 map reads as coarse cells of the same scene),
             # each map scaled to its own range: brighter = stronger.
-            axes[r][c].imshow(fmap, cmap="magma", extent=(0, w, h, 0), interpolation="nearest", aspect="auto",
-                              vmin=float(np.min(fmap)), vmax=float(np.max(fmap)) + 1e-12)
+            axes[r][c].imshow(
+                fmap,
+                cmap="magma",
+                extent=(0, w, h, 0),
+                interpolation="nearest",
+                aspect="auto",
+                vmin=float(np.min(fmap)),
+                vmax=float(np.max(fmap)) + 1e-12,
+            )
         for c in range(cols):
             axes[r][c].set_xticks([])
             axes[r][c].set_yticks([])
             if r == 0:
                 axes[r][c].set_title(titles[c], fontsize=9)
-    fig.suptitle("Mean |activation| over channels, each map scaled to its own range (brighter = stronger)", fontsize=8.5)
+    fig.suptitle(
+        "Mean |activation| over channels, each map scaled to its own range (brighter = stronger)", fontsize=8.5
+    )
     return save(fig, path)
 
 
 # ------------------------------------------------------------------------ evaluation plots
 def f1_bar_chart(
-    action_f1: Mapping[str, float], explanation_f1: Mapping[str, float], title: str = "", path: str | os.PathLike[str] | None = None
+    action_f1: Mapping[str, float],
+    explanation_f1: Mapping[str, float],
+    title: str = "",
+    path: str | os.PathLike[str] | None = None,
 ) -> Figure:
     """Per-class F1 of the actions (top) and explanations (bottom), with the mean (mF1) marked."""
     fig = Figure(figsize=(8.5, 8.0), facecolor="white", layout="constrained")
@@ -270,8 +325,15 @@ def f1_bar_chart(
         ax.barh(y, scores, color=colours, height=0.7)
         for yi, s in zip(y, scores):
             inside = s > 0.88  # no room right of the bar
-            ax.text(s - 0.01 if inside else s + 0.01, yi, f"{s:.3f}", va="center", ha="right" if inside else "left",
-                    fontsize=7.5, color="white" if inside else "black")
+            ax.text(
+                s - 0.01 if inside else s + 0.01,
+                yi,
+                f"{s:.3f}",
+                va="center",
+                ha="right" if inside else "left",
+                fontsize=7.5,
+                color="white" if inside else "black",
+            )
         mean = float(np.mean(scores)) if scores else 0.0
         ax.axvline(mean, color="black", linestyle="--", linewidth=1)
         ax.set_yticks(y, [names.get(k, k) for k in keys], fontsize=8, family="monospace")
@@ -286,7 +348,9 @@ def f1_bar_chart(
     return save(fig, path)
 
 
-def reliability_diagram(curves: Mapping[str, tuple[tuple, float]], path: str | os.PathLike[str] | None = None) -> Figure:
+def reliability_diagram(
+    curves: Mapping[str, tuple[tuple, float]], path: str | os.PathLike[str] | None = None
+) -> Figure:
     """Reliability diagram: per probability bin, the share of labels that hold against the mean
     probability (the diagonal: perfectly calibrated), one line per entry of ``curves``
     (``{name: ((count, mean probability, share), ECE)}``, :func:`oia_lightning.calibration.reliability`),
@@ -295,12 +359,19 @@ def reliability_diagram(curves: Mapping[str, tuple[tuple, float]], path: str | o
     ax, ax_n = fig.subplots(2, 1, height_ratios=[3, 1], sharex=True)
     ax.plot([0, 1], [0, 1], color="#9e9e9e", linestyle="--", linewidth=1, label="calibrated")
     for n, ((name, ((count, conf, share), ece)), colour) in enumerate(
-            zip(curves.items(), ("#1565c0", "#ef6c00", "#2e7d32"), strict=False)):
+        zip(curves.items(), ("#1565c0", "#ef6c00", "#2e7d32"), strict=False)
+    ):
         count, conf, share = (np.asarray(v, dtype=float) for v in (count, conf, share))
         used = count > 0
         ax.plot(conf[used], share[used], marker="o", markersize=4, color=colour, label=f"{name} (ECE {ece:.3f})")
         bins, width = len(count), 0.9 / len(count) / max(len(curves), 1)
-        ax_n.bar((np.arange(bins) + 0.5) / bins + (n - (len(curves) - 1) / 2) * width, count, width=width, color=colour, alpha=0.8)
+        ax_n.bar(
+            (np.arange(bins) + 0.5) / bins + (n - (len(curves) - 1) / 2) * width,
+            count,
+            width=width,
+            color=colour,
+            alpha=0.8,
+        )
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1)
     ax.set_ylabel("share of labels that hold", fontsize=8.5)
@@ -313,10 +384,17 @@ def reliability_diagram(curves: Mapping[str, tuple[tuple, float]], path: str | o
     return save(fig, path)
 
 
-def grounding_chart(rows: Sequence[tuple[str, Mapping[str, float | None]]], path: str | os.PathLike[str] | None = None) -> Figure:
+def grounding_chart(
+    rows: Sequence[tuple[str, Mapping[str, float | None]]], path: str | os.PathLike[str] | None = None
+) -> Figure:
     """Per row (label, {"hit@1", "hit@3", "random hit@1", "detector-score hit@1", ...}): the model's
     grounding hit rates beside the two references, as grouped horizontal bars."""
-    series = (("hit@1", "#1565c0"), ("hit@3", "#90caf9"), ("detector-score hit@1", "#ef6c00"), ("random hit@1", "#9e9e9e"))
+    series = (
+        ("hit@1", "#1565c0"),
+        ("hit@3", "#90caf9"),
+        ("detector-score hit@1", "#ef6c00"),
+        ("random hit@1", "#9e9e9e"),
+    )
     fig = Figure(figsize=(8.0, 1.2 + 0.55 * len(rows)), facecolor="white", layout="constrained")
     ax = fig.subplots()
     height = 0.8 / len(series)
@@ -362,8 +440,11 @@ def precision_recall(scores: np.ndarray, targets: np.ndarray) -> tuple[np.ndarra
 
 
 def pr_curves(
-    probabilities: np.ndarray, targets: np.ndarray, thresholds: Sequence[float] | None = None,
-    title: str = "", path: str | os.PathLike[str] | None = None,
+    probabilities: np.ndarray,
+    targets: np.ndarray,
+    thresholds: Sequence[float] | None = None,
+    title: str = "",
+    path: str | os.PathLike[str] | None = None,
 ) -> Figure:
     """Precision-recall curve of each action, its average precision, and the operating point.
 
@@ -392,13 +473,24 @@ def pr_curves(
         if pred.any():  # precision is undefined when nothing is predicted
             op_p, op_r = tp / int(pred.sum()), tp / positives
             ax.plot([op_r], [op_p], "o", color="black", markersize=6)
-            ax.annotate(f"p > {thresholds[j]:g}", (op_r, op_p), textcoords="offset points",
-                        xytext=(-40 if op_r > 0.8 else 6, 6), fontsize=7.5)
+            ax.annotate(
+                f"p > {thresholds[j]:g}",
+                (op_r, op_p),
+                textcoords="offset points",
+                xytext=(-40 if op_r > 0.8 else 6, 6),
+                fontsize=7.5,
+            )
             operating = f"at p > {thresholds[j]:g}: precision {op_p:.2f}, recall {op_r:.2f}"
         else:
             operating = f"nothing predicted at p > {thresholds[j]:g}"
-        ax.text(0.03, 0.04, f"AP {ap:.3f}, positives {positives}/{len(t)}\n{operating}", transform=ax.transAxes,
-                fontsize=7.5, bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8})
+        ax.text(
+            0.03,
+            0.04,
+            f"AP {ap:.3f}, positives {positives}/{len(t)}\n{operating}",
+            transform=ax.transAxes,
+            fontsize=7.5,
+            bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8},
+        )
     for ax in axes:
         ax.set_xlim(0, 1.02)
         ax.set_ylim(0, 1.05)
@@ -406,7 +498,9 @@ def pr_curves(
         ax.set_xlabel("recall", fontsize=8)
     for ax in axes[::2]:
         ax.set_ylabel("precision", fontsize=8)
-    fig.suptitle(title or "Precision-recall per action (dotted: share of positives; dot: operating point)", fontsize=9.5)
+    fig.suptitle(
+        title or "Precision-recall per action (dotted: share of positives; dot: operating point)", fontsize=9.5
+    )
     return save(fig, path)
 
 
@@ -494,9 +588,20 @@ def table_chart(
         means = [ours[c][0] if ours.get(c) else np.nan for c in columns]
         stds = [ours[c][1] if ours.get(c) and ours[c][1] is not None else np.nan for c in columns]  # one seed: none
         paper_values = [published.get(c) if published.get(c) is not None else np.nan for c in columns]
-        ax.bar(left + bar / 2, means, bar, yerr=stds, color=colour, ecolor="black", capsize=1.5,
-               error_kw={"linewidth": 0.7}, label=f"{label} (n = {seeds})")
-        ax.bar(left + 1.5 * bar, paper_values, bar, color=colour, alpha=0.35, hatch="////", edgecolor=colour, linewidth=0)
+        ax.bar(
+            left + bar / 2,
+            means,
+            bar,
+            yerr=stds,
+            color=colour,
+            ecolor="black",
+            capsize=1.5,
+            error_kw={"linewidth": 0.7},
+            label=f"{label} (n = {seeds})",
+        )
+        ax.bar(
+            left + 1.5 * bar, paper_values, bar, color=colour, alpha=0.35, hatch="////", edgecolor=colour, linewidth=0
+        )
         for xi, v in zip(np.r_[left + bar / 2, left + 1.5 * bar], means + paper_values):
             if np.isnan(v):  # no number, unlike a bar of height 0
                 ax.text(xi, 0.005, "–", ha="center", va="bottom", fontsize=7, color=MISSED)

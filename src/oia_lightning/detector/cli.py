@@ -77,7 +77,9 @@ def fit(args: list[str], out: str | None = None) -> tuple[OIACLI, list[Path]]:
         source = "final weights"
         if best is not None:
             score = callback.best_model_score
-            source = f"best checkpoint {best}" + (f" ({callback.monitor} {float(score):.4f})" if score is not None else "")
+            source = f"best checkpoint {best}" + (
+                f" ({callback.monitor} {float(score):.4f})" if score is not None else ""
+            )
         print(f"Exported the detector's {source} to {', '.join(map(str, written))}", file=sys.stderr)
     return cli, written
 
@@ -103,7 +105,9 @@ def main(argv: list[str]) -> int:
         if sub == "export":
             return _export_command(rest)
         if sub not in LIGHTNING_SUBCOMMANDS:
-            raise UsageError(f"unknown command `oia detector {sub}`: use one of {', '.join(LIGHTNING_SUBCOMMANDS)}, export.")
+            raise UsageError(
+                f"unknown command `oia detector {sub}`: use one of {', '.join(LIGHTNING_SUBCOMMANDS)}, export."
+            )
         if sub == "fit":
             args, out = _pop_out(rest)
             fit(args, out)

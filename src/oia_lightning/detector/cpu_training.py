@@ -40,7 +40,11 @@ def _axis(coords: Tensor, size: int) -> tuple[Tensor, Tensor, Tensor, Tensor, Te
 
 
 def roi_align_matrix(
-    rois: Tensor, feature_shape: tuple[int, int, int], output_size: tuple[int, int], spatial_scale: float, sampling_ratio: int
+    rois: Tensor,
+    feature_shape: tuple[int, int, int],
+    output_size: tuple[int, int],
+    spatial_scale: float,
+    sampling_ratio: int,
 ) -> Tensor:
     """The sparse (N*H*W, R*PH*PW) matrix ``A`` with ``roi_align(x) = A^T x`` (``aligned=False``).
 
@@ -75,12 +79,16 @@ def roi_align_matrix(
             weights.append((wy * wx * scale).expand(r, ph, pw, s, s))
     cols = torch.arange(r * ph * pw, device=rois.device).view(r, ph, pw, 1, 1).expand(r, ph, pw, s, s)
     indices = torch.stack([torch.stack(rows).flatten(), cols.expand(4, -1, -1, -1, -1, -1).flatten()])
-    return torch.sparse_coo_tensor(indices, torch.stack(weights).flatten(), (n * h * w, r * ph * pw), check_invariants=False)
+    return torch.sparse_coo_tensor(
+        indices, torch.stack(weights).flatten(), (n * h * w, r * ph * pw), check_invariants=False
+    )
 
 
 class _RoIAlignSparseBackward(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, features: Tensor, rois: Tensor, output_size: tuple[int, int], spatial_scale: float, sampling_ratio: int):
+    def forward(
+        ctx, features: Tensor, rois: Tensor, output_size: tuple[int, int], spatial_scale: float, sampling_ratio: int
+    ):
         ctx.save_for_backward(rois)
         ctx.args = (features.shape, features.dtype, output_size, spatial_scale, sampling_ratio)
         return roi_align(features, rois, output_size, spatial_scale, sampling_ratio, aligned=False)
@@ -97,7 +105,9 @@ class _RoIAlignSparseBackward(torch.autograd.Function):
         return grad_features.to(dtype).contiguous(), None, None, None, None
 
 
-def _roi_align(features: Tensor, rois: Tensor, output_size: tuple[int, int], spatial_scale: float, sampling_ratio: int) -> Tensor:
+def _roi_align(
+    features: Tensor, rois: Tensor, output_size: tuple[int, int], spatial_scale: float, sampling_ratio: int
+) -> Tensor:
     if torch.is_grad_enabled() and features.requires_grad and features.device.type == "cpu" and sampling_ratio > 0:
         return _RoIAlignSparseBackward.apply(features, rois, output_size, spatial_scale, sampling_ratio)
     return roi_align(features, rois, output_size, spatial_scale, sampling_ratio, aligned=False)
@@ -133,7 +143,9 @@ class Float32DepthwiseConv2d(nn.Conv2d):
 
 
 def _is_depthwise(module: nn.Module) -> bool:
-    return type(module) is nn.Conv2d and module.groups > 1 and module.groups == module.in_channels == module.out_channels
+    return (
+        type(module) is nn.Conv2d and module.groups > 1 and module.groups == module.in_channels == module.out_channels
+    )
 
 
 def prepare_for_cpu_training(detector: nn.Module) -> nn.Module:
@@ -144,7 +156,10 @@ def prepare_for_cpu_training(detector: nn.Module) -> nn.Module:
     pool = detector.roi_heads.box_roi_pool
     if type(pool) is MultiScaleRoIAlign:
         detector.roi_heads.box_roi_pool = SparseBackwardRoIAlign(
-            pool.featmap_names, pool.output_size, pool.sampling_ratio,
-            canonical_scale=pool.canonical_scale, canonical_level=pool.canonical_level,
+            pool.featmap_names,
+            pool.output_size,
+            pool.sampling_ratio,
+            canonical_scale=pool.canonical_scale,
+            canonical_level=pool.canonical_level,
         )
     return detector.to(memory_format=torch.channels_last)

@@ -26,7 +26,14 @@ from torch.utils.data import Dataset
 
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import SplitLoaders
-from oia_lightning.data.lanes import LANE_FILE, LaneMarking, find_lane_file, flip_lane_targets, lane_targets, read_lane_labels
+from oia_lightning.data.lanes import (
+    LANE_FILE,
+    LaneMarking,
+    find_lane_file,
+    flip_lane_targets,
+    lane_targets,
+    read_lane_labels,
+)
 from oia_lightning.data.transforms import FLIP_STEP, AugmentConfig, decode_image, to_tensor, transform_steps
 from oia_lightning.detector.labels import DetectionFrame, DetectionSplit, read_detection_split
 from oia_lightning.labels import DETECTION_CLASSES
@@ -69,7 +76,9 @@ class DetectionTransform:
         steps = transform_steps(image_size, augment, hflip)
         self.compose: A.Compose | None = None
         if steps:
-            boxes = A.BboxParams(format="pascal_voc", label_fields=["labels", "colours"], clip=True, filter_invalid_bboxes=True)
+            boxes = A.BboxParams(
+                format="pascal_voc", label_fields=["labels", "colours"], clip=True, filter_invalid_bboxes=True
+            )
             try:
                 self.compose = A.Compose(steps, bbox_params=boxes, strict=True, save_applied_params=True)
             except ValueError as e:
@@ -133,7 +142,9 @@ class DetectionDataset(Dataset):
         labels = np.asarray(frame.classes, dtype=np.int64)
         colours = np.asarray(frame.colours or (0,) * len(labels), dtype=np.int64)
         if image.shape[:2] != (frame.height, frame.width):
-            raise DatasetError(f"{frame.image_path}: decoded as {image.shape[1]}x{image.shape[0]}, its header says {frame.width}x{frame.height}.")
+            raise DatasetError(
+                f"{frame.image_path}: decoded as {image.shape[1]}x{image.shape[0]}, its header says {frame.width}x{frame.height}."
+            )
         markings = None if self.lanes is None else self.lanes.get(frame.name)
         lanes = None if markings is None else lane_targets(markings, frame.height, frame.width)
         if self.transform is not None:
@@ -232,5 +243,7 @@ class DetectionDataModule(SplitLoaders, LightningDataModule):
             return None
         lanes = read_lane_labels(path)
         frames = self.split_data(split).frames
-        rank_zero_info(f"Lane markings {split}: {path}: {sum(f.name in lanes for f in frames)} of {len(frames)} frames labelled")
+        rank_zero_info(
+            f"Lane markings {split}: {path}: {sum(f.name in lanes for f in frames)} of {len(frames)} frames labelled"
+        )
         return lanes

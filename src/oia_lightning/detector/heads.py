@@ -40,8 +40,11 @@ class LightColourHead(nn.Module):
     def __init__(self, in_channels: int, reduce: int = 32, hidden: int = 64, pool_size: int = 7) -> None:
         super().__init__()
         self.layers = nn.Sequential(
-            nn.Conv2d(in_channels, reduce, 1), nn.ReLU(inplace=True), nn.Flatten(1),
-            nn.Linear(reduce * pool_size * pool_size, hidden), nn.ReLU(inplace=True),
+            nn.Conv2d(in_channels, reduce, 1),
+            nn.ReLU(inplace=True),
+            nn.Flatten(1),
+            nn.Linear(reduce * pool_size * pool_size, hidden),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden, len(LIGHT_COLOURS)),
         )
 
@@ -62,7 +65,9 @@ class LaneHead(nn.Module):
         return self.layers(features)
 
 
-def lane_cells(targets: Tensor, image_size: tuple[int, int], stride: float, grid: tuple[int, int]) -> tuple[Tensor, Tensor]:
+def lane_cells(
+    targets: Tensor, image_size: tuple[int, int], stride: float, grid: tuple[int, int]
+) -> tuple[Tensor, Tensor]:
     """One frame's pixel maps (K, H, W) -> its cell targets (K, *grid) and which cells are in the frame (*grid).
 
     ``image_size`` is the frame's size as the detector sees it (after any resize), ``stride`` the

@@ -185,7 +185,9 @@ def _light_colour(where: str, label: dict) -> int:
     return index
 
 
-def read_detection_labels(label_file: str | os.PathLike[str], image_dir: str | os.PathLike[str], split: str = "") -> DetectionSplit:
+def read_detection_labels(
+    label_file: str | os.PathLike[str], image_dir: str | os.PathLike[str], split: str = ""
+) -> DetectionSplit:
     """Parse one BDD100K detection label file whose images are in ``image_dir``.
 
     Raises:
@@ -196,7 +198,9 @@ def read_detection_labels(label_file: str | os.PathLike[str], image_dir: str | o
     seen: set[str] = set()
     for i, frame in enumerate(_load_frames(path)):
         if not isinstance(frame, dict) or not isinstance(frame.get("name"), str) or not frame["name"]:
-            raise DatasetError(f"{path}: frame {i}: expected an object with a 'name' string, got {json.dumps(frame)[:80]}.")
+            raise DatasetError(
+                f"{path}: frame {i}: expected an object with a 'name' string, got {json.dumps(frame)[:80]}."
+            )
         name = frame["name"]
         where = f"{path}: frame {i} ({name})"
         labels = frame.get("labels") or []  # null or absent: a frame without objects
@@ -227,7 +231,12 @@ def read_detection_labels(label_file: str | os.PathLike[str], image_dir: str | o
                 out.other_categories[category] += 1
                 continue
             x1, y1, x2, y2 = box
-            clipped = (min(max(x1, 0.0), width), min(max(y1, 0.0), height), min(max(x2, 0.0), width), min(max(y2, 0.0), height))
+            clipped = (
+                min(max(x1, 0.0), width),
+                min(max(y1, 0.0), height),
+                min(max(x2, 0.0), width),
+                min(max(y2, 0.0), height),
+            )
             if clipped[2] <= clipped[0] or clipped[3] <= clipped[1]:
                 out.counts[ZERO_AREA] += 1
                 continue
@@ -247,7 +256,9 @@ def read_detection_split(
     files are looked for; ``labels`` and ``images`` are patterns with ``{split}`` that override it)."""
     root = Path(root).expanduser()
     if not root.is_dir():
-        raise DatasetError(f"Detection data root {root} does not exist: expected BDD100K, or a folder made by `oia data synth`.")
+        raise DatasetError(
+            f"Detection data root {root} does not exist: expected BDD100K, or a folder made by `oia data synth`."
+        )
     label_file = find_label_file(root, split, labels)
     if label_file is None:
         tried = [labels] if labels else list(LABEL_FILES)

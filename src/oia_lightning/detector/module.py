@@ -190,7 +190,10 @@ class DetectorModule(LightningModule):
         self.scheduler_interval = scheduler_interval
         self.warmup_steps = warmup_steps
         self.metrics = nn.ModuleDict(
-            {stage: MeanAveragePrecision(box_format="xyxy", class_metrics=True, extended_summary=True) for stage in ("val", "test")}
+            {
+                stage: MeanAveragePrecision(box_format="xyxy", class_metrics=True, extended_summary=True)
+                for stage in ("val", "test")
+            }
         )
         self.lane_iou = nn.ModuleDict({stage: LaneIoU() for stage in ("val", "test")})
         self._colour_counts = {stage: [0, 0] for stage in ("val", "test")}  # right, labelled lights
@@ -200,7 +203,9 @@ class DetectorModule(LightningModule):
         """Detections per image: ``boxes`` (N, 4) in input pixels, ``scores`` (N,), ``labels`` (N,)."""
         return self.detector(to_float_images(images))
 
-    def _run(self, batch: dict, with_targets: bool) -> tuple[dict[str, Tensor], list[dict[str, Tensor]], dict[str, Tensor]]:
+    def _run(
+        self, batch: dict, with_targets: bool
+    ) -> tuple[dict[str, Tensor], list[dict[str, Tensor]], dict[str, Tensor]]:
         """torchvision's Faster R-CNN forward, step by step, so that the heads see its features.
 
         Returns the detector's losses (training) or its detections in input pixels (evaluation),
@@ -217,7 +222,9 @@ class DetectorModule(LightningModule):
         image_list, targets_t = det.transform(images, targets)
         features = det.backbone(image_list.tensors)
         proposals, proposal_losses = det.rpn(image_list, features, targets_t if self.training else None)
-        detections, detector_losses = det.roi_heads(features, proposals, image_list.image_sizes, targets_t if self.training else None)
+        detections, detector_losses = det.roi_heads(
+            features, proposals, image_list.image_sizes, targets_t if self.training else None
+        )
         if not self.training:
             detections = det.transform.postprocess(detections, image_list.image_sizes, original_sizes)
         heads: dict[str, Tensor] = {}
@@ -328,7 +335,10 @@ class DetectorModule(LightningModule):
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
         """Per image: ``file_name``, ``boxes``, ``scores``, ``labels`` (tensors on CPU)."""
         preds = self(batch["image"])
-        return [{"file_name": n, **{k: v.cpu() for k, v in p.items()}} for n, p in zip(batch["file_name"], preds, strict=True)]
+        return [
+            {"file_name": n, **{k: v.cpu() for k, v in p.items()}}
+            for n, p in zip(batch["file_name"], preds, strict=True)
+        ]
 
     # ----------------------------------------------------------------- optimiser
     def configure_optimizers(self):
@@ -339,7 +349,9 @@ class DetectorModule(LightningModule):
             optimizer = self.optimizer_factory(params)
         schedulers = []
         if self.warmup_steps > 0:
-            warmup = torch.optim.lr_scheduler.LinearLR(optimizer, 1.0 / self.warmup_steps, total_iters=self.warmup_steps)
+            warmup = torch.optim.lr_scheduler.LinearLR(
+                optimizer, 1.0 / self.warmup_steps, total_iters=self.warmup_steps
+            )
             schedulers.append({"scheduler": warmup, "interval": "step"})
         if self.scheduler_factory is not None:
             schedulers.append({"scheduler": self.scheduler_factory(optimizer), "interval": self.scheduler_interval})
@@ -353,7 +365,9 @@ class DetectorModule(LightningModule):
     def export_state(self) -> dict[str, Any]:
         """The export (see the module docstring) of the weights in memory."""
         heads = {name: head.state_dict() for name, head in self.heads.items()}
-        return export_state(self.architecture, self.classes, self.detector.state_dict(), anchor_sizes(self.detector), heads)
+        return export_state(
+            self.architecture, self.classes, self.detector.state_dict(), anchor_sizes(self.detector), heads
+        )
 
 
 def anchor_sizes(detector: nn.Module) -> list[int]:
@@ -379,7 +393,9 @@ def export_state(
     if anchors is not None:
         export["anchor_sizes"] = list(anchors)
     if heads:
-        export["heads"] = {name: {k: v.detach().cpu().clone() for k, v in sd.items()} for name, sd in sorted(heads.items())}
+        export["heads"] = {
+            name: {k: v.detach().cpu().clone() for k, v in sd.items()} for name, sd in sorted(heads.items())
+        }
     return export
 
 

@@ -42,7 +42,9 @@ class NoResizeTransform(GeneralizedRCNNTransform):
     """Normalises and pads to a batch, without torchvision's resize (boxes stay in input pixels)."""
 
     def __init__(self, image_mean, image_std, size_divisible: int = 32) -> None:
-        super().__init__(min_size=1, max_size=1, image_mean=image_mean, image_std=image_std, size_divisible=size_divisible)
+        super().__init__(
+            min_size=1, max_size=1, image_mean=image_mean, image_std=image_std, size_divisible=size_divisible
+        )
 
     def resize(self, image, target=None):
         return image, target
@@ -113,7 +115,9 @@ class FasterRCNNBackbone(nn.Module):
             raise ValueError(f"scene_image: [height, width] of at least 8 pixels each, got {scene_image}")
         self.scene_image = None if scene_image is None else [int(v) for v in scene_image]
         if objects == "labels" and not object_labels:
-            raise ValueError("objects: labels needs object_labels (a data root with labels/det_20/, or a label JSON file)")
+            raise ValueError(
+                "objects: labels needs object_labels (a data root with labels/det_20/, or a label JSON file)"
+            )
         self.objects = objects
         self.object_labels = object_labels
         self._oracle: OracleObjects | None = None
@@ -223,8 +227,10 @@ class FasterRCNNBackbone(nn.Module):
         groups: dict[tuple[int, int], list[int]] = {}
         for i, im in enumerate(images):
             groups.setdefault(tuple(im.shape[-2:]), []).append(i)
-        parts = [(idx, self._detect([images[i] for i in idx], None if file_names is None else [file_names[i] for i in idx]))
-                 for idx in groups.values()]
+        parts = [
+            (idx, self._detect([images[i] for i in idx], None if file_names is None else [file_names[i] for i in idx]))
+            for idx in groups.values()
+        ]
         b = len(images)
         maps = [out.global_features for _, out in parts]
         h, w = max(m.shape[-2] for m in maps), max(m.shape[-1] for m in maps)
@@ -249,7 +255,9 @@ class FasterRCNNBackbone(nn.Module):
         out = []
         for img in images:
             x = img.float() if img.dtype == torch.uint8 else img.float() * 255.0
-            x = nn.functional.interpolate(x[None], size=tuple(self.scene_image), mode="bilinear", antialias=True, align_corners=False)
+            x = nn.functional.interpolate(
+                x[None], size=tuple(self.scene_image), mode="bilinear", antialias=True, align_corners=False
+            )
             out.append(x[0].round_().clamp_(0, 255).to(torch.uint8))
         return torch.stack(out)
 
@@ -260,7 +268,9 @@ class FasterRCNNBackbone(nn.Module):
         if self._oracle is not None:
             if file_names is None:
                 raise ValueError("objects: labels looks the boxes up by file name: pass the images' file_names")
-            boxes, classes = self._oracle.lookup(file_names, image_list.image_sizes, self.max_objects, features["0"].device)
+            boxes, classes = self._oracle.lookup(
+                file_names, image_list.image_sizes, self.max_objects, features["0"].device
+            )
             scores = [torch.ones(len(b), device=b.device) for b in boxes]
         else:
             proposals, _ = det.rpn(image_list, features)

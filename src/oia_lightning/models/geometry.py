@@ -56,7 +56,9 @@ class ObjectGeometry(nn.Module):
                 )
             return
         self.channels, self.num_classes = channels, num_classes
-        self.box_mlp = nn.Sequential(nn.Linear(GEOMETRY_FEATURES, self.hidden), nn.ReLU(inplace=True), nn.Linear(self.hidden, channels))
+        self.box_mlp = nn.Sequential(
+            nn.Linear(GEOMETRY_FEATURES, self.hidden), nn.ReLU(inplace=True), nn.Linear(self.hidden, channels)
+        )
         self.class_embedding = nn.Embedding(num_classes, channels)
         nn.init.normal_(self.class_embedding.weight, std=0.02)
 
@@ -68,7 +70,9 @@ class ObjectGeometry(nn.Module):
         scores, _ = pad_objects(features.scores)
         classes, _ = pad_objects(features.classes)
         idx = selection.indices
-        geometry = box_geometry(gather_slots(boxes.float(), idx), gather_slots(scores.float(), idx), features.image_sizes.to(idx.device))
+        geometry = box_geometry(
+            gather_slots(boxes.float(), idx), gather_slots(scores.float(), idx), features.image_sizes.to(idx.device)
+        )
         cls = gather_slots(classes.long(), idx).clamp(0, self.num_classes - 1)
         out = self.box_mlp(geometry.to(selection.features.dtype)) + self.class_embedding(cls)
         return out * selection.mask.unsqueeze(-1)

@@ -13,11 +13,7 @@ class GlobalModule(nn.Module):
     """
 
     def __init__(
-        self,
-        in_channels: int | None = None,
-        hidden_channels: int = 512,
-        out_channels: int = 256,
-        pool_size: int = 7,
+        self, in_channels: int | None = None, hidden_channels: int = 512, out_channels: int = 256, pool_size: int = 7
     ) -> None:
         super().__init__()
         self.in_channels = in_channels

@@ -62,10 +62,14 @@ class OIAHead(nn.Module):
                 )
             return
         self.in_channels, self.num_objects = in_channels, num_objects
-        self.object_mlp = nn.Sequential(nn.Linear(in_channels, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout))
+        self.object_mlp = nn.Sequential(
+            nn.Linear(in_channels, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout)
+        )
         flat = num_objects * self.hidden + self._build_extra(scene_channels, scene_size)
         # As released: no non-linearity between the two action layers.
-        self.action_branch = nn.Sequential(nn.Linear(flat, self.action_hidden), nn.Linear(self.action_hidden, NUM_ACTIONS))
+        self.action_branch = nn.Sequential(
+            nn.Linear(flat, self.action_hidden), nn.Linear(self.action_hidden, NUM_ACTIONS)
+        )
         self.explanation_branch = nn.Linear(flat, NUM_EXPLANATIONS)
 
     def _build_extra(self, scene_channels: int, scene_size: int) -> int:
@@ -110,8 +114,12 @@ class LayoutOIAHead(OIAHead):
         if not scene_channels or not scene_size:
             raise ValueError("LayoutOIAHead reads the scene's layout: it needs a global module")
         self.scene_layout = nn.Sequential(
-            nn.Conv2d(scene_channels, self.scene_reduce, 1), nn.ReLU(inplace=True), nn.Flatten(1),
-            nn.Linear(self.scene_reduce * scene_size, self.scene_hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout),
+            nn.Conv2d(scene_channels, self.scene_reduce, 1),
+            nn.ReLU(inplace=True),
+            nn.Flatten(1),
+            nn.Linear(self.scene_reduce * scene_size, self.scene_hidden),
+            nn.ReLU(inplace=True),
+            nn.Dropout(self.dropout),
         )
         return self.scene_hidden
 
@@ -141,12 +149,7 @@ class LabelQueryHead(nn.Module):
     """
 
     def __init__(
-        self,
-        d_model: int = 256,
-        heads: int = 8,
-        layers: int = 2,
-        feedforward: int = 512,
-        dropout: float = 0.1,
+        self, d_model: int = 256, heads: int = 8, layers: int = 2, feedforward: int = 512, dropout: float = 0.1
     ) -> None:
         super().__init__()
         self.d_model = d_model
@@ -167,7 +170,9 @@ class LabelQueryHead(nn.Module):
         self.scene_position = nn.Parameter(torch.randn(scene_size, d) * 0.02)
         self.token_type = nn.Parameter(torch.randn(2, d) * 0.02)  # object, scene
         self.queries = nn.Parameter(torch.randn(n_labels, d) * 0.02)
-        layer = nn.TransformerDecoderLayer(d, self.heads, self.feedforward, self.dropout, batch_first=True, norm_first=True)
+        layer = nn.TransformerDecoderLayer(
+            d, self.heads, self.feedforward, self.dropout, batch_first=True, norm_first=True
+        )
         self.decoder = nn.TransformerDecoder(layer, self.layers, norm=nn.LayerNorm(d))
         # One logit per query: a per-label linear read-out (weights (25, d), bias (25,)).
         self.readout_weight = nn.Parameter(torch.randn(n_labels, d) * d**-0.5)
@@ -178,7 +183,9 @@ class LabelQueryHead(nn.Module):
         if selection.scene is None:
             raise ValueError("LabelQueryHead needs the scene (a global module)")
         objects = self.object_proj(selection.features.mean(dim=(-2, -1))) + self.token_type[0]  # (B, k, d)
-        scene = self.scene_proj(selection.scene.flatten(2).transpose(1, 2)) + self.scene_position + self.token_type[1]  # (B, hw, d)
+        scene = (
+            self.scene_proj(selection.scene.flatten(2).transpose(1, 2)) + self.scene_position + self.token_type[1]
+        )  # (B, hw, d)
         memory = torch.cat([objects, scene], dim=1)
         padding = torch.cat([~selection.mask, selection.mask.new_zeros(memory.shape[0], scene.shape[1])], dim=1)
         return memory, padding
@@ -189,7 +196,9 @@ class LabelQueryHead(nn.Module):
 
     def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
         memory, padding = self._tokens(selection)
-        out = self.decoder(self.queries.expand(memory.shape[0], -1, -1), memory, memory_key_padding_mask=padding)  # (B, 25, d)
+        out = self.decoder(
+            self.queries.expand(memory.shape[0], -1, -1), memory, memory_key_padding_mask=padding
+        )  # (B, 25, d)
         return self._readout(out)
 
     def attention(self, selection: Selection) -> tuple[Tensor, tuple[Tensor, Tensor]]:
@@ -203,8 +212,9 @@ class LabelQueryHead(nn.Module):
         for layer in self.decoder.layers:
             q = layer.norm1(x)
             x = x + layer.dropout1(layer.self_attn(q, q, q, need_weights=False)[0])
-            attended, w = layer.multihead_attn(layer.norm2(x), memory, memory, key_padding_mask=padding,
-                                               need_weights=True, average_attn_weights=True)
+            attended, w = layer.multihead_attn(
+                layer.norm2(x), memory, memory, key_padding_mask=padding, need_weights=True, average_attn_weights=True
+            )
             x = x + layer.dropout2(attended)
             x = x + layer.dropout3(layer.linear2(layer.dropout(layer.activation(layer.linear1(layer.norm3(x))))))
             weights.append(w)
@@ -253,7 +263,9 @@ class GlobalHead(nn.Module):
         if self.action_hidden is None:
             self.action_branch = nn.Linear(out, NUM_ACTIONS)
         else:
-            self.action_branch = nn.Sequential(nn.Linear(out, self.action_hidden), nn.Linear(self.action_hidden, NUM_ACTIONS))
+            self.action_branch = nn.Sequential(
+                nn.Linear(out, self.action_hidden), nn.Linear(self.action_hidden, NUM_ACTIONS)
+            )
         self.explanation_branch = nn.Linear(out, NUM_EXPLANATIONS)
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:

@@ -35,7 +35,6 @@ from oia_lightning.models.selectors import AllObjectsPooled, Selection
 from oia_lightning.models.weights import backbone_key
 
 
-
 # Training steps between the checks for a non-finite loss. Each check is one collective over the
 # DDP ranks (and one host sync); between checks the steps queue on the device undisturbed.
 NON_FINITE_CHECK_EVERY = 8
@@ -58,8 +57,13 @@ def detector_record(backbone: nn.Module) -> dict | None:
     key = backbone_key(backbone)
     weights = getattr(backbone, "weights", None)
     name = Path(weights).name if "sha256" in key["weights"] else None
-    return {"class": key["class"], "architecture": key["settings"].get("architecture"), "weights": key["weights"],
-            "heads": key.get("detector_heads", []), "file": name}
+    return {
+        "class": key["class"],
+        "architecture": key["settings"].get("architecture"),
+        "weights": key["weights"],
+        "heads": key.get("detector_heads", []),
+        "file": name,
+    }
 
 
 def _identity(record: dict) -> tuple:
@@ -143,7 +147,16 @@ class OIAModule(LightningModule):
         # Under the Lightning CLI the hparams are the parsed config (class paths and plain values),
         # kept whole so a checkpoint records its architecture; built from Python, modules and
         # callables are not hyper-parameters. Parameters are logged by the tracking callback.
-        components = ["backbone", "head", "global_module", "selector", "geometry", "scene_branch", "optimizer", "lr_scheduler"]
+        components = [
+            "backbone",
+            "head",
+            "global_module",
+            "selector",
+            "geometry",
+            "scene_branch",
+            "optimizer",
+            "lr_scheduler",
+        ]
         self.save_hyperparameters(ignore=None if cli_hyperparameters() is not None else components, logger=False)
         self.backbone = backbone
         self.global_module = global_module
@@ -155,7 +168,9 @@ class OIAModule(LightningModule):
         self.explanation_weight = explanation_weight
         self.action_weight = action_weight
         self.action_loss = action_loss
-        self.register_buffer("action_pos_weight", torch.tensor(action_pos_weight, dtype=torch.float32), persistent=False)
+        self.register_buffer(
+            "action_pos_weight", torch.tensor(action_pos_weight, dtype=torch.float32), persistent=False
+        )
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
         # Set (by `oia ... --allow_other_detector true`) to load a checkpoint whose detector differs.
@@ -186,12 +201,18 @@ class OIAModule(LightningModule):
             if self.global_module is None:
                 raise ValueError("a scene branch adds to the global module's map: it needs a global module")
             if self.scene_branch.pool_size != self.global_module.pool_size:
-                raise ValueError(f"scene branch pools to {self.scene_branch.pool_size}, the global module to {self.global_module.pool_size}")
+                raise ValueError(
+                    f"scene branch pools to {self.scene_branch.pool_size}, the global module to {self.global_module.pool_size}"
+                )
             if getattr(bb, "scene_image", None) is None:
-                raise ValueError("a scene branch reads the backbone's reduced frames: set model.backbone.init_args.scene_image [h, w]")
+                raise ValueError(
+                    "a scene branch reads the backbone's reduced frames: set model.backbone.init_args.scene_image [h, w]"
+                )
         if self.global_module is not None:
             self.global_module.build(bb.global_channels)
-            scene_channels = self.global_module.out_channels + (self.scene_branch.out_channels if self.scene_branch is not None else 0)
+            scene_channels = self.global_module.out_channels + (
+                self.scene_branch.out_channels if self.scene_branch is not None else 0
+            )
             scene_size = self.global_module.pool_size**2
         else:
             scene_channels = bb.global_channels
@@ -200,7 +221,9 @@ class OIAModule(LightningModule):
             if not isinstance(self.head, GlobalHead):
                 raise ValueError("without a selector the head must be a GlobalHead")
             if self.head.pool == "flatten" and scene_size is None:
-                raise ValueError("GlobalHead(pool='flatten') needs a global module (or a backbone of fixed output size)")
+                raise ValueError(
+                    "GlobalHead(pool='flatten') needs a global module (or a backbone of fixed output size)"
+                )
             self.head.build(scene_channels, scene_size or 1)
             return
         if bb.object_channels == 0:
@@ -231,7 +254,9 @@ class OIAModule(LightningModule):
         # Oracle objects come from box labels of the unmirrored frame.
         if getattr(self.backbone, "objects", None) == "labels" and stage == "fit":
             if (getattr(getattr(datamodule, "hparams", None), "hflip", 0) or 0) > 0:
-                raise ValueError("objects: labels (oracle objects) cannot train with data.hflip: the label boxes are not mirrored")
+                raise ValueError(
+                    "objects: labels (oracle objects) cannot train with data.hflip: the label boxes are not mirrored"
+                )
 
     def scene(self, feats: BackboneOutput) -> Tensor | None:
         """The global module's output (B, C, 7, 7), each image's from its own part of the feature
@@ -250,8 +275,10 @@ class OIAModule(LightningModule):
             scene = torch.stack(out)
         if self.scene_branch is not None:
             if feats.scene_image is None:
-                raise ValueError("the scene branch needs the backbone's reduced frames, and this batch has none "
-                                 "(a feature cache built without model.backbone.init_args.scene_image?)")
+                raise ValueError(
+                    "the scene branch needs the backbone's reduced frames, and this batch has none "
+                    "(a feature cache built without model.backbone.init_args.scene_image?)"
+                )
             scene = torch.cat([scene, self.scene_branch(feats.scene_image).to(scene.dtype)], dim=1)
         return scene
 
@@ -287,7 +314,11 @@ class OIAModule(LightningModule):
         per image for the softmax head, with an unknown action counted nowhere),
         ``explanation_loss`` over the 21 explanation labels. Masked, not indexed, so that no step
         waits for the host."""
-        rows = torch.ones(len(out.action_logits), dtype=torch.bool, device=out.action_logits.device) if keep is None else keep
+        rows = (
+            torch.ones(len(out.action_logits), dtype=torch.bool, device=out.action_logits.device)
+            if keep is None
+            else keep
+        )
         if self.action_loss == "softmax":
             target = self.single_action_targets(batch)
             known = rows & (target >= 0)  # -1: a frame the single-action label file does not name
@@ -323,7 +354,9 @@ class OIAModule(LightningModule):
         one-hot argmax as +1 (predicted) / -1 (not)."""
         if self.action_loss != "softmax":
             return out.action_logits
-        return F.one_hot(out.action_logits.argmax(dim=1), out.action_logits.shape[1]).to(out.action_logits.dtype) * 2 - 1
+        return (
+            F.one_hot(out.action_logits.argmax(dim=1), out.action_logits.shape[1]).to(out.action_logits.dtype) * 2 - 1
+        )
 
     # ---------------------------------------------------------------- training
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
@@ -335,7 +368,9 @@ class OIAModule(LightningModule):
         bs = len(batch["file_name"])
         # The epoch's losses as one point each (an interrupted epoch leaves none behind, so a
         # resumed run repeats no point), and the step's loss every ``log_every_n_steps``.
-        self.log_dict({f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
+        self.log_dict(
+            {f"train/{k}": v for k, v in losses.items()}, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True
+        )
         self.log("train/loss_step", losses["loss"], on_step=True, on_epoch=False, batch_size=bs)
         self.log("loss", losses["loss"], prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
         return losses["loss"]
@@ -448,7 +483,11 @@ class OIAModule(LightningModule):
         scores objects with the scene). ``None`` without a global module."""
         if self.global_module is None:
             return None
-        scene = out.selection.scene if out.selection is not None and out.selection.scene is not None else self.scene(out.features)
+        scene = (
+            out.selection.scene
+            if out.selection is not None and out.selection.scene is not None
+            else self.scene(out.features)
+        )
         base = out.explanation_logits.float()
         h, w = scene.shape[-2:]
         deltas = []
@@ -491,12 +530,20 @@ class OIAModule(LightningModule):
         grid = None if cell_evidence is None else (self.global_module.pool_size,) * 2
         rows = []
         for i, name in enumerate(batch["file_name"]):
-            row = {"file_name": name, "actions": a[i], "explanations": e[i], "explanation_logits": logits_e[i],
-                   "action_decisions": decided_a[i], "explanation_decisions": decided_e[i],
-                   "action_rule": "argmax" if self.action_loss == "softmax" else "threshold"}
+            row = {
+                "file_name": name,
+                "actions": a[i],
+                "explanations": e[i],
+                "explanation_logits": logits_e[i],
+                "action_decisions": decided_a[i],
+                "explanation_decisions": decided_e[i],
+                "action_rule": "argmax" if self.action_loss == "softmax" else "threshold",
+            }
             if out.features.boxes:
                 row.update(
-                    boxes=out.features.boxes[i].cpu(), scores=out.features.scores[i].cpu(), classes=out.features.classes[i].cpu()
+                    boxes=out.features.boxes[i].cpu(),
+                    scores=out.features.scores[i].cpu(),
+                    classes=out.features.classes[i].cpu(),
                 )
             if evidence is not None:  # per kept object (rank order), its effect on each explanation logit
                 row["evidence_objects"] = out.selection.indices[i][out.selection.mask[i]].cpu()
@@ -530,8 +577,10 @@ class OIAModule(LightningModule):
         params: list = [p for p in self.parameters() if p.requires_grad]
         if self.scene_branch is not None and self.scene_branch_lr is not None:
             own = {id(p) for p in self.scene_branch.parameters()}
-            params = [{"params": [p for p in params if id(p) not in own]},
-                      {"params": [p for p in params if id(p) in own], "lr": self.scene_branch_lr}]
+            params = [
+                {"params": [p for p in params if id(p) not in own]},
+                {"params": [p for p in params if id(p) in own], "lr": self.scene_branch_lr},
+            ]
         if self.optimizer_factory is None:
             optimizer = torch.optim.Adam(params, lr=1e-3, weight_decay=1e-4)
         else:

@@ -50,7 +50,11 @@ class BackboneOutput:
 
     @classmethod
     def packed(
-        cls, global_features: Tensor, flat: dict[str, Tensor], counts: Sequence[int], image_sizes: Tensor | None = None,
+        cls,
+        global_features: Tensor,
+        flat: dict[str, Tensor],
+        counts: Sequence[int],
+        image_sizes: Tensor | None = None,
         scene_image: Tensor | None = None,
     ) -> BackboneOutput:
         """A batch whose per-image lists are views of one tensor per field (``flat[name]``: the
@@ -73,7 +77,9 @@ class BackboneOutput:
             out.global_sizes = extents
             return out
         lists = {k: [(feat if k == "object_features" else fn)(t) for t in getattr(self, k)] for k in OBJECT_FIELDS}
-        return BackboneOutput(feat(self.global_features), **lists, image_sizes=sizes, global_sizes=extents, scene_image=scene_image)
+        return BackboneOutput(
+            feat(self.global_features), **lists, image_sizes=sizes, global_sizes=extents, scene_image=scene_image
+        )
 
     def to(self, device: torch.device | str, non_blocking: bool | None = None) -> BackboneOutput:
         """On ``device``; copies from pinned memory do not block (Lightning moves a batch with this)."""

@@ -75,8 +75,10 @@ class ResNetBackbone(nn.Module):
             x = nn.functional.interpolate(x, size=self.input_size, mode="bilinear", antialias=True)
         else:
             x = torch.stack(
-                [nn.functional.interpolate(i[None], size=self.input_size, mode="bilinear", antialias=True)[0]
-                 for i in to_float_images(images)]
+                [
+                    nn.functional.interpolate(i[None], size=self.input_size, mode="bilinear", antialias=True)[0]
+                    for i in to_float_images(images)
+                ]
             )
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self._frozen):
             feats = self.body((x - self.mean) / self.std)

@@ -82,7 +82,11 @@ class ResNetSceneBranch(nn.Module):
     """
 
     def __init__(
-        self, architecture: str = "resnet18", out_channels: int = 64, pool_size: int = 7, input_size: Sequence[int] | None = None
+        self,
+        architecture: str = "resnet18",
+        out_channels: int = 64,
+        pool_size: int = 7,
+        input_size: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
         import torchvision
@@ -92,9 +96,13 @@ class ResNetSceneBranch(nn.Module):
         self.out_channels = out_channels
         self.pool_size = pool_size
         self.input_size = None if input_size is None else tuple(int(v) for v in input_size)
-        self.trunk = nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4)
+        self.trunk = nn.Sequential(
+            net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4
+        )
         width = net.fc.in_features
-        self.project = nn.Sequential(nn.Conv2d(width, out_channels, 1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(pool_size))
+        self.project = nn.Sequential(
+            nn.Conv2d(width, out_channels, 1), nn.ReLU(inplace=True), nn.AdaptiveAvgPool2d(pool_size)
+        )
         self.normalise = _Normalise()
 
     def forward(self, images: Tensor) -> Tensor:

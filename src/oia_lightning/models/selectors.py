@@ -95,7 +95,9 @@ class BatchObjects:
         n_max = max(max(lengths), 1)  # an all-empty batch still has a (masked) slot to index
         rows = torch.cat(objects) if len(objects) > 1 else objects[0]
         image = torch.repeat_interleave(torch.arange(len(objects), device=device), counts, output_size=sum(lengths))
-        return cls(rows, torch.cumsum(counts, 0) - counts, torch.arange(n_max, device=device)[None, :] < counts[:, None], image)
+        return cls(
+            rows, torch.cumsum(counts, 0) - counts, torch.arange(n_max, device=device)[None, :] < counts[:, None], image
+        )
 
     def gather(self, indices: Tensor, zero_empty: bool = True) -> Tensor:
         """The rows of (B, k) per-image indices (-1 = empty: zeros, or, with ``zero_empty=False``,
@@ -146,7 +148,9 @@ class _ScoringSelector(nn.Module):
 
     uses_global_for_score = True
 
-    def __init__(self, k: int = 10, in_channels: int | None = None, hidden: tuple[int, int] = (256, 16), hard: bool = False) -> None:
+    def __init__(
+        self, k: int = 10, in_channels: int | None = None, hidden: tuple[int, int] = (256, 16), hard: bool = False
+    ) -> None:
         super().__init__()
         if k < 1:
             raise ValueError(f"k must be at least 1, got {k}")
@@ -171,8 +175,10 @@ class _ScoringSelector(nn.Module):
         self.in_channels = in_channels
         h1, h2 = self.hidden
         layers: list[nn.Module] = [
-            nn.Conv2d(in_channels, h1, 3, padding=1), nn.ReLU(inplace=True),
-            nn.Conv2d(h1, h2, 3, padding=1), nn.ReLU(inplace=True),
+            nn.Conv2d(in_channels, h1, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(h1, h2, 3, padding=1),
+            nn.ReLU(inplace=True),
             nn.Conv2d(h2, 1, 3, padding=1),
         ]
         if self.hard:
@@ -199,7 +205,9 @@ class _ScoringSelector(nn.Module):
         """(B, k) indices of the objects kept: the k best scores (subclasses choose otherwise)."""
         return _top_k(scores.detach(), mask, self.k)
 
-    def forward(self, objects: list[Tensor], global_features: Tensor | None, file_names: list[str] | None = None) -> Selection:
+    def forward(
+        self, objects: list[Tensor], global_features: Tensor | None, file_names: list[str] | None = None
+    ) -> Selection:
         rows = BatchObjects.of(objects)
         scores = rows.padded(self.score(rows, global_features))
         indices = self.choose(scores, rows.mask, file_names)
@@ -248,8 +256,12 @@ class RandomSelector(_ScoringSelector):
         if self.training or file_names is None:
             keys = torch.rand(mask.shape, device=mask.device)
         else:
-            keys = torch.stack([torch.rand(mask.shape[1], generator=torch.Generator().manual_seed(zlib.crc32(name.encode())))
-                                for name in file_names]).to(mask.device)
+            keys = torch.stack(
+                [
+                    torch.rand(mask.shape[1], generator=torch.Generator().manual_seed(zlib.crc32(name.encode())))
+                    for name in file_names
+                ]
+            ).to(mask.device)
         return _top_k(keys, mask, self.k)
 
 
@@ -287,5 +299,10 @@ class AllObjectsPooled(nn.Module):
         sums = rows.rows.new_zeros(len(objects), *rows.rows.shape[1:]).index_add_(0, rows.image, rows.rows)
         mean = sums / counts.clamp(min=1).to(sums.dtype)[:, None, None, None]
         indices = torch.where(counts > 0, 0, -1)[:, None]
-        pooled = BatchObjects(mean, torch.arange(len(objects), device=mean.device), indices >= 0, torch.arange(len(objects), device=mean.device))
+        pooled = BatchObjects(
+            mean,
+            torch.arange(len(objects), device=mean.device),
+            indices >= 0,
+            torch.arange(len(objects), device=mean.device),
+        )
         return Selection(_slots(pooled, global_features, indices, None), indices >= 0, indices, scene=global_features)

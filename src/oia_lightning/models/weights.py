@@ -76,7 +76,9 @@ def set_anchor_sizes(detector: nn.Module, sizes: Sequence[int]) -> None:
     generator = detector.rpn.anchor_generator
     old = sorted({v for level in generator.sizes for v in level})
     if len(sizes) != len(old) or list(sizes) != sorted(sizes) or min(sizes) <= 0:
-        raise ValueError(f"anchor_sizes: {len(old)} increasing sizes in pixels (the architecture's are {old}), got {list(sizes)}")
+        raise ValueError(
+            f"anchor_sizes: {len(old)} increasing sizes in pixels (the architecture's are {old}), got {list(sizes)}"
+        )
     new = dict(zip(old, (int(v) for v in sizes), strict=True))
     detector.rpn.anchor_generator = AnchorGenerator(
         tuple(tuple(new[v] for v in level) for level in generator.sizes), generator.aspect_ratios
@@ -109,7 +111,9 @@ def backbone_key(backbone: nn.Module) -> dict:
     name = f"{cls.__module__}.{cls.__qualname__}"
     name = KEY_NAMES.get(name, name)  # a moved class keeps the name its caches were keyed under
     if not getattr(backbone, "frozen", False):
-        raise UncacheableBackbone(f"{cls.__name__} is not frozen (it trains with the model): its outputs cannot be cached.")
+        raise UncacheableBackbone(
+            f"{cls.__name__} is not frozen (it trains with the model): its outputs cannot be cached."
+        )
     settings = {}
     optional = getattr(backbone, "KEY_OPTIONAL", ())
     for arg, param in inspect.signature(cls.__init__).parameters.items():
@@ -122,7 +126,9 @@ def backbone_key(backbone: nn.Module) -> dict:
                     settings[arg] = value
                 break
         else:
-            raise UncacheableBackbone(f"Cannot key a feature cache on {cls.__name__}: the built module does not hold its `{arg}`.")
+            raise UncacheableBackbone(
+                f"Cannot key a feature cache on {cls.__name__}: the built module does not hold its `{arg}`."
+            )
     weights = getattr(backbone, "weights", None)
     if weights is None:
         source: dict[str, Any] = {"random_seed": getattr(backbone, "seed", None)}
@@ -175,7 +181,9 @@ def build_torchvision_model(
         anchor_sizes = anchor_sizes or meta.get("anchor_sizes")
         if detector:
             cls_key = "roi_heads.box_predictor.cls_score.weight"
-            kwargs["num_classes"] = len(classes) + 1 if classes else state[cls_key].shape[0] if cls_key in state else COCO_NUM_CLASSES
+            kwargs["num_classes"] = (
+                len(classes) + 1 if classes else state[cls_key].shape[0] if cls_key in state else COCO_NUM_CLASSES
+            )
         model = builder(weights=None, **kwargs)
         try:
             model.load_state_dict(state)
@@ -188,7 +196,9 @@ def build_torchvision_model(
     return model, classes
 
 
-def _named_weights(builder, architecture: str, weights: str, detector: bool, **kwargs) -> tuple[nn.Module, list[str] | None]:
+def _named_weights(
+    builder, architecture: str, weights: str, detector: bool, **kwargs
+) -> tuple[nn.Module, list[str] | None]:
     """A model with torchvision's named weights (downloaded on first use), and its class names."""
     try:
         enum = torchvision.models.get_model_weights(architecture)[weights]

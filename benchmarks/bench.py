@@ -254,8 +254,8 @@ def bench_cache(work: Path, rounds: int) -> dict:
     times: dict[str, list[float]] = {m: [] for m in modes}
     with torch.inference_mode():
         for r in range(rounds + 1):  # round 0 warms each mode up
-            for mode, (precision, layout) in modes.items():
-                det.precision = precision
+            for mode, (mode_precision, layout) in modes.items():
+                det.precision = mode_precision
                 det.to(memory_format=layout)
                 t = time.perf_counter()
                 det(image)
@@ -322,10 +322,10 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
     seconds: dict[str, list[list[float]]] = {m: [] for m in modes}
     fetch: dict[str, list[float]] = {m: [] for m in modes}
     for _ in range(rounds):
-        for mode, (precision, layout) in modes.items():
+        for mode, (mode_precision, layout) in modes.items():
             model.to(memory_format=layout)
             timer = StepTimer()
-            trainer = _trainer(steps, timer, precision)
+            trainer = _trainer(steps, timer, mode_precision)
             if mode == "cached":
                 trainer.fit(model, datamodule=dm)
             else:

@@ -658,7 +658,7 @@ def bench_train(work: Path, s: Settings, device, strict: bool) -> dict:
         args += ["--data.features_device", device.type] if resident else []
         try:
             return _train_run(args, s.steps, s.warmup, accelerator, precision, device, resident)
-        except Exception as err:  # noqa: BLE001 - on a GPU run, one failure (e.g. out of memory) must not cost the others
+        except Exception as err:  # on a GPU run, one failure (e.g. out of memory) must not cost the others
             if strict:
                 raise
             return {"error": f"{type(err).__name__}: {err}", "traceback": traceback.format_exc()[-3000:]}

@@ -9,15 +9,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from per_image_selection import per_image_select
 
-from oia_lightning.models.backbones import backbone_key
-from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
+from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone, backbone_key
 from oia_lightning.models.geometry import ObjectGeometry, box_geometry
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import LabelQueryHead, LayoutOIAHead, OIAHead
 from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.selectors import AllObjectsSelector, LocalSelector, RandomSelector, TopKSelector
-from per_image_selection import per_image_select
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
 COUNTS = [[3], [0], [0, 0], [12, 2, 0], [5, 5], [7, 1, 9, 4]]

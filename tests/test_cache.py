@@ -15,8 +15,8 @@ from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
 from torch import nn
 
 from oia_lightning import cache
-from oia_lightning.data import features
 from oia_lightning.cli import cli_main, main
+from oia_lightning.data import features
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
 from oia_lightning.models.global_module import GlobalModule

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from fixtures_oia import H, W, Rec, actions, make_root, reasons, write_jpeg
+from fixtures_oia import H, Rec, W, actions, make_root, reasons, write_jpeg
 
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import OIADataModule, collate
@@ -104,7 +104,7 @@ def test_flip_labels_swaps_left_and_right_by_name():
         "no_l_solid_line": "no_r_solid_line",
     }
     mirrored |= {v: k for k, v in mirrored.items()}
-    for keys, flip in ((ACTION_KEYS, ACTION_FLIP), (EXPLANATION_KEYS, EXPLANATION_FLIP)):
+    for keys in (ACTION_KEYS, EXPLANATION_KEYS):
         for key in keys:
             one_hot = np.array([k == key for k in keys], dtype=np.float32)
             a, e = (

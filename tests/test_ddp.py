@@ -15,8 +15,8 @@ import torch
 from conftest import CONFIGS, TINY_DATA, synthetic_root
 
 from oia_lightning import cache, tracking
-from oia_lightning.data import features
 from oia_lightning.cli import cli_main
+from oia_lightning.data import features
 
 pytestmark = pytest.mark.slow  # a few minutes: every command starts three Python processes
 

@@ -9,7 +9,7 @@ import types
 import cv2
 import numpy as np
 import pytest
-from fixtures_oia import H, W, Rec, actions, make_root, reasons, write_jpeg
+from fixtures_oia import H, Rec, W, actions, make_root, reasons, write_jpeg
 
 from oia_lightning.data import commands
 from oia_lightning.data.inspect import check, jpeg_size, probe_image

@@ -60,11 +60,11 @@ def test_a_kept_or_given_detector_is_not_trained_again(tmp_path, monkeypatch):
 
 def test_offline_suite_rows_get_random_weights_instead_of_a_download(tmp_path):
     offline = ablations.Suite(suite="s", experiment="e", data=tmp_path, demo=False, offline=True, configs=CONFIGS)
-    weights = lambda suite, row: [
-        a
-        for i, a in enumerate(suite.scale_args(row))
-        if i and suite.scale_args(row)[i - 1] == "--model.backbone.init_args.weights"
-    ]  # noqa: E731
+
+    def weights(suite, row):
+        args = suite.scale_args(row)
+        return [a for i, a in enumerate(args) if i and args[i - 1] == "--model.backbone.init_args.weights"]
+
     assert weights(offline, "baseline_resnet101") == ["null"] and weights(offline, "top10") == ["null"]
     with_detector = ablations.Suite(
         suite="s", experiment="e", data=tmp_path, demo=False, offline=True, detector="d.pt", configs=CONFIGS

@@ -55,7 +55,7 @@ def test_layout_and_json_formats(root):
     assert len(names) == sum(SIZES.values()) and all(NAME.match(n) for n in names)
     assert (root / "README.md").is_file() and "labels/det_20/det_" in (root / "README.md").read_text()
     seen = set()
-    for split_no, (split, n) in enumerate(SIZES.items()):
+    for split_no, (split, n) in enumerate(SIZES.items()):  # noqa: B007 (split_no: read after the loop)
         actions = _load(root / f"{split}_25k_images_actions.json")
         reasons = _load(root / f"{split}_25k_images_reasons.json")
         images, annotations = actions["images"], actions["annotations"]
@@ -112,7 +112,7 @@ def test_reader_round_trip(root):
 
 def test_detection_labels(root):
     allowed_attributes = {"occluded", "truncated", "trafficLightColor"}
-    for split_no, (split, n) in enumerate(SIZES.items()):
+    for split in SIZES:
         path = syn.detection_labels_path(root, split)
         assert path == root / "labels" / "det_20" / f"det_{split}.json"
         frames = _load(path)

@@ -69,7 +69,7 @@ def painted(scene: Scene, monkeypatch) -> np.ndarray:
 def test_lane_files_for_every_split(generated):
     root, summary = generated
     assert "labels/lane/polygons/lane_" in (root / "README.md").read_text()
-    for split, n in SIZES.items():
+    for split in SIZES:
         path = lane_labels_path(root, split)
         assert path == root / "labels" / "lane" / "polygons" / f"lane_{split}.json" and path.is_file()
         assert Path(summary["splits"][split]["lanes"]) == path

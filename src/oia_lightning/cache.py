@@ -88,7 +88,7 @@ def _encode(array: np.ndarray, dtype: str, where: Path) -> tuple[np.ndarray, int
         raise CacheError(f"The backbone produced non-finite outputs (NaN or inf) for images of {where.parent.parent}.")
     scale = float(np.abs(array).max()) if array.size else 0.0
     exponent = 0
-    for attempt in range(2):
+    for _ in range(2):
         out = (array * np.float32(2.0**-exponent)).astype(dtype)
         err = float(np.abs(out.astype(np.float32) * np.float32(2.0**exponent) - array).max()) if array.size else 0.0
         if dtype == "float32" or err <= 1e-3 * scale:

@@ -31,7 +31,6 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from oia_lightning import precision, threads, tracking
-from oia_lightning.compat import check_cli_hooks
 from oia_lightning.calibration import Calibration
 from oia_lightning.callbacks import (
     LearningRates,
@@ -40,6 +39,7 @@ from oia_lightning.callbacks import (
     add_predict_arguments,
     add_test_arguments,
 )
+from oia_lightning.compat import check_cli_hooks
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.grounding import GroundingScore
@@ -72,7 +72,7 @@ def load_config(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
         raise UsageError(f"Config {path} includes itself through `{BASE_KEY}:`.")
     try:
         conf = OmegaConf.load(path)
-    except Exception as err:  # noqa: BLE001 - yaml and omegaconf errors alike
+    except Exception as err:  # yaml and omegaconf errors alike
         raise UsageError(f"Cannot read config {path}: {err}") from err
     data = OmegaConf.to_container(conf, resolve=False) or {}
     base = data.pop(BASE_KEY, None)

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from oia_lightning import paper, tracking
+from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, SINGLE_ACTION_RULE
 from oia_lightning.runs import (
     ABLATION_TAG,
     DATA_TAG,
@@ -49,7 +50,6 @@ from oia_lightning.runs import (
     is_done,
     search,
 )
-from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, SINGLE_ACTION_RULE
 
 METRIC_SETS = {
     "test": "threshold 0.5 for every label (the paper's protocol)",

@@ -90,7 +90,7 @@ def build_detector(
         )
     except WeightsError:
         raise
-    except Exception as err:  # noqa: BLE001 - a failed download shows up as many error types
+    except Exception as err:  # a failed download shows up as many error types
         if weights_backbone is None:
             raise
         raise WeightsError(
@@ -410,7 +410,7 @@ def export_checkpoint(ckpt_path: str | os.PathLike[str], out: str | os.PathLike[
         raise WeightsError(f"Checkpoint {path} does not exist.")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a checkpoint"
+    except Exception as err:  # any unpickling failure means "not a checkpoint"
         raise WeightsError(f"{path} is not a loadable checkpoint ({type(err).__name__}: {err}).") from err
     hparams = ckpt.get("hyper_parameters") if isinstance(ckpt, dict) else None
     state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None

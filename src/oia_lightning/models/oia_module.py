@@ -34,7 +34,6 @@ from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
 from oia_lightning.models.weights import backbone_key
 
-
 # Training steps between the checks for a non-finite loss. Each check is one collective over the
 # DDP ranks (and one host sync); between checks the steps queue on the device undisturbed.
 NON_FINITE_CHECK_EVERY = 8

@@ -11,7 +11,6 @@ from torch import Tensor, nn
 from oia_lightning.models.outputs import BackboneOutput, to_float_images
 from oia_lightning.models.weights import build_torchvision_model
 
-
 ResNetArchitecture = Literal["resnet18", "resnet34", "resnet50", "resnet101", "resnet152"]
 
 

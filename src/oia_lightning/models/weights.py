@@ -49,7 +49,7 @@ def _load_weights_file(path: Path, architecture: str) -> tuple[dict[str, Tensor]
         raise WeightsError(f"Detector weights file {path} does not exist.")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - any unpickling failure means "not a weights file"
+    except Exception as err:  # any unpickling failure means "not a weights file"
         raise WeightsError(f"{path} is not a loadable weights file ({type(err).__name__}: {err}).") from err
     meta: dict[str, Any] = {}
     if isinstance(obj, dict) and "state_dict" in obj:
@@ -100,8 +100,9 @@ def backbone_key(backbone: nn.Module) -> dict:
     Class: its import path (for the classes in :data:`KEY_NAMES`, the one they were first keyed
     under). Settings are the constructor's arguments as the built module holds them (``name`` or
     ``_name``), but for those in the class's ``KEY_OPTIONAL`` left at None (settings added later:
-    the caches and checkpoints made before them keep their keys). Weights: ``{"sha256": ...}`` of a weights file, ``{"torchvision": ...}`` for a
-    torchvision weights name, ``{"random_seed": ...}`` for a random backbone.
+    the caches and checkpoints made before them keep their keys). Weights: ``{"sha256": ...}`` of a
+    weights file, ``{"torchvision": ...}`` for a torchvision weights name, ``{"random_seed": ...}``
+    for a random backbone.
 
     Raises:
         UncacheableBackbone: the backbone trains (its outputs change as it learns), or a
@@ -209,7 +210,7 @@ def _named_weights(
         ) from err
     try:
         model = builder(weights=enum, **kwargs)
-    except Exception as err:  # noqa: BLE001 - a failed download shows up as many error types
+    except Exception as err:  # a failed download shows up as many error types
         raise WeightsError(
             f"Could not load the torchvision weights {architecture} {weights} ({type(err).__name__}: {err}); "
             f"they are downloaded on first use, which needs a network. Pass a local file with "

@@ -147,6 +147,7 @@ def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
     assert all(len(runs.find_runs(exp, "s", a, s)) == 1 for a, s in jobs)
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_parallel_suite_runs_two_at_a_time_and_finishes_each_once(mlflow_store, in_tmp_cwd):
     import threading
     import time
@@ -380,6 +381,7 @@ def test_explanations_only_picks_its_checkpoint_on_explanations_with_oia_fit_alo
     assert suite.monitor("lambda_inf") == "val/explanation_f1_all" and suite.monitor("top10") == "val/action_mf1"
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_an_oracle_checkpoint_tests_with_the_config_that_trained_it(tiny_root, mlflow_store, in_tmp_cwd):
     """The data root filled in for `object_labels` is the same when the checkpoint is checked."""
     from oia_lightning.cli import cli_main

@@ -246,6 +246,7 @@ def test_features_refuse_augmentation(tiny_root, tmp_path):
         _dm(tiny_root, features=str(folder), hflip=0.5)
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_cli_cache_then_validate_from_it(tiny_root, mlflow_store, in_tmp_cwd, capsys):
     args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     assert cache.main([*args, "--splits", "val", "--no_progress"]) == 0

@@ -45,7 +45,20 @@ def test_every_config_is_shipped():
     assert expected <= {n.removesuffix(".yaml") for n in SHIPPED}
 
 
-@pytest.mark.parametrize("config", SHIPPED)
+# One config of each component kind in the fast set (the paper's model, the end-to-end baseline,
+# label queries, the trainable scene branch, oracle objects); every other shipped config is slow.
+FAST_CONFIGS = {
+    "top10.yaml",
+    "baseline_resnet101.yaml",
+    "query_head.yaml",
+    "top10_layout_branch.yaml",
+    "top10_oracle.yaml",
+}
+
+
+@pytest.mark.parametrize(
+    "config", [c if c in FAST_CONFIGS else pytest.param(c, marks=pytest.mark.slow) for c in SHIPPED]
+)
 def test_fast_dev_run_every_config(config, tiny_root, mlflow_store, in_tmp_cwd):
     cli = cli_main(["fit", *_tiny(config, tiny_root), "--trainer.fast_dev_run", "1"])
     assert cli.trainer.state.finished
@@ -55,6 +68,7 @@ def _history(run_id: str, key: str) -> list[tuple[int, float]]:
     return [(m.step, m.value) for m in tracking.client().get_metric_history(run_id, key)]
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "resume.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: resume-test\n")
@@ -131,6 +145,7 @@ def test_a_checkpoint_recording_the_heads_retired_label_counts_is_the_same_model
     assert _architecture(older) == _architecture({"head": head})
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_cwd, capsys):
     config = in_tmp_cwd / "mismatch.yaml"
     config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: mismatch-test\n")
@@ -186,6 +201,7 @@ def _runs(experiment: str) -> list:
     return tracking.client().search_runs([exp.experiment_id], order_by=["attributes.start_time ASC"])
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store, in_tmp_cwd, capsys):
     (in_tmp_cwd / "alias.yaml").write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: alias-test\n")
     common = ["--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
@@ -237,6 +253,7 @@ def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store,
     assert _history(fit_id, "val/action_mf1") == history
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_nan_loss_stops_with_the_step(tiny_root, mlflow_store, in_tmp_cwd, capsys):
     args = _tiny("demo.yaml", tiny_root) + [
         "--experiment",
@@ -308,6 +325,7 @@ class _RunsCode:
         return (open, ("ran", "w"))
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_a_checkpoint_that_would_run_code_is_refused_unread(tiny_root, mlflow_store, in_tmp_cwd, monkeypatch):
     import functools
 

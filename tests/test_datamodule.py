@@ -172,6 +172,9 @@ def test_workers_draw_different_augmentations(tmp_path):
     images = [b["image"] for b in loader]  # batches alternate between the two workers
     # Identical frames: any difference between the workers' k-th draws comes from the seeding.
     assert not torch.equal(images[0], images[1]) and not torch.equal(images[2], images[3])
+    # Stop the persistent workers now: left to the garbage collector, they stop inside a later test
+    # (their shutdown waits out its 5 s timeout per worker there).
+    loader._iterator._shutdown_workers()
 
 
 def test_augment_config_errors_name_the_entry():

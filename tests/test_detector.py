@@ -220,7 +220,12 @@ def test_detector_predicts_the_ten_classes_at_the_served_size():
 
 
 # ------------------------------------------------------------- CLI, export, backbone
-@pytest.mark.parametrize("config", DETECTOR_CONFIGS, ids=lambda p: p.name)
+# The demo's detector in the fast set; the ResNet-50-FPN configs (seconds each, random weights) are slow.
+@pytest.mark.parametrize(
+    "config",
+    [c if c.name == "demo.yaml" else pytest.param(c, marks=pytest.mark.slow) for c in DETECTOR_CONFIGS],
+    ids=lambda p: p.name,
+)
 def test_fast_dev_run_every_detector_config_and_export_loads_into_the_oia_backbone(
     config, tiny_root, mlflow_store, in_tmp_cwd
 ):
@@ -245,6 +250,7 @@ def test_fast_dev_run_every_detector_config_and_export_loads_into_the_oia_backbo
         FasterRCNNBackbone("fasterrcnn_resnet50_fpn", weights=str(out))
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_fit_tracks_map_resumes_and_exports(tiny_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "det.yaml"
     config.write_text(f"base: {CONFIGS / 'detector' / 'demo.yaml'}\nexperiment: detector-test\n")

@@ -199,6 +199,7 @@ def test_frames_without_lane_labels_get_no_lane_maps(lane_root):
     assert DetectionDataModule(root=str(lane_root), num_workers=0, lanes=None).dataset("val")[0]["lanes"] is None
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_fit_with_both_heads_logs_their_metrics_and_the_export_records_them(lane_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "det.yaml"
     config.write_text(f"base: {CONFIGS / 'detector' / 'demo.yaml'}\nexperiment: detector-heads-test\n")

@@ -203,6 +203,7 @@ def test_predict_needs_an_output_and_a_readable_thresholds_file(trained, in_tmp_
     assert "flying" in err and "Traceback" not in err
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_test_logs_figures_to_the_run(trained, in_tmp_cwd):
     base, run_id = trained
     cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "2", "--grounding_cells", "true"])
@@ -303,6 +304,7 @@ def _dashcam_folder(folder, tiny_root):
     ]
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_predict_a_folder_of_every_kind_of_file(trained, tiny_root, in_tmp_cwd, capsys, caplog):
     base, _ = trained
     good = _dashcam_folder(in_tmp_cwd / "dashcam", tiny_root)
@@ -377,7 +379,7 @@ def test_predict_fails_only_when_nothing_could_be_read(trained, in_tmp_cwd, caps
     assert exit_info.value.code == 1 and "holds no .jpg, .jpeg, .png files (1 other files)" in err
 
 
-@pytest.mark.parametrize("workers", [0, 1])
+@pytest.mark.parametrize("workers", [0, pytest.param(1, marks=pytest.mark.slow)])  # 1: a worker process
 def test_fit_stops_at_an_unreadable_frame_naming_it(workers, tiny_root, mlflow_store, in_tmp_cwd, capsys):
     import shutil
 
@@ -463,6 +465,7 @@ def test_predict_a_video_every_nth_frame_to_jsonl_and_an_annotated_mp4(trained, 
     assert (int(video.get(cv2.CAP_PROP_FRAME_WIDTH)), int(video.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (112, 64)
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_a_video_opencv_cannot_open_or_that_ends_early_is_named(trained, in_tmp_cwd, capsys):
     base, _ = trained
     bad = in_tmp_cwd / "broken.mp4"

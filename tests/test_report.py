@@ -136,6 +136,7 @@ def test_per_class_f1_are_means_over_the_finished_seeds(store):
     assert killed["n_seeds"] == "2"  # the unfinished seed adds nothing
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cwd, capsys):
     out = in_tmp_cwd / "rep" / "tables.md"
     assert report.main(["--experiment", store, "--suite", "known", "--out", str(out)]) == 0

@@ -88,6 +88,7 @@ def test_an_existing_experiment_becomes_a_training_experiment(mlflow_store):
     assert c.get_experiment(exp_id).tags[tracking.EXPERIMENT_KIND_TAG] == tracking.MODEL_TRAINING
 
 
+@pytest.mark.slow  # seconds: the CLI end to end
 def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_store, in_tmp_cwd):
     experiment = f"ui-{uuid.uuid4().hex[:8]}"
     config = in_tmp_cwd / "named.yaml"

@@ -212,7 +212,11 @@ def test_split_means_weigh_every_sample_once_and_sum_across_ranks():
 
 
 def test_split_means_count_past_float32():
-    # 2**24 + 1 samples: a float32 counter would hold 2**24, and the mean of a sum of 2**24 + 1 would not be 1.
+    # Two batches, each exact in float32: 2**24 samples summing to 2**24, then 1 sample of 3. In
+    # float32 the running sum 2**24 + 3 rounds to 2**24 + 4 and the count 2**24 + 1 to 2**24, so
+    # the mean would be 1 + 2**-22; summed in float64 it is (2**24 + 3) / (2**24 + 1).
     means = SplitMeans(("loss",))
-    means.update({"loss": _term(2.0**24 + 1, 2**24 + 1)})
-    assert means.compute()["loss"].item() == 1.0
+    means.update({"loss": _term(2.0**24, 2**24)})
+    means.update({"loss": _term(3.0, 1)})
+    mean = means.compute()["loss"].item()
+    assert mean == (2**24 + 3) / (2**24 + 1) and mean != 1 + 2**-22

@@ -106,3 +106,13 @@ def test_the_private_import_check_finds_one_inside_a_function():
     assert _private_imports(
         "from .weights import _is_path\nfrom torch import _C\nfrom oia_lightning import __version__\n"
     ) == ["1: .weights._is_path"]
+
+
+#: The longest a module may grow before it is split by concern (a reader should see one at a time).
+MAX_LINES = 650
+
+
+def test_no_module_is_longer_than_a_reader_can_hold():
+    lengths = {str(f.relative_to(PACKAGE)): len(f.read_text().splitlines()) for f in PACKAGE.rglob("*.py")}
+    assert max(lengths.values()) > 300  # the scan sees the package
+    assert {f: n for f, n in lengths.items() if n > MAX_LINES} == {}

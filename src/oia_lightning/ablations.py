@@ -40,15 +40,14 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
-import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from oia_lightning import paper, tracking
+from oia_lightning.processes import inherited_by_children, run_cli, tail, terminate_children
 from oia_lightning.runs import (
     DATA_TAG,
     DEFAULT_EXPERIMENT,
@@ -269,69 +268,6 @@ class Suite:
         return self.log_dir / self.experiment / self.suite / f"{ablation}-s{seed}.log"
 
 
-# The suite lock's file descriptor, inherited by every run's process: a run that outlives its
-# runner (killed with -9) still holds the suite, so no second runner can resume it meanwhile.
-_lock_fd: int | None = None
-
-
-def run_cli(args: list[str], log: Path) -> int:
-    """``oia <args>`` in its own process, its output appended to ``log``; the exit code.
-
-    On Ctrl-C (which the child receives too) or SIGTERM, the child is given time to save its
-    ``last.ckpt`` and mark its run KILLED before the runner stops."""
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "a") as out:
-        out.write(f"\n$ oia {' '.join(args)}\n")
-        out.flush()
-        env = {**os.environ, "NO_ALBUMENTATIONS_UPDATE": "1"}
-        env.pop(tracking.RUN_ID_ENV, None)  # never join the run of a parent process
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "oia_lightning.cli", *args],
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            env=env,
-            pass_fds=() if _lock_fd is None else (_lock_fd,),
-        )
-        if threading.current_thread() is not threading.main_thread():  # run_suite's SIGTERM handler stops it
-            _live.add(proc)
-            try:
-                return proc.wait()
-            finally:
-                _live.discard(proc)
-        previous = signal.signal(signal.SIGTERM, lambda *_: (proc.terminate(), _raise_interrupt()))
-        try:
-            return proc.wait()
-        except KeyboardInterrupt:
-            try:
-                proc.wait(timeout=120)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-            raise
-        finally:
-            signal.signal(signal.SIGTERM, previous)
-
-
-# The runs' processes started by run_suite's worker threads (parallel > 1).
-_live: set[subprocess.Popen] = set()
-
-
-def _terminate_live(*_) -> None:
-    for proc in list(_live):
-        proc.terminate()  # each saves its last.ckpt and marks its run KILLED
-    _raise_interrupt()
-
-
-def _raise_interrupt() -> None:
-    raise KeyboardInterrupt
-
-
-def tail(path: Path, lines: int = 15) -> str:
-    try:
-        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
-    except OSError:
-        return ""
-
-
 @dataclass
 class Outcome:
     ablation: str
@@ -419,13 +355,9 @@ def suite_lock(experiment: str, suite: str):
         f.truncate()
         f.write(f"pid {os.getpid()}\n")
         f.flush()
-        global _lock_fd
-        _lock_fd = f.fileno()
-        try:
+        # No explicit unlock: closing the file releases the lock once no run's process holds it.
+        with inherited_by_children(f.fileno()):
             yield
-        finally:
-            # No explicit unlock: closing the file releases the lock once no run's process holds it.
-            _lock_fd = None
 
 
 def is_synthetic(root: Path) -> bool:
@@ -476,7 +408,7 @@ def run_suite(
 
         for ablation in dict.fromkeys(a for a, _ in jobs):
             suite.feature_args(ablation)  # every cache built before the runs share the cores
-        previous = signal.signal(signal.SIGTERM, _terminate_live)
+        previous = signal.signal(signal.SIGTERM, terminate_children)
         try:
             with ThreadPoolExecutor(max_workers=parallel) as pool:
                 futures = [pool.submit(one, i, a, s) for i, (a, s) in enumerate(jobs, 1)]

@@ -9,6 +9,10 @@ seed_everything: 0
 experiment: oia
 trainer:
   max_epochs: 50
+  # The same seed gives the same run: without it two CPU fits of one config on one machine part
+  # after an epoch or two (docs/training.md). `warn`: an op with no deterministic kernel (on a
+  # GPU, some) warns instead of failing.
+  deterministic: warn
   accelerator: auto
   devices: 1
   log_every_n_steps: 50

@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from oia_lightning.models.lazy import build_once
 from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import Selection, gather_slots, pad_objects
 
@@ -48,13 +49,10 @@ class ObjectGeometry(nn.Module):
             self.build(channels, num_classes)
 
     def build(self, channels: int, num_classes: int) -> None:
-        if self.box_mlp is not None:
-            if (channels, num_classes) != (self.channels, self.num_classes):
-                raise ValueError(
-                    f"object geometry built for {self.channels} channels and {self.num_classes} classes, "
-                    f"the model gives {channels} and {num_classes}"
-                )
-            return
+        sizes = {"channels": channels, "classes": num_classes}
+        build_once(self, "object geometry", sizes, lambda: self._build(channels, num_classes))
+
+    def _build(self, channels: int, num_classes: int) -> None:
         self.channels, self.num_classes = channels, num_classes
         self.box_mlp = nn.Sequential(
             nn.Linear(GEOMETRY_FEATURES, self.hidden), nn.ReLU(inplace=True), nn.Linear(self.hidden, channels)

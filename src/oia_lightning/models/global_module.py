@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
+from oia_lightning.models.lazy import build_once
+
 
 class GlobalModule(nn.Module):
     """Two 3x3 convolutions with ReLU, then adaptive average pooling (the paper's global branch).
@@ -25,10 +27,9 @@ class GlobalModule(nn.Module):
             self.build(in_channels)
 
     def build(self, in_channels: int) -> None:
-        if self.layers is not None:
-            if in_channels != self.in_channels:
-                raise ValueError(f"global module built for {self.in_channels} channels, backbone gives {in_channels}")
-            return
+        build_once(self, "global module", {"channels": in_channels}, lambda: self._build(in_channels))
+
+    def _build(self, in_channels: int) -> None:
         self.in_channels = in_channels
         self.layers = nn.Sequential(
             nn.Conv2d(in_channels, self.hidden_channels, 3, padding=1),

@@ -2,7 +2,8 @@
 
 Every head returns ``(action_logits (B, 4), explanation_logits (B, 21))``: a logit per label of
 :mod:`oia_lightning.labels` (``NUM_ACTIONS``, ``NUM_EXPLANATIONS``).
-Channel counts left ``None`` follow the inputs (the OIA module calls ``build``).
+Channel counts left ``None`` follow the inputs (the OIA module calls ``build``; built once,
+:func:`~oia_lightning.models.lazy.build_once`).
 
 * :class:`OIAHead`: the paper's head on the k selected object-scene tensors;
 * :class:`GlobalHead`: scene features only (the paper's only-global branch and its baseline);
@@ -19,6 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
+from oia_lightning.models.lazy import build_once
 from oia_lightning.models.selectors import Selection
 
 
@@ -32,6 +34,8 @@ class OIAHead(nn.Module):
 
     ``forward(selection)``: ``selection.features`` (B, k, C, 7, 7), ``selection.mask`` (B, k).
     """
+
+    reads_scene = False  # whether the layers depend on the scene's channels and positions too
 
     def __init__(
         self,
@@ -54,13 +58,12 @@ class OIAHead(nn.Module):
     def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
         """``in_channels`` C and ``num_objects`` k of the slots; the scene's channels C_g and
         positions h*w (0 without a global module) are for heads that read the scene itself."""
-        if self.object_mlp is not None:
-            if (in_channels, num_objects) != (self.in_channels, self.num_objects):
-                raise ValueError(
-                    f"head built for {self.num_objects} objects of {self.in_channels} channels, "
-                    f"selector gives {num_objects} of {in_channels}"
-                )
-            return
+        sizes = {"channels": in_channels, "objects": num_objects}
+        if self.reads_scene:
+            sizes |= {"scene channels": scene_channels, "scene positions": scene_size}
+        build_once(self, "head", sizes, lambda: self._build(in_channels, num_objects, scene_channels, scene_size))
+
+    def _build(self, in_channels: int, num_objects: int, scene_channels: int, scene_size: int) -> None:
         self.in_channels, self.num_objects = in_channels, num_objects
         self.object_mlp = nn.Sequential(
             nn.Linear(in_channels, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout)
@@ -97,6 +100,8 @@ class LayoutOIAHead(OIAHead):
     ReLU and dropout, and concatenated to the flattened slots before both branches. Needs a
     global module.
     """
+
+    reads_scene = True
 
     def __init__(
         self,
@@ -160,8 +165,11 @@ class LabelQueryHead(nn.Module):
         self.object_proj: nn.Module | None = None
 
     def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
-        if self.object_proj is not None:
-            return
+        """Any number of objects: the layers follow the channels and the scene's positions alone."""
+        sizes = {"channels": in_channels, "scene channels": scene_channels, "scene positions": scene_size}
+        build_once(self, "head", sizes, lambda: self._build(in_channels, scene_channels, scene_size))
+
+    def _build(self, in_channels: int, scene_channels: int, scene_size: int) -> None:
         if not scene_channels or not scene_size:
             raise ValueError("LabelQueryHead attends over the scene's positions: it needs a global module")
         d, n_labels = self.d_model, NUM_ACTIONS + NUM_EXPLANATIONS
@@ -251,8 +259,10 @@ class GlobalHead(nn.Module):
 
     def build(self, in_channels: int, spatial: int = 1) -> None:
         """``spatial`` = h*w of the input when ``pool="flatten"``."""
-        if self.trunk is not None:
-            return
+        sizes = {"channels": in_channels} | ({"positions": spatial} if self.pool == "flatten" else {})
+        build_once(self, "head", sizes, lambda: self._build(in_channels, spatial))
+
+    def _build(self, in_channels: int, spatial: int) -> None:
         self.in_channels = in_channels
         width = in_channels * (spatial if self.pool == "flatten" else 1)
         if self.hidden is None:

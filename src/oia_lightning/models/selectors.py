@@ -34,6 +34,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from oia_lightning.models.lazy import build_once
+
 
 @dataclass
 class Selection:
@@ -160,15 +162,12 @@ class _ScoringSelector(nn.Module):
         self.in_channels = in_channels
         self.score_net: nn.Module | None = None
         if in_channels is not None:
-            self._build_score_net(in_channels)
+            build_once(self, "selector", {"channels": in_channels}, lambda: self._build_score_net(in_channels))
 
     def build(self, object_channels: int, global_channels: int) -> int:
         """Create the score network for these inputs; returns the channels of the selected tensors."""
         score_in = object_channels + (global_channels if self.uses_global_for_score else 0)
-        if self.score_net is None:
-            self._build_score_net(score_in)
-        elif score_in != self.in_channels:
-            raise ValueError(f"selector built for {self.in_channels} channels, inputs give {score_in}")
+        build_once(self, "selector", {"channels": score_in}, lambda: self._build_score_net(score_in))
         return object_channels + global_channels
 
     def _build_score_net(self, in_channels: int) -> None:

@@ -402,10 +402,11 @@ def _per_image_forward(selector):
     sys.path.insert(0, str(ROOT / "tests"))
     from per_image_selection import per_image_select
 
-    from oia_lightning.models.selectors import Selection
+    from oia_lightning.models.selectors import Selection, as_objects
 
     def forward(objects, global_features):
-        features, mask, indices, _ = per_image_select(selector, objects, global_features)
+        rows = as_objects(objects)  # the model passes the batch's BatchObjects: its images' rows one by one
+        features, mask, indices, _ = per_image_select(selector, rows.per_image(rows.features), global_features)
         return Selection(features, mask.to(features.device), indices.to(features.device), scene=global_features)
 
     return forward

@@ -138,7 +138,7 @@ def test_layout_head_sees_where_the_scene_is_and_the_paper_head_does_not():
     paper_head, layout_head = OIAHead(dropout=0.0).eval(), LayoutOIAHead(dropout=0.0).eval()
     paper_head.build(channels, 3, 4, 49)
     layout_head.build(channels, 3, 4, 49)
-    sel.score = lambda o, g: torch.arange(len(o.rows), dtype=torch.float32)  # scene-blind scores, one per object row
+    sel.score = lambda o, g: torch.arange(len(o.features), dtype=torch.float32)  # scene-blind, one per object row
     a = sel(feats.object_features, feats.global_features)
     b = sel(feats.object_features, mirrored)
     torch.testing.assert_close(paper_head(a)[0], paper_head(b)[0])  # the average forgets left from right

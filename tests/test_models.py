@@ -10,15 +10,14 @@ from oia_lightning.data.datamodule import EvalShardSampler
 from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, WeightsError
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
+from oia_lightning.models.objects import BatchObjects
 from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.selectors import (
     AllObjectsPooled,
     AllObjectsSelector,
-    BatchObjects,
     LocalSelector,
     RandomSelector,
     TopKSelector,
-    pad_objects,
 )
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
@@ -366,7 +365,7 @@ def test_frozen_backbone_left_out_of_checkpoint():
 def test_batch_objects_are_rows_image_after_image():
     objects = [torch.full((2, 1), 1.0), torch.zeros(0, 1), torch.tensor([[3.0], [4.0], [5.0]]), torch.zeros(0, 1)]
     rows = BatchObjects.of(objects)
-    assert rows.rows.flatten().tolist() == [1.0, 1.0, 3.0, 4.0, 5.0]
+    assert rows.features.flatten().tolist() == [1.0, 1.0, 3.0, 4.0, 5.0]
     assert rows.starts.tolist() == [0, 2, 2, 5] and rows.image.tolist() == [0, 0, 2, 2, 2]
     assert rows.mask.tolist() == [[True, True, False], [False] * 3, [True] * 3, [False] * 3]
     picked = rows.gather(torch.tensor([[1, -1], [-1, -1], [2, 0], [-1, -1]]))
@@ -375,10 +374,12 @@ def test_batch_objects_are_rows_image_after_image():
     assert BatchObjects.of([torch.zeros(0, 1)] * 2).gather(torch.tensor([[-1], [-1]])).shape == (2, 1, 1)
 
 
-def test_pad_objects_pads_to_the_largest_count_and_takes_one_image():
-    padded, mask = pad_objects([torch.ones(1, 2), torch.zeros(0, 2)])
+def test_batch_objects_pad_to_the_largest_count_and_take_one_image():
+    rows = BatchObjects.of([torch.ones(1, 2), torch.zeros(0, 2)])
+    padded, mask = rows.padded(rows.features), rows.mask
     assert padded.shape == (2, 1, 2) and mask.tolist() == [[True], [False]]
-    padded, mask = pad_objects([torch.arange(6.0).view(3, 2)])  # a batch of one image
+    rows = BatchObjects.of([torch.arange(6.0).view(3, 2)])  # a batch of one image
+    padded, mask = rows.padded(rows.features), rows.mask
     assert padded.tolist() == [[[0, 1], [2, 3], [4, 5]]] and mask.tolist() == [[True] * 3]
 
 

@@ -123,7 +123,7 @@ def test_features_device_needs_a_cache_and_a_known_device(tiny_root):
 def test_a_packed_batch_moves_and_pins_one_tensor_per_field(tiny_root, tmp_path, monkeypatch):
     split, samples = _cached(tiny_root, tmp_path)
     batch = collate_features([split.item(s.image_path.name)["features"] for s in samples[:4]])
-    assert batch.flat is not None
+    assert batch.packed_objects is not None
     moved = []
     real_to = torch.Tensor.to
     monkeypatch.setattr(torch.Tensor, "to", lambda self, *a, **k: (moved.append(self.shape), real_to(self, *a, **k))[1])

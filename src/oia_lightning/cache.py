@@ -161,18 +161,24 @@ def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
 # --------------------------------------------------------------------------------- build
 def _records(out: BackboneOutput, batch: dict) -> list[dict]:
     """One batch of backbone outputs -> per-image numpy records (float32; cast when written)."""
+    objects = out.objects
+    has_objects = objects is not None
+    if has_objects:  # each field to the host once, then each image's rows
+        rows = {k: getattr(objects, k).cpu() for k in ("features", "boxes", "scores", "classes")}
+        per_image = {
+            k: [r.numpy() for r in objects.per_image(t if k == "classes" else t.float())] for k, t in rows.items()
+        }
     recs = []
     for i, name in enumerate(batch["file_name"]):
-        has_objects = bool(out.object_features)
         recs.append(
             {
                 "file_name": name,
                 "orig_size": [int(v) for v in batch["orig_size"][i]],
                 "global": out.global_features[i].float().cpu().numpy(),
-                "objects": out.object_features[i].float().cpu().numpy() if has_objects else None,
-                "boxes": out.boxes[i].float().cpu().numpy() if has_objects else np.zeros((0, 4), np.float32),
-                "scores": out.scores[i].float().cpu().numpy() if has_objects else np.zeros(0, np.float32),
-                "classes": out.classes[i].cpu().numpy() if has_objects else np.zeros(0, np.int64),
+                "objects": per_image["features"][i] if has_objects else None,
+                "boxes": per_image["boxes"][i] if has_objects else np.zeros((0, 4), np.float32),
+                "scores": per_image["scores"][i] if has_objects else np.zeros(0, np.float32),
+                "classes": per_image["classes"][i] if has_objects else np.zeros(0, np.int64),
                 "scene": None if out.scene_image is None else out.scene_image[i].cpu().numpy(),
             }
         )

@@ -4,8 +4,9 @@ The cache is built by ``oia cache`` (:mod:`oia_lightning.cache`, which documents
 layout); this module is what training reads. :class:`FeatureCache` opens a folder and checks
 that it fits the config (its key); :class:`CachedSplit` serves one split's images by file name
 from memory-mapped shards, each shard opened once per process; :func:`collate_features` makes a
-batch's :class:`~oia_lightning.models.outputs.BackboneOutput` with every object field in one
-tensor (so that pinning and the copy to a GPU are one operation per field, not per image);
+batch's :class:`~oia_lightning.models.outputs.BackboneOutput` with its objects one
+:class:`~oia_lightning.models.objects.BatchObjects`, every object field one tensor (so that
+pinning and the copy to a GPU are one operation per field, not per image);
 :class:`ResidentSplit` holds a whole split in (GPU) memory and serves batches by index there.
 """
 
@@ -27,6 +28,7 @@ from torch import Tensor, nn
 
 from oia_lightning.data.bdd_oia import DatasetError, Sample
 from oia_lightning.errors import UncacheableBackbone
+from oia_lightning.models.objects import BatchObjects
 from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.weights import backbone_key, file_sha256, plain_value
 
@@ -252,8 +254,11 @@ def collate_features(items: list[dict[str, Tensor]]) -> BackboneOutput:
     scene_image = torch.stack([it["scene_image"] for it in items]) if "scene_image" in items[0] else None
     if not has_objects:
         return BackboneOutput(global_features, image_sizes=sizes, scene_image=scene_image)
-    flat = {name: torch.cat([it[name] for it in items]) for name in ("object_features", "boxes", "scores", "classes")}
-    return BackboneOutput.packed(global_features, flat, [len(it["scores"]) for it in items], sizes, scene_image)
+    objects = BatchObjects(
+        *(torch.cat([it[name] for it in items]) for name in ("object_features", "boxes", "scores", "classes")),
+        counts=[len(it["scores"]) for it in items],
+    )
+    return BackboneOutput.packed(global_features, objects, sizes, scene_image)
 
 
 class FeatureCache:
@@ -373,8 +378,8 @@ class ResidentSplit:
         self.has_objects = "objects" in arrays
         self.objects = {}
         if self.has_objects:
-            self.objects = {
-                "object_features": torch.from_numpy(concat("objects")).to(device),
+            self.objects = {  # BatchObjects' fields
+                "features": torch.from_numpy(concat("objects")).to(device),
                 "boxes": torch.from_numpy(concat("boxes")).to(device),
                 "scores": torch.from_numpy(concat("scores")).to(device),
                 "classes": torch.from_numpy(concat("classes")).to(device),
@@ -410,10 +415,10 @@ class ResidentSplit:
             rows_t = torch.from_numpy(rows).to(self.device, non_blocking=True)
             flat = {name: t[rows_t] for name, t in self.objects.items()}
             if self._row_scale is not None:
-                flat["object_features"] = flat["object_features"].float() * self._row_scale[rows_t].view(-1, 1, 1, 1)
+                flat["features"] = flat["features"].float() * self._row_scale[rows_t].view(-1, 1, 1, 1)
             if self._scene_scale is not None or self._row_scale is not None:  # one dtype for both, as collate does
-                scene, flat["object_features"] = scene.float(), flat["object_features"].float()
-            features = BackboneOutput.packed(scene, flat, counts.tolist(), sizes, scene_image)
+                scene, flat["features"] = scene.float(), flat["features"].float()
+            features = BackboneOutput.packed(scene, BatchObjects(**flat, counts=counts.tolist()), sizes, scene_image)
         else:
             features = BackboneOutput(scene, image_sizes=sizes, scene_image=scene_image)
         batch = {

@@ -16,7 +16,8 @@ from torch import Tensor, nn
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
 from oia_lightning.labels import DETECTION_CLASSES
-from oia_lightning.models.outputs import OBJECT_FIELDS, BackboneOutput, to_float_images
+from oia_lightning.models.objects import FIELDS, BatchObjects
+from oia_lightning.models.outputs import BackboneOutput, to_float_images
 from oia_lightning.models.weights import build_torchvision_model
 
 if TYPE_CHECKING:
@@ -212,10 +213,15 @@ class FasterRCNNBackbone(nn.Module):
             out = self._by_size(images, file_names)
         out.scene_image = self._scene_images(images)  # once per frame, whatever batch it was detected in
         if self.precision != "32":
-            out.global_features = out.global_features.float()
-            out.object_features = [o.float() for o in out.object_features]
-            out.boxes = [b.float() for b in out.boxes]
-            out.scores = [s.float() for s in out.scores]
+            objects = out.objects
+            floats = {k: getattr(objects, k).float() for k in ("features", "boxes", "scores")}
+            out = BackboneOutput.packed(
+                out.global_features.float(),
+                BatchObjects(**floats, classes=objects.classes, counts=objects.counts),
+                out.image_sizes,
+                out.scene_image,
+                out.global_sizes,
+            )
         return out
 
     def _by_size(self, images: Tensor | list[Tensor], file_names: Sequence[str] | None) -> BackboneOutput:
@@ -237,16 +243,17 @@ class FasterRCNNBackbone(nn.Module):
         global_features = maps[0].new_zeros((b, maps[0].shape[1], h, w))
         extents = torch.zeros(b, 2, dtype=torch.long)
         image_sizes = torch.zeros(b, 2, dtype=torch.long)
-        lists: dict[str, list] = {k: [None] * b for k in OBJECT_FIELDS}
+        lists: dict[str, list] = {k: [None] * b for k in FIELDS}
         for idx, out in parts:
             gh, gw = out.global_features.shape[-2:]
+            per_image = {k: out.objects.per_image(getattr(out.objects, k)) for k in FIELDS}
             for j, i in enumerate(idx):
                 global_features[i, :, :gh, :gw] = out.global_features[j]
                 extents[i] = torch.tensor([gh, gw])
                 image_sizes[i] = out.image_sizes[j]
-                for k in OBJECT_FIELDS:
-                    lists[k][i] = getattr(out, k)[j]
-        return BackboneOutput(global_features, **lists, image_sizes=image_sizes, global_sizes=extents)
+                for k in FIELDS:
+                    lists[k][i] = per_image[k][j]
+        return BackboneOutput.packed(global_features, BatchObjects.of(**lists), image_sizes, global_sizes=extents)
 
     def _scene_images(self, images: Tensor | list[Tensor]) -> Tensor | None:
         """(B, 3, h, w) uint8: each frame reduced to ``scene_image`` (antialiased), or None."""
@@ -281,13 +288,11 @@ class FasterRCNNBackbone(nn.Module):
                 boxes.append(d["boxes"][idx])
                 scores.append(d["scores"][idx])
                 classes.append(d["labels"][idx])
-        pooled = det.roi_heads.box_roi_pool(features, boxes, image_list.image_sizes)
+        pooled = det.roi_heads.box_roi_pool(features, boxes, image_list.image_sizes)  # (R, C_o, 7, 7), image by image
         level = self._pick_level(features, image_list.tensors.shape[-2])
-        return BackboneOutput(
-            global_features=features[level],
-            object_features=list(pooled.split([len(b) for b in boxes])),
-            boxes=boxes,
-            scores=scores,
-            classes=classes,
-            image_sizes=torch.tensor(image_list.image_sizes, dtype=torch.long),
+        objects = BatchObjects(
+            pooled, torch.cat(boxes), torch.cat(scores), torch.cat(classes), counts=[len(b) for b in boxes]
+        )
+        return BackboneOutput.packed(
+            features[level], objects, image_sizes=torch.tensor(image_list.image_sizes, dtype=torch.long)
         )

@@ -13,7 +13,7 @@ from torch import Tensor, nn
 
 from oia_lightning.models.lazy import build_once
 from oia_lightning.models.outputs import BackboneOutput
-from oia_lightning.models.selectors import Selection, gather_slots, pad_objects
+from oia_lightning.models.selectors import Selection
 
 #: Per-box inputs: x1, y1, x2, y2, centre x, centre y, width, height (each over the image's
 #: width or height, so in [0, 1]) and the detector's score.
@@ -34,8 +34,8 @@ class ObjectGeometry(nn.Module):
     """Embeds each kept object's box, score (an MLP) and class (a lookup) and adds them to its slot.
 
     ``forward(selection, features)``: the selector's :class:`Selection` and the backbone's
-    :class:`BackboneOutput` (its ``boxes``, ``scores``, ``classes`` and ``image_sizes``) -> the
-    selection with ``features`` (B, k, C, 7, 7) plus the (B, k, C) embedding broadcast over 7x7
+    :class:`BackboneOutput` (its ``objects``' boxes, scores and classes, and ``image_sizes``) ->
+    the selection with ``features`` (B, k, C, 7, 7) plus the (B, k, C) embedding broadcast over 7x7
     (zero in empty slots). C, and the number of classes, follow the inputs (``build``).
     """
 
@@ -64,14 +64,13 @@ class ObjectGeometry(nn.Module):
         """(B, k, C): the kept objects' geometry embeddings (zero in empty slots)."""
         if features.image_sizes is None:
             raise ValueError("ObjectGeometry needs the input image sizes (BackboneOutput.image_sizes)")
-        boxes, _ = pad_objects(features.boxes)
-        scores, _ = pad_objects(features.scores)
-        classes, _ = pad_objects(features.classes)
-        idx = selection.indices
+        objects, idx = features.objects, selection.indices
         geometry = box_geometry(
-            gather_slots(boxes.float(), idx), gather_slots(scores.float(), idx), features.image_sizes.to(idx.device)
+            objects.gather(idx, objects.boxes.float()),
+            objects.gather(idx, objects.scores.float()),
+            features.image_sizes.to(idx.device),
         )
-        cls = gather_slots(classes.long(), idx).clamp(0, self.num_classes - 1)
+        cls = objects.gather(idx, objects.classes.long()).clamp(0, self.num_classes - 1)
         out = self.box_mlp(geometry.to(selection.features.dtype)) + self.class_embedding(cls)
         return out * selection.mask.unsqueeze(-1)
 

@@ -40,6 +40,8 @@ NON_FINITE_CHECK_EVERY = 8
 _NO_STEP = float("inf")
 # The loss terms, L_A and L_E, as :meth:`OIAModule.losses` names them.
 LOSS_TERMS = ("action_loss", "explanation_loss")
+# What a prediction row carries of each image's objects (BatchObjects fields).
+DETECTIONS = ("boxes", "scores", "classes")
 # Where a checkpoint records the frozen detector its heads were trained on (see detector_record).
 DETECTOR_KEY = "oia_detector"
 
@@ -292,9 +294,9 @@ class OIAModule(LightningModule):
             actions, explanations = self.head(scene if scene is not None else feats.global_features)
             return OIAOutput(actions, explanations, feats)
         if getattr(self.selector, "takes_file_names", False):  # e.g. RandomSelector: draws seeded by the frames' names
-            selection = self.selector(feats.object_features, scene, file_names=file_names)
+            selection = self.selector(feats.objects, scene, file_names=file_names)
         else:
-            selection = self.selector(feats.object_features, scene)
+            selection = self.selector(feats.objects, scene)
         if self.geometry is not None:
             selection = self.geometry(selection, feats)
         actions, explanations = self.head(selection)
@@ -523,10 +525,13 @@ class OIAModule(LightningModule):
         # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
         decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
         decided_e = predicted_labels(out.explanation_logits).cpu()
-        evidence = self.object_evidence(out) if out.features.boxes else None
+        objects = out.features.objects
+        evidence = self.object_evidence(out) if objects is not None else None
         attention = self.object_attention(out) if evidence is not None else None
         cell_evidence = self.cell_evidence(out, batch.get("file_name")) if cells else None
         grid = None if cell_evidence is None else (self.global_module.pool_size,) * 2
+        # Each image's detections: one copy to the host per field, then views per image.
+        detections = {} if objects is None else {k: objects.per_image(getattr(objects, k).cpu()) for k in DETECTIONS}
         rows = []
         for i, name in enumerate(batch["file_name"]):
             row = {
@@ -538,12 +543,7 @@ class OIAModule(LightningModule):
                 "explanation_decisions": decided_e[i],
                 "action_rule": "argmax" if self.action_loss == "softmax" else "threshold",
             }
-            if out.features.boxes:
-                row.update(
-                    boxes=out.features.boxes[i].cpu(),
-                    scores=out.features.scores[i].cpu(),
-                    classes=out.features.classes[i].cpu(),
-                )
+            row.update({k: per_image[i] for k, per_image in detections.items()})
             if evidence is not None:  # per kept object (rank order), its effect on each explanation logit
                 row["evidence_objects"] = out.selection.indices[i][out.selection.mask[i]].cpu()
                 row["evidence"] = evidence[i][out.selection.mask[i]].cpu()

@@ -1,7 +1,7 @@
 """Selectors: choose the k action-inducing objects of each image.
 
-Every selector takes the N_i objects of each image and the scene's global features and returns
-a :class:`Selection`:
+Every selector takes the batch's objects and the scene's global features and returns a
+:class:`Selection`:
 
 * ``features`` (B, k, C, 7, 7): the kept object-scene tensors, each the object's ROI feature
   (C_o channels) concatenated with the global feature map (C_g channels; none when the network
@@ -12,13 +12,13 @@ a :class:`Selection`:
   real ones (N_max = the batch's largest N_i); ``None`` for selectors that do not score;
 * ``scene`` (B, C_g, 7, 7): the global features the slots were built with (``None`` without).
 
-Inputs: ``objects`` a list of B tensors (N_i, C_o, 7, 7) (N_i may be 0), ``global_features``
-(B, C_g, 7, 7) or ``None``.
+Inputs: ``objects`` a :class:`~oia_lightning.models.objects.BatchObjects` (its ``features``
+(R, C_o, 7, 7), the rows of every image's N_i objects, N_i may be 0; a list of B tensors
+(N_i, C_o, 7, 7) is taken too), ``global_features`` (B, C_g, 7, 7) or ``None``.
 
-A batch's objects are processed as one tensor of rows (every image's objects, one after the
-other) with each image's first row and a (B, N_max) mask: one call of the score network over the
-real objects of the whole batch (no padding rows), top-k over the masked (B, N_max) scores, index
-gathers of the kept rows; no Python loop over images. The score network's first convolution over
+The batch's objects are processed as rows: one call of the score network over the real objects of
+the whole batch (no padding rows), top-k over the masked (B, N_max) scores, index gathers of the
+kept rows; no Python loop over images. The score network's first convolution over
 ``cat(object, scene)`` is computed as a convolution of the object part plus one of the scene part
 (once per image, added to each of its rows), so the (N, C_o + C_g, 7, 7) tensor of every object is
 never built; only the k kept slots are.
@@ -35,6 +35,7 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from oia_lightning.models.lazy import build_once
+from oia_lightning.models.objects import BatchObjects
 
 
 @dataclass
@@ -53,69 +54,9 @@ class Selection:
         return self.scores[i][self.object_mask[i]]
 
 
-def pad_objects(objects: list[Tensor]) -> tuple[Tensor, Tensor]:
-    """B tensors (N_i, ...) -> (B, N_max, ...) zero-padded, and the (B, N_max) bool mask of real rows.
-
-    One concatenation and one indexed write, whatever B. N_max is at least 1, so an all-empty
-    batch still has a (masked) slot to index."""
-    ref = objects[0]
-    lengths = [len(o) for o in objects]
-    counts = torch.tensor(lengths, device=ref.device)
-    n_max = max(max(lengths), 1)  # from the host's lengths: no wait for the device
-    mask = torch.arange(n_max, device=ref.device)[None, :] < counts[:, None]
-    padded = ref.new_zeros(len(objects), n_max, *ref.shape[1:])
-    padded[mask] = torch.cat(objects) if len(objects) > 1 else ref
-    return padded, mask
-
-
-def gather_slots(padded: Tensor, indices: Tensor) -> Tensor:
-    """(B, N, ...) rows picked by (B, k) indices (-1 = empty: gives zeros) -> (B, k, ...)."""
-    b, k = indices.shape
-    safe = indices.clamp(min=0)
-    picked = padded[torch.arange(b, device=padded.device)[:, None], safe]
-    keep = (indices >= 0).view(b, k, *([1] * (padded.dim() - 2)))
-    return picked * keep
-
-
-@dataclass
-class BatchObjects:
-    """A batch's objects as rows: ``rows`` (R, ...) holds image 0's objects, then image 1's, ...;
-    ``starts`` (B,) each image's first row, ``mask`` (B, N_max) its real object slots, ``image``
-    (R,) the image of each row."""
-
-    rows: Tensor
-    starts: Tensor
-    mask: Tensor
-    image: Tensor
-
-    @classmethod
-    def of(cls, objects: list[Tensor]) -> BatchObjects:
-        """From B tensors (N_i, ...). Shapes come from the host's lengths: nothing waits for the device."""
-        lengths = [len(o) for o in objects]
-        device = objects[0].device
-        counts = torch.tensor(lengths, device=device)
-        n_max = max(max(lengths), 1)  # an all-empty batch still has a (masked) slot to index
-        rows = torch.cat(objects) if len(objects) > 1 else objects[0]
-        image = torch.repeat_interleave(torch.arange(len(objects), device=device), counts, output_size=sum(lengths))
-        return cls(
-            rows, torch.cumsum(counts, 0) - counts, torch.arange(n_max, device=device)[None, :] < counts[:, None], image
-        )
-
-    def gather(self, indices: Tensor, zero_empty: bool = True) -> Tensor:
-        """The rows of (B, k) per-image indices (-1 = empty: zeros, or, with ``zero_empty=False``,
-        any row, for a caller that zeroes the slot itself) -> (B, k, ...)."""
-        b, k = indices.shape
-        if len(self.rows) == 0:
-            return self.rows.new_zeros(b, k, *self.rows.shape[1:])
-        # An empty slot reads some real row (the last one at most).
-        picked = self.rows[(self.starts[:, None] + indices.clamp(min=0)).clamp(max=len(self.rows) - 1)]
-        return picked * (indices >= 0).view(b, k, *([1] * (self.rows.dim() - 1))) if zero_empty else picked
-
-    def padded(self, values: Tensor) -> Tensor:
-        """(R,) per-row values -> (B, N_max), zero where there is no object."""
-        out = values.new_zeros(self.mask.shape)
-        out[self.mask] = values
-        return out
+def as_objects(objects: BatchObjects | list[Tensor]) -> BatchObjects:
+    """A selector's input as a BatchObjects (a list of B (N_i, C_o, 7, 7) tensors becomes its features)."""
+    return objects if isinstance(objects, BatchObjects) else BatchObjects.of(objects)
 
 
 def _slots(objects: BatchObjects, global_features: Tensor | None, indices: Tensor, weights: Tensor | None) -> Tensor:
@@ -191,10 +132,10 @@ class _ScoringSelector(nn.Module):
 
     def score(self, objects: BatchObjects, global_features: Tensor | None) -> Tensor:
         """The batch's objects (+ (B, C_g, 7, 7) scene) -> (R,) scores, one per object row."""
-        c_o = objects.rows.shape[1]
+        c_o = objects.features.shape[1]
         first, rest = self.score_net[0], self.score_net[1:]
         scale = 1 / math.sqrt(self.in_channels)  # of the input, folded into the (small) weights
-        x = F.conv2d(objects.rows, first.weight[:, :c_o] * scale, first.bias, padding=1)
+        x = F.conv2d(objects.features, first.weight[:, :c_o] * scale, first.bias, padding=1)
         if self.uses_global_for_score and global_features is not None:
             # conv(cat(object, scene)) = conv_o(object) + conv_g(scene): the scene part once per image
             x = x + F.conv2d(global_features, first.weight[:, c_o:] * scale, None, padding=1)[objects.image]
@@ -205,17 +146,18 @@ class _ScoringSelector(nn.Module):
         return _top_k(scores.detach(), mask, self.k)
 
     def forward(
-        self, objects: list[Tensor], global_features: Tensor | None, file_names: list[str] | None = None
+        self, objects: BatchObjects | list[Tensor], global_features: Tensor | None, file_names: list[str] | None = None
     ) -> Selection:
-        rows = BatchObjects.of(objects)
-        scores = rows.padded(self.score(rows, global_features))
+        rows = as_objects(objects)
+        row_scores = self.score(rows, global_features).flatten()  # (R,)
+        scores = rows.padded(row_scores)
         indices = self.choose(scores, rows.mask, file_names)
         weights = None
         if not self.hard:
             # Softmax over the kept objects' scores, times how many were kept (mean weight 1). Empty
             # slots get a large finite negative score, not -inf: an image without objects then has
             # a finite softmax (times 0 kept), and no NaN reaches the gradients.
-            kept = gather_slots(scores, indices).masked_fill(indices < 0, -1e4)
+            kept = rows.gather(indices, row_scores).masked_fill(indices < 0, -1e4)
             weights = torch.softmax(kept, dim=1) * (indices >= 0).sum(1, keepdim=True)
         return Selection(
             features=_slots(rows, global_features, indices, weights),
@@ -277,8 +219,8 @@ class AllObjectsSelector(nn.Module):
     def build(self, object_channels: int, global_channels: int) -> int:
         return object_channels + global_channels
 
-    def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        rows = BatchObjects.of(objects)
+    def forward(self, objects: BatchObjects | list[Tensor], global_features: Tensor | None) -> Selection:
+        rows = as_objects(objects)
         order = torch.arange(rows.mask.shape[1], device=rows.mask.device).expand_as(rows.mask)
         indices = _top_k(-order.float(), rows.mask, self.k)
         return Selection(_slots(rows, global_features, indices, None), indices >= 0, indices, scene=global_features)
@@ -292,16 +234,9 @@ class AllObjectsPooled(nn.Module):
     def build(self, object_channels: int, global_channels: int) -> int:
         return object_channels + global_channels
 
-    def forward(self, objects: list[Tensor], global_features: Tensor | None) -> Selection:
-        rows = BatchObjects.of(objects)
-        counts = rows.mask.sum(1)
-        sums = rows.rows.new_zeros(len(objects), *rows.rows.shape[1:]).index_add_(0, rows.image, rows.rows)
-        mean = sums / counts.clamp(min=1).to(sums.dtype)[:, None, None, None]
-        indices = torch.where(counts > 0, 0, -1)[:, None]
-        pooled = BatchObjects(
-            mean,
-            torch.arange(len(objects), device=mean.device),
-            indices >= 0,
-            torch.arange(len(objects), device=mean.device),
-        )
+    def forward(self, objects: BatchObjects | list[Tensor], global_features: Tensor | None) -> Selection:
+        rows = as_objects(objects)
+        b = rows.num_images
+        indices = torch.where(rows.mask[:, 0], 0, -1)[:, None]  # an image's first slot is real when it has objects
+        pooled = BatchObjects(rows.image_means(rows.features), counts=(1,) * b)  # (B, C_o, 7, 7)
         return Selection(_slots(pooled, global_features, indices, None), indices >= 0, indices, scene=global_features)

@@ -169,6 +169,19 @@ def test_speed_page_quotes_the_fused_optimizer_benchmark():
         assert "fused: true" in (REPO / "configs" / config).read_text(), config
 
 
+BENCH_POOLED = REPO / "benchmarks" / "results" / "pooled_memory.json"
+
+
+def test_speed_page_quotes_the_pooled_memory_benchmark():
+    r = json.loads(BENCH_POOLED.read_text())
+    section = (REPO / "docs" / "speed.md").read_text().split("**Slots pooled before gathering.**")[1]
+    section = " ".join(section.split("**The fused optimizer.**")[0].split())
+    assert r["command"] in section and r["machine"]["cpu"] in section
+    for row in r["rows"]:
+        assert f"{row['peak_rss_growth_mb']:.0f}" in section and f"{row['slot_maps_mb']:.0f} MB" in section, row
+        assert row["variant"] == "maps" or row["largest_tensor_mb"] < row["slot_maps_mb"] / 10, row
+
+
 def test_the_computed_gpu_times_follow_from_the_configs():
     """README's and docs/speed.md's GPU times are computed (no GPU has run them): the formula
     on the shipped detector config's epochs and the data sets' sizes gives the figures quoted."""

@@ -35,8 +35,8 @@ class ObjectGeometry(nn.Module):
 
     ``forward(selection, features)``: the selector's :class:`Selection` and the backbone's
     :class:`BackboneOutput` (its ``objects``' boxes, scores and classes, and ``image_sizes``) ->
-    the selection with ``features`` (B, k, C, 7, 7) plus the (B, k, C) embedding broadcast over 7x7
-    (zero in empty slots). C, and the number of classes, follow the inputs (``build``).
+    the selection with the (B, k, C) embedding added to every slot, over its whole 7x7 map (zero in
+    empty slots; :meth:`Selection.add`). C, and the number of classes, follow the inputs (``build``).
     """
 
     def __init__(self, hidden: int = 64, channels: int | None = None, num_classes: int | None = None) -> None:
@@ -71,10 +71,9 @@ class ObjectGeometry(nn.Module):
             features.image_sizes.to(idx.device),
         )
         cls = objects.gather(idx, objects.classes.long()).clamp(0, self.num_classes - 1)
-        out = self.box_mlp(geometry.to(selection.features.dtype)) + self.class_embedding(cls)
+        out = self.box_mlp(geometry.to(selection.dtype)) + self.class_embedding(cls)
         return out * selection.mask.unsqueeze(-1)
 
     def forward(self, selection: Selection, features: BackboneOutput) -> Selection:
-        emb = self.embed(selection, features)
-        selection.features = selection.features + emb[..., None, None]
+        selection.add(self.embed(selection, features))
         return selection

@@ -3,7 +3,8 @@
 Every head returns ``(action_logits (B, 4), explanation_logits (B, 21))``: a logit per label of
 :mod:`oia_lightning.labels` (``NUM_ACTIONS``, ``NUM_EXPLANATIONS``).
 Channel counts left ``None`` follow the inputs (the OIA module calls ``build``; built once,
-:func:`~oia_lightning.models.lazy.build_once`).
+:func:`~oia_lightning.models.lazy.build_once`). A head on slots reads each slot's 7x7 mean
+(:meth:`Selection.pooled`), never the (B, k, C, 7, 7) maps themselves.
 
 * :class:`OIAHead`: the paper's head on the k selected object-scene tensors;
 * :class:`GlobalHead`: scene features only (the paper's only-global branch and its baseline);
@@ -32,7 +33,8 @@ class OIAHead(nn.Module):
     ``action_hidden`` -> 4 actions; explanation branch: linear -> 21 explanations.
     Empty slots (an image with fewer than k objects) contribute zeros.
 
-    ``forward(selection)``: ``selection.features`` (B, k, C, 7, 7), ``selection.mask`` (B, k).
+    ``forward(selection)``: ``selection.pooled()`` (B, k, C), the means of the (B, k, C, 7, 7)
+    slots, and ``selection.mask`` (B, k).
     """
 
     reads_scene = False  # whether the layers depend on the scene's channels and positions too
@@ -81,7 +83,7 @@ class OIAHead(nn.Module):
 
     def slot_vectors(self, selection: Selection) -> Tensor:
         """(B, k * hidden): each slot average-pooled, through the shared MLP, flattened."""
-        x = selection.features.mean(dim=(-2, -1))  # (B, k, C)
+        x = selection.pooled()  # (B, k, C)
         x = self.object_mlp(x) * selection.mask.unsqueeze(-1)  # (B, k, hidden)
         return x.flatten(1)
 
@@ -190,7 +192,7 @@ class LabelQueryHead(nn.Module):
         """The memory (B, k + hw, d): object tokens, then scene tokens; and its padding mask (True = ignore)."""
         if selection.scene is None:
             raise ValueError("LabelQueryHead needs the scene (a global module)")
-        objects = self.object_proj(selection.features.mean(dim=(-2, -1))) + self.token_type[0]  # (B, k, d)
+        objects = self.object_proj(selection.pooled()) + self.token_type[0]  # (B, k, d)
         scene = (
             self.scene_proj(selection.scene.flatten(2).transpose(1, 2)) + self.scene_position + self.token_type[1]
         )  # (B, hw, d)

@@ -14,7 +14,7 @@ drops the scene context from the object tensors (only-local, local selector).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -468,12 +468,7 @@ class OIAModule(LightningModule):
         if sel is None or not self.has_object_slots:
             return None
         base = out.explanation_logits.float()
-        deltas = []
-        for j in range(sel.features.shape[1]):
-            features, mask = sel.features.clone(), sel.mask.clone()
-            features[:, j] = 0
-            mask[:, j] = False
-            deltas.append(base - self.head(replace(sel, features=features, mask=mask))[1].float())
+        deltas = [base - self.head(sel.emptied(j))[1].float() for j in range(sel.mask.shape[1])]
         return torch.stack(deltas, dim=1) * sel.mask[..., None]
 
     @torch.no_grad()
@@ -505,7 +500,7 @@ class OIAModule(LightningModule):
         if out.selection is None or not hasattr(self.head, "attention") or not self.has_object_slots:
             return None
         weights, _ = self.head.attention(out.selection)
-        k = out.selection.features.shape[1]
+        k = out.selection.mask.shape[1]
         return weights[:, NUM_ACTIONS:, :k].transpose(1, 2) * out.selection.mask[..., None]
 
     def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:

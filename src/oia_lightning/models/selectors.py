@@ -6,6 +6,7 @@ Every selector takes the batch's objects and the scene's global features and ret
 * ``features`` (B, k, C, 7, 7): the kept object-scene tensors, each the object's ROI feature
   (C_o channels) concatenated with the global feature map (C_g channels; none when the network
   has no global branch), so C = C_o + C_g; zero where an image has fewer than k objects;
+* :meth:`Selection.pooled` (B, k, C): each slot's mean over its 7x7 map, what every head reads;
 * ``mask`` (B, k) bool: which of the k slots hold an object;
 * ``indices`` (B, k) long: the kept objects' indices into the image's N_i detections (-1 = empty);
 * ``scores`` (B, N_max): every object's selection score, ``object_mask`` (B, N_max) marking the
@@ -22,13 +23,21 @@ kept rows; no Python loop over images. The score network's first convolution ove
 ``cat(object, scene)`` is computed as a convolution of the object part plus one of the scene part
 (once per image, added to each of its rows), so the (N, C_o + C_g, 7, 7) tensor of every object is
 never built; only the k kept slots are.
+
+The selectors that weigh nothing into their slots (:class:`AllObjectsSelector`,
+:class:`AllObjectsPooled`) pool before they gather: each object's 7x7 map is averaged once
+(R, C_o), the scene's once per image (B, C_g), and the (B, k, C) slot means are gathered from
+those; the (B, k, C, 7, 7) ``features`` are built only if something reads them (the heads do not).
+At k = 100, batch 128 (C_o = 256, C_g = 64) that tensor alone is 0.8 GB: docs/speed.md gives the
+peak memory of both paths (``benchmarks/pooled_memory.py``). The scoring selectors weigh each slot
+by its softmax weight and keep building their k slots, so the paper's model computes as it did.
 """
 
 from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
@@ -38,14 +47,83 @@ from oia_lightning.models.lazy import build_once
 from oia_lightning.models.objects import BatchObjects
 
 
-@dataclass
 class Selection:
-    features: Tensor
-    mask: Tensor
-    indices: Tensor
-    scores: Tensor | None = None
-    object_mask: Tensor | None = None
-    scene: Tensor | None = None
+    """A selector's output (see the module's docstring). Built either from the slots' maps
+    (``features``), or, by a selector that pools first, from their means (``vectors`` (B, k, C))
+    with ``build``, which makes the maps only when ``features`` is read. Once made or given, the
+    maps are what :meth:`pooled` averages (so an edit of ``features`` is seen)."""
+
+    def __init__(
+        self,
+        features: Tensor | None,
+        mask: Tensor,
+        indices: Tensor,
+        scores: Tensor | None = None,
+        object_mask: Tensor | None = None,
+        scene: Tensor | None = None,
+        *,
+        vectors: Tensor | None = None,
+        build: Callable[[], Tensor] | None = None,
+    ) -> None:
+        if features is None and (vectors is None or build is None):
+            raise ValueError("a Selection needs its slots' features, or their means and a way to build them")
+        self._features, self._vectors, self._build = features, vectors, build
+        self.mask, self.indices, self.scores, self.object_mask, self.scene = mask, indices, scores, object_mask, scene
+
+    @property
+    def features(self) -> Tensor:
+        """(B, k, C, 7, 7) the kept object-scene tensors (made here, once, if the selector pooled first)."""
+        if self._features is None:
+            self._features = self._build()
+        return self._features
+
+    @features.setter
+    def features(self, value: Tensor) -> None:
+        self._features = value
+
+    @property
+    def has_maps(self) -> bool:
+        """Whether the (B, k, C, 7, 7) maps exist (given, or made by reading ``features``)."""
+        return self._features is not None
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return (self._features if self._features is not None else self._vectors).dtype
+
+    def pooled(self) -> Tensor:
+        """(B, k, C): each slot's mean over its 7x7 map."""
+        return self._features.mean(dim=(-2, -1)) if self._features is not None else self._vectors
+
+    def add(self, values: Tensor) -> None:
+        """Add (B, k, C) ``values`` to the slots, each over its whole 7x7 map."""
+        if self._features is not None:
+            self._features = self._features + values[..., None, None]
+            return
+        build = self._build
+        self._vectors = self._vectors + values
+        self._build = lambda: build() + values[..., None, None]
+
+    def emptied(self, slot: int) -> Selection:
+        """A copy with slot ``slot`` of every image emptied (zero features, masked), as a slot past
+        an image's last object is."""
+        mask = self.mask.clone()
+        mask[:, slot] = False
+        if self._features is not None:
+            features = self._features.clone()
+            features[:, slot] = 0
+            return Selection(features, mask, self.indices, self.scores, self.object_mask, self.scene)
+        vectors, build = self._vectors.clone(), self._build
+        vectors[:, slot] = 0
+        return Selection(
+            None,
+            mask,
+            self.indices,
+            self.scores,
+            self.object_mask,
+            self.scene,
+            vectors=vectors,
+            build=lambda: build().index_fill(1, torch.tensor([slot], device=mask.device), 0),
+        )
 
     def image_scores(self, i: int) -> Tensor | None:
         """(N_i,) selection scores of image ``i``'s objects (``None`` without scores)."""
@@ -70,6 +148,20 @@ def _slots(objects: BatchObjects, global_features: Tensor | None, indices: Tenso
     if weights is not None:
         factor = factor * weights
     return slots * factor[..., None, None, None]
+
+
+def _pooled_first(
+    means: BatchObjects, global_features: Tensor | None, indices: Tensor, maps: Callable[[], Tensor]
+) -> Selection:
+    """The unweighted selection of ``indices`` (B, k) from the objects' 7x7 means (``means.features``
+    (R, C_o)), the scene's mean taken once per image: (B, k, C_o + C_g) slot means, zero in empty
+    slots, as ``_slots`` would give them averaged. ``maps`` makes the (B, k, C, 7, 7) slots if read."""
+    vectors = means.gather(indices, zero_empty=False)
+    if global_features is not None:
+        scene = global_features.mean(dim=(-2, -1)).unsqueeze(1).expand(-1, indices.shape[1], -1)
+        vectors = torch.cat([vectors, scene], dim=2)
+    vectors = vectors * (indices >= 0).to(vectors.dtype)[..., None]
+    return Selection(None, indices >= 0, indices, scene=global_features, vectors=vectors, build=maps)
 
 
 def _top_k(scores: Tensor, mask: Tensor, k: int) -> Tensor:
@@ -223,7 +315,8 @@ class AllObjectsSelector(nn.Module):
         rows = as_objects(objects)
         order = torch.arange(rows.mask.shape[1], device=rows.mask.device).expand_as(rows.mask)
         indices = _top_k(-order.float(), rows.mask, self.k)
-        return Selection(_slots(rows, global_features, indices, None), indices >= 0, indices, scene=global_features)
+        means = BatchObjects(rows.features.mean(dim=(-2, -1)), counts=rows.counts)  # (R, C_o)
+        return _pooled_first(means, global_features, indices, lambda: _slots(rows, global_features, indices, None))
 
 
 class AllObjectsPooled(nn.Module):
@@ -238,5 +331,11 @@ class AllObjectsPooled(nn.Module):
         rows = as_objects(objects)
         b = rows.num_images
         indices = torch.where(rows.mask[:, 0], 0, -1)[:, None]  # an image's first slot is real when it has objects
-        pooled = BatchObjects(rows.image_means(rows.features), counts=(1,) * b)  # (B, C_o, 7, 7)
-        return Selection(_slots(pooled, global_features, indices, None), indices >= 0, indices, scene=global_features)
+        means = BatchObjects(rows.image_means(rows.features.mean(dim=(-2, -1))), counts=(1,) * b)  # (B, C_o)
+
+        def maps() -> Tensor:
+            return _slots(
+                BatchObjects(rows.image_means(rows.features), counts=(1,) * b), global_features, indices, None
+            )
+
+        return _pooled_first(means, global_features, indices, maps)

@@ -11,8 +11,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from oia_lightning.models.lazy import build_once
 from oia_lightning.models.outputs import BackboneOutput
-from oia_lightning.models.selectors import Selection, gather_slots, pad_objects
+from oia_lightning.models.selectors import Selection
 
 #: Per-box inputs: x1, y1, x2, y2, centre x, centre y, width, height (each over the image's
 #: width or height, so in [0, 1]) and the detector's score.
@@ -33,9 +34,9 @@ class ObjectGeometry(nn.Module):
     """Embeds each kept object's box, score (an MLP) and class (a lookup) and adds them to its slot.
 
     ``forward(selection, features)``: the selector's :class:`Selection` and the backbone's
-    :class:`BackboneOutput` (its ``boxes``, ``scores``, ``classes`` and ``image_sizes``) -> the
-    selection with ``features`` (B, k, C, 7, 7) plus the (B, k, C) embedding broadcast over 7x7
-    (zero in empty slots). C, and the number of classes, follow the inputs (``build``).
+    :class:`BackboneOutput` (its ``objects``' boxes, scores and classes, and ``image_sizes``) ->
+    the selection with the (B, k, C) embedding added to every slot, over its whole 7x7 map (zero in
+    empty slots; :meth:`Selection.add`). C, and the number of classes, follow the inputs (``build``).
     """
 
     def __init__(self, hidden: int = 64, channels: int | None = None, num_classes: int | None = None) -> None:
@@ -48,13 +49,10 @@ class ObjectGeometry(nn.Module):
             self.build(channels, num_classes)
 
     def build(self, channels: int, num_classes: int) -> None:
-        if self.box_mlp is not None:
-            if (channels, num_classes) != (self.channels, self.num_classes):
-                raise ValueError(
-                    f"object geometry built for {self.channels} channels and {self.num_classes} classes, "
-                    f"the model gives {channels} and {num_classes}"
-                )
-            return
+        sizes = {"channels": channels, "classes": num_classes}
+        build_once(self, "object geometry", sizes, lambda: self._build(channels, num_classes))
+
+    def _build(self, channels: int, num_classes: int) -> None:
         self.channels, self.num_classes = channels, num_classes
         self.box_mlp = nn.Sequential(
             nn.Linear(GEOMETRY_FEATURES, self.hidden), nn.ReLU(inplace=True), nn.Linear(self.hidden, channels)
@@ -66,18 +64,16 @@ class ObjectGeometry(nn.Module):
         """(B, k, C): the kept objects' geometry embeddings (zero in empty slots)."""
         if features.image_sizes is None:
             raise ValueError("ObjectGeometry needs the input image sizes (BackboneOutput.image_sizes)")
-        boxes, _ = pad_objects(features.boxes)
-        scores, _ = pad_objects(features.scores)
-        classes, _ = pad_objects(features.classes)
-        idx = selection.indices
+        objects, idx = features.objects, selection.indices
         geometry = box_geometry(
-            gather_slots(boxes.float(), idx), gather_slots(scores.float(), idx), features.image_sizes.to(idx.device)
+            objects.gather(idx, objects.boxes.float()),
+            objects.gather(idx, objects.scores.float()),
+            features.image_sizes.to(idx.device),
         )
-        cls = gather_slots(classes.long(), idx).clamp(0, self.num_classes - 1)
-        out = self.box_mlp(geometry.to(selection.features.dtype)) + self.class_embedding(cls)
+        cls = objects.gather(idx, objects.classes.long()).clamp(0, self.num_classes - 1)
+        out = self.box_mlp(geometry.to(selection.dtype)) + self.class_embedding(cls)
         return out * selection.mask.unsqueeze(-1)
 
     def forward(self, selection: Selection, features: BackboneOutput) -> Selection:
-        emb = self.embed(selection, features)
-        selection.features = selection.features + emb[..., None, None]
+        selection.add(self.embed(selection, features))
         return selection

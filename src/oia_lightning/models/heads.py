@@ -2,7 +2,9 @@
 
 Every head returns ``(action_logits (B, 4), explanation_logits (B, 21))``: a logit per label of
 :mod:`oia_lightning.labels` (``NUM_ACTIONS``, ``NUM_EXPLANATIONS``).
-Channel counts left ``None`` follow the inputs (the OIA module calls ``build``).
+Channel counts left ``None`` follow the inputs (the OIA module calls ``build``; built once,
+:func:`~oia_lightning.models.lazy.build_once`). A head on slots reads each slot's 7x7 mean
+(:meth:`Selection.pooled`), never the (B, k, C, 7, 7) maps themselves.
 
 * :class:`OIAHead`: the paper's head on the k selected object-scene tensors;
 * :class:`GlobalHead`: scene features only (the paper's only-global branch and its baseline);
@@ -19,6 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
+from oia_lightning.models.lazy import build_once
 from oia_lightning.models.selectors import Selection
 
 
@@ -30,8 +33,11 @@ class OIAHead(nn.Module):
     ``action_hidden`` -> 4 actions; explanation branch: linear -> 21 explanations.
     Empty slots (an image with fewer than k objects) contribute zeros.
 
-    ``forward(selection)``: ``selection.features`` (B, k, C, 7, 7), ``selection.mask`` (B, k).
+    ``forward(selection)``: ``selection.pooled()`` (B, k, C), the means of the (B, k, C, 7, 7)
+    slots, and ``selection.mask`` (B, k).
     """
+
+    reads_scene = False  # whether the layers depend on the scene's channels and positions too
 
     def __init__(
         self,
@@ -54,13 +60,12 @@ class OIAHead(nn.Module):
     def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
         """``in_channels`` C and ``num_objects`` k of the slots; the scene's channels C_g and
         positions h*w (0 without a global module) are for heads that read the scene itself."""
-        if self.object_mlp is not None:
-            if (in_channels, num_objects) != (self.in_channels, self.num_objects):
-                raise ValueError(
-                    f"head built for {self.num_objects} objects of {self.in_channels} channels, "
-                    f"selector gives {num_objects} of {in_channels}"
-                )
-            return
+        sizes = {"channels": in_channels, "objects": num_objects}
+        if self.reads_scene:
+            sizes |= {"scene channels": scene_channels, "scene positions": scene_size}
+        build_once(self, "head", sizes, lambda: self._build(in_channels, num_objects, scene_channels, scene_size))
+
+    def _build(self, in_channels: int, num_objects: int, scene_channels: int, scene_size: int) -> None:
         self.in_channels, self.num_objects = in_channels, num_objects
         self.object_mlp = nn.Sequential(
             nn.Linear(in_channels, self.hidden), nn.ReLU(inplace=True), nn.Dropout(self.dropout)
@@ -78,7 +83,7 @@ class OIAHead(nn.Module):
 
     def slot_vectors(self, selection: Selection) -> Tensor:
         """(B, k * hidden): each slot average-pooled, through the shared MLP, flattened."""
-        x = selection.features.mean(dim=(-2, -1))  # (B, k, C)
+        x = selection.pooled()  # (B, k, C)
         x = self.object_mlp(x) * selection.mask.unsqueeze(-1)  # (B, k, hidden)
         return x.flatten(1)
 
@@ -97,6 +102,8 @@ class LayoutOIAHead(OIAHead):
     ReLU and dropout, and concatenated to the flattened slots before both branches. Needs a
     global module.
     """
+
+    reads_scene = True
 
     def __init__(
         self,
@@ -160,8 +167,11 @@ class LabelQueryHead(nn.Module):
         self.object_proj: nn.Module | None = None
 
     def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
-        if self.object_proj is not None:
-            return
+        """Any number of objects: the layers follow the channels and the scene's positions alone."""
+        sizes = {"channels": in_channels, "scene channels": scene_channels, "scene positions": scene_size}
+        build_once(self, "head", sizes, lambda: self._build(in_channels, scene_channels, scene_size))
+
+    def _build(self, in_channels: int, scene_channels: int, scene_size: int) -> None:
         if not scene_channels or not scene_size:
             raise ValueError("LabelQueryHead attends over the scene's positions: it needs a global module")
         d, n_labels = self.d_model, NUM_ACTIONS + NUM_EXPLANATIONS
@@ -182,7 +192,7 @@ class LabelQueryHead(nn.Module):
         """The memory (B, k + hw, d): object tokens, then scene tokens; and its padding mask (True = ignore)."""
         if selection.scene is None:
             raise ValueError("LabelQueryHead needs the scene (a global module)")
-        objects = self.object_proj(selection.features.mean(dim=(-2, -1))) + self.token_type[0]  # (B, k, d)
+        objects = self.object_proj(selection.pooled()) + self.token_type[0]  # (B, k, d)
         scene = (
             self.scene_proj(selection.scene.flatten(2).transpose(1, 2)) + self.scene_position + self.token_type[1]
         )  # (B, hw, d)
@@ -251,8 +261,10 @@ class GlobalHead(nn.Module):
 
     def build(self, in_channels: int, spatial: int = 1) -> None:
         """``spatial`` = h*w of the input when ``pool="flatten"``."""
-        if self.trunk is not None:
-            return
+        sizes = {"channels": in_channels} | ({"positions": spatial} if self.pool == "flatten" else {})
+        build_once(self, "head", sizes, lambda: self._build(in_channels, spatial))
+
+    def _build(self, in_channels: int, spatial: int) -> None:
         self.in_channels = in_channels
         width = in_channels * (spatial if self.pool == "flatten" else 1)
         if self.hidden is None:

@@ -124,6 +124,18 @@ def test_pooled_slots_equal_the_slot_maps_averaged_and_are_never_built(counts, s
     torch.testing.assert_close(with_geometry.pooled(), maps.mean(dim=(-2, -1)), rtol=0, atol=0)
     emptied = with_geometry.emptied(0)
     assert not emptied.mask[:, 0].any() and (emptied.features[:, 0] == 0).all()
+    _keeps_all_but_the_slot(emptied, with_geometry, 0)
+
+
+def _keeps_all_but_the_slot(emptied: Selection, selection: Selection, slot: int) -> None:
+    """``emptied`` is ``selection`` but for ``slot``: the same indices, scores, objects and scene,
+    the other slots' mask, and the original left as it was."""
+    for name in ("indices", "scores", "object_mask", "scene"):
+        a, b = getattr(emptied, name), getattr(selection, name)
+        assert (a is None) == (b is None) and (a is None or torch.equal(a, b)), name
+    others = [j for j in range(selection.mask.shape[1]) if j != slot]
+    assert torch.equal(emptied.mask[:, others], selection.mask[:, others])
+    assert not emptied.mask[:, slot].any()
 
 
 def test_an_emptied_slot_of_a_pooled_selection_is_zero_before_its_maps_are_built():
@@ -133,3 +145,5 @@ def test_an_emptied_slot_of_a_pooled_selection_is_zero_before_its_maps_are_built
     assert (emptied.pooled()[:, 1] == 0).all() and not emptied.has_maps
     torch.testing.assert_close(emptied.pooled()[:, 0], selection.pooled()[:, 0])
     assert (emptied.features[:, 1] == 0).all() and torch.equal(emptied.features[:, 0], selection.features[:, 0])
+    _keeps_all_but_the_slot(emptied, selection, 1)
+    assert selection.mask[:, 1].any() and (selection.pooled()[:, 1] != 0).any()  # the original keeps its slot

@@ -145,23 +145,18 @@ def test_a_checkpoint_recording_the_heads_retired_label_counts_is_the_same_model
     assert _architecture(older) == _architecture({"head": head})
 
 
+def _one_batch_fit(cwd, root, name: str):
+    """The demo's model fitted on one batch into experiment ``<name>-test``: its arguments and CLI."""
+    config = cwd / f"{name}.yaml"
+    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: {name}-test\n")
+    base = ["--config", str(config), "--data.root", str(root), *TINY_DATA, *TINY_DETECTOR]
+    one = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"]
+    return base, cli_main(["fit", *base, *one])
+
+
 @pytest.mark.slow  # seconds: the CLI end to end
 def test_checkpoint_of_another_model_is_refused(tiny_root, mlflow_store, in_tmp_cwd, capsys):
-    config = in_tmp_cwd / "mismatch.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: mismatch-test\n")
-    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
-    cli_main(
-        [
-            "fit",
-            *base,
-            "--trainer.max_epochs",
-            "1",
-            "--trainer.limit_train_batches",
-            "1",
-            "--trainer.limit_val_batches",
-            "1",
-        ]
-    )
+    base, _ = _one_batch_fit(in_tmp_cwd, tiny_root, "mismatch")
     with pytest.raises(SystemExit) as exit_info:
         main(["test", *base, "--model.selector.init_args.k", "3", "--ckpt_path", "last"])
     assert exit_info.value.code == 1
@@ -332,21 +327,7 @@ def test_a_checkpoint_that_would_run_code_is_refused_unread(tiny_root, mlflow_st
     import torch
     from lightning.pytorch import Trainer
 
-    config = in_tmp_cwd / "unsafe.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: unsafe-test\n")
-    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
-    fit = cli_main(
-        [
-            "fit",
-            *base,
-            "--trainer.max_epochs",
-            "1",
-            "--trainer.limit_train_batches",
-            "1",
-            "--trainer.limit_val_batches",
-            "1",
-        ]
-    )
+    base, fit = _one_batch_fit(in_tmp_cwd, tiny_root, "unsafe")
     state = torch.load(tracking.checkpoint_dir(fit.trainer.logger.run_id) / "last.ckpt", weights_only=True)
     state.pop(tracking.RUN_ID_KEY, None)
     torch.save({**state, "extra": _RunsCode()}, in_tmp_cwd / "unsafe.ckpt")

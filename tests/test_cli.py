@@ -145,6 +145,26 @@ def test_a_checkpoint_recording_the_heads_retired_label_counts_is_the_same_model
     assert _architecture(older) == _architecture({"head": head})
 
 
+def test_a_checkpoint_from_before_an_argument_was_added_is_the_model_at_its_default():
+    """A record saved before ``LayoutOIAHead`` took ``scene_logits`` lacks it: the model at the
+    default (what it trained with); a record of another value is another model, named."""
+    from oia_lightning.cli import _architecture, _describe_difference
+
+    head = {"class_path": "oia_lightning.models.heads.LayoutOIAHead", "init_args": {"hidden": 256, "dropout": 0.2}}
+    now = {"head": {**head, "init_args": {**head["init_args"], "scene_logits": False, "scene_logits_only": 0.0}}}
+    assert _architecture({"head": head}) == _architecture(now)
+    direct = {"head": {**head, "init_args": {**head["init_args"], "scene_logits": True}}}
+    assert _architecture({"head": head}) != _architecture(direct)
+    assert _describe_difference(_architecture({"head": head}), _architecture(direct)) == (
+        "head.scene_logits: checkpoint the default, config True"
+    )
+    branch = {
+        "class_path": "oia_lightning.models.scene_branch.SceneBranch",
+        "init_args": {"channels": [32, 64, 96, 128]},
+    }
+    assert _architecture({"scene_branch": branch})["scene_branch"]["init_args"] == {}  # a tuple default, as a list
+
+
 def _one_batch_fit(cwd, root, name: str):
     """The demo's model fitted on one batch into experiment ``<name>-test``: its arguments and CLI."""
     config = cwd / f"{name}.yaml"

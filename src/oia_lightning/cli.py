@@ -55,6 +55,7 @@ _NON_ARCHITECTURE_KEYS = {"weights", "precision", "seed"}
 # Arguments the components no longer take, which older checkpoints still record (the heads'
 # label counts, which were always the labels' own).
 _RETIRED_KEYS = {"num_actions", "num_explanations"}
+_ABSENT = object()  # an argument a record leaves out
 
 
 # --------------------------------------------------------------------------- configs
@@ -166,14 +167,43 @@ ARCHITECTURE_PARTS = ("backbone", "global_module", "scene_branch", "selector", "
 DECISION_KEYS = ("action_loss",)  # softmax: one action by argmax; bce: each action by threshold
 
 
+def _defaults(class_path: str | None) -> dict[str, Any]:
+    """The keyword defaults of the class ``class_path`` names ({} where it cannot be imported)."""
+    import inspect
+
+    module, _, name = str(class_path).rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError):
+        return {}
+    params = inspect.signature(cls).parameters.values()
+    return {p.name: p.default for p in params if p.default is not inspect.Parameter.empty}
+
+
+def _is_default(value: Any, defaults: dict[str, Any], key: str) -> bool:
+    if key not in defaults:
+        return False
+    default = defaults[key]
+    return value == (list(default) if isinstance(default, tuple) else default)
+
+
 def _architecture(model_config: dict) -> dict:
-    """The parts of a model config that decide the shape of its weights and its decision rule."""
+    """The parts of a model config that decide the shape of its weights and its decision rule.
+
+    A component's arguments at their class's defaults are left out, so that a checkpoint saved
+    before an argument was added (its record lacks it; it trained with what the default does) is
+    the same model as a config that leaves it at the default."""
     arch = {}
     for part in ARCHITECTURE_PARTS:
         value = model_config.get(part)
         if isinstance(value, dict):
             skip = _NON_ARCHITECTURE_KEYS | _RETIRED_KEYS
-            init = {k: v for k, v in (value.get("init_args") or {}).items() if k not in skip}
+            defaults = _defaults(value.get("class_path"))
+            init = {
+                k: v
+                for k, v in (value.get("init_args") or {}).items()
+                if k not in skip and not _is_default(v, defaults, k)
+            }
             value = {"class_path": value.get("class_path"), "init_args": init}
         arch[part] = value
     for key in DECISION_KEYS:
@@ -191,10 +221,11 @@ def _describe_difference(saved: dict, current: dict) -> str:
             name = lambda v: v.get("class_path") if isinstance(v, dict) else v  # noqa: E731
             diffs.append(f"{part}: checkpoint {name(a)}, config {name(b)}")
             continue
+        shown = lambda args, key: repr(args[key]) if key in args else "the default"  # noqa: E731
         for key in sorted(set(a["init_args"]) | set(b["init_args"])):
-            if a["init_args"].get(key) != b["init_args"].get(key):
+            if a["init_args"].get(key, _ABSENT) != b["init_args"].get(key, _ABSENT):
                 diffs.append(
-                    f"{part}.{key}: checkpoint {a['init_args'].get(key)!r}, config {b['init_args'].get(key)!r}"
+                    f"{part}.{key}: checkpoint {shown(a['init_args'], key)}, config {shown(b['init_args'], key)}"
                 )
     return "; ".join(diffs)
 

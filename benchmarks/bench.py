@@ -35,6 +35,7 @@ import statistics
 import subprocess
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -525,15 +526,24 @@ BRANCH = [
 ]
 
 
-def bench_scene_branch(work: Path, steps: int, batch: int = 16, branch: bool = True) -> dict:
-    """A training step of the demo's scene-branch model (``configs/demo_branch.yaml``) or, with
-    ``branch=False``, of the same model without the branch (``demo_beyond.yaml``'s frozen scene),
-    on in-memory cached batches of ``batch`` (the demo's batch size) with the cached half-size
-    frames: seconds per step, seconds per demo epoch (800 scenes); this process's peak RSS is the
-    memory it took (``run_one`` records it)."""
+#: The scene benchmarks' demo configs: the frozen scene, the light branch, the ResNet-18 branch.
+SCENE_CONFIGS = {
+    "scene_frozen": "demo_beyond.yaml",
+    "scene_branch": "demo_branch.yaml",
+    "scene_resnet": "demo_resnet.yaml",
+}
+
+
+def bench_scene_branch(work: Path, steps: int, batch: int = 16, variant: str = "scene_branch") -> dict:
+    """A training step of a demo model from in-memory cached batches of ``batch`` (the demo's batch
+    size) with the cached half-size frames, for each :data:`SCENE_CONFIGS` variant: the
+    scene-layout model's frozen scene (``demo_beyond.yaml``), with the light scene branch
+    (``demo_branch.yaml``) or with the ResNet-18 branch (``demo_resnet.yaml``): seconds per step,
+    seconds per demo epoch (800 scenes); this process's peak RSS is the memory it took
+    (``run_one`` records it)."""
     import torch
 
-    config = CONFIGS / ("demo_branch.yaml" if branch else "demo_beyond.yaml")
+    config = CONFIGS / SCENE_CONFIGS[variant]
     model, _ = _components(["--config", str(config), *BRANCH[2:], "--data.root", str(work / "detector-frames")])
     _, batches = _demo_batches(work, batch, steps + 1)
     g = torch.Generator().manual_seed(1)
@@ -758,8 +768,7 @@ def run_one(name: str, work: Path, quick: bool, steps: int | None = None) -> dic
         "two_at_once": lambda: bench_two_at_once(work, 8 if quick else 40),
         "fit_rate": lambda: {"images_per_s": _fit_rate(work, steps or (8 if quick else 40))},
         "predict": lambda: bench_predict(work, 1),
-        "scene_frozen": lambda: bench_scene_branch(work, 4 if quick else 12, branch=False),
-        "scene_branch": lambda: bench_scene_branch(work, 4 if quick else 12, branch=True),
+        **{v: partial(bench_scene_branch, work, 4 if quick else 12, variant=v) for v in SCENE_CONFIGS},
         "suite": lambda: bench_suite(work, quick),
     }
     result = benches[name]()
@@ -881,6 +890,12 @@ def table(r: dict) -> str:
             + f"peak RSS {f('scene_branch_peak_rss_mb', 0)} MB",
         ),
         (
+            "demo epoch from the cache, + ResNet-18 scene branch, s",
+            f("scene_resnet_epoch_s", 1),
+            (f"{r['scene_resnet_epoch_vs_frozen']:.2f} x frozen; " if r.get("scene_resnet_epoch_vs_frozen") else "")
+            + f"peak RSS {f('scene_resnet_peak_rss_mb', 0)} MB",
+        ),
+        (
             "suite: detector passes per image per cache key",
             f("suite_detector_passes_per_image", 2),
             f"{r['suite']['runs']} runs, {r['suite']['cache_keys']} key(s)" if r.get("suite") else "",
@@ -943,6 +958,7 @@ def main(argv: list[str] | None = None) -> int:
         "predict",
         "scene_frozen",
         "scene_branch",
+        "scene_resnet",
         "suite",
     ]
     results: dict[str, dict] = {}
@@ -1004,6 +1020,8 @@ def main(argv: list[str] | None = None) -> int:
         scene_branch_epoch_s=get("scene_branch", "epoch_seconds_800"),
         scene_frozen_peak_rss_mb=get("scene_frozen", "peak_rss_mb"),
         scene_branch_peak_rss_mb=get("scene_branch", "peak_rss_mb"),
+        scene_resnet_epoch_s=get("scene_resnet", "epoch_seconds_800"),
+        scene_resnet_peak_rss_mb=get("scene_resnet", "peak_rss_mb"),
     )
     ratio = lambda a, b: (r[a] / r[b]) if r.get(a) and r.get(b) else None  # noqa: E731
     r.update(
@@ -1012,6 +1030,7 @@ def main(argv: list[str] | None = None) -> int:
         cached_vs_in_memory=ratio("train_cached_images_per_s", "train_in_memory_images_per_s"),
         in_memory_fast_speedup=ratio("train_in_memory_fast_channels_last_images_per_s", "train_in_memory_images_per_s"),
         scene_branch_epoch_vs_frozen=ratio("scene_branch_epoch_s", "scene_frozen_epoch_s"),
+        scene_resnet_epoch_vs_frozen=ratio("scene_resnet_epoch_s", "scene_frozen_epoch_s"),
     )
     r["peak_rss_mb"] = {name: res["peak_rss_mb"] for name, res in results.items()}
     r["suite"] = results.get("suite")

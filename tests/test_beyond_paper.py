@@ -145,6 +145,46 @@ def test_layout_head_sees_where_the_scene_is_and_the_paper_head_does_not():
     assert not torch.allclose(layout_head(a)[0], layout_head(b)[0])
 
 
+def test_the_scene_read_out_adds_a_linear_map_of_the_scene_means_to_every_logit():
+    torch.manual_seed(0)
+    feats = _features([5, 2])
+    sel = TopKSelector(k=3, hidden=(8, 4))
+    channels = sel.build(8, 4)
+    plain, direct = LayoutOIAHead(dropout=0.0).eval(), LayoutOIAHead(dropout=0.0, scene_logits=True).eval()
+    plain.build(channels, 3, 4, 49)
+    direct.build(channels, 3, 4, 49)
+    direct.load_state_dict(plain.state_dict(), strict=False)  # the same head; only the read-out is new
+    assert set(direct.state_dict()) - set(plain.state_dict()) == {"scene_readout.weight", "scene_readout.bias"}
+    selection = sel(feats.object_features, feats.global_features)
+    added = direct.scene_readout(selection.scene.mean(dim=(2, 3)))  # (B, 25): actions, then explanations
+    (a0, e0), (a1, e1) = plain(selection), direct(selection)
+    torch.testing.assert_close(a1, a0 + added[:, :4])
+    torch.testing.assert_close(e1, e0 + added[:, 4:])
+    assert added[:, :4].abs().min() > 0 and added[:, 4:].abs().min() > 0
+
+
+def test_the_read_out_alone_predicts_a_share_of_the_training_images_and_none_at_evaluation():
+    torch.manual_seed(0)
+    feats = _features([5, 2, 3, 4, 1, 2, 3, 5, 4, 2, 3, 1])
+    sel = TopKSelector(k=3, hidden=(8, 4))
+    channels = sel.build(8, 4)
+    head = LayoutOIAHead(dropout=0.0, scene_logits=True, scene_logits_only=0.5)
+    head.build(channels, 3, 4, 49)
+    selection = sel(feats.object_features, feats.global_features)
+    full = head.eval()(selection)
+    direct = head.scene_readout(selection.scene.mean(dim=(2, 3)))
+    alone = (direct[:, :4], direct[:, 4:])
+    torch.testing.assert_close(head(selection)[0], full[0])  # evaluation: every image sees the whole head
+    trained = head.train()(selection)
+    by_image = [[torch.allclose(trained[i][b], ref[i][b]) for i in (0, 1)] for b in range(12) for ref in (full, alone)]
+    whole, read_out = by_image[0::2], by_image[1::2]
+    assert all(w == [True, True] or r == [True, True] for w, r in zip(whole, read_out, strict=True))
+    assert 0 < sum(r == [True, True] for r in read_out) < 12  # some images, not all
+    for bad in ({"scene_logits": True, "scene_logits_only": 1.0}, {"scene_logits_only": 0.5}):
+        with pytest.raises(ValueError, match="scene_logits_only"):
+            LayoutOIAHead(**bad)
+
+
 def test_label_query_head_ignores_empty_slots_and_handles_no_objects():
     torch.manual_seed(0)
     head = LabelQueryHead(d_model=16, heads=2, feedforward=32, dropout=0.0).eval()

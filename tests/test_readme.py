@@ -73,6 +73,9 @@ def test_readme_shows_the_measured_cost_of_the_scene_branch():
         f"{r['scene_branch_epoch_vs_frozen']:.1f}x",
         f"{r['scene_frozen_peak_rss_mb']:.0f} MB",
         f"{r['scene_branch_peak_rss_mb']:.0f} MB",
+        f"{r['scene_resnet_epoch_s']:.1f} s",
+        f"{r['scene_resnet_epoch_vs_frozen']:.1f}x",
+        f"{r['scene_resnet_peak_rss_mb']:.0f} MB",
     ):
         assert value in section, value
 
@@ -91,11 +94,40 @@ def test_the_suite_findings_are_the_recorded_report():
     """docs/tables.md's findings table is the recorded suite's report (docs/results/suite*.csv,
     which `oia report --out docs/results/suite.md` writes), row by row, to the digit."""
     import csv
-    import re
 
     rows = {r["ablation"]: r for r in csv.DictReader(SUITE.open()) if r["metrics"] == "test"}
     per_class = {r["ablation"]: r for r in csv.DictReader(SUITE_PER_CLASS.open())}
     docs = (REPO / "docs" / "tables.md").read_text().split("**What it found on the synthetic scenes.**")[1]
+    _check_findings_table(docs.split(LONGER)[0], rows, per_class)
+
+
+LONGER = "**A detector trained longer.**"
+#: The suites of docs/tables.md's last section: the demo's detector, then the suite's (15 epochs).
+LATER_SUITES = ("resnet-branch", "long-detector")
+
+
+def test_the_longer_detector_findings_are_their_recorded_reports():
+    """docs/tables.md's last section: a findings table per suite, each its recorded report
+    (docs/results/<suite>*.csv), row by row, to the digit."""
+    import csv
+
+    section = (REPO / "docs" / "tables.md").read_text().split(LONGER)[1]
+    parts = section.split("<!-- suite: ")[1:]
+    assert [p.split(" -->")[0] for p in parts] == list(LATER_SUITES)
+    for suite, part in zip(LATER_SUITES, parts, strict=True):
+        results = REPO / "docs" / "results"
+        rows = {
+            r["ablation"]: r
+            for r in csv.DictReader((results / f"{suite}.csv").open())
+            if r["metrics"] == "test" and r["n_seeds"] != "0"
+        }
+        per_class = {r["ablation"]: r for r in csv.DictReader((results / f"{suite}-per-class.csv").open())}
+        _check_findings_table(part, rows, per_class)
+
+
+def _check_findings_table(docs: str, rows: dict, per_class: dict) -> None:
+    import re
+
     shown = {}
     for line in docs.splitlines():
         m = re.match(r"\| .* \(`([^`]+)`\) \| (.+) \|$", line)

@@ -98,6 +98,16 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
         "top10_layout",
         ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr"),
     ),
+    # the ResNet scene branch: the same, with the head's direct read-out of the scene
+    "top10_layout_resnet": (
+        "top10_layout",
+        (
+            "model.backbone.init_args.scene_image",
+            "model.scene_branch",
+            "model.scene_branch_lr",
+            "model.head.init_args.scene_logits",
+        ),
+    ),
 }
 
 
@@ -188,12 +198,15 @@ TABLES: tuple[Table, ...] = (
             Row("label queries (objects with geometry + 49 scene tokens)", "query_head", NONE),
             Row("+ scene branch", "top10_branch", NONE),
             Row("+ scene layout + scene branch", "top10_layout_branch", NONE),
+            Row("+ scene layout + ResNet-18 scene branch, read out directly", "top10_layout_resnet", NONE),
         ),
         "Same cache, protocol and budget as the paper's rows. Object geometry: each kept object's box, class and "
         "score embedded and added to its slot. Scene layout: the head also reads the global module's 7x7 map "
         "position by position. Label queries: 25 learned queries attend over the objects and the scene. Scene "
         "branch: a small network trained with the OIA loss on each frame reduced (to a quarter of its sides; "
-        "half at demo scale), its 7x7 map beside the global module's.",
+        "half at demo scale), its 7x7 map beside the global module's. ResNet-18 scene branch: the end-to-end "
+        "baseline's network (at its demo input size) as that branch, and the scene's channel means read out "
+        "directly into every logit beside the head's.",
         in_paper=False,
     ),
 )

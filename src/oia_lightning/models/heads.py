@@ -101,6 +101,15 @@ class LayoutOIAHead(OIAHead):
     ``scene_reduce`` channels, flattened (``scene_reduce`` * 49), linear to ``scene_hidden`` with
     ReLU and dropout, and concatenated to the flattened slots before both branches. Needs a
     global module.
+
+    ``scene_logits=True`` adds a direct read-out: a linear map of the scene's channel means (B, C_g)
+    to all 25 logits, summed with the branches'. With a scene branch
+    (:class:`~oia_lightning.models.scene_branch.ResNetSceneBranch`) it makes the end-to-end image
+    baseline (:class:`GlobalHead` on an average-pooled network) a part of the model, so the objects
+    and the layout add to it instead of competing with it (``configs/top10_layout_resnet.yaml``).
+    ``scene_logits_only`` > 0: in training, each image with that probability is predicted by the
+    read-out alone (the rest of the head's logits dropped, as drop-path drops a branch), so that the
+    read-out learns to predict by itself and is not left to the faster-fitting frozen features.
     """
 
     reads_scene = True
@@ -112,10 +121,18 @@ class LayoutOIAHead(OIAHead):
         dropout: float = 0.2,
         scene_reduce: int = 16,
         scene_hidden: int = 256,
+        scene_logits: bool = False,
+        scene_logits_only: float = 0.0,
     ) -> None:
         super().__init__(hidden=hidden, action_hidden=action_hidden, dropout=dropout)
+        if not 0.0 <= scene_logits_only < 1.0 or (scene_logits_only and not scene_logits):
+            raise ValueError(
+                f"scene_logits_only: a probability in [0, 1) with scene_logits: true; got {scene_logits_only}"
+            )
         self.scene_reduce = scene_reduce
         self.scene_hidden = scene_hidden
+        self.scene_logits = scene_logits
+        self.scene_logits_only = scene_logits_only
 
     def _build_extra(self, scene_channels: int, scene_size: int) -> int:
         if not scene_channels or not scene_size:
@@ -128,13 +145,22 @@ class LayoutOIAHead(OIAHead):
             nn.ReLU(inplace=True),
             nn.Dropout(self.dropout),
         )
+        if self.scene_logits:
+            self.scene_readout = nn.Linear(scene_channels, NUM_ACTIONS + NUM_EXPLANATIONS)
         return self.scene_hidden
 
     def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
         if selection.scene is None:
             raise ValueError("LayoutOIAHead needs the scene (a global module)")
         x = torch.cat([self.slot_vectors(selection), self.scene_layout(selection.scene)], dim=1)
-        return self.action_branch(x), self.explanation_branch(x)
+        actions, explanations = self.action_branch(x), self.explanation_branch(x)
+        if self.scene_logits:
+            direct = self.scene_readout(selection.scene.mean(dim=(2, 3)))
+            if self.training and self.scene_logits_only > 0:  # these images: the read-out alone
+                keep = (torch.rand(len(direct), 1, device=direct.device) >= self.scene_logits_only).to(direct.dtype)
+                actions, explanations = actions * keep, explanations * keep
+            actions, explanations = actions + direct[:, :NUM_ACTIONS], explanations + direct[:, NUM_ACTIONS:]
+        return actions, explanations
 
 
 class LabelQueryHead(nn.Module):

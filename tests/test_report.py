@@ -188,6 +188,20 @@ def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
     assert ax.get_xticklabels()[1].get_text() == "act mF1"
 
 
+def test_table_figures_leave_out_rows_with_nothing_to_draw_and_give_each_row_its_colour(store, tmp_path, monkeypatch):
+    from oia_lightning import viz
+
+    drawn = {}
+    monkeypatch.setattr(viz, "table_chart", lambda title, columns, rows, path: drawn.setdefault(path.name, rows))
+    rep = report.build_report(store, "known")
+    report.write_figures(rep, tmp_path)
+    for table, results in rep.tables:
+        expected = [r.row.label for r in results if r.seeds or any(v is not None for v in r.row.paper.values())]
+        assert [row[0] for row in drawn[f"table{table.number}.png"]] == expected
+        assert any(not r.seeds for r in results) or table.number != 8  # the fixture leaves rows of table 8 unrun
+    assert max(len(t.rows) for t in paper.TABLES) <= len(viz.ROW_COLOURS)
+
+
 def test_grounding_and_calibration_table_has_the_rows_that_logged_them(store, tmp_path):
     rep = report.build_report(store, "known")
     md = rep.markdown

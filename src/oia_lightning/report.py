@@ -315,7 +315,8 @@ class Report:
 
 
 def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
-    """One :func:`oia_lightning.viz.table_chart` per table into ``folder`` (``<prefix>table<N>.png``)."""
+    """One :func:`oia_lightning.viz.table_chart` per table into ``folder`` (``<prefix>table<N>.png``),
+    of the rows with a finished seed or a published number (a row with neither has no bar)."""
     from oia_lightning.viz import table_chart
 
     paths = []
@@ -328,6 +329,7 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
                 len(res.seeds),
             )
             for res in results
+            if res.seeds or any(v is not None for v in res.row.paper.values())  # a row with a bar to draw
         ]
         path = folder / f"{prefix}table{table.number}.png"
         table_chart(f"{table.heading.split(' (not in')[0]} (test split, threshold 0.5)", paper.COLUMN_NAMES, rows, path)

@@ -556,7 +556,18 @@ def label_frequency_chart(
 
 
 # ----------------------------------------------------------------------- the paper's tables
-ROW_COLOURS = ("#1565c0", "#ef6c00", "#2e7d32", "#6a1b9a", "#00838f", "#c62828", "#5d4037", "#455a64")
+ROW_COLOURS = (  # as many as the longest table has rows (table 8: 10), so that no two rows share one
+    "#1565c0",
+    "#ef6c00",
+    "#2e7d32",
+    "#6a1b9a",
+    "#00838f",
+    "#c62828",
+    "#5d4037",
+    "#455a64",
+    "#ad1457",
+    "#9e9d24",
+)
 
 
 def table_chart(

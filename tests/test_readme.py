@@ -25,7 +25,13 @@ def test_readme_reads_the_recorded_demo_run_right():
     results = json.loads(RECORDED.read_text())
     readme = " ".join((REPO / "README.md").read_text().split("## From the real data")[0].split())  # reflow-proof
     chosen = results["models"][results["chosen"]]
-    assert f"action mF1 {chosen['action_mf1']:.3f} is {0.80 - chosen['action_mf1']:.3f} below 0.80" in readme
+    action = chosen["action_mf1"]
+    if action < 0.80:
+        assert f"action mF1 {action:.3f} is {0.80 - action:.3f} below 0.80" in readme
+    else:
+        assert f"action mF1 {action:.3f} meets the 0.80" in readme
+    for side in ("left", "right"):  # above "every label always", as the demo is meant to show
+        assert f"{side} {chosen[f'action_f1_{side}']:.3f}" in readme
     assert (
         f"explanation mF1 {chosen['explanation_mf1']:.3f} is {0.45 - chosen['explanation_mf1']:.3f} below 0.45"
         in readme
@@ -178,6 +184,40 @@ def test_the_readme_quotes_the_recorded_suite():
     )
     means = [float(rows[a]["act mF1 mean"]) for a in paper_rows]
     assert f"({min(means):.3f}-{max(means):.3f})" in readme
+
+
+def test_the_readme_quotes_the_longer_detector_suites():
+    """The README's "What a better detector changes": the long-detector suite's best object row by
+    val, the ResNet baseline and the paper's model on both detectors, from the recorded CSVs."""
+    import csv
+
+    def rows(suite: str) -> dict:
+        path = REPO / "docs" / "results" / f"{suite}.csv"
+        return {r["ablation"]: r for r in csv.DictReader(path.open()) if r["metrics"] == "test" and r["n_seeds"] != "0"}
+
+    longer, demo_detector = rows("long-detector"), rows("resnet-branch")
+    readme = " ".join((REPO / "README.md").read_text().split())
+    section = readme.split("**What a better detector changes**")[1].split("## ")[0]
+    objects = [a for a in longer if a != "baseline_resnet101"]
+    chosen = max(objects, key=lambda a: float(longer[a]["val mean"]))
+    best, resnet, paper = longer[chosen], longer["baseline_resnet101"], longer["top10"]
+    assert all(r["n_seeds"] == "3" for r in longer.values()) and "three seeds" in section
+    paper_cells = f"{_cell(paper['act mF1 mean'], paper['act mF1 std'])} test action mF1 and "
+    paper_cells += f"{_cell(paper['expl mF1 mean'], paper['expl mF1 std'])} explanation mF1"
+    assert paper_cells in section
+    old = demo_detector["top10"]
+    assert (
+        f"against {_cell(old['act mF1 mean'], old['act mF1 std'])} and {_cell(old['expl mF1 mean'], old['expl mF1 std'])}"
+        in section
+    )
+    val, test = _cell(best["val mean"], best["val std"]), _cell(best["act mF1 mean"], best["act mF1 std"])
+    assert f"(`{chosen}`, val action mF1 {val}), scores {test}" in section
+    gap = float(resnet["act mF1 mean"]) - float(best["act mF1 mean"])
+    assert f"{gap:.3f} below the end-to-end ResNet ({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})" in section
+    assert (
+        f"(explanation mF1 {_cell(best['expl mF1 mean'], best['expl mF1 std'])} against "
+        f"{_cell(resnet['expl mF1 mean'], resnet['expl mF1 std'])})" in section
+    )
 
 
 BENCH_FUSED = REPO / "benchmarks" / "results" / "fused_optimizer.json"

@@ -218,6 +218,11 @@ def test_the_readme_quotes_the_longer_detector_suites():
         f"(explanation mF1 {_cell(best['expl mF1 mean'], best['expl mF1 std'])} against "
         f"{_cell(resnet['expl mF1 mean'], resnet['expl mF1 std'])})" in section
     )
+    # Its grounding, from the report's last table (config | n | hit@1 | hit@3 | random hit@1 | ...).
+    report = (REPO / "docs" / "results" / "long-detector.md").read_text().split("## Grounding and calibration")[1]
+    line = next(row for row in report.splitlines() if f"(`{chosen}`) |" in row)
+    hit1, random1 = (float(line.split("|")[i].split("±")[0]) for i in (3, 5))
+    assert f"overlaps a cause in {100 * hit1:.1f}% of them (a random kept object: {100 * random1:.1f}%)" in section
 
 
 BENCH_FUSED = REPO / "benchmarks" / "results" / "fused_optimizer.json"

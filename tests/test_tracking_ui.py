@@ -53,6 +53,9 @@ def test_row_params_tell_every_row_apart():
     assert (
         rows["top10_branch"]["row.scene_branch"] == "plain" and rows["top10_layout_branch"]["row.head"] == "LayoutOIA"
     )
+    assert rows["top10_layout_resnet"]["row.scene_branch"] == "ResNet"
+    assert rows["top10_layout_resnet"]["row.head"] == "LayoutOIA+readout"
+    assert rows["top10_layout_resnet_drop"]["row.head"] == "LayoutOIA+readout (alone 0.5)"
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.

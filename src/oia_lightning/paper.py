@@ -108,6 +108,7 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
             "model.head.init_args.scene_logits",
         ),
     ),
+    "top10_layout_resnet_drop": ("top10_layout_resnet", ("model.head.init_args.scene_logits_only",)),
 }
 
 
@@ -199,6 +200,7 @@ TABLES: tuple[Table, ...] = (
             Row("+ scene branch", "top10_branch", NONE),
             Row("+ scene layout + scene branch", "top10_layout_branch", NONE),
             Row("+ scene layout + ResNet-18 scene branch, read out directly", "top10_layout_resnet", NONE),
+            Row("the same, the read-out alone on half the training images", "top10_layout_resnet_drop", NONE),
         ),
         "Same cache, protocol and budget as the paper's rows. Object geometry: each kept object's box, class and "
         "score embedded and added to its slot. Scene layout: the head also reads the global module's 7x7 map "
@@ -206,7 +208,8 @@ TABLES: tuple[Table, ...] = (
         "branch: a small network trained with the OIA loss on each frame reduced (to a quarter of its sides; "
         "half at demo scale), its 7x7 map beside the global module's. ResNet-18 scene branch: the end-to-end "
         "baseline's network (at its demo input size) as that branch, and the scene's channel means read out "
-        "directly into every logit beside the head's.",
+        "directly into every logit beside the head's; with drop-path, half the training images are predicted by "
+        "that read-out alone.",
         in_paper=False,
     ),
 )

@@ -320,7 +320,8 @@ def row_params(model: dict) -> dict[str, str]:
     ``row.backbone`` (its architecture), ``row.objects`` (where the objects the head sees come
     from: ``detector``, ``labels`` for oracle objects, ``none`` without a selector, else the
     backbone's class), ``row.global`` (the global module, yes/no), ``row.selector`` and
-    ``row.k``, ``row.head``, ``row.geometry`` (object geometry, yes/no), ``row.scene_branch``
+    ``row.k``, ``row.head`` (its class without ``Head``; ``+readout`` with ``LayoutOIAHead``'s
+    direct read-out of the scene, ``(alone p)`` with its drop-path), ``row.geometry`` (object geometry, yes/no), ``row.scene_branch``
     (its class without ``SceneBranch``: ``plain`` for ``SceneBranch``, ``ResNet``, or ``no``), ``row.actions``
     (``multi-label`` sigmoids or one ``softmax`` action) and ``row.lambda`` (the explanation
     loss weight over the action loss weight; ``inf`` when actions are not trained). A config of
@@ -330,7 +331,10 @@ def row_params(model: dict) -> dict[str, str]:
         return {}
     backbone, backbone_args = _component(model, "backbone")
     selector, selector_args = _component(model, "selector")
-    head, _ = _component(model, "head")
+    head, head_args = _component(model, "head")
+    if head_args.get("scene_logits"):  # LayoutOIAHead's direct read-out of the scene (and its drop-path)
+        alone = float(head_args.get("scene_logits_only") or 0.0)
+        head += f"+readout (alone {alone:g})" if alone else "+readout"
     action_weight = float(model.get("action_weight", 1.0))
     explanation_weight = float(model.get("explanation_weight", 1.0))
     lam = math.inf if action_weight == 0 else explanation_weight / action_weight

@@ -556,7 +556,7 @@ def label_frequency_chart(
 
 
 # ----------------------------------------------------------------------- the paper's tables
-ROW_COLOURS = (  # as many as the longest table has rows (table 8: 10), so that no two rows share one
+ROW_COLOURS = (  # as many as the longest table has rows (table 8: 11), so that no two rows share one
     "#1565c0",
     "#ef6c00",
     "#2e7d32",
@@ -567,6 +567,7 @@ ROW_COLOURS = (  # as many as the longest table has rows (table 8: 10), so that 
     "#455a64",
     "#ad1457",
     "#9e9d24",
+    "#4e342e",
 )
 
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import pytest
 import torch
 
+from oia_lightning.errors import DetectorMismatchError
 from oia_lightning.models.backbones import FasterRCNNBackbone
+from oia_lightning.models.detector_record import DETECTOR_KEY
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import OIAHead
-from oia_lightning.models.oia_module import DETECTOR_KEY, DetectorMismatchError, OIAModule
+from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.selectors import TopKSelector
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"

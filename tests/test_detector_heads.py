@@ -20,7 +20,7 @@ from oia_lightning.detector.cli import fit
 from oia_lightning.detector.datamodule import DetectionDataModule, DetectionTransform
 from oia_lightning.detector.heads import LaneIoU, lane_cells
 from oia_lightning.models.backbones import FasterRCNNBackbone, backbone_key
-from oia_lightning.models.oia_module import detector_record
+from oia_lightning.models.detector_record import detector_record
 
 TINY = "fasterrcnn_mobilenet_v3_large_320_fpn"
 

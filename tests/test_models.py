@@ -2,16 +2,18 @@
 evaluation loss of a split whatever its batches and DDP shares."""
 
 import math
+from types import SimpleNamespace
 
 import pytest
 import torch
+from torch.nn import functional as F
 
 from oia_lightning.data.datamodule import EvalShardSampler
 from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, WeightsError
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
 from oia_lightning.models.objects import BatchObjects
-from oia_lightning.models.oia_module import OIAModule
+from oia_lightning.models.oia_module import OIAModule, explanation_pos_weight
 from oia_lightning.models.selectors import (
     AllObjectsPooled,
     AllObjectsSelector,
@@ -430,3 +432,112 @@ def test_a_frame_outputs_do_not_depend_on_its_batch_mates_sizes():
         torch.testing.assert_close(mixed.explanation_logits[i], one.explanation_logits[0], rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(mixed.features.boxes[i], one.features.boxes[0], rtol=1e-4, atol=1e-4)
         assert mixed.features.image_sizes[i].tolist() == list(one.features.image_sizes[0])
+
+
+class _Samples:
+    """A data module's stand-in: ``split_data("train").samples`` with these explanation vectors."""
+
+    def __init__(self, explanations: list[list[int]]) -> None:
+        self.explanations = explanations
+
+    def split_data(self, split: str):
+        assert split == "train"
+        samples = [SimpleNamespace(explanations=e) for e in self.explanations]
+        return SimpleNamespace(samples=samples)
+
+
+def test_explanation_balance_weighs_each_label_by_its_training_odds():
+    # 4 frames: label 0 on in 1 (odds 3), label 1 in 2 (odds 1), label 2 never, label 3 always.
+    rows = [[0] * 21 for _ in range(4)]
+    rows[0][0] = 1
+    rows[0][1] = rows[1][1] = 1
+    for r in rows:
+        r[3] = 1
+    weights = explanation_pos_weight(_Samples(rows), 0.5)
+    assert weights.shape == (21,)
+    assert weights[0].item() == pytest.approx(3**0.5)
+    assert weights[1].item() == pytest.approx(1.0) and weights[2].item() == 1.0 and weights[3].item() == 1.0
+    assert explanation_pos_weight(_Samples(rows), 1.0)[0].item() == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="split_data"):
+        explanation_pos_weight(object(), 0.5)
+    with pytest.raises(ValueError, match="explanation_balance"):
+        OIAModule(ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(), explanation_balance=-1)
+
+
+def test_explanation_loss_weighs_positives_by_the_balance():
+    torch.manual_seed(0)
+    model = OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), explanation_balance=1.0
+    ).eval()
+    rows = [[0] * 21 for _ in range(4)]
+    rows[0][0] = 1
+    model.trainer = SimpleNamespace(datamodule=_Samples(rows))  # what fitting gives setup
+    model.setup("fit")
+    assert model.explanation_pos_weight[0].item() == pytest.approx(3.0)
+    batch = {
+        "image": torch.randint(0, 255, (3, 3, 32, 32), dtype=torch.uint8),
+        "actions": (torch.rand(3, 4) > 0.5).float(),
+        "explanations": (torch.rand(3, 21) > 0.5).float(),
+    }
+    with torch.no_grad():
+        out = model(batch)
+        loss = model.losses(out, batch)["explanation_loss"]
+    x, y = out.explanation_logits, batch["explanations"]
+    weight = model.explanation_pos_weight
+    expected = (-(weight * y * F.logsigmoid(x) + (1 - y) * F.logsigmoid(-x))).mean()
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    assert loss.item() != pytest.approx(F.binary_cross_entropy_with_logits(x, y).item(), rel=1e-3)
+
+
+def test_balanced_probabilities_undo_the_weights_and_keep_the_decisions():
+    from oia_lightning.calibration import Calibration
+    from oia_lightning.thresholds import ValTunedThresholds
+
+    torch.manual_seed(0)
+    model = OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), explanation_balance=1.0
+    ).eval()
+    weights = torch.linspace(1.0, 5.0, 21)
+    model.explanation_pos_weight.copy_(weights)
+    batch = {"image": torch.randint(0, 255, (2, 3, 32, 32), dtype=torch.uint8), "file_name": ["a.jpg", "b.jpg"]}
+    with torch.no_grad():
+        out = model(batch)
+        rows = model.prediction_rows(out, batch)
+    logits = out.explanation_logits.float()
+    expected = torch.sigmoid(logits - weights.log())
+    assert torch.allclose(model.explanation_probabilities(out), expected)
+    assert torch.allclose(torch.stack([r["explanations"] for r in rows]), expected)
+    # The decisions the metrics score stay logit > 0, whatever the weights.
+    assert torch.equal(torch.stack([r["explanation_decisions"] for r in rows]), logits > 0)
+    # Calibration scores the same probabilities, and val-tuned thresholds cut them (as oia predict does).
+    assert torch.allclose(torch.sigmoid(Calibration._logits(model, out)[1]), expected)
+    assert torch.allclose(torch.sigmoid(ValTunedThresholds._scores(model, out)[1]), expected)
+
+
+def test_a_checkpoint_keeps_the_explanation_weights():
+    backbone = ResNetBackbone("resnet18", weights=None, input_size=(32, 32))
+    model = OIAModule(backbone, GlobalHead(hidden=None), explanation_balance=0.5)
+    model.explanation_pos_weight.copy_(torch.full((21,), 3.0))
+    state = model.state_dict()
+    assert torch.equal(state["explanation_pos_weight"], torch.full((21,), 3.0))
+    fresh = OIAModule(ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None))
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.explanation_pos_weight, torch.full((21,), 3.0))
+    # A checkpoint from before the weights were kept loads, with the weights counted at setup.
+    old = {"state_dict": {k: v for k, v in state.items() if k != "explanation_pos_weight"}}
+    fresh.explanation_pos_weight.copy_(torch.full((21,), 2.0))
+    fresh.on_load_checkpoint(old)
+    fresh.load_state_dict(old["state_dict"])
+    assert torch.equal(fresh.explanation_pos_weight, torch.full((21,), 2.0))
+
+
+def test_outside_fitting_a_data_module_without_a_training_split_keeps_the_weights():
+    model = OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), explanation_balance=0.5
+    )
+    model.explanation_pos_weight.copy_(torch.full((21,), 4.0))
+    model.trainer = SimpleNamespace(datamodule=object())
+    model.setup("test")
+    assert torch.equal(model.explanation_pos_weight, torch.full((21,), 4.0))
+    with pytest.raises(ValueError, match="split_data"):
+        model.setup("fit")

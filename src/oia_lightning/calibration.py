@@ -123,7 +123,10 @@ class Calibration(Callback):
     @staticmethod
     def _logits(pl_module: LightningModule, out) -> tuple[Tensor | None, Tensor]:
         softmax = getattr(pl_module, "action_loss", "bce") == "softmax"
-        return (None if softmax else out.action_logits.float()), out.explanation_logits.float()
+        # The explanations' probabilities as the model gives them (the loss's class weights undone).
+        explanations = getattr(pl_module, "explanation_probability_logits", None)
+        explanations = out.explanation_logits.float() if explanations is None else explanations(out)
+        return (None if softmax else out.action_logits.float()), explanations
 
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:

@@ -43,7 +43,8 @@ from oia_lightning.compat import check_cli_hooks
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.grounding import GroundingScore
-from oia_lightning.models.oia_module import DETECTOR_KEY, OIAModule
+from oia_lightning.models.detector_record import DETECTOR_KEY
+from oia_lightning.models.oia_module import OIAModule
 
 BASE_KEY = "base"
 CHECKPOINT_ALIASES = ("last", "best")

@@ -84,7 +84,9 @@ class ValTunedThresholds(Callback):
     def _scores(pl_module: LightningModule, out) -> tuple[Tensor, Tensor]:
         decide = getattr(pl_module, "action_decision_logits", None)
         actions = decide(out) if decide is not None else out.action_logits
-        return actions, out.explanation_logits
+        # Thresholds on the explanations' probabilities as the model reports them (oia predict's).
+        explanations = getattr(pl_module, "explanation_probability_logits", None)
+        return actions, out.explanation_logits if explanations is None else explanations(out)
 
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:

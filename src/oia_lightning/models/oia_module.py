@@ -4,7 +4,8 @@ One image's path: the frozen backbone gives a global feature map and N objects; 
 module turns the map into scene context (B, C_g, 7, 7); the selector scores each object-scene
 tensor and keeps the k action-inducing objects; the head predicts 4 action and 21 explanation
 logits. Loss: ``action_weight * L_A + lambda * L_E`` (both BCE with logits; actions weighted
-per class by ``action_pos_weight``). ``lambda = 0`` trains actions only; "lambda = infinity"
+per class by ``action_pos_weight``; explanations, optionally, by how rare each is in the training
+split: ``explanation_balance``). ``lambda = 0`` trains actions only; "lambda = infinity"
 (explanations only) is ``action_weight: 0``.
 
 Ablations are configurations: ``selector: null`` with a :class:`GlobalHead` is the only-global
@@ -15,24 +16,22 @@ drops the scene context from the object tensors (only-local, local selector).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
-from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch.nn import functional as F
 
 from oia_lightning.compat import cli_hyperparameters
-from oia_lightning.errors import DetectorMismatchError, NonFiniteLossError
+from oia_lightning.errors import NonFiniteLossError
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
+from oia_lightning.models.detector_record import DETECTOR_KEY, check_detector, detector_record
 from oia_lightning.models.heads import GlobalHead
 from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
-from oia_lightning.models.weights import backbone_key
 
 # Training steps between the checks for a non-finite loss. Each check is one collective over the
 # DDP ranks (and one host sync); between checks the steps queue on the device undisturbed.
@@ -42,48 +41,25 @@ _NO_STEP = float("inf")
 LOSS_TERMS = ("action_loss", "explanation_loss")
 # What a prediction row carries of each image's objects (BatchObjects fields).
 DETECTIONS = ("boxes", "scores", "classes")
-# Where a checkpoint records the frozen detector its heads were trained on (see detector_record).
-DETECTOR_KEY = "oia_detector"
 
 
-def detector_record(backbone: nn.Module) -> dict | None:
-    """What identifies a frozen backbone's outputs, for a checkpoint: class, architecture and
-    weights (``{"sha256"}`` of a file's content, ``{"torchvision": name}`` or ``{"random_seed":
-    seed}``), the optional heads the detector was trained with (``heads``, e.g. ``["colour",
-    "lanes"]``), and the weights file's name (``file``, for messages only: a renamed copy is the
-    same detector). ``None`` for a backbone that trains with the model (its weights are in the
-    checkpoint)."""
-    if not getattr(backbone, "frozen", False):
-        return None
-    key = backbone_key(backbone)
-    weights = getattr(backbone, "weights", None)
-    name = Path(weights).name if "sha256" in key["weights"] else None
-    return {
-        "class": key["class"],
-        "architecture": key["settings"].get("architecture"),
-        "weights": key["weights"],
-        "heads": key.get("detector_heads", []),
-        "file": name,
-    }
-
-
-def _identity(record: dict) -> tuple:
-    """What must match between two detector records (a file's name does not; older records kept it
-    among the weights)."""
-    weights = {k: v for k, v in record["weights"].items() if k != "file"}
-    return record["class"], record["architecture"], weights, tuple(record.get("heads", ()))
-
-
-def _describe_detector(record: dict) -> str:
-    weights = record["weights"]
-    if "sha256" in weights:
-        name = record.get("file") or weights.get("file")
-        source = f"weights {name} (sha256 {weights['sha256'][:12]})"
-    elif "torchvision" in weights:
-        source = f"torchvision weights {weights['torchvision']}"
-    else:
-        source = f"random weights of seed {weights.get('random_seed')}"
-    return f"{record['architecture'] or record['class'].rsplit('.', 1)[-1]} with {source}"
+def explanation_pos_weight(datamodule, balance: float) -> Tensor:
+    """(21,) each explanation's (negatives / positives) ** ``balance`` over the training split of
+    ``datamodule`` (which must serve ``split_data("train")``, as :class:`OIADataModule` does); a
+    label never on, or always on, in the split weighs 1."""
+    if not hasattr(datamodule, "split_data"):
+        raise ValueError(
+            "explanation_balance > 0 counts the training split's labels: the data module must have "
+            f"split_data(split), and {type(datamodule).__name__} has not"
+        )
+    samples = datamodule.split_data("train").samples
+    labels = torch.tensor([s.explanations for s in samples], dtype=torch.float64).reshape(-1, NUM_EXPLANATIONS)
+    positives = labels.sum(dim=0)
+    negatives = len(labels) - positives
+    odds = torch.where(
+        (positives > 0) & (negatives > 0), negatives / positives.clamp(min=1), torch.ones_like(positives)
+    )
+    return odds.pow(balance).float()
 
 
 @dataclass
@@ -114,6 +90,14 @@ class OIAModule(LightningModule):
         explanation_weight: lambda, the weight of the explanation loss.
         action_weight: weight of the action loss (0 = explanations only).
         action_pos_weight: BCE positive-class weight per action (F, S, L, R).
+        explanation_balance: each explanation's BCE positive-class weight is (negatives /
+            positives) ** ``explanation_balance`` in the training split, counted when fitting
+            starts (0, the paper: 1 for every label; 0.5: the square root of the odds, so that a
+            label on in 4% of the frames weighs about 5 times a common one). Rare labels are
+            otherwise never predicted at the 0.5 threshold the metrics use. The weights are kept
+            in the checkpoint. A weight w moves the logit that fits the data by log w, so the
+            explanations' probabilities (:meth:`explanation_probabilities`) are
+            ``sigmoid(logit - log w)``, calibrated, while the decisions stay ``logit > 0``.
         action_loss: ``"bce"``, the paper's multiple actions (one sigmoid each), or ``"softmax"``,
             its Table 6 single action: a 4-way softmax trained with cross-entropy on one action per
             image (the batch's ``single_action`` (B,) when the data module has a label file, else
@@ -139,6 +123,7 @@ class OIAModule(LightningModule):
         explanation_weight: float = 1.0,
         action_weight: float = 1.0,
         action_pos_weight: list[float] = [1.0, 1.0, 2.0, 2.0],  # noqa: B006 - read only; jsonargparse needs a literal
+        explanation_balance: float = 0.0,
         action_loss: Literal["bce", "softmax"] = "bce",
         channels_last: bool = False,
         optimizer: OptimizerCallable | None = None,
@@ -172,6 +157,11 @@ class OIAModule(LightningModule):
         self.register_buffer(
             "action_pos_weight", torch.tensor(action_pos_weight, dtype=torch.float32), persistent=False
         )
+        if not 0.0 <= explanation_balance <= 1.0:
+            raise ValueError(f"explanation_balance must be in [0, 1] (0: no balancing), got {explanation_balance}")
+        self.explanation_balance = explanation_balance
+        # Set from the training split's label counts when fitting starts (see setup); 1 until then.
+        self.register_buffer("explanation_pos_weight", torch.ones(NUM_EXPLANATIONS))
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
         # Set (by `oia ... --allow_other_detector true`) to load a checkpoint whose detector differs.
@@ -249,6 +239,8 @@ class OIAModule(LightningModule):
     def setup(self, stage: str) -> None:
         # Features cached by another backbone than this one are refused, never silently used.
         datamodule = getattr(self.trainer, "datamodule", None)
+        if self.explanation_balance > 0:
+            self.count_explanation_weights(datamodule, required=stage == "fit")
         cache = getattr(datamodule, "feature_cache", None)
         if cache is not None:
             cache.check_backbone(self.backbone)
@@ -258,6 +250,28 @@ class OIAModule(LightningModule):
                 raise ValueError(
                     "objects: labels (oracle objects) cannot train with data.hflip: the label boxes are not mirrored"
                 )
+
+    def count_explanation_weights(self, datamodule, required: bool) -> None:
+        """Set ``explanation_pos_weight`` from ``datamodule``'s training split (``explanation_balance``).
+        Outside fitting (``required`` false) a data module without a training split leaves the
+        weights as they are: a checkpoint restores its own (see :meth:`on_load_checkpoint`)."""
+        try:
+            weights = explanation_pos_weight(datamodule, self.explanation_balance)
+        except ValueError:  # no split_data, or no training split here (DatasetError)
+            if required:
+                raise
+            return
+        self.explanation_pos_weight.copy_(weights)
+
+    def explanation_probabilities(self, out: OIAOutput) -> Tensor:
+        """(B, 21) the explanations' probabilities: ``sigmoid(logit - log w)`` with w the loss's
+        positive-class weights (1, the paper's, leaves the logits as they are). Calibrated when the
+        loss was: the decisions (``logit > 0``) are not changed by it."""
+        return torch.sigmoid(self.explanation_probability_logits(out))
+
+    def explanation_probability_logits(self, out: OIAOutput) -> Tensor:
+        """(B, 21) float: the logits of :meth:`explanation_probabilities`."""
+        return out.explanation_logits.float() - self.explanation_pos_weight.log()
 
     def scene(self, feats: BackboneOutput) -> Tensor | None:
         """The global module's output (B, C, 7, 7), each image's from its own part of the feature
@@ -330,7 +344,9 @@ class OIAModule(LightningModule):
                 out.action_logits, batch["actions"], pos_weight=self.action_pos_weight, reduction="none"
             )
             action = _masked_sum(per_label, rows[:, None].expand_as(per_label))
-        per_label = F.binary_cross_entropy_with_logits(out.explanation_logits, batch["explanations"], reduction="none")
+        per_label = F.binary_cross_entropy_with_logits(
+            out.explanation_logits, batch["explanations"], pos_weight=self.explanation_pos_weight, reduction="none"
+        )
         return {"action_loss": action, "explanation_loss": _masked_sum(per_label, rows[:, None].expand_as(per_label))}
 
     def objective(self, means: dict[str, Tensor]) -> Tensor:
@@ -515,7 +531,7 @@ class OIAModule(LightningModule):
         ``oia predict`` writes."""
         a = self.action_probabilities(out).cpu()
         logits_e = out.explanation_logits.float().cpu()
-        e = torch.sigmoid(logits_e)
+        e = self.explanation_probabilities(out).cpu()
         # The decisions the metrics score (logit > 0, or the softmax head's argmax), beside the
         # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
         decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
@@ -600,6 +616,8 @@ class OIAModule(LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         self.check_detector(checkpoint)
+        # A checkpoint saved before the loss weights were kept: those counted at setup, else 1.
+        checkpoint["state_dict"].setdefault("explanation_pos_weight", self.explanation_pos_weight.clone())
         if checkpoint.get("oia_backbone_omitted"):
             state = checkpoint["state_dict"]
             for key, value in self.backbone.state_dict().items():
@@ -607,32 +625,8 @@ class OIAModule(LightningModule):
 
     def check_detector(self, checkpoint: dict) -> None:
         """Refuse ``checkpoint`` when it was trained on another frozen detector than this model's
-        (architecture or weights), unless ``allow_other_detector``; a checkpoint that records
-        none (an older one) is loaded with a warning."""
-        saved, current = checkpoint.get(DETECTOR_KEY), detector_record(self.backbone)
-        if current is None:
-            return
-        if saved is None:
-            if checkpoint.get("oia_backbone_omitted"):
-                rank_zero_warn(
-                    f"The checkpoint does not record its detector: it is used with {_describe_detector(current)}, "
-                    f"which nothing checks is the one it was trained on."
-                )
-            return
-        if _identity(saved) == _identity(current):
-            return
-        if self.allow_other_detector:
-            rank_zero_warn(
-                f"The checkpoint was trained on {_describe_detector(saved)}; it runs with {_describe_detector(current)} "
-                f"as --allow_other_detector asks."
-            )
-            return
-        raise DetectorMismatchError(
-            f"The checkpoint was trained on {_describe_detector(saved)}, but the model is configured with "
-            f"{_describe_detector(current)}: its heads were trained on that detector's outputs. Pass the detector it "
-            f"was trained on (model.backbone.init_args.weights / architecture / seed), or --allow_other_detector true "
-            f"to use it with this one anyway."
-        )
+        (:func:`~oia_lightning.models.detector_record.check_detector`)."""
+        check_detector(checkpoint, self.backbone, self.allow_other_detector)
 
 
 def _masked_sum(values: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:

@@ -13,7 +13,7 @@ from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.oia_module import OIAModule
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-DEMO_CONFIGS = ("demo", "demo_beyond", "demo_branch", "demo_resnet", "demo_resnet_drop")
+DEMO_CONFIGS = ("demo", "demo_beyond", "demo_branch", "demo_resnet", "demo_resnet_drop", "demo_resnet_balanced")
 
 
 class _ParseOnly(OIACLI):
@@ -58,7 +58,14 @@ def _row(demo_config: str) -> str:
 def test_the_demo_config_is_its_suite_row_at_demo_scale(demo_config):
     suite = Suite(suite="s", experiment="e", data=DEMO_DATA, demo=True, configs=CONFIGS)
     row = _row(demo_config)
-    assert row in {"top10", "top10_layout", "top10_layout_branch", "top10_layout_resnet", "top10_layout_resnet_drop"}
+    assert row in {
+        "top10",
+        "top10_layout",
+        "top10_layout_branch",
+        "top10_layout_resnet",
+        "top10_layout_resnet_drop",
+        "top10_layout_resnet_balanced",
+    }
     from_suite = parsed(["--config", str(suite.config_path(row)), *suite.scale_args(row)])
     from_demo = parsed(["--config", str(CONFIGS / f"{demo_config}.yaml"), "--data.root", str(DEMO_DATA)])
     differ = sorted(

@@ -198,7 +198,7 @@ def test_the_readme_quotes_the_longer_detector_suites():
     longer, demo_detector = rows("long-detector"), rows("resnet-branch")
     readme = " ".join((REPO / "README.md").read_text().split())
     section = readme.split("**What a better detector changes**")[1].split("## ")[0]
-    objects = [a for a in longer if a != "baseline_resnet101"]
+    objects = [a for a in longer if not a.startswith("baseline_")]
     chosen = max(objects, key=lambda a: float(longer[a]["val mean"]))
     best, resnet, paper = longer[chosen], longer["baseline_resnet101"], longer["top10"]
     assert all(r["n_seeds"] == "3" for r in longer.values()) and "three seeds" in section
@@ -214,9 +214,11 @@ def test_the_readme_quotes_the_longer_detector_suites():
     assert f"(`{chosen}`, val action mF1 {val}), scores {test}" in section
     gap = float(resnet["act mF1 mean"]) - float(best["act mF1 mean"])
     assert f"{gap:.3f} below the end-to-end ResNet ({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})" in section
+    weighted = longer["baseline_resnet101_balanced"]
     assert (
         f"(explanation mF1 {_cell(best['expl mF1 mean'], best['expl mF1 std'])} against "
-        f"{_cell(resnet['expl mF1 mean'], resnet['expl mF1 std'])})" in section
+        f"{_cell(resnet['expl mF1 mean'], resnet['expl mF1 std'])}; "
+        f"{_cell(weighted['expl mF1 mean'], weighted['expl mF1 std'])} for the ResNet" in section
     )
     # Its grounding, from the report's last table (config | n | hit@1 | hit@3 | random hit@1 | ...).
     report = (REPO / "docs" / "results" / "long-detector.md").read_text().split("## Grounding and calibration")[1]
@@ -345,3 +347,23 @@ def test_the_readme_s_grounding_summary_is_the_recorded_report_s():
     readme = " ".join((REPO / "README.md").read_text().split())
     assert f"overlaps a cause in at most {round(100 * max(hit1))}% of them" in readme
     assert f"(test ECE at most {max(ece):.3f})" in readme
+
+
+def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector():
+    """DEMO_BEYOND is the object-induced row with the best val action mF1 of the suite on the demo's
+    detector (docs/results/resnet-branch.csv), never a choice made on test."""
+    import csv
+
+    import yaml
+
+    from oia_lightning.demo import DEMO_BEYOND
+
+    rows = [
+        r
+        for r in csv.DictReader((REPO / "docs" / "results" / "resnet-branch.csv").open())
+        if r["metrics"] == "test" and r["n_seeds"] == "3" and not r["ablation"].startswith("baseline_")
+    ]
+    best = max(rows, key=lambda r: float(r["val mean"]))["ablation"]
+    (candidate,) = DEMO_BEYOND
+    base = yaml.safe_load((REPO / candidate).read_text())["base"]
+    assert Path(base[0]).stem == best

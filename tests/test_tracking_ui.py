@@ -38,6 +38,7 @@ def test_row_params_tell_every_row_apart():
         "row.scene_branch": "no",
         "row.actions": "multi-label",
         "row.lambda": "1",
+        "row.balance": "0",
     }
     assert rows["top5"]["row.k"] == "5" and rows["random10"]["row.selector"] == "Random"
     assert [rows[f"lambda_{x}"]["row.lambda"] for x in ("0", "0.01", "0.1", "inf")] == ["0", "0.01", "0.1", "inf"]
@@ -56,6 +57,8 @@ def test_row_params_tell_every_row_apart():
     assert rows["top10_layout_resnet"]["row.scene_branch"] == "ResNet"
     assert rows["top10_layout_resnet"]["row.head"] == "LayoutOIA+readout"
     assert rows["top10_layout_resnet_drop"]["row.head"] == "LayoutOIA+readout (alone 0.5)"
+    assert rows["top10_layout_resnet_balanced"]["row.balance"] == "0.5"
+    assert rows["baseline_resnet101_balanced"]["row.balance"] == "0.5"
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.

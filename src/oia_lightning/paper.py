@@ -109,6 +109,9 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
         ),
     ),
     "top10_layout_resnet_drop": ("top10_layout_resnet", ("model.head.init_args.scene_logits_only",)),
+    # explanations weighted by their rarity in the training split, and the baseline trained so too
+    "top10_layout_resnet_balanced": ("top10_layout_resnet_drop", ("model.explanation_balance",)),
+    "baseline_resnet101_balanced": ("baseline_resnet101", ("model.explanation_balance",)),
 }
 
 
@@ -201,6 +204,8 @@ TABLES: tuple[Table, ...] = (
             Row("+ scene layout + scene branch", "top10_layout_branch", NONE),
             Row("+ scene layout + ResNet-18 scene branch, read out directly", "top10_layout_resnet", NONE),
             Row("the same, the read-out alone on half the training images", "top10_layout_resnet_drop", NONE),
+            Row("the same, explanations weighted by their rarity", "top10_layout_resnet_balanced", NONE),
+            Row("ResNet-101 baseline, explanations weighted by their rarity", "baseline_resnet101_balanced", NONE),
         ),
         "Same cache, protocol and budget as the paper's rows. Object geometry: each kept object's box, class and "
         "score embedded and added to its slot. Scene layout: the head also reads the global module's 7x7 map "
@@ -209,7 +214,8 @@ TABLES: tuple[Table, ...] = (
         "half at demo scale), its 7x7 map beside the global module's. ResNet-18 scene branch: the end-to-end "
         "baseline's network (at its demo input size) as that branch, and the scene's channel means read out "
         "directly into every logit beside the head's; with drop-path, half the training images are predicted by "
-        "that read-out alone.",
+        "that read-out alone. Weighted by their rarity: each explanation's positives weigh (negatives / positives) "
+        "** 0.5 in the training split's loss.",
         in_paper=False,
     ),
 )

@@ -323,8 +323,9 @@ def row_params(model: dict) -> dict[str, str]:
     ``row.k``, ``row.head`` (its class without ``Head``; ``+readout`` with ``LayoutOIAHead``'s
     direct read-out of the scene, ``(alone p)`` with its drop-path), ``row.geometry`` (object geometry, yes/no), ``row.scene_branch``
     (its class without ``SceneBranch``: ``plain`` for ``SceneBranch``, ``ResNet``, or ``no``), ``row.actions``
-    (``multi-label`` sigmoids or one ``softmax`` action) and ``row.lambda`` (the explanation
-    loss weight over the action loss weight; ``inf`` when actions are not trained). A config of
+    (``multi-label`` sigmoids or one ``softmax`` action), ``row.lambda`` (the explanation
+    loss weight over the action loss weight; ``inf`` when actions are not trained) and
+    ``row.balance`` (the explanation loss's ``explanation_balance``; 0 for the paper's). A config of
     another kind of model (the detector's, with no ``backbone``) has none: ``{}``.
     """
     if "backbone" not in model:
@@ -357,6 +358,7 @@ def row_params(model: dict) -> dict[str, str]:
         else "no",
         "row.actions": "softmax" if model.get("action_loss") == "softmax" else "multi-label",
         "row.lambda": "inf" if math.isinf(lam) else f"{lam:g}",
+        "row.balance": f"{float(model.get('explanation_balance') or 0.0):g}",
     }
 
 

@@ -556,7 +556,7 @@ def label_frequency_chart(
 
 
 # ----------------------------------------------------------------------- the paper's tables
-ROW_COLOURS = (  # as many as the longest table has rows (table 8: 11), so that no two rows share one
+ROW_COLOURS = (  # as many as the longest table has rows (table 8: 13), so that no two rows share one
     "#1565c0",
     "#ef6c00",
     "#2e7d32",
@@ -568,6 +568,8 @@ ROW_COLOURS = (  # as many as the longest table has rows (table 8: 11), so that 
     "#ad1457",
     "#9e9d24",
     "#4e342e",
+    "#00695c",
+    "#f9a825",
 )
 
 

@@ -132,3 +132,20 @@ def test_record_without_objects():
     row = {k: v for k, v in _row().items() if k not in ("boxes", "scores", "classes", "selected", "selection_scores")}
     rec = prediction_record(row)
     assert rec["objects"] == []
+
+
+def test_a_record_names_the_cut_its_models_decisions_make():
+    # A model whose loss weighs an explanation's positives w times decides it above 1 / (1 + w).
+    cuts = torch.full((21,), 0.5)
+    cuts[0] = 0.2
+    decisions = torch.zeros(21, dtype=torch.bool)
+    decisions[0] = True
+    rec = prediction_record(_row(explanation_cuts=cuts, explanation_decisions=decisions))
+    assert rec["predicted_explanations"] == [EXPLANATION_KEYS[0]]
+    assert rec["thresholds"]["explanations"][EXPLANATION_KEYS[0]] == 0.2
+    assert rec["thresholds"]["explanations"]["f_road_clear"] == 0.5 and rec["thresholds"]["source"] == "default"
+    # A thresholds file decides instead, and is what the record names.
+    tuned = Thresholds(explanations=dict.fromkeys(EXPLANATION_KEYS, 0.05), source="t.json")
+    assert prediction_record(_row(explanation_cuts=cuts), thresholds=tuned)["thresholds"]["explanations"][
+        EXPLANATION_KEYS[0]
+    ] == pytest.approx(0.05)

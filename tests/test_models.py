@@ -509,6 +509,7 @@ def test_balanced_probabilities_undo_the_weights_and_keep_the_decisions():
     assert torch.allclose(torch.stack([r["explanations"] for r in rows]), expected)
     # The decisions the metrics score stay logit > 0, whatever the weights.
     assert torch.equal(torch.stack([r["explanation_decisions"] for r in rows]), logits > 0)
+    assert torch.allclose(rows[0]["explanation_cuts"], 1 / (1 + weights))  # the probability each decision cuts
     # Calibration scores the same probabilities, and val-tuned thresholds cut them (as oia predict does).
     assert torch.allclose(torch.sigmoid(Calibration._logits(model, out)[1]), expected)
     assert torch.allclose(torch.sigmoid(ValTunedThresholds._scores(model, out)[1]), expected)

@@ -149,6 +149,17 @@ def class_name(index: int, classes: Sequence[str] | None) -> str:
     return str(index)
 
 
+def _shown_thresholds(row: dict, thresholds: Thresholds) -> dict:
+    """The thresholds a record says it used: at the default ones, the probability above which the
+    model decides each explanation (``row["explanation_cuts"]``: 0.5, or 1 / (1 + w) for a model
+    whose loss weighs an explanation's positives w times), else the thresholds file's."""
+    shown = thresholds.to_dict()
+    cuts = row.get("explanation_cuts")
+    if thresholds.source == "default" and cuts is not None:
+        shown["explanations"] = dict(zip(EXPLANATION_KEYS, (round(float(v), 4) for v in cuts), strict=True))
+    return shown
+
+
 def _predicted(row: dict, thresholds: Thresholds, kind: str) -> list[str]:
     """The predicted keys of ``kind``: the model's own decisions (``row["action_decisions"]``,
     what the metrics score) at the default thresholds and always for the softmax head's actions
@@ -264,7 +275,7 @@ def prediction_record(
         **({"attention": attention} if row.get("attention") is not None else {}),
         **({"cells": cells, "cell_grid": list(row["cell_grid"])} if row.get("cell_evidence") is not None else {}),
         "text": explanation_text(predicted_actions, predicted_explanations),
-        "thresholds": thresholds.to_dict(),
+        "thresholds": _shown_thresholds(row, thresholds),
     }
     if row.get("frame_index") is not None:  # a video's frame: where it is in the video
         record["frame_index"], record["time_s"] = int(row["frame_index"]), float(row["time_s"])

@@ -536,6 +536,8 @@ class OIAModule(LightningModule):
         # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
         decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
         decided_e = predicted_labels(out.explanation_logits).cpu()
+        # The probability above which each explanation is decided (logit > 0): 1 / (1 + w).
+        cuts = (1.0 / (1.0 + self.explanation_pos_weight.float())).cpu()
         objects = out.features.objects
         evidence = self.object_evidence(out) if objects is not None else None
         attention = self.object_attention(out) if evidence is not None else None
@@ -552,6 +554,7 @@ class OIAModule(LightningModule):
                 "explanation_logits": logits_e[i],
                 "action_decisions": decided_a[i],
                 "explanation_decisions": decided_e[i],
+                "explanation_cuts": cuts,
                 "action_rule": "argmax" if self.action_loss == "softmax" else "threshold",
             }
             row.update({k: per_image[i] for k, per_image in detections.items()})

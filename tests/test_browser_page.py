@@ -91,7 +91,9 @@ def test_the_page_shows_every_frame_filters_them_and_opens_one_with_its_evidence
     image = np.full((64, 112, 3), 120, np.uint8)
     page.add(_record("a.jpg", ["stop"], ["stop"], ["s_traffic_light"]), image)  # right
     page.add(_record("b.jpg", ["forward"], ["stop"], ["f_road_clear"]), image)  # wrong
-    page.add(_record("c.jpg", ["stop"], ["stop"], ["s_obstacle_car"]), image)  # right
+    rare = _record("c.jpg", ["stop"], ["stop"], ["s_obstacle_car"])  # right, decided above 0.2
+    rare["thresholds"] = {"source": "default", "explanations": {"s_obstacle_car": 0.2, "f_road_clear": 0.5}}
+    page.add(rare, image)
     url = page.write().as_uri()
 
     everything = _dom(url, tmp_path)
@@ -109,3 +111,7 @@ def test_the_page_shows_every_frame_filters_them_and_opens_one_with_its_evidence
     assert 'class="evidence" data-explanation="s_traffic_light"' in opened  # its box drawn
     assert 'class="cell" data-explanation="s_traffic_light" x="64"' in opened  # and its cell: column 4 of 7 at 112 wide
     assert "the traffic light is red" in opened.split('id="details"')[1] and "traffic light (logit" in opened
+    # An explanation decided above another probability than 0.5 says so; one at 0.5 does not.
+    details = _dom(url + "#open=2", tmp_path).split('id="details"')[1].split("<script")[0]
+    assert "(0.800, decided above 0.200)" in details
+    assert "decided above" not in opened.split('id="details"')[1].split("<script")[0]

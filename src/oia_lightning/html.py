@@ -44,6 +44,10 @@ class Page:
     def add(self, record: dict, image: np.ndarray | None) -> None:
         """One prediction; ``image`` (H, W, 3) RGB uint8 in the record's pixels, or None (no picture)."""
         entry = {k: v for k, v in record.items() if k != "thresholds"}
+        # Explanations decided above another probability than 0.5 (a thresholds file, or a model whose
+        # loss weighs them up): the page shows the cut beside the probability.
+        cuts = (record.get("thresholds") or {}).get("explanations") or {}
+        entry["cuts"] = {k: v for k, v in cuts.items() if v != 0.5}
         if image is not None:
             name = _image_name(record["file_name"])
             ok, jpeg = cv2.imencode(
@@ -175,7 +179,10 @@ function open_(i) {
     const n = ev.findIndex(([key]) => key === k);
     const mark = n < 0 ? "" : `<span class="swatch" style="border-color:${DATA.colours[n % DATA.colours.length]}"></span>[${String.fromCharCode(97 + n)}] `;
     const obj = n < 0 ? "" : ` &larr; ${r.objects[ev[n][1].object].class} (logit &minus;${ev[n][1].weight.toFixed(2)} without it)`;
-    return `<li class="${cls(k)}">${mark}${NAMES[k]} (${r.explanations[k].toFixed(2)})${obj}</li>`;
+    // Beside a cut other than 0.5, three digits: the probability and its cut must not read the same.
+    const cut = r.cuts && r.cuts[k] !== undefined;
+    const p = cut ? `${r.explanations[k].toFixed(3)}, decided above ${r.cuts[k].toFixed(3)}` : r.explanations[k].toFixed(2);
+    return `<li class="${cls(k)}">${mark}${NAMES[k]} (${p})${obj}</li>`;
   });
   const missed = labelled ? r.true_explanations.filter(k => !r.predicted_explanations.includes(k)).map(k => `<li class="fn">missed: ${NAMES[k]}</li>`) : [];
   document.getElementById("details").innerHTML = `<h3>${r.file_name}</h3><p>${r.text}</p>` +

@@ -29,7 +29,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer
 from torch import Tensor
 
 from oia_lightning.labels import EXPLANATIONS, Group
-from oia_lightning.thresholds import val_outputs
+from oia_lightning.thresholds import explanation_scores, val_outputs
 
 BINS = 15
 TEMPERATURE_PREFIX = "val_temperature"
@@ -123,10 +123,7 @@ class Calibration(Callback):
     @staticmethod
     def _logits(pl_module: LightningModule, out) -> tuple[Tensor | None, Tensor]:
         softmax = getattr(pl_module, "action_loss", "bce") == "softmax"
-        # The explanations' probabilities as the model gives them (the loss's class weights undone).
-        explanations = getattr(pl_module, "explanation_probability_logits", None)
-        explanations = out.explanation_logits.float() if explanations is None else explanations(out)
-        return (None if softmax else out.action_logits.float()), explanations
+        return (None if softmax else out.action_logits.float()), explanation_scores(pl_module, out)
 
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:

@@ -71,6 +71,14 @@ def tune_thresholds(probabilities: Tensor, targets: Tensor, grid: tuple[float, .
     return g[distance.argmin(dim=1)].float()
 
 
+def explanation_scores(pl_module: LightningModule, out) -> Tensor:
+    """(B, 21) float: the logits of the explanations' probabilities as the model reports them
+    (``OIAModule.explanation_probability_logits``: its loss's class weights undone), or a model's
+    plain explanation logits where it has no such method."""
+    scores = getattr(pl_module, "explanation_probability_logits", None)
+    return out.explanation_logits.float() if scores is None else scores(out)
+
+
 class ValTunedThresholds(Callback):
     """At ``oia test``: tune per-class thresholds on the val split, then log test metrics with them
     as ``test_tuned/{action,explanation}_{f1_all,mf1,f1_<key>}`` (single process; under DDP
@@ -84,9 +92,7 @@ class ValTunedThresholds(Callback):
     def _scores(pl_module: LightningModule, out) -> tuple[Tensor, Tensor]:
         decide = getattr(pl_module, "action_decision_logits", None)
         actions = decide(out) if decide is not None else out.action_logits
-        # Thresholds on the explanations' probabilities as the model reports them (oia predict's).
-        explanations = getattr(pl_module, "explanation_probability_logits", None)
-        return actions, out.explanation_logits if explanations is None else explanations(out)
+        return actions, explanation_scores(pl_module, out)  # thresholds on what oia predict reports
 
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:

@@ -12,6 +12,9 @@ model:
   optimizer:
     init_args:
       weight_decay: 0.001   # 800 scenes: chosen on val against the paper's 0.0001 (README)
+  lr_scheduler:
+    init_args:
+      step_size: 7   # the learning rate cut /10 after 7 of the 10 epochs: chosen on val (docs/tables.md)
 data:
   root: data/synthetic
   batch_size: 16

@@ -32,10 +32,11 @@ def test_readme_reads_the_recorded_demo_run_right():
         assert f"action mF1 {action:.3f} meets the 0.80" in readme
     for side in ("left", "right"):  # above "every label always", as the demo is meant to show
         assert f"{side} {chosen[f'action_f1_{side}']:.3f}" in readme
-    assert (
-        f"explanation mF1 {chosen['explanation_mf1']:.3f} is {0.45 - chosen['explanation_mf1']:.3f} below 0.45"
-        in readme
-    )
+    explanation = chosen["explanation_mf1"]
+    if explanation < 0.45:
+        assert f"explanation mF1 {explanation:.3f} is {0.45 - explanation:.3f} below 0.45" in readme
+    else:
+        assert f"explanation mF1 {explanation:.3f} meets the 0.45" in readme
     detector = results["detector"]
     assert (
         f"val mAP@0.5 {detector['val_map_50']:.3f}" in readme

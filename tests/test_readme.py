@@ -352,7 +352,7 @@ def test_the_readme_s_grounding_summary_is_the_recorded_report_s():
 
 def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector():
     """DEMO_BEYOND is the object-induced row with the best val action mF1 of the suite on the demo's
-    detector (docs/results/resnet-branch.csv), never a choice made on test."""
+    detector at the demo scale's schedule (docs/results/lr-cut.csv), never a choice made on test."""
     import csv
 
     import yaml
@@ -361,7 +361,7 @@ def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector(
 
     rows = [
         r
-        for r in csv.DictReader((REPO / "docs" / "results" / "resnet-branch.csv").open())
+        for r in csv.DictReader((REPO / "docs" / "results" / "lr-cut.csv").open())
         if r["metrics"] == "test" and r["n_seeds"] == "3" and not r["ablation"].startswith("baseline_")
     ]
     best = max(rows, key=lambda r: float(r["val mean"]))["ablation"]

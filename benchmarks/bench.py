@@ -908,9 +908,23 @@ def table(r: dict) -> str:
     return "\n".join(lines)
 
 
+DEFAULT_OUT = HERE / "results" / "latest.json"
+
+
+def recorded_command(args: argparse.Namespace) -> str:
+    """The `make bench` line that makes this record again, every flag that shaped it or placed it."""
+    flags = " ".join(
+        (["--quick"] if args.quick else [])
+        + ([f"--threads {args.threads}"] if args.threads else [])
+        + ([f"--only {' '.join(args.only)}"] if args.only else [])
+        + ([f"--out {args.out}"] if Path(args.out).resolve() != DEFAULT_OUT else [])
+    )
+    return "make bench" + (f" BENCH_ARGS='{flags}'" if flags else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default=str(HERE / "results" / "latest.json"))
+    parser.add_argument("--out", default=str(DEFAULT_OUT))
     parser.add_argument(
         "--work", default=str(HERE / "results" / "work"), help="frames, caches and stores made for the benchmarks"
     )
@@ -978,17 +992,12 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = json.loads(line[len("BENCH-RESULT ") :])
         print(f"{name}: {time.time() - t:.0f} s", flush=True)
 
-    flags = " ".join(
-        (["--quick"] if args.quick else [])
-        + ([f"--threads {args.threads}"] if args.threads else [])
-        + ([f"--only {' '.join(args.only)}"] if args.only else [])
-    )
     r: dict = {
         "machine": machine(),
         "quick": args.quick,
         "threads": args.threads,
         "fast_precision": {"trainer": chosen, "why": why},
-        "command": "make bench" + (f" BENCH_ARGS='{flags}'" if flags else ""),
+        "command": recorded_command(args),
     }
     get = lambda name, key: results.get(name, {}).get(key)  # noqa: E731
     r.update(

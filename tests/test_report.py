@@ -230,3 +230,13 @@ def test_the_csv_has_the_val_score_that_picked_each_row_s_checkpoints(store):
     assert float(full["val mean"]) == pytest.approx(0.6) and float(full["val std"]) == pytest.approx(
         statistics.stdev([0.7, 0.5])
     )
+
+
+def test_report_says_how_many_runs_ran_uncommitted_code(mlflow_store):
+    exp = f"report-{uuid.uuid4().hex[:8]}"
+    for seed, dirty in enumerate(("false", "true", "true")):
+        _run(exp, "top10", seed, _metrics(0.5), tags={tracking.GIT_DIRTY_TAG: dirty, "mlflow.source.git.commit": "abc"})
+    md = report.build_report(exp, "known").markdown
+    assert "commit(s) abc, 2 run(s) with uncommitted changes to src/ or configs/;" in md
+    _run(exp, "top5", 0, _metrics(0.5), suite="clean", tags={tracking.GIT_DIRTY_TAG: "false"})
+    assert "uncommitted" not in report.build_report(exp, "clean").markdown

@@ -4,6 +4,7 @@ source, and the short `row.*` parameters that tell the rows of the paper's table
 from __future__ import annotations
 
 import json
+import subprocess
 import uuid
 
 import pytest
@@ -198,3 +199,39 @@ def test_an_experiment_made_meanwhile_by_another_process_is_used(mlflow_store, m
 
     monkeypatch.setattr(MlflowClient, "get_experiment_by_name", look)
     assert tracking.get_or_create_experiment(name) == made and len(looks) == 2
+
+
+def test_git_dirty_says_whether_the_code_or_configs_differ_from_the_commit(tmp_path):
+    repo = tmp_path / "repo"
+    for name in ("src/pkg/a.py", "configs/a.yaml", "docs/a.md"):
+        (repo / name).parent.mkdir(parents=True, exist_ok=True)
+        (repo / name).write_text("x\n")
+
+    def git(*args):
+        subprocess.run(
+            ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=repo, check=True, capture_output=True
+        )
+
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "x")
+    inside = repo / "src" / "pkg"
+    assert tracking.git_dirty(inside) is False
+    (repo / "docs" / "a.md").write_text("changed\n")  # docs do not change what a run computes
+    assert tracking.git_dirty(inside) is False
+    (repo / "configs" / "a.yaml").write_text("changed\n")
+    assert tracking.git_dirty(inside) is True
+    git("checkout", "--", "configs")
+    (repo / "src" / "pkg" / "new.py").write_text("y\n")  # a new module, not ignored
+    assert tracking.git_dirty(inside) is True
+    (tmp_path / "outside").mkdir()
+    assert tracking.git_dirty(tmp_path / "outside") is None
+
+
+def test_source_tags_record_whether_the_code_was_committed(monkeypatch):
+    monkeypatch.setattr(tracking, "git_commit", lambda: "a" * 40)
+    for dirty, tag in ((True, "true"), (False, "false")):
+        monkeypatch.setattr(tracking, "git_dirty", lambda dirty=dirty: dirty)
+        assert tracking.source_tags("oia fit")[tracking.GIT_DIRTY_TAG] == tag
+    monkeypatch.setattr(tracking, "git_dirty", lambda: None)  # not a checkout: nothing said
+    assert tracking.GIT_DIRTY_TAG not in tracking.source_tags("oia fit")

@@ -367,6 +367,9 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
         }
     )
     commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:10] for r in runs})
+    dirty = sum(r.data.tags.get(tracking.GIT_DIRTY_TAG) == "true" for r in runs)
+    if dirty:  # the commit alone does not say what those runs ran
+        commits.append(f"{dirty} run(s) with uncommitted changes to src/ or configs/")
     detectors = sorted({r.data.tags[DETECTOR_TAG] for r in runs if DETECTOR_TAG in r.data.tags})
     done = [r for r in runs if is_done(r)]
     minutes = sum(((r.info.end_time or r.info.start_time) - r.info.start_time) for r in runs if r.info.start_time) / 6e4

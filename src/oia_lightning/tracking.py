@@ -37,6 +37,8 @@ CONFIG_TAG = "oia.config"  # the config file(s), as resolved paths
 DATA_ROOT_TAG = "oia.data_root"  # the dataset folder, as a resolved path
 SEED_TAG = "oia.seed"
 SUBCOMMAND_TAG = "oia.subcommand"
+# "true" when the run's code or configs (files under src/ and configs/ git does not ignore) differed from its commit.
+GIT_DIRTY_TAG = "oia.git_dirty"
 # What makes two runs the same experiment, for `--ckpt_path last|best` (see matching_runs).
 IDENTITY_TAGS = (CONFIG_TAG, DATA_ROOT_TAG, SEED_TAG)
 # A parameter a resumed run was given with another value than the run logged (MLflow parameters
@@ -94,6 +96,24 @@ def git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
+def git_dirty(checkout: Path = Path(__file__).parent) -> bool | None:
+    """Whether the files under src/ and configs/ of the code's checkout (the one holding
+    ``checkout``) differ from its commit, new files git does not ignore included: what a run's
+    numbers depend on, docs not counted; None outside a checkout."""
+    try:
+        out = subprocess.run(
+            ["git", "status", "--porcelain", "--", ":/src", ":/configs"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+            cwd=checkout,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip())
+
+
 def get_or_create_experiment(name: str) -> str:
     c = client()
     exp = c.get_experiment_by_name(name)
@@ -127,7 +147,8 @@ def create_run(experiment: str, run_name: str | None, tags: dict[str, str], sour
 
 
 def source_tags(source: str | None = None) -> dict[str, str]:
-    """MLflow's source tags: the command as entry point and source name, and the git commit."""
+    """MLflow's source tags: the command as entry point and source name, the git commit, and
+    whether the code or configs had uncommitted changes (``GIT_DIRTY_TAG``)."""
     from mlflow.utils.mlflow_tags import (
         MLFLOW_GIT_COMMIT,
         MLFLOW_PROJECT_ENTRY_POINT,
@@ -141,6 +162,9 @@ def source_tags(source: str | None = None) -> dict[str, str]:
     commit = git_commit()
     if commit:
         tags[MLFLOW_GIT_COMMIT] = commit
+        dirty = git_dirty()
+        if dirty is not None:
+            tags[GIT_DIRTY_TAG] = str(dirty).lower()
     return tags
 
 

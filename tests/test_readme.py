@@ -110,7 +110,7 @@ def test_the_suite_findings_are_the_recorded_report():
 
 LONGER = "**A detector trained longer.**"
 #: The suites of docs/tables.md's last section: the demo's detector, then the suite's (15 epochs).
-LATER_SUITES = ("resnet-branch", "long-detector")
+LATER_SUITES = ("resnet-branch", "long-detector", "lr-cut", "lr-cut-long")
 
 
 def test_the_longer_detector_findings_are_their_recorded_reports():
@@ -368,3 +368,38 @@ def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector(
     (candidate,) = DEMO_BEYOND
     base = yaml.safe_load((REPO / candidate).read_text())["base"]
     assert Path(base[0]).stem == best
+
+
+def test_the_readme_quotes_the_learning_rate_cut_suites():
+    """The README's "With the learning rate cut" and the demo's shortfall: the best object row by val
+    on each detector against the ResNet (which does not read the detector: its runs are lr-cut's)."""
+    import csv
+
+    def rows(suite: str) -> dict:
+        path = REPO / "docs" / "results" / f"{suite}.csv"
+        return {r["ablation"]: r for r in csv.DictReader(path.open()) if r["metrics"] == "test" and r["n_seeds"] == "3"}
+
+    demo_detector, longer = rows("lr-cut"), rows("lr-cut-long")
+    readme = " ".join((REPO / "README.md").read_text().split())
+    section = readme.split("**With the learning rate cut**")[1].split("## ")[0]
+    resnet, weighted_resnet = demo_detector["baseline_resnet101"], demo_detector["baseline_resnet101_balanced"]
+    act, expl = _cell(resnet["act mF1 mean"], resnet["act mF1 std"]), _cell(resnet["expl mF1 mean"], resnet["expl mF1 std"])
+    assert f"end-to-end ResNet ({act}, val {_cell(resnet['val mean'], resnet['val std'])})" in section
+    for suite in (demo_detector, longer):
+        objects = [a for a in suite if not a.startswith("baseline_")]
+        chosen = max(objects, key=lambda a: float(suite[a]["val mean"]))
+        best = suite[chosen]
+        val, test = _cell(best["val mean"], best["val std"]), _cell(best["act mF1 mean"], best["act mF1 std"])
+        assert f"(`{chosen}`, val action mF1 {val}), which scores {test}" in section, chosen
+        gap = float(resnet["act mF1 mean"]) - float(best["act mF1 mean"])
+        assert f"{gap:.3f} below" in section and f"{_cell(best['expl mF1 mean'], best['expl mF1 std'])}" in section
+    assert expl in section and _cell(weighted_resnet["expl mF1 mean"], weighted_resnet["expl mF1 std"]) in section
+    # The demo's shortfall names the weighted row's suite numbers beside the chosen one's.
+    chosen, weighted = demo_detector["top10_layout_resnet_drop"], demo_detector["top10_layout_resnet_balanced"]
+    intro = readme.split("## The demo")[1].split("**What the paper's tables say")[0]
+    assert (
+        f"test explanation mF1 {_cell(weighted['expl mF1 mean'], weighted['expl mF1 std'])} against "
+        f"{_cell(chosen['expl mF1 mean'], chosen['expl mF1 std'])}, val action mF1 "
+        f"{_cell(weighted['val mean'], weighted['val std'])} against {_cell(chosen['val mean'], chosen['val std'])}"
+        in intro
+    )

@@ -383,7 +383,10 @@ def test_the_readme_quotes_the_learning_rate_cut_suites():
     readme = " ".join((REPO / "README.md").read_text().split())
     section = readme.split("**With the learning rate cut**")[1].split("## ")[0]
     resnet, weighted_resnet = demo_detector["baseline_resnet101"], demo_detector["baseline_resnet101_balanced"]
-    act, expl = _cell(resnet["act mF1 mean"], resnet["act mF1 std"]), _cell(resnet["expl mF1 mean"], resnet["expl mF1 std"])
+    act, expl = (
+        _cell(resnet["act mF1 mean"], resnet["act mF1 std"]),
+        _cell(resnet["expl mF1 mean"], resnet["expl mF1 std"]),
+    )
     assert f"end-to-end ResNet ({act}, val {_cell(resnet['val mean'], resnet['val std'])})" in section
     for suite in (demo_detector, longer):
         objects = [a for a in suite if not a.startswith("baseline_")]

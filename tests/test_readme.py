@@ -397,6 +397,8 @@ def test_the_readme_quotes_the_learning_rate_cut_suites():
         gap = float(resnet["act mF1 mean"]) - float(best["act mF1 mean"])
         assert f"{gap:.3f} below" in section and f"{_cell(best['expl mF1 mean'], best['expl mF1 std'])}" in section
     assert expl in section and _cell(weighted_resnet["expl mF1 mean"], weighted_resnet["expl mF1 std"]) in section
+    drop = demo_detector["top10_layout_resnet_drop"]
+    assert f"on val the drop-path row is {float(drop['val mean']) - float(resnet['val mean']):.3f} above it" in section
     # The demo's shortfall names the weighted row's suite numbers beside the chosen one's.
     chosen, weighted = demo_detector["top10_layout_resnet_drop"], demo_detector["top10_layout_resnet_balanced"]
     intro = readme.split("## The demo")[1].split("**What the paper's tables say")[0]

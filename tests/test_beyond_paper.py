@@ -185,6 +185,28 @@ def test_the_read_out_alone_predicts_a_share_of_the_training_images_and_none_at_
             LayoutOIAHead(**bad)
 
 
+def test_the_read_out_alone_at_evaluation_drops_the_objects_and_layout_of_a_trained_head():
+    torch.manual_seed(0)
+    feats = _features([5, 2, 3, 4])
+    sel = TopKSelector(k=3, hidden=(8, 4))
+    channels = sel.build(8, 4)
+    head = LayoutOIAHead(dropout=0.0, scene_logits=True)
+    head.build(channels, 3, 4, 49)
+    selection = sel(feats.object_features, feats.global_features)
+    full = head.eval()(selection)
+    alone = LayoutOIAHead(dropout=0.0, scene_logits=True, scene_logits_alone=True)
+    alone.build(channels, 3, 4, 49)
+    alone.load_state_dict(head.state_dict())  # the same weights: a trained checkpoint tested this way
+    direct = head.scene_readout(selection.scene.mean(dim=(2, 3)))
+    actions, explanations = alone.eval()(selection)
+    torch.testing.assert_close(actions, direct[:, :4])
+    torch.testing.assert_close(explanations, direct[:, 4:])
+    assert not torch.allclose(actions, full[0])  # the objects and layout did add to the logits
+    torch.testing.assert_close(alone.train()(selection)[0], head.train()(selection)[0])  # training unchanged
+    with pytest.raises(ValueError, match="scene_logits_alone"):
+        LayoutOIAHead(scene_logits_alone=True)
+
+
 def test_label_query_head_ignores_empty_slots_and_handles_no_objects():
     torch.manual_seed(0)
     head = LabelQueryHead(d_model=16, heads=2, feedforward=32, dropout=0.0).eval()

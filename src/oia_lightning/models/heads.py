@@ -110,6 +110,9 @@ class LayoutOIAHead(OIAHead):
     ``scene_logits_only`` > 0: in training, each image with that probability is predicted by the
     read-out alone (the rest of the head's logits dropped, as drop-path drops a branch), so that the
     read-out learns to predict by itself and is not left to the faster-fitting frozen features.
+    ``scene_logits_alone``: outside training, every image predicted by the read-out alone: an
+    ablation of a trained model (``oia test --model.head.init_args.scene_logits_alone true
+    --ckpt_path ...``) that measures what its objects and layout add to the read-out.
     """
 
     reads_scene = True
@@ -123,16 +126,20 @@ class LayoutOIAHead(OIAHead):
         scene_hidden: int = 256,
         scene_logits: bool = False,
         scene_logits_only: float = 0.0,
+        scene_logits_alone: bool = False,
     ) -> None:
         super().__init__(hidden=hidden, action_hidden=action_hidden, dropout=dropout)
         if not 0.0 <= scene_logits_only < 1.0 or (scene_logits_only and not scene_logits):
             raise ValueError(
                 f"scene_logits_only: a probability in [0, 1) with scene_logits: true; got {scene_logits_only}"
             )
+        if scene_logits_alone and not scene_logits:
+            raise ValueError("scene_logits_alone: the read-out alone needs scene_logits: true")
         self.scene_reduce = scene_reduce
         self.scene_hidden = scene_hidden
         self.scene_logits = scene_logits
         self.scene_logits_only = scene_logits_only
+        self.scene_logits_alone = scene_logits_alone
 
     def _build_extra(self, scene_channels: int, scene_size: int) -> int:
         if not scene_channels or not scene_size:
@@ -156,6 +163,8 @@ class LayoutOIAHead(OIAHead):
         actions, explanations = self.action_branch(x), self.explanation_branch(x)
         if self.scene_logits:
             direct = self.scene_readout(selection.scene.mean(dim=(2, 3)))
+            if self.scene_logits_alone and not self.training:
+                return direct[:, :NUM_ACTIONS], direct[:, NUM_ACTIONS:]
             if self.training and self.scene_logits_only > 0:  # these images: the read-out alone
                 keep = (torch.rand(len(direct), 1, device=direct.device) >= self.scene_logits_only).to(direct.dtype)
                 actions, explanations = actions * keep, explanations * keep

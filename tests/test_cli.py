@@ -378,3 +378,26 @@ def test_a_checkpoint_that_would_run_code_is_refused_unread(tiny_root, mlflow_st
         cli_main([command, *base, "--ckpt_path", "last", *(["--output", "p.jsonl"] if command == "predict" else [])])
     assert seen["test"]["weights_only"] is True and seen["predict"]["weights_only"] is True
     assert seen["predict"]["return_predictions"] is False
+
+
+@pytest.mark.slow  # seconds: the CLI end to end
+def test_an_ablation_switch_tests_a_checkpoint_into_a_run_of_its_own(tiny_root, mlflow_store, in_tmp_cwd):
+    """`oia test --model.head.init_args.scene_logits_alone true` on a trained checkpoint: the same
+    model (not refused), tested into a new run that names the training run, whose own test metrics
+    stay those of the model as trained."""
+    from oia_lightning.cli import CHECKPOINT_RUN_TAG
+
+    config = in_tmp_cwd / "ablate.yaml"
+    config.write_text(f"base: {CONFIGS / 'demo_beyond.yaml'}\nexperiment: ablate-test\n")
+    base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    base += ["--model.head.init_args.scene_logits", "true"]
+    one = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"]
+    trained = cli_main(["fit", *base, *one]).trainer.logger.run_id
+    cli_main(["test", *base, "--ckpt_path", "last"])  # as trained: into the training run
+    as_trained = tracking.client().get_run(trained).data.metrics["test/action_mf1"]
+    cli = cli_main(["test", *base, "--model.head.init_args.scene_logits_alone", "true", "--ckpt_path", "last"])
+    ablated = cli.trainer.logger.run_id
+    assert ablated != trained
+    assert tracking.client().get_run(ablated).data.tags[CHECKPOINT_RUN_TAG] == trained
+    assert "test/action_mf1" in tracking.client().get_run(ablated).data.metrics
+    assert tracking.client().get_run(trained).data.metrics["test/action_mf1"] == as_trained

@@ -53,6 +53,10 @@ CHECKPOINT_RUN_TAG = "oia.checkpoint_run"  # on a validate run: the training run
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
 # (The frozen detector's weights and seed are checked by the model: see OIAModule.check_detector.)
 _NON_ARCHITECTURE_KEYS = {"weights", "precision", "seed"}
+# Switches that change what a trained model computes at evaluation, not its weights (an ablation of
+# a checkpoint, LayoutOIAHead's read-out alone): not architecture, and a test with one set gets a
+# run of its own, so that the checkpoint's run keeps the test metrics of the model as trained.
+_ABLATION_SWITCHES = {"scene_logits_alone"}
 # Arguments the components no longer take, which older checkpoints still record (the heads'
 # label counts, which were always the labels' own).
 _RETIRED_KEYS = {"num_actions", "num_explanations"}
@@ -203,7 +207,7 @@ def _architecture(model_config: dict) -> dict:
             init = {
                 k: v
                 for k, v in (value.get("init_args") or {}).items()
-                if k not in skip and not _is_default(v, defaults, k)
+                if k not in skip | _ABLATION_SWITCHES and not _is_default(v, defaults, k)
             }
             value = {"class_path": value.get("class_path"), "init_args": init}
         arch[part] = value
@@ -282,6 +286,7 @@ class OIACLI(LightningCLI):
         Unlike Lightning's default, the checkpoint's saved hyper-parameters do not override the
         config: the config (and command line) is what runs."""
         self.resume_run_id = None
+        self.ablated = False
         self.checkpoint_detector = None
         sub = self.config.get("subcommand")
         if not sub:
@@ -312,6 +317,12 @@ class OIACLI(LightningCLI):
         run_id = checkpoint.get(tracking.RUN_ID_KEY)
         if run_id and tracking.run_exists(run_id):
             self.resume_run_id = run_id
+        self.ablated = any(
+            (current.get(part) or {}).get("init_args", {}).get(switch)
+            for part in ARCHITECTURE_PARTS
+            if isinstance(current.get(part), dict)
+            for switch in _ABLATION_SWITCHES
+        )
         if DETECTOR_KEY in checkpoint:
             self.checkpoint_detector = {k: checkpoint.get(k) for k in (DETECTOR_KEY, "oia_backbone_omitted")}
 
@@ -441,7 +452,7 @@ class OIACLI(LightningCLI):
         # fit resumes into the checkpoint's run; test logs its test/ metrics there too, leaving the
         # run's status alone; validate gets a run of its own, so that a training run's val history
         # is the training's only.
-        joined = self.resume_run_id if sub in ("fit", "test") else None
+        joined = self.resume_run_id if sub == "fit" or (sub == "test" and not self.ablated) else None
         run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or joined
         if run_id is None and rank == 0:
             tags = {**self._run_identity(cfg), tracking.SUBCOMMAND_TAG: sub, **cfg.tags}

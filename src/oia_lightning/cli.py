@@ -202,12 +202,12 @@ def _architecture(model_config: dict) -> dict:
     for part in ARCHITECTURE_PARTS:
         value = model_config.get(part)
         if isinstance(value, dict):
-            skip = _NON_ARCHITECTURE_KEYS | _RETIRED_KEYS
+            skip = _NON_ARCHITECTURE_KEYS | _RETIRED_KEYS | _ABLATION_SWITCHES
             defaults = _defaults(value.get("class_path"))
             init = {
                 k: v
                 for k, v in (value.get("init_args") or {}).items()
-                if k not in skip | _ABLATION_SWITCHES and not _is_default(v, defaults, k)
+                if k not in skip and not _is_default(v, defaults, k)
             }
             value = {"class_path": value.get("class_path"), "init_args": init}
         arch[part] = value
@@ -318,7 +318,7 @@ class OIACLI(LightningCLI):
         if run_id and tracking.run_exists(run_id):
             self.resume_run_id = run_id
         self.ablated = any(
-            (current.get(part) or {}).get("init_args", {}).get(switch)
+            (current[part].get("init_args") or {}).get(switch)
             for part in ARCHITECTURE_PARTS
             if isinstance(current.get(part), dict)
             for switch in _ABLATION_SWITCHES

@@ -80,38 +80,26 @@ def checkpoint_dir(run_id: str) -> Path:
     return root / "checkpoints" if root is not None else Path("mlruns") / "checkpoints" / run_id
 
 
-def git_commit() -> str | None:
-    """The commit of the code that runs (its checkout, whatever the working folder), or None."""
+def _git(*args: str, checkout: Path = Path(__file__).parent) -> str | None:
+    """``git <args>``'s output in the checkout holding ``checkout``, or None outside one."""
     try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-            cwd=Path(__file__).parent,
-        )
+        out = subprocess.run(["git", *args], capture_output=True, text=True, timeout=5, check=True, cwd=checkout)
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None
+    return out.stdout.strip()
+
+
+def git_commit() -> str | None:
+    """The commit of the code that runs (its checkout, whatever the working folder), or None."""
+    return _git("rev-parse", "HEAD") or None
 
 
 def git_dirty(checkout: Path = Path(__file__).parent) -> bool | None:
     """Whether the files under src/ and configs/ of the code's checkout (the one holding
     ``checkout``) differ from its commit, new files git does not ignore included: what a run's
     numbers depend on, docs not counted; None outside a checkout."""
-    try:
-        out = subprocess.run(
-            ["git", "status", "--porcelain", "--", ":/src", ":/configs"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-            cwd=checkout,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return bool(out.stdout.strip())
+    status = _git("status", "--porcelain", "--", ":/src", ":/configs", checkout=checkout)
+    return None if status is None else bool(status)
 
 
 def get_or_create_experiment(name: str) -> str:

@@ -159,12 +159,13 @@ class LayoutOIAHead(OIAHead):
     def forward(self, selection: Selection) -> tuple[Tensor, Tensor]:
         if selection.scene is None:
             raise ValueError("LayoutOIAHead needs the scene (a global module)")
+        if self.scene_logits:
+            direct = self.scene_readout(selection.scene.mean(dim=(2, 3)))
+            if self.scene_logits_alone and not self.training:  # the rest of the head is not run
+                return direct[:, :NUM_ACTIONS], direct[:, NUM_ACTIONS:]
         x = torch.cat([self.slot_vectors(selection), self.scene_layout(selection.scene)], dim=1)
         actions, explanations = self.action_branch(x), self.explanation_branch(x)
         if self.scene_logits:
-            direct = self.scene_readout(selection.scene.mean(dim=(2, 3)))
-            if self.scene_logits_alone and not self.training:
-                return direct[:, :NUM_ACTIONS], direct[:, NUM_ACTIONS:]
             if self.training and self.scene_logits_only > 0:  # these images: the read-out alone
                 keep = (torch.rand(len(direct), 1, device=direct.device) >= self.scene_logits_only).to(direct.dtype)
                 actions, explanations = actions * keep, explanations * keep

@@ -87,6 +87,14 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     # oracle objects: only where the objects come from
     "top10_oracle": ("top10", ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels")),
     "query_head_oracle": ("query_head", ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels")),
+    "top10_layout_resnet_drop_oracle": (
+        "top10_layout_resnet_drop",
+        ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels"),
+    ),
+    "top10_layout_resnet_balanced_oracle": (
+        "top10_layout_resnet_balanced",
+        ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels"),
+    ),
     # beyond the paper
     "top10_geometry": ("top10", ("model.geometry",)),
     "top10_layout": ("top10", ("model.head",)),
@@ -180,6 +188,10 @@ TABLES: tuple[Table, ...] = (
             Row("full model (top-10), oracle objects", "top10_oracle", NONE),
             Row("label queries, detected objects", "query_head", NONE),
             Row("label queries, oracle objects", "query_head_oracle", NONE),
+            Row("ResNet scene branch, read-out alone on half, detected objects", "top10_layout_resnet_drop", NONE),
+            Row("ResNet scene branch, read-out alone on half, oracle objects", "top10_layout_resnet_drop_oracle", NONE),
+            Row("the same, explanations weighted, detected objects", "top10_layout_resnet_balanced", NONE),
+            Row("the same, explanations weighted, oracle objects", "top10_layout_resnet_balanced_oracle", NONE),
         ),
         "Oracle objects: ROI features pooled from the same frozen feature maps at the labelled boxes, class "
         "from the label, score 1. The gap between a detected row and its oracle row is the detector's share "

@@ -326,20 +326,18 @@ def _without_box_labels(root: Path, tmp_path: Path) -> Path:
 def test_suite_skips_oracle_rows_on_a_root_without_box_labels(tiny_root, tmp_path, capsys):
     from oia_lightning.data.bdd_oia import read_split
 
-    oracle = {"top10_oracle", "query_head_oracle"}
+    oracle = [a for a in ablations.paper.ablations() if a.endswith("_oracle")]
+    assert {"top10_oracle", "query_head_oracle"} <= set(oracle)
     n = {split: len(read_split(tiny_root, split).samples) for split in ("train", "val", "test")}
     total = sum(n.values())
     suite, jobs = ablations.build_suite(ablations.parse_args(["--data", str(tiny_root), "--seeds", "0"]))
-    assert oracle <= {a for a, _ in jobs} and suite.demo  # synthetic scenes elsewhere: demo scale
-    assert (
-        f"Oracle rows (top10_oracle, query_head_oracle): {total} of {total} frames have box labels"
-        in capsys.readouterr().out
-    )
+    assert set(oracle) <= {a for a, _ in jobs} and suite.demo  # synthetic scenes elsewhere: demo scale
+    assert f"Oracle rows ({', '.join(oracle)}): {total} of {total} frames have box labels" in capsys.readouterr().out
     bare = _without_box_labels(tiny_root, tmp_path)
     suite, jobs = ablations.build_suite(ablations.parse_args(["--data", str(bare), "--seeds", "0", "1"]))
-    assert not oracle & {a for a, _ in jobs} and len(jobs) == 2 * (len(ablations.paper.ablations()) - 2)
+    assert not set(oracle) & {a for a, _ in jobs} and len(jobs) == 2 * (len(ablations.paper.ablations()) - len(oracle))
     out = capsys.readouterr().out
-    assert "Oracle rows skipped (top10_oracle, query_head_oracle)" in out and f"0 of {total} frames" in out
+    assert f"Oracle rows skipped ({', '.join(oracle)})" in out and f"0 of {total} frames" in out
     assert ablations.box_label_coverage(tiny_root / "labels" / "det_20" / "det_val.json", tiny_root) == (
         n["val"],
         total,

@@ -185,6 +185,32 @@ def test_the_read_out_alone_predicts_a_share_of_the_training_images_and_none_at_
             LayoutOIAHead(**bad)
 
 
+def test_a_residual_read_out_learns_only_from_the_images_it_predicts_alone():
+    torch.manual_seed(0)
+    feats = _features([5, 2, 3, 4, 1, 2, 3, 5, 4, 2, 3, 1])
+    sel = TopKSelector(k=3, hidden=(8, 4))
+    channels = sel.build(8, 4)
+    head = LayoutOIAHead(dropout=0.0, scene_logits=True, scene_logits_only=0.5, scene_logits_residual=True)
+    head.build(channels, 3, 4, 49)
+    selection = sel(feats.object_features, feats.global_features)
+    direct = head.scene_readout(selection.scene.mean(dim=(2, 3))).detach()
+    actions, explanations = head.train()(selection)
+    alone = torch.tensor([torch.allclose(explanations[b], direct[b, 4:]) for b in range(12)])
+    assert 0 < alone.sum() < 12
+    for images, learns in ((~alone, False), (alone, True)):
+        head.zero_grad()
+        (actions[images].sum() + explanations[images].sum()).backward(retain_graph=True)
+        assert (head.scene_readout.weight.grad.abs().sum() > 0) == learns
+        if not learns:  # the objects and layout still learn there
+            assert head.explanation_branch.weight.grad.abs().sum() > 0
+    same = LayoutOIAHead(dropout=0.0, scene_logits=True, scene_logits_only=0.5)  # at evaluation: no difference
+    same.build(channels, 3, 4, 49)
+    same.load_state_dict(head.state_dict())
+    torch.testing.assert_close(head.eval()(selection), same.eval()(selection))
+    with pytest.raises(ValueError, match="scene_logits_residual"):
+        LayoutOIAHead(scene_logits=True, scene_logits_residual=True)
+
+
 def test_the_read_out_alone_at_evaluation_drops_the_objects_and_layout_of_a_trained_head():
     torch.manual_seed(0)
     feats = _features([5, 2, 3, 4])

@@ -120,6 +120,9 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     # explanations weighted by their rarity in the training split, and the baseline trained so too
     "top10_layout_resnet_balanced": ("top10_layout_resnet_drop", ("model.explanation_balance",)),
     "baseline_resnet101_balanced": ("baseline_resnet101", ("model.explanation_balance",)),
+    # the read-out learning only where it predicts alone, and that model weighted
+    "top10_layout_resnet_residual": ("top10_layout_resnet_drop", ("model.head.init_args.scene_logits_residual",)),
+    "top10_layout_resnet_residual_balanced": ("top10_layout_resnet_residual", ("model.explanation_balance",)),
 }
 
 
@@ -218,6 +221,10 @@ TABLES: tuple[Table, ...] = (
             Row("the same, the read-out alone on half the training images", "top10_layout_resnet_drop", NONE),
             Row("the same, explanations weighted by their rarity", "top10_layout_resnet_balanced", NONE),
             Row("ResNet-101 baseline, explanations weighted by their rarity", "baseline_resnet101_balanced", NONE),
+            Row(
+                "the ResNet branch read-out learning only where it predicts alone", "top10_layout_resnet_residual", NONE
+            ),
+            Row("the same, explanations weighted by their rarity", "top10_layout_resnet_residual_balanced", NONE),
         ),
         "Same cache, protocol and budget as the paper's rows. Object geometry: each kept object's box, class and "
         "score embedded and added to its slot. Scene layout: the head also reads the global module's 7x7 map "
@@ -226,7 +233,8 @@ TABLES: tuple[Table, ...] = (
         "half at demo scale), its 7x7 map beside the global module's. ResNet-18 scene branch: the end-to-end "
         "baseline's network (at its demo input size) as that branch, and the scene's channel means read out "
         "directly into every logit beside the head's; with drop-path, half the training images are predicted by "
-        "that read-out alone. Weighted by their rarity: each explanation's positives weigh (negatives / positives) "
+        "that read-out alone; learning only where it predicts alone, the read-out's logits enter the other images without "
+        "their gradient. Weighted by their rarity: each explanation's positives weigh (negatives / positives) "
         "** 0.5 in the training split's loss.",
         in_paper=False,
     ),

@@ -348,6 +348,8 @@ def row_params(model: dict) -> dict[str, str]:
     if head_args.get("scene_logits"):  # LayoutOIAHead's direct read-out of the scene (and its drop-path)
         alone = float(head_args.get("scene_logits_only") or 0.0)
         head += f"+readout (alone {alone:g})" if alone else "+readout"
+        if head_args.get("scene_logits_residual"):
+            head += " residual"
     action_weight = float(model.get("action_weight", 1.0))
     explanation_weight = float(model.get("explanation_weight", 1.0))
     lam = math.inf if action_weight == 0 else explanation_weight / action_weight

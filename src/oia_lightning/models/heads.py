@@ -110,6 +110,10 @@ class LayoutOIAHead(OIAHead):
     ``scene_logits_only`` > 0: in training, each image with that probability is predicted by the
     read-out alone (the rest of the head's logits dropped, as drop-path drops a branch), so that the
     read-out learns to predict by itself and is not left to the faster-fitting frozen features.
+    ``scene_logits_residual`` (with ``scene_logits_only``): on the training images the whole head
+    predicts, the read-out's logits enter without their gradient, so the read-out learns only from
+    the images it predicts alone (the end-to-end baseline's objective, undisturbed) and the objects
+    and layout learn what they add to it.
     ``scene_logits_alone``: outside training, every image predicted by the read-out alone: an
     ablation of a trained model (``oia test --model.head.init_args.scene_logits_alone true
     --ckpt_path ...``) that measures what its objects and layout add to the read-out.
@@ -127,6 +131,7 @@ class LayoutOIAHead(OIAHead):
         scene_logits: bool = False,
         scene_logits_only: float = 0.0,
         scene_logits_alone: bool = False,
+        scene_logits_residual: bool = False,
     ) -> None:
         super().__init__(hidden=hidden, action_hidden=action_hidden, dropout=dropout)
         if not 0.0 <= scene_logits_only < 1.0 or (scene_logits_only and not scene_logits):
@@ -135,11 +140,16 @@ class LayoutOIAHead(OIAHead):
             )
         if scene_logits_alone and not scene_logits:
             raise ValueError("scene_logits_alone: the read-out alone needs scene_logits: true")
+        if scene_logits_residual and not scene_logits_only:
+            raise ValueError(
+                "scene_logits_residual: the read-out learns only where it predicts alone: set scene_logits_only > 0"
+            )
         self.scene_reduce = scene_reduce
         self.scene_hidden = scene_hidden
         self.scene_logits = scene_logits
         self.scene_logits_only = scene_logits_only
         self.scene_logits_alone = scene_logits_alone
+        self.scene_logits_residual = scene_logits_residual
 
     def _build_extra(self, scene_channels: int, scene_size: int) -> int:
         if not scene_channels or not scene_size:
@@ -169,6 +179,8 @@ class LayoutOIAHead(OIAHead):
             if self.training and self.scene_logits_only > 0:  # these images: the read-out alone
                 keep = (torch.rand(len(direct), 1, device=direct.device) >= self.scene_logits_only).to(direct.dtype)
                 actions, explanations = actions * keep, explanations * keep
+                if self.scene_logits_residual:  # the whole head's images: the read-out without its gradient
+                    direct = torch.where(keep.bool(), direct.detach(), direct)
             actions, explanations = actions + direct[:, :NUM_ACTIONS], explanations + direct[:, NUM_ACTIONS:]
         return actions, explanations
 

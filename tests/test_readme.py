@@ -362,7 +362,10 @@ def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector(
     rows = [
         r
         for r in csv.DictReader((REPO / "docs" / "results" / "lr-cut.csv").open())
-        if r["metrics"] == "test" and r["n_seeds"] == "3" and not r["ablation"].startswith("baseline_")
+        if r["metrics"] == "test"
+        and r["n_seeds"] == "3"
+        and not r["ablation"].startswith("baseline_")
+        and not r["ablation"].endswith("_oracle")  # oracle objects need the box labels at test time
     ]
     best = max(rows, key=lambda r: float(r["val mean"]))["ablation"]
     (candidate,) = DEMO_BEYOND
@@ -389,7 +392,7 @@ def test_the_readme_quotes_the_learning_rate_cut_suites():
     )
     assert f"end-to-end ResNet ({act}, val {_cell(resnet['val mean'], resnet['val std'])})" in section
     for suite in (demo_detector, longer):
-        objects = [a for a in suite if not a.startswith("baseline_")]
+        objects = [a for a in suite if not a.startswith("baseline_") and not a.endswith("_oracle")]
         chosen = max(objects, key=lambda a: float(suite[a]["val mean"]))
         best = suite[chosen]
         val, test = _cell(best["val mean"], best["val std"]), _cell(best["act mF1 mean"], best["act mF1 std"])
@@ -399,6 +402,19 @@ def test_the_readme_quotes_the_learning_rate_cut_suites():
     assert expl in section and _cell(weighted_resnet["expl mF1 mean"], weighted_resnet["expl mF1 std"]) in section
     drop = demo_detector["top10_layout_resnet_drop"]
     assert f"on val the drop-path row is {float(drop['val mean']) - float(resnet['val mean']):.3f} above it" in section
+    # Oracle objects: the decisions unchanged, the paper's model's grounding (the report's last table).
+    oracle = demo_detector["top10_layout_resnet_drop_oracle"]
+    pair = (_cell(r["act mF1 mean"], r["act mF1 std"]) for r in (oracle, drop))
+    assert "(the drop-path row {} against {})".format(*pair) in section
+    report = (REPO / "docs" / "results" / "lr-cut.md").read_text().split("## Grounding and calibration")[1]
+    hit = {}
+    for ablation in ("top10", "top10_oracle"):
+        line = next(row for row in report.splitlines() if f"(`{ablation}`) |" in row)
+        hit[ablation] = [float(line.split("|")[i].split("±")[0]) for i in (3, 5)]
+    assert (
+        f"is a cause for {100 * hit['top10_oracle'][0]:.1f}% of them (a random kept object: "
+        f"{100 * hit['top10_oracle'][1]:.1f}%), against {100 * hit['top10'][0]:.1f}% with the detector's boxes"
+    ) in section
     # The demo's shortfall names the weighted row's suite numbers beside the chosen one's.
     chosen, weighted = demo_detector["top10_layout_resnet_drop"], demo_detector["top10_layout_resnet_balanced"]
     intro = readme.split("## The demo")[1].split("**What the paper's tables say")[0]

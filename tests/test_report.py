@@ -217,6 +217,27 @@ def test_grounding_and_calibration_table_has_the_rows_that_logged_them(store, tm
     assert cv2.imread(str(path)) is not None
 
 
+def test_a_row_in_two_tables_is_named_in_the_grounding_table_as_where_it_comes_first():
+    from types import SimpleNamespace
+
+    from oia_lightning.runs import DONE_METRIC
+
+    run = SimpleNamespace(
+        info=SimpleNamespace(status="FINISHED", start_time=1),
+        data=SimpleNamespace(
+            tags={report.ABLATION_TAG: "a", report.SEED_TAG: "0"},
+            metrics={DONE_METRIC: 1.0, "test/grounding_hit1": 0.5},
+        ),
+    )
+    rows = [
+        paper.Row("a, detected", "a", paper.NONE),
+        paper.Row("b", "b", paper.NONE),
+        paper.Row("the same", "a", paper.NONE),
+    ]
+    ((row, seeds, cells),) = report.grounding_results([run], rows)
+    assert row.label == "a, detected" and seeds == 1 and cells["hit@1"].values == [0.5]
+
+
 def test_the_csv_has_the_val_score_that_picked_each_row_s_checkpoints(store):
     c = tracking.client()
     exp = f"report-val-{uuid.uuid4().hex[:8]}"

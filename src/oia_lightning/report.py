@@ -180,10 +180,13 @@ GROUNDING_COLUMNS = (
 
 
 def grounding_results(runs: list, rows: list[paper.Row]) -> list[tuple[paper.Row, int, dict[str, Cell]]]:
-    """Per row (each ablation once, in order) with any finished run that logged grounding or ECE:
-    (row, finished seeds, {column: Cell}) for :data:`GROUNDING_COLUMNS`."""
+    """Per row (each ablation once, where and as it first appears in ``rows``) with any finished run
+    that logged grounding or ECE: (row, finished seeds, {column: Cell}) for :data:`GROUNDING_COLUMNS`."""
+    first: dict[str, paper.Row] = {}
+    for r in rows:
+        first.setdefault(r.ablation, r)
     out = []
-    for row in dict((r.ablation, r) for r in rows).values():
+    for row in first.values():
         finished = {}
         for r in sorted(
             (r for r in runs if r.data.tags.get(ABLATION_TAG) == row.ablation and is_done(r)),

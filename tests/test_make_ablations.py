@@ -98,6 +98,10 @@ def test_make_ablations_skips_oracle_rows_without_box_labels(tmp_path):
     done = _make(work, store, f"DATA_ROOT={scenes}", "TABLES=7")
     log = done.stdout + done.stderr
     assert done.returncode == 0, log[-4000:]
-    assert "Oracle rows skipped (top10_oracle, query_head_oracle)" in log and "2/2 runs ok" in log
+    table7 = paper.ablations((7,))
+    oracle = [a for a in table7 if a.endswith("_oracle")]
+    detected = len(table7) - len(oracle)
+    assert f"Oracle rows skipped ({', '.join(oracle)})" in log and f"{detected}/{detected} runs ok" in log
     rows = _report_rows(work / "outputs" / "ablations-main.md")
     assert rows["top10"] == "1" and rows["query_head"] == "1" and rows["top10_oracle"].startswith("0")
+    assert all(rows[a].startswith("0") for a in oracle) and detected == 4

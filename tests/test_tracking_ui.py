@@ -58,6 +58,8 @@ def test_row_params_tell_every_row_apart():
     assert rows["top10_layout_resnet"]["row.scene_branch"] == "ResNet"
     assert rows["top10_layout_resnet"]["row.head"] == "LayoutOIA+readout"
     assert rows["top10_layout_resnet_drop"]["row.head"] == "LayoutOIA+readout (alone 0.5)"
+    assert rows["top10_layout_resnet_residual"]["row.head"] == "LayoutOIA+readout (alone 0.5) residual"
+    assert rows["top10_layout_resnet_drop_oracle"]["row.objects"] == "labels"
     assert rows["top10_layout_resnet_balanced"]["row.balance"] == "0.5"
     assert rows["baseline_resnet101_balanced"]["row.balance"] == "0.5"
     # The same names for every config, so the compare view lines them up.

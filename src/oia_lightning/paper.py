@@ -65,6 +65,9 @@ class Table:
         )
 
 
+# The keys an oracle row changes: where its objects come from.
+_ORACLE = ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels")
+
 #: ablation -> (the config it is compared with, the config keys it may change). A key names a
 #: dotted path of the resolved config; any key under it may differ. As the authors' predictors
 #: (``predictor2_8_3*.py``) define the rows: only-local keeps the full model's head and draws its
@@ -84,17 +87,11 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "local_selector": ("top10", ("model.selector.class_path",)),
     "baseline_resnet101": ("top10", ("model.backbone", "model.global_module", "model.selector", "model.head")),
     "single_action": ("top10", ("model.action_loss",)),
-    # oracle objects: only where the objects come from
-    "top10_oracle": ("top10", ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels")),
-    "query_head_oracle": ("query_head", ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels")),
-    "top10_layout_resnet_drop_oracle": (
-        "top10_layout_resnet_drop",
-        ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels"),
-    ),
-    "top10_layout_resnet_balanced_oracle": (
-        "top10_layout_resnet_balanced",
-        ("model.backbone.init_args.objects", "model.backbone.init_args.object_labels"),
-    ),
+    # oracle objects
+    "top10_oracle": ("top10", _ORACLE),
+    "query_head_oracle": ("query_head", _ORACLE),
+    "top10_layout_resnet_drop_oracle": ("top10_layout_resnet_drop", _ORACLE),
+    "top10_layout_resnet_balanced_oracle": ("top10_layout_resnet_balanced", _ORACLE),
     # beyond the paper
     "top10_geometry": ("top10", ("model.geometry",)),
     "top10_layout": ("top10", ("model.head",)),

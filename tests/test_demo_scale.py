@@ -13,7 +13,15 @@ from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.oia_module import OIAModule
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-DEMO_CONFIGS = ("demo", "demo_beyond", "demo_branch", "demo_resnet", "demo_resnet_drop", "demo_resnet_balanced")
+DEMO_CONFIGS = (
+    "demo",
+    "demo_beyond",
+    "demo_branch",
+    "demo_resnet",
+    "demo_resnet_drop",
+    "demo_resnet_balanced",
+    "demo_resnet_adjusted",
+)
 
 
 class _ParseOnly(OIACLI):
@@ -64,6 +72,7 @@ def test_the_demo_config_is_its_suite_row_at_demo_scale(demo_config):
         "top10_layout_branch",
         "top10_layout_resnet",
         "top10_layout_resnet_drop",
+        "top10_layout_resnet_adjusted",
         "top10_layout_resnet_balanced",
     }
     from_suite = parsed(["--config", str(suite.config_path(row)), *suite.scale_args(row)])

@@ -9,6 +9,7 @@ import torch
 from torch.nn import functional as F
 
 from oia_lightning.data.datamodule import EvalShardSampler
+from oia_lightning.metrics import MultilabelF1Scores
 from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, WeightsError
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
@@ -542,3 +543,64 @@ def test_outside_fitting_a_data_module_without_a_training_split_keeps_the_weight
     assert torch.equal(model.explanation_pos_weight, torch.full((21,), 4.0))
     with pytest.raises(ValueError, match="split_data"):
         model.setup("fit")
+
+
+def test_logit_adjustment_moves_only_the_explanation_decisions():
+    torch.manual_seed(0)
+    backbone = ResNetBackbone("resnet18", weights=None, input_size=(32, 32))
+    model = OIAModule(backbone, GlobalHead(hidden=None), explanation_adjustment=1.0).eval()
+    rows = [[0] * 21 for _ in range(4)]
+    rows[0][0] = 1  # label 0 on in 1 frame of 4: odds 3
+    model.trainer = SimpleNamespace(datamodule=_Samples(rows))
+    model.setup("fit")
+    assert model.explanation_decision_weight[0].item() == pytest.approx(3.0)
+    assert torch.equal(model.explanation_pos_weight, torch.ones(21))  # the loss is the paper's
+    model.explanation_decision_weight.copy_(torch.linspace(0.2, 5.0, 21))
+    d = model.explanation_decision_weight
+    batch = {
+        "image": torch.randint(0, 255, (3, 3, 32, 32), dtype=torch.uint8),
+        "file_name": ["a.jpg", "b.jpg", "c.jpg"],
+        "actions": (torch.rand(3, 4) > 0.5).float(),
+        "explanations": (torch.rand(3, 21) > 0.5).float(),
+    }
+    with torch.no_grad():
+        out = model(batch)
+        pred = model.prediction_rows(out, batch)
+        loss = model.losses(out, batch)["explanation_loss"]
+        model._eval_step(batch, "val")
+    logits = out.explanation_logits.float()
+    assert loss.item() == pytest.approx(F.binary_cross_entropy_with_logits(logits, batch["explanations"]).item())
+    decided = logits + d.log() > 0
+    assert not torch.equal(decided, logits > 0)  # the check below can tell them apart
+    assert torch.equal(torch.stack([r["explanation_decisions"] for r in pred]), decided)
+    assert torch.allclose(torch.stack([r["explanations"] for r in pred]), torch.sigmoid(logits))
+    assert torch.allclose(pred[0]["explanation_cuts"], 1 / (1 + d))
+    # The metrics score the moved decisions; the actions' are untouched.
+    scored = model.metrics["val_explanation"].compute()
+    expected = MultilabelF1Scores(21)
+    expected.update(decided.float() * 2 - 1, batch["explanations"])
+    assert torch.allclose(scored["per_class"], expected.compute()["per_class"])
+    assert torch.equal(model.explanation_decision_logits(out) > 0, decided)
+    assert torch.equal(model.action_decision_logits(out), out.action_logits)
+    with pytest.raises(ValueError, match="explanation_adjustment"):
+        OIAModule(
+            ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(), explanation_adjustment=-1
+        )
+
+
+def test_a_checkpoint_keeps_the_decision_weights():
+    model = OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), explanation_adjustment=1
+    )
+    model.explanation_decision_weight.copy_(torch.full((21,), 3.0))
+    state = model.state_dict()
+    fresh = OIAModule(
+        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), explanation_adjustment=1
+    )
+    fresh.load_state_dict(state)
+    assert torch.equal(fresh.explanation_decision_weight, torch.full((21,), 3.0))
+    old = {"state_dict": {k: v for k, v in state.items() if k != "explanation_decision_weight"}}
+    fresh.explanation_decision_weight.copy_(torch.full((21,), 2.0))  # as counted at setup
+    fresh.on_load_checkpoint(old)
+    fresh.load_state_dict(old["state_dict"])
+    assert torch.equal(fresh.explanation_decision_weight, torch.full((21,), 2.0))

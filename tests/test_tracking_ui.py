@@ -40,6 +40,7 @@ def test_row_params_tell_every_row_apart():
         "row.actions": "multi-label",
         "row.lambda": "1",
         "row.balance": "0",
+        "row.adjustment": "0",
     }
     assert rows["top5"]["row.k"] == "5" and rows["random10"]["row.selector"] == "Random"
     assert [rows[f"lambda_{x}"]["row.lambda"] for x in ("0", "0.01", "0.1", "inf")] == ["0", "0.01", "0.1", "inf"]
@@ -62,6 +63,7 @@ def test_row_params_tell_every_row_apart():
     assert rows["top10_layout_resnet_drop_oracle"]["row.objects"] == "labels"
     assert rows["top10_layout_resnet_balanced"]["row.balance"] == "0.5"
     assert rows["baseline_resnet101_balanced"]["row.balance"] == "0.5"
+    assert rows["top10_layout_resnet_adjusted"]["row.adjustment"] == "1"
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.

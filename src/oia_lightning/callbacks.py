@@ -306,9 +306,13 @@ class PredictionWriter(Callback):
             self._video.close()
             done.append(f"the annotated video in {self._video.path} ({self._video.frames} frames)")
         threshold = "0.5" if self.thresholds.source == "default" else f"thresholds of {self.thresholds.source}"
-        if self.thresholds.source == "default" and getattr(pl_module, "explanation_balance", 0) > 0:
-            # Its decisions stay logit > 0, and its probabilities undo its loss's weights w.
-            threshold += "; the explanations above 1 / (1 + w), w their weight in its loss: docs/explanations.md"
+        moved = getattr(pl_module, "explanation_balance", 0) > 0 or getattr(pl_module, "explanation_adjustment", 0) > 0
+        if self.thresholds.source == "default" and moved:
+            # Its probabilities undo its loss's weights w; its decisions are logit + log d > 0.
+            threshold += (
+                "; the explanations above 1 / (1 + w d), w their weight in its loss and d in its decisions:"
+                " docs/explanations.md"
+            )
         rank_zero_info(f"oia predict: {', '.join(done)} (labels predicted above {threshold}).")
         if self.count == 0 and self.skipped:
             raise DatasetError(

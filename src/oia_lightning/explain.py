@@ -151,8 +151,9 @@ def class_name(index: int, classes: Sequence[str] | None) -> str:
 
 def _shown_thresholds(row: dict, thresholds: Thresholds) -> dict:
     """The thresholds a record says it used: at the default ones, the probability above which the
-    model decides each explanation (``row["explanation_cuts"]``: 0.5, or 1 / (1 + w) for a model
-    whose loss weighs an explanation's positives w times), else the thresholds file's."""
+    model decides each explanation (``row["explanation_cuts"]``: 0.5, or 1 / (1 + w d) for a model
+    whose loss weighs an explanation's positives w times and whose decisions move its logit by
+    log d), else the thresholds file's."""
     shown = thresholds.to_dict()
     cuts = row.get("explanation_cuts")
     if thresholds.source == "default" and cuts is not None:

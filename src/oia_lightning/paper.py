@@ -117,6 +117,8 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     # explanations weighted by their rarity in the training split, and the baseline trained so too
     "top10_layout_resnet_balanced": ("top10_layout_resnet_drop", ("model.explanation_balance",)),
     "baseline_resnet101_balanced": ("baseline_resnet101", ("model.explanation_balance",)),
+    # the drop-path row's explanations decided above their training-split rate (nothing else changed)
+    "top10_layout_resnet_adjusted": ("top10_layout_resnet_drop", ("model.explanation_adjustment",)),
     # the read-out learning only where it predicts alone, and that model weighted
     "top10_layout_resnet_residual": ("top10_layout_resnet_drop", ("model.head.init_args.scene_logits_residual",)),
     "top10_layout_resnet_residual_balanced": ("top10_layout_resnet_residual", ("model.explanation_balance",)),
@@ -222,6 +224,11 @@ TABLES: tuple[Table, ...] = (
                 "the ResNet branch read-out learning only where it predicts alone", "top10_layout_resnet_residual", NONE
             ),
             Row("the same, explanations weighted by their rarity", "top10_layout_resnet_residual_balanced", NONE),
+            Row(
+                "the read-out alone on half the training images, explanations decided above their training rate",
+                "top10_layout_resnet_adjusted",
+                NONE,
+            ),
         ),
         "Same cache, protocol and budget as the paper's rows. Object geometry: each kept object's box, class and "
         "score embedded and added to its slot. Scene layout: the head also reads the global module's 7x7 map "
@@ -232,7 +239,8 @@ TABLES: tuple[Table, ...] = (
         "directly into every logit beside the head's; with drop-path, half the training images are predicted by "
         "that read-out alone; learning only where it predicts alone, the read-out's logits enter the other images without "
         "their gradient. Weighted by their rarity: each explanation's positives weigh (negatives / positives) "
-        "** 0.5 in the training split's loss.",
+        "** 0.5 in the training split's loss. Decided above their training rate: the drop-path model, trained the "
+        "same, predicts an explanation when logit + log(negatives / positives) > 0 (post-hoc logit adjustment).",
         in_paper=False,
     ),
 )

@@ -337,7 +337,8 @@ def row_params(model: dict) -> dict[str, str]:
     (its class without ``SceneBranch``: ``plain`` for ``SceneBranch``, ``ResNet``, or ``no``), ``row.actions``
     (``multi-label`` sigmoids or one ``softmax`` action), ``row.lambda`` (the explanation
     loss weight over the action loss weight; ``inf`` when actions are not trained) and
-    ``row.balance`` (the explanation loss's ``explanation_balance``; 0 for the paper's). A config of
+    ``row.balance`` (the explanation loss's ``explanation_balance``; 0 for the paper's) and
+    ``row.adjustment`` (the explanation decisions' ``explanation_adjustment``; 0 for the paper's). A config of
     another kind of model (the detector's, with no ``backbone``) has none: ``{}``.
     """
     if "backbone" not in model:
@@ -373,6 +374,7 @@ def row_params(model: dict) -> dict[str, str]:
         "row.actions": "softmax" if model.get("action_loss") == "softmax" else "multi-label",
         "row.lambda": "inf" if math.isinf(lam) else f"{lam:g}",
         "row.balance": f"{float(model.get('explanation_balance') or 0.0):g}",
+        "row.adjustment": f"{float(model.get('explanation_adjustment') or 0.0):g}",
     }
 
 

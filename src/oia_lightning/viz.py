@@ -556,7 +556,7 @@ def label_frequency_chart(
 
 
 # ----------------------------------------------------------------------- the paper's tables
-ROW_COLOURS = (  # as many as the longest table has rows (table 8: 14), so that no two rows share one
+ROW_COLOURS = (  # as many as the longest table has rows (table 8: 15), so that no two rows share one
     "#1565c0",
     "#ef6c00",
     "#2e7d32",
@@ -571,6 +571,7 @@ ROW_COLOURS = (  # as many as the longest table has rows (table 8: 14), so that 
     "#00695c",
     "#f9a825",
     "#283593",
+    "#7cb342",
 )
 
 

@@ -5,7 +5,8 @@ module turns the map into scene context (B, C_g, 7, 7); the selector scores each
 tensor and keeps the k action-inducing objects; the head predicts 4 action and 21 explanation
 logits. Loss: ``action_weight * L_A + lambda * L_E`` (both BCE with logits; actions weighted
 per class by ``action_pos_weight``; explanations, optionally, by how rare each is in the training
-split: ``explanation_balance``). ``lambda = 0`` trains actions only; "lambda = infinity"
+split: ``explanation_balance``). The explanations' decisions may be moved by the same odds after
+training instead (``explanation_adjustment``), the loss and the actions unchanged. ``lambda = 0`` trains actions only; "lambda = infinity"
 (explanations only) is ``action_weight: 0``.
 
 Ablations are configurations: ``selector: null`` with a :class:`GlobalHead` is the only-global
@@ -43,13 +44,13 @@ LOSS_TERMS = ("action_loss", "explanation_loss")
 DETECTIONS = ("boxes", "scores", "classes")
 
 
-def explanation_pos_weight(datamodule, balance: float) -> Tensor:
+def explanation_pos_weight(datamodule, balance: float, setting: str = "explanation_balance") -> Tensor:
     """(21,) each explanation's (negatives / positives) ** ``balance`` over the training split of
     ``datamodule`` (which must serve ``split_data("train")``, as :class:`OIADataModule` does); a
-    label never on, or always on, in the split weighs 1."""
+    label never on, or always on, in the split weighs 1. ``setting`` names what asked, for the error."""
     if not hasattr(datamodule, "split_data"):
         raise ValueError(
-            "explanation_balance > 0 counts the training split's labels: the data module must have "
+            f"{setting} > 0 counts the training split's labels: the data module must have "
             f"split_data(split), and {type(datamodule).__name__} has not"
         )
     samples = datamodule.split_data("train").samples
@@ -98,6 +99,13 @@ class OIAModule(LightningModule):
             in the checkpoint. A weight w moves the logit that fits the data by log w, so the
             explanations' probabilities (:meth:`explanation_probabilities`) are
             ``sigmoid(logit - log w)``, calibrated, while the decisions stay ``logit > 0``.
+        explanation_adjustment: post-hoc logit adjustment of the explanations' decisions (Menon et
+            al., "Long-tail learning via logit adjustment", ICLR 2021): each explanation is decided
+            when ``logit + log d > 0``, d = (negatives / positives) ** ``explanation_adjustment``
+            in the training split, counted when fitting starts and kept in the checkpoint. 0 (the
+            paper): ``logit > 0``; 1: a label is predicted when its probability is above its rate
+            in the training split. The loss, the actions and the probabilities are unchanged, so a
+            model trains as without it; only which explanations it predicts moves.
         action_loss: ``"bce"``, the paper's multiple actions (one sigmoid each), or ``"softmax"``,
             its Table 6 single action: a 4-way softmax trained with cross-entropy on one action per
             image (the batch's ``single_action`` (B,) when the data module has a label file, else
@@ -124,6 +132,7 @@ class OIAModule(LightningModule):
         action_weight: float = 1.0,
         action_pos_weight: list[float] = [1.0, 1.0, 2.0, 2.0],  # noqa: B006 - read only; jsonargparse needs a literal
         explanation_balance: float = 0.0,
+        explanation_adjustment: float = 0.0,
         action_loss: Literal["bce", "softmax"] = "bce",
         channels_last: bool = False,
         optimizer: OptimizerCallable | None = None,
@@ -160,8 +169,14 @@ class OIAModule(LightningModule):
         if not 0.0 <= explanation_balance <= 1.0:
             raise ValueError(f"explanation_balance must be in [0, 1] (0: no balancing), got {explanation_balance}")
         self.explanation_balance = explanation_balance
+        if explanation_adjustment < 0:
+            raise ValueError(
+                f"explanation_adjustment must be >= 0 (0: decisions at logit > 0), got {explanation_adjustment}"
+            )
+        self.explanation_adjustment = explanation_adjustment
         # Set from the training split's label counts when fitting starts (see setup); 1 until then.
         self.register_buffer("explanation_pos_weight", torch.ones(NUM_EXPLANATIONS))
+        self.register_buffer("explanation_decision_weight", torch.ones(NUM_EXPLANATIONS))
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
         # Set (by `oia ... --allow_other_detector true`) to load a checkpoint whose detector differs.
@@ -239,7 +254,7 @@ class OIAModule(LightningModule):
     def setup(self, stage: str) -> None:
         # Features cached by another backbone than this one are refused, never silently used.
         datamodule = getattr(self.trainer, "datamodule", None)
-        if self.explanation_balance > 0:
+        if self.explanation_balance > 0 or self.explanation_adjustment > 0:
             self.count_explanation_weights(datamodule, required=stage == "fit")
         cache = getattr(datamodule, "feature_cache", None)
         if cache is not None:
@@ -252,16 +267,23 @@ class OIAModule(LightningModule):
                 )
 
     def count_explanation_weights(self, datamodule, required: bool) -> None:
-        """Set ``explanation_pos_weight`` from ``datamodule``'s training split (``explanation_balance``).
-        Outside fitting (``required`` false) a data module without a training split leaves the
-        weights as they are: a checkpoint restores its own (see :meth:`on_load_checkpoint`)."""
-        try:
-            weights = explanation_pos_weight(datamodule, self.explanation_balance)
-        except ValueError:  # no split_data, or no training split here (DatasetError)
-            if required:
-                raise
-            return
-        self.explanation_pos_weight.copy_(weights)
+        """Set ``explanation_pos_weight`` (``explanation_balance``) and ``explanation_decision_weight``
+        (``explanation_adjustment``) from ``datamodule``'s training split. Outside fitting
+        (``required`` false) a data module without a training split leaves the weights as they are:
+        a checkpoint restores its own (see :meth:`on_load_checkpoint`)."""
+        for buffer, power, setting in (
+            (self.explanation_pos_weight, self.explanation_balance, "explanation_balance"),
+            (self.explanation_decision_weight, self.explanation_adjustment, "explanation_adjustment"),
+        ):
+            if power == 0:
+                continue
+            try:
+                weights = explanation_pos_weight(datamodule, power, setting)
+            except ValueError:  # no split_data, or no training split here (DatasetError)
+                if required:
+                    raise
+                return
+            buffer.copy_(weights)
 
     def explanation_probabilities(self, out: OIAOutput) -> Tensor:
         """(B, 21) the explanations' probabilities: ``sigmoid(logit - log w)`` with w the loss's
@@ -272,6 +294,18 @@ class OIAModule(LightningModule):
     def explanation_probability_logits(self, out: OIAOutput) -> Tensor:
         """(B, 21) float: the logits of :meth:`explanation_probabilities`."""
         return out.explanation_logits.float() - self.explanation_pos_weight.log()
+
+    def explanation_decision_logits(self, out: OIAOutput) -> Tensor:
+        """(B, 21) scores the explanation metrics threshold at 0: the logits moved by
+        ``log d`` (``explanation_adjustment``; d = 1, the paper's, leaves them as they are)."""
+        if self.explanation_adjustment == 0:
+            return out.explanation_logits
+        return out.explanation_logits.float() + self.explanation_decision_weight.log()
+
+    def explanation_cuts(self) -> Tensor:
+        """(21,) the probability (:meth:`explanation_probabilities`) above which each explanation
+        is decided: 1 / (1 + w d), with w the loss's weights and d the decisions' (0.5 for the paper's)."""
+        return 1.0 / (1.0 + self.explanation_pos_weight.float() * self.explanation_decision_weight.float())
 
     def scene(self, feats: BackboneOutput) -> Tensor | None:
         """The global module's output (B, C, 7, 7), each image's from its own part of the feature
@@ -431,7 +465,7 @@ class OIAModule(LightningModule):
         # Under DDP an evaluation split is padded to equal shares; padding counts nowhere.
         keep = ~batch["padding"] if "padding" in batch else None
         self.eval_losses[stage].update(self.loss_sums(out, batch, keep))
-        actions, explanations = self.action_decision_logits(out), out.explanation_logits
+        actions, explanations = self.action_decision_logits(out), self.explanation_decision_logits(out)
         if keep is not None:
             actions, explanations = actions[keep], explanations[keep]
         self.metrics[f"{stage}_action"].update(actions, batch["actions"] if keep is None else batch["actions"][keep])
@@ -535,9 +569,8 @@ class OIAModule(LightningModule):
         # The decisions the metrics score (logit > 0, or the softmax head's argmax), beside the
         # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
         decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
-        decided_e = predicted_labels(out.explanation_logits).cpu()
-        # The probability above which each explanation is decided (logit > 0): 1 / (1 + w).
-        cuts = (1.0 / (1.0 + self.explanation_pos_weight.float())).cpu()
+        decided_e = predicted_labels(self.explanation_decision_logits(out)).cpu()
+        cuts = self.explanation_cuts().cpu()  # the probability above which each is decided
         objects = out.features.objects
         evidence = self.object_evidence(out) if objects is not None else None
         attention = self.object_attention(out) if evidence is not None else None
@@ -621,6 +654,7 @@ class OIAModule(LightningModule):
         self.check_detector(checkpoint)
         # A checkpoint saved before the loss weights were kept: those counted at setup, else 1.
         checkpoint["state_dict"].setdefault("explanation_pos_weight", self.explanation_pos_weight.clone())
+        checkpoint["state_dict"].setdefault("explanation_decision_weight", self.explanation_decision_weight.clone())
         if checkpoint.get("oia_backbone_omitted"):
             state = checkpoint["state_dict"]
             for key, value in self.backbone.state_dict().items():

@@ -553,10 +553,11 @@ def test_logit_adjustment_moves_only_the_explanation_decisions():
     rows[0][0] = 1  # label 0 on in 1 frame of 4: odds 3
     model.trainer = SimpleNamespace(datamodule=_Samples(rows))
     model.setup("fit")
-    assert model.explanation_decision_weight[0].item() == pytest.approx(3.0)
+    assert model.explanation_odds[0].item() == pytest.approx(3.0)
     assert torch.equal(model.explanation_pos_weight, torch.ones(21))  # the loss is the paper's
-    model.explanation_decision_weight.copy_(torch.linspace(0.2, 5.0, 21))
-    d = model.explanation_decision_weight
+    model.explanation_odds.copy_(torch.linspace(0.2, 5.0, 21))
+    model.explanation_adjustment = 0.5
+    d = model.explanation_odds**0.5
     batch = {
         "image": torch.randint(0, 255, (3, 3, 32, 32), dtype=torch.uint8),
         "file_name": ["a.jpg", "b.jpg", "c.jpg"],
@@ -588,19 +589,27 @@ def test_logit_adjustment_moves_only_the_explanation_decisions():
         )
 
 
-def test_a_checkpoint_keeps_the_decision_weights():
-    model = OIAModule(
-        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), explanation_adjustment=1
-    )
-    model.explanation_decision_weight.copy_(torch.full((21,), 3.0))
-    state = model.state_dict()
-    fresh = OIAModule(
-        ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), explanation_adjustment=1
-    )
+def test_a_checkpoint_keeps_the_training_odds_for_any_adjustment():
+    def model(adjustment: float) -> OIAModule:
+        backbone = ResNetBackbone("resnet18", weights=None, input_size=(32, 32))
+        return OIAModule(backbone, GlobalHead(hidden=None), explanation_adjustment=adjustment)
+
+    # Fitting counts the odds whatever the adjustment, so a model trained without one keeps them.
+    trained = model(0.0)
+    rows = [[0] * 21 for _ in range(4)]
+    rows[0][0] = 1
+    trained.trainer = SimpleNamespace(datamodule=_Samples(rows))
+    trained.setup("fit")
+    assert trained.explanation_odds[0].item() == pytest.approx(3.0)
+    state = trained.state_dict()
+    # Evaluated at another adjustment, it decides with the odds it was trained on.
+    fresh = model(1.0)
     fresh.load_state_dict(state)
-    assert torch.equal(fresh.explanation_decision_weight, torch.full((21,), 3.0))
-    old = {"state_dict": {k: v for k, v in state.items() if k != "explanation_decision_weight"}}
-    fresh.explanation_decision_weight.copy_(torch.full((21,), 2.0))  # as counted at setup
+    assert fresh.explanation_odds[0].item() == pytest.approx(3.0)
+    assert fresh.explanation_cuts()[0].item() == pytest.approx(1 / 4)
+    # A checkpoint from before the odds were kept loads, with the odds counted at setup.
+    old = {"state_dict": {k: v for k, v in state.items() if k != "explanation_odds"}}
+    fresh.explanation_odds.copy_(torch.full((21,), 2.0))
     fresh.on_load_checkpoint(old)
     fresh.load_state_dict(old["state_dict"])
-    assert torch.equal(fresh.explanation_decision_weight, torch.full((21,), 2.0))
+    assert torch.equal(fresh.explanation_odds, torch.full((21,), 2.0))

@@ -102,10 +102,12 @@ class OIAModule(LightningModule):
         explanation_adjustment: post-hoc logit adjustment of the explanations' decisions (Menon et
             al., "Long-tail learning via logit adjustment", ICLR 2021): each explanation is decided
             when ``logit + log d > 0``, d = (negatives / positives) ** ``explanation_adjustment``
-            in the training split, counted when fitting starts and kept in the checkpoint. 0 (the
-            paper): ``logit > 0``; 1: a label is predicted when its probability is above its rate
-            in the training split. The loss, the actions and the probabilities are unchanged, so a
-            model trains as without it; only which explanations it predicts moves.
+            with the odds of the training split (counted when fitting starts and kept in the
+            checkpoint, ``explanation_odds``). 0 (the paper): ``logit > 0``; 1: a label is predicted
+            when its probability is above its rate in the training split. The loss, the actions and
+            the probabilities are unchanged, so a model trains as without it; only which
+            explanations it predicts moves, and a checkpoint can be evaluated at another value
+            (``oia validate ... --model.explanation_adjustment A``).
         action_loss: ``"bce"``, the paper's multiple actions (one sigmoid each), or ``"softmax"``,
             its Table 6 single action: a 4-way softmax trained with cross-entropy on one action per
             image (the batch's ``single_action`` (B,) when the data module has a label file, else
@@ -176,7 +178,10 @@ class OIAModule(LightningModule):
         self.explanation_adjustment = explanation_adjustment
         # Set from the training split's label counts when fitting starts (see setup); 1 until then.
         self.register_buffer("explanation_pos_weight", torch.ones(NUM_EXPLANATIONS))
-        self.register_buffer("explanation_decision_weight", torch.ones(NUM_EXPLANATIONS))
+        # The training split's odds (negatives / positives) per explanation, counted when fitting
+        # starts: the decisions' adjustment raises them to its own power at use, so a checkpoint
+        # can be evaluated at another ``explanation_adjustment`` than it was trained with.
+        self.register_buffer("explanation_odds", torch.ones(NUM_EXPLANATIONS))
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
         # Set (by `oia ... --allow_other_detector true`) to load a checkpoint whose detector differs.
@@ -254,8 +259,9 @@ class OIAModule(LightningModule):
     def setup(self, stage: str) -> None:
         # Features cached by another backbone than this one are refused, never silently used.
         datamodule = getattr(self.trainer, "datamodule", None)
-        if self.explanation_balance > 0 or self.explanation_adjustment > 0:
-            self.count_explanation_weights(datamodule, required=stage == "fit")
+        if stage == "fit" or self.explanation_balance > 0 or self.explanation_adjustment > 0:
+            needed = self.explanation_balance > 0 or self.explanation_adjustment > 0
+            self.count_explanation_weights(datamodule, required=stage == "fit" and needed)
         cache = getattr(datamodule, "feature_cache", None)
         if cache is not None:
             cache.check_backbone(self.backbone)
@@ -267,23 +273,20 @@ class OIAModule(LightningModule):
                 )
 
     def count_explanation_weights(self, datamodule, required: bool) -> None:
-        """Set ``explanation_pos_weight`` (``explanation_balance``) and ``explanation_decision_weight``
-        (``explanation_adjustment``) from ``datamodule``'s training split. Outside fitting
-        (``required`` false) a data module without a training split leaves the weights as they are:
-        a checkpoint restores its own (see :meth:`on_load_checkpoint`)."""
-        for buffer, power, setting in (
-            (self.explanation_pos_weight, self.explanation_balance, "explanation_balance"),
-            (self.explanation_decision_weight, self.explanation_adjustment, "explanation_adjustment"),
-        ):
-            if power == 0:
-                continue
-            try:
-                weights = explanation_pos_weight(datamodule, power, setting)
-            except ValueError:  # no split_data, or no training split here (DatasetError)
-                if required:
-                    raise
-                return
-            buffer.copy_(weights)
+        """Set ``explanation_odds`` and, with ``explanation_balance``, ``explanation_pos_weight``
+        from ``datamodule``'s training split. Where the data module has no training split it
+        raises when ``required``, else leaves them as they are: a checkpoint restores its own (see
+        :meth:`on_load_checkpoint`)."""
+        setting = "explanation_balance" if self.explanation_balance > 0 else "explanation_adjustment"
+        try:
+            odds = explanation_pos_weight(datamodule, 1.0, setting)
+        except ValueError:  # no split_data, or no training split here (DatasetError)
+            if required:
+                raise
+            return
+        self.explanation_odds.copy_(odds)
+        if self.explanation_balance > 0:
+            self.explanation_pos_weight.copy_(odds.pow(self.explanation_balance))
 
     def explanation_probabilities(self, out: OIAOutput) -> Tensor:
         """(B, 21) the explanations' probabilities: ``sigmoid(logit - log w)`` with w the loss's
@@ -297,15 +300,17 @@ class OIAModule(LightningModule):
 
     def explanation_decision_logits(self, out: OIAOutput) -> Tensor:
         """(B, 21) scores the explanation metrics threshold at 0: the logits moved by
-        ``log d`` (``explanation_adjustment``; d = 1, the paper's, leaves them as they are)."""
+        ``log d``, d = ``explanation_odds ** explanation_adjustment`` (1, the paper's, leaves them as
+        they are)."""
         if self.explanation_adjustment == 0:
             return out.explanation_logits
-        return out.explanation_logits.float() + self.explanation_decision_weight.log()
+        return out.explanation_logits.float() + self.explanation_adjustment * self.explanation_odds.log()
 
     def explanation_cuts(self) -> Tensor:
         """(21,) the probability (:meth:`explanation_probabilities`) above which each explanation
         is decided: 1 / (1 + w d), with w the loss's weights and d the decisions' (0.5 for the paper's)."""
-        return 1.0 / (1.0 + self.explanation_pos_weight.float() * self.explanation_decision_weight.float())
+        decision = self.explanation_odds.float().pow(self.explanation_adjustment)
+        return 1.0 / (1.0 + self.explanation_pos_weight.float() * decision)
 
     def scene(self, feats: BackboneOutput) -> Tensor | None:
         """The global module's output (B, C, 7, 7), each image's from its own part of the feature
@@ -654,7 +659,7 @@ class OIAModule(LightningModule):
         self.check_detector(checkpoint)
         # A checkpoint saved before the loss weights were kept: those counted at setup, else 1.
         checkpoint["state_dict"].setdefault("explanation_pos_weight", self.explanation_pos_weight.clone())
-        checkpoint["state_dict"].setdefault("explanation_decision_weight", self.explanation_decision_weight.clone())
+        checkpoint["state_dict"].setdefault("explanation_odds", self.explanation_odds.clone())
         if checkpoint.get("oia_backbone_omitted"):
             state = checkpoint["state_dict"]
             for key, value in self.backbone.state_dict().items():

@@ -225,7 +225,7 @@ TABLES: tuple[Table, ...] = (
             ),
             Row("the same, explanations weighted by their rarity", "top10_layout_resnet_residual_balanced", NONE),
             Row(
-                "the read-out alone on half the training images, explanations decided above their training rate",
+                "the read-out alone on half the training images, explanations decided by their training odds",
                 "top10_layout_resnet_adjusted",
                 NONE,
             ),
@@ -239,8 +239,8 @@ TABLES: tuple[Table, ...] = (
         "directly into every logit beside the head's; with drop-path, half the training images are predicted by "
         "that read-out alone; learning only where it predicts alone, the read-out's logits enter the other images without "
         "their gradient. Weighted by their rarity: each explanation's positives weigh (negatives / positives) "
-        "** 0.5 in the training split's loss. Decided above their training rate: the drop-path model, trained the "
-        "same, predicts an explanation when logit + log(negatives / positives) > 0 (post-hoc logit adjustment).",
+        "** 0.5 in the training split's loss. Decided by their training odds: the drop-path model, trained the "
+        "same, predicts an explanation when logit + 0.75 log(negatives / positives) > 0 (post-hoc logit adjustment).",
         in_paper=False,
     ),
 )

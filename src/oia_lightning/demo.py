@@ -29,13 +29,16 @@ from oia_lightning.metrics import all_positive_baseline, majority_baseline
 
 #: The demo's candidates beyond the paper (suite rows at demo scale); the one with the best val
 #: action mF1 is shown. The default is the object-induced row with the best val action mF1 in the
-#: synthetic suite on the demo's detector at the demo scale's schedule (docs/tables.md, suite
-#: lr-cut): the scene-layout model with the ResNet-18 scene branch and drop-path on its read-out
-#: (configs/demo_resnet_drop.yaml). With explanations weighted by their rarity
+#: synthetic suite on the demo's detector at the demo scale's schedule (docs/tables.md, suites lr-cut
+#: and adjusted): the scene-layout model with the ResNet-18 scene branch and drop-path on its
+#: read-out, its explanations decided by their training odds (configs/demo_resnet_adjusted.yaml: the
+#: drop-path model, trained and checkpointed the same, its explanation decisions moved by
+#: post-hoc logit adjustment of a strength chosen on val). Without the adjustment
+#: (configs/demo_resnet_drop.yaml), with explanations weighted by their rarity in the loss
 #: (configs/demo_resnet_balanced.yaml), without drop-path (configs/demo_resnet.yaml), the
 #: scene-layout model alone (configs/demo_beyond.yaml) and the light scene branch
-#: (configs/demo_branch.yaml) scored lower there: pass them with --beyond.
-DEMO_BEYOND = ("configs/demo_resnet_drop.yaml",)
+#: (configs/demo_branch.yaml): pass them with --beyond.
+DEMO_BEYOND = ("configs/demo_resnet_adjusted.yaml",)
 DETECTOR = "data/detector/demo.pt"
 DETECTOR_CONFIG = "configs/detector/demo.yaml"
 RESULTS = "outputs/demo.json"

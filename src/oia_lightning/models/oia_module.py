@@ -6,8 +6,8 @@ tensor and keeps the k action-inducing objects; the head predicts 4 action and 2
 logits. Loss: ``action_weight * L_A + lambda * L_E`` (both BCE with logits; actions weighted
 per class by ``action_pos_weight``; explanations, optionally, by how rare each is in the training
 split: ``explanation_balance``). The explanations' decisions may be moved by the same odds after
-training instead (``explanation_adjustment``), the loss and the actions unchanged. ``lambda = 0`` trains actions only; "lambda = infinity"
-(explanations only) is ``action_weight: 0``.
+training instead (``explanation_adjustment``), the loss and the actions unchanged. ``lambda = 0``
+trains actions only; "lambda = infinity" (explanations only) is ``action_weight: 0``.
 
 Ablations are configurations: ``selector: null`` with a :class:`GlobalHead` is the only-global
 branch (and, with a :class:`ResNetBackbone`, the paper's baseline); ``global_module: null``

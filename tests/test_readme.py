@@ -110,7 +110,7 @@ def test_the_suite_findings_are_the_recorded_report():
 
 LONGER = "**A detector trained longer.**"
 #: The suites of docs/tables.md's last section: the demo's detector, then the suite's (15 epochs).
-LATER_SUITES = ("resnet-branch", "long-detector", "lr-cut", "lr-cut-long")
+LATER_SUITES = ("resnet-branch", "long-detector", "lr-cut", "lr-cut-long", "adjusted")
 
 
 def test_the_longer_detector_findings_are_their_recorded_reports():
@@ -351,26 +351,30 @@ def test_the_readme_s_grounding_summary_is_the_recorded_report_s():
 
 
 def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector():
-    """DEMO_BEYOND is the object-induced row with the best val action mF1 of the suite on the demo's
-    detector at the demo scale's schedule (docs/results/lr-cut.csv), never a choice made on test."""
+    """DEMO_BEYOND is an object-induced row with the best val action mF1 of the suite on the demo's
+    detector at the demo scale's schedule (docs/results/adjusted.csv), never a choice made on test;
+    with its explanations decided above their training rate, it is the drop-path row trained the same,
+    so the two share their val action mF1."""
     import csv
 
     import yaml
 
     from oia_lightning.demo import DEMO_BEYOND
 
-    rows = [
-        r
-        for r in csv.DictReader((REPO / "docs" / "results" / "lr-cut.csv").open())
+    rows = {
+        r["ablation"]: r
+        for r in csv.DictReader((REPO / "docs" / "results" / "adjusted.csv").open())
         if r["metrics"] == "test"
         and r["n_seeds"] == "3"
         and not r["ablation"].startswith("baseline_")
         and not r["ablation"].endswith("_oracle")  # oracle objects need the box labels at test time
-    ]
-    best = max(rows, key=lambda r: float(r["val mean"]))["ablation"]
+    }
+    best = max(float(r["val mean"]) for r in rows.values())
     (candidate,) = DEMO_BEYOND
-    base = yaml.safe_load((REPO / candidate).read_text())["base"]
-    assert Path(base[0]).stem == best
+    row = Path(yaml.safe_load((REPO / candidate).read_text())["base"][0]).stem
+    assert float(rows[row]["val mean"]) == best, (row, best)
+    adjusted, drop = rows["top10_layout_resnet_adjusted"], rows["top10_layout_resnet_drop"]
+    assert (adjusted["val mean"], adjusted["act mF1 mean"]) == (drop["val mean"], drop["act mF1 mean"])
 
 
 def test_the_readme_quotes_the_learning_rate_cut_suites():
@@ -415,12 +419,39 @@ def test_the_readme_quotes_the_learning_rate_cut_suites():
         f"is a cause for {100 * hit['top10_oracle'][0]:.1f}% of them (a random kept object: "
         f"{100 * hit['top10_oracle'][1]:.1f}%), against {100 * hit['top10'][0]:.1f}% with the detector's boxes"
     ) in section
-    # The demo's shortfall names the weighted row's suite numbers beside the chosen one's.
-    chosen, weighted = demo_detector["top10_layout_resnet_drop"], demo_detector["top10_layout_resnet_balanced"]
+    # The demo's candidate is the drop-path row with its decisions moved: its suite numbers beside the row's.
+    moved = rows("adjusted")
+    adjusted, drop = moved["top10_layout_resnet_adjusted"], moved["top10_layout_resnet_drop"]
     intro = readme.split("## The demo")[1].split("**What the paper's tables say")[0]
     assert (
-        f"test explanation mF1 {_cell(weighted['expl mF1 mean'], weighted['expl mF1 std'])} against "
-        f"{_cell(chosen['expl mF1 mean'], chosen['expl mF1 std'])}, val action mF1 "
-        f"{_cell(weighted['val mean'], weighted['val std'])} against {_cell(chosen['val mean'], chosen['val std'])}"
-        in intro
+        f"test explanation mF1 {_cell(adjusted['expl mF1 mean'], adjusted['expl mF1 std'])} against "
+        f"{_cell(drop['expl mF1 mean'], drop['expl mF1 std'])}, val action mF1 "
+        f"{_cell(adjusted['val mean'], adjusted['val std'])} for both" in intro
     )
+    assert adjusted["val mean"] == drop["val mean"]
+
+
+def test_the_readme_quotes_the_adjusted_suite():
+    """The README's "Explanations decided by their training odds": the suite's rows, to the digit."""
+    import csv
+
+    path = REPO / "docs" / "results" / "adjusted.csv"
+    rows = {r["ablation"]: r for r in csv.DictReader(path.open()) if r["metrics"] == "test" and r["n_seeds"] == "3"}
+    readme = " ".join((REPO / "README.md").read_text().split())
+    section = readme.split("**Explanations decided by their training odds**")[1].split("## ")[0]
+    adjusted, drop = rows["top10_layout_resnet_adjusted"], rows["top10_layout_resnet_drop"]
+    resnet, weighted = rows["baseline_resnet101"], rows["top10_layout_resnet_balanced"]
+    assert (
+        f"(val action mF1 {_cell(adjusted['val mean'], adjusted['val std'])}, test "
+        f"{_cell(adjusted['act mF1 mean'], adjusted['act mF1 std'])}, against the end-to-end ResNet's "
+        f"{_cell(resnet['val mean'], resnet['val std'])} and {_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})"
+    ) in section
+    assert (
+        f"from {_cell(drop['expl mF1 mean'], drop['expl mF1 std'])} to "
+        f"{_cell(adjusted['expl mF1 mean'], adjusted['expl mF1 std'])}" in section
+    )
+    assert (
+        f"({_cell(weighted['expl mF1 mean'], weighted['expl mF1 std'])}, at test action mF1 "
+        f"{_cell(weighted['act mF1 mean'], weighted['act mF1 std'])})" in section
+    )
+    assert (adjusted["val mean"], adjusted["act mF1 mean"]) == (drop["val mean"], drop["act mF1 mean"])

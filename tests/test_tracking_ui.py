@@ -63,7 +63,7 @@ def test_row_params_tell_every_row_apart():
     assert rows["top10_layout_resnet_drop_oracle"]["row.objects"] == "labels"
     assert rows["top10_layout_resnet_balanced"]["row.balance"] == "0.5"
     assert rows["baseline_resnet101_balanced"]["row.balance"] == "0.5"
-    assert rows["top10_layout_resnet_adjusted"]["row.adjustment"] == "1"
+    assert rows["top10_layout_resnet_adjusted"]["row.adjustment"] == "0.75"
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.

@@ -31,6 +31,7 @@ from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
 from oia_lightning.models.detector_record import DETECTOR_KEY, check_detector, detector_record
 from oia_lightning.models.heads import GlobalHead
+from oia_lightning.models.label_odds import explanation_pos_weight
 from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
 
@@ -42,25 +43,6 @@ _NO_STEP = float("inf")
 LOSS_TERMS = ("action_loss", "explanation_loss")
 # What a prediction row carries of each image's objects (BatchObjects fields).
 DETECTIONS = ("boxes", "scores", "classes")
-
-
-def explanation_pos_weight(datamodule, balance: float, setting: str = "explanation_balance") -> Tensor:
-    """(21,) each explanation's (negatives / positives) ** ``balance`` over the training split of
-    ``datamodule`` (which must serve ``split_data("train")``, as :class:`OIADataModule` does); a
-    label never on, or always on, in the split weighs 1. ``setting`` names what asked, for the error."""
-    if not hasattr(datamodule, "split_data"):
-        raise ValueError(
-            f"{setting} > 0 counts the training split's labels: the data module must have "
-            f"split_data(split), and {type(datamodule).__name__} has not"
-        )
-    samples = datamodule.split_data("train").samples
-    labels = torch.tensor([s.explanations for s in samples], dtype=torch.float64).reshape(-1, NUM_EXPLANATIONS)
-    positives = labels.sum(dim=0)
-    negatives = len(labels) - positives
-    odds = torch.where(
-        (positives > 0) & (negatives > 0), negatives / positives.clamp(min=1), torch.ones_like(positives)
-    )
-    return odds.pow(balance).float()
 
 
 @dataclass
@@ -99,15 +81,12 @@ class OIAModule(LightningModule):
             in the checkpoint. A weight w moves the logit that fits the data by log w, so the
             explanations' probabilities (:meth:`explanation_probabilities`) are
             ``sigmoid(logit - log w)``, calibrated, while the decisions stay ``logit > 0``.
-        explanation_adjustment: post-hoc logit adjustment of the explanations' decisions (Menon et
-            al., "Long-tail learning via logit adjustment", ICLR 2021): each explanation is decided
-            when ``logit + log d > 0``, d = (negatives / positives) ** ``explanation_adjustment``
-            with the odds of the training split (counted when fitting starts and kept in the
-            checkpoint, ``explanation_odds``). 0 (the paper): ``logit > 0``; 1: a label is predicted
-            when its probability is above its rate in the training split. The loss, the actions and
-            the probabilities are unchanged, so a model trains as without it; only which
-            explanations it predicts moves, and a checkpoint can be evaluated at another value
-            (``oia validate ... --model.explanation_adjustment A``).
+        explanation_adjustment: post-hoc logit adjustment (Menon et al., ICLR 2021): each
+            explanation is decided when ``logit + log d > 0``, d = ``explanation_odds`` (negatives /
+            positives in the training split, counted when fitting starts, kept in the checkpoint) **
+            ``explanation_adjustment``; 0 (the paper): ``logit > 0``. The loss, actions and
+            probabilities are unchanged: only which explanations are predicted moves, and a
+            checkpoint can be evaluated at another value (``--model.explanation_adjustment A``).
         action_loss: ``"bce"``, the paper's multiple actions (one sigmoid each), or ``"softmax"``,
             its Table 6 single action: a 4-way softmax trained with cross-entropy on one action per
             image (the batch's ``single_action`` (B,) when the data module has a label file, else
@@ -172,15 +151,12 @@ class OIAModule(LightningModule):
             raise ValueError(f"explanation_balance must be in [0, 1] (0: no balancing), got {explanation_balance}")
         self.explanation_balance = explanation_balance
         if explanation_adjustment < 0:
-            raise ValueError(
-                f"explanation_adjustment must be >= 0 (0: decisions at logit > 0), got {explanation_adjustment}"
-            )
+            raise ValueError(f"explanation_adjustment must be >= 0 (0: none), got {explanation_adjustment}")
         self.explanation_adjustment = explanation_adjustment
         # Set from the training split's label counts when fitting starts (see setup); 1 until then.
         self.register_buffer("explanation_pos_weight", torch.ones(NUM_EXPLANATIONS))
-        # The training split's odds (negatives / positives) per explanation, counted when fitting
-        # starts: the decisions' adjustment raises them to its own power at use, so a checkpoint
-        # can be evaluated at another ``explanation_adjustment`` than it was trained with.
+        # The training split's odds per explanation (counted when fitting starts), raised to the
+        # adjustment at use: a checkpoint can be evaluated at another explanation_adjustment.
         self.register_buffer("explanation_odds", torch.ones(NUM_EXPLANATIONS))
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
@@ -259,8 +235,8 @@ class OIAModule(LightningModule):
     def setup(self, stage: str) -> None:
         # Features cached by another backbone than this one are refused, never silently used.
         datamodule = getattr(self.trainer, "datamodule", None)
-        if stage == "fit" or self.explanation_balance > 0 or self.explanation_adjustment > 0:
-            needed = self.explanation_balance > 0 or self.explanation_adjustment > 0
+        needed = self.explanation_balance > 0 or self.explanation_adjustment > 0
+        if stage == "fit" or needed:  # fitting always counts the odds (kept for any later adjustment)
             self.count_explanation_weights(datamodule, required=stage == "fit" and needed)
         cache = getattr(datamodule, "feature_cache", None)
         if cache is not None:
@@ -273,10 +249,9 @@ class OIAModule(LightningModule):
                 )
 
     def count_explanation_weights(self, datamodule, required: bool) -> None:
-        """Set ``explanation_odds`` and, with ``explanation_balance``, ``explanation_pos_weight``
-        from ``datamodule``'s training split. Where the data module has no training split it
-        raises when ``required``, else leaves them as they are: a checkpoint restores its own (see
-        :meth:`on_load_checkpoint`)."""
+        """Set ``explanation_odds`` and, with ``explanation_balance``, ``explanation_pos_weight`` from
+        ``datamodule``'s training split; without one, raise when ``required``, else leave them: a
+        checkpoint restores its own (:meth:`on_load_checkpoint`)."""
         setting = "explanation_balance" if self.explanation_balance > 0 else "explanation_adjustment"
         try:
             odds = explanation_pos_weight(datamodule, 1.0, setting)
@@ -299,18 +274,16 @@ class OIAModule(LightningModule):
         return out.explanation_logits.float() - self.explanation_pos_weight.log()
 
     def explanation_decision_logits(self, out: OIAOutput) -> Tensor:
-        """(B, 21) scores the explanation metrics threshold at 0: the logits moved by
-        ``log d``, d = ``explanation_odds ** explanation_adjustment`` (1, the paper's, leaves them as
-        they are)."""
+        """(B, 21) scores the explanation metrics threshold at 0: the logits plus
+        ``explanation_adjustment * log(explanation_odds)`` (the paper's: the logits)."""
         if self.explanation_adjustment == 0:
             return out.explanation_logits
         return out.explanation_logits.float() + self.explanation_adjustment * self.explanation_odds.log()
 
     def explanation_cuts(self) -> Tensor:
-        """(21,) the probability (:meth:`explanation_probabilities`) above which each explanation
-        is decided: 1 / (1 + w d), with w the loss's weights and d the decisions' (0.5 for the paper's)."""
-        decision = self.explanation_odds.float().pow(self.explanation_adjustment)
-        return 1.0 / (1.0 + self.explanation_pos_weight.float() * decision)
+        """(21,) the probability (:meth:`explanation_probabilities`) above which each explanation is
+        decided: 1 / (1 + w d), w the loss's weights, d the decisions' (the paper's: 0.5)."""
+        return 1.0 / (1.0 + self.explanation_pos_weight * self.explanation_odds.pow(self.explanation_adjustment))
 
     def scene(self, feats: BackboneOutput) -> Tensor | None:
         """The global module's output (B, C, 7, 7), each image's from its own part of the feature

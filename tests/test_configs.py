@@ -14,15 +14,7 @@ from oia_lightning.cli import load_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # Not ablations: the demo's scale-down of the full model and of the model beyond the paper.
-NOT_ABLATIONS = {
-    "demo",
-    "demo_beyond",
-    "demo_branch",
-    "demo_resnet",
-    "demo_resnet_drop",
-    "demo_resnet_balanced",
-    "demo_resnet_adjusted",
-}
+NOT_ABLATIONS = {p.stem for p in CONFIGS.glob("demo*.yaml")}
 
 
 def _with_defaults(value):

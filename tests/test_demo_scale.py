@@ -13,15 +13,8 @@ from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.models.oia_module import OIAModule
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-DEMO_CONFIGS = (
-    "demo",
-    "demo_beyond",
-    "demo_branch",
-    "demo_resnet",
-    "demo_resnet_drop",
-    "demo_resnet_balanced",
-    "demo_resnet_adjusted",
-)
+# Every demo config (configs/demo*.yaml): each is a suite row at demo scale.
+DEMO_CONFIGS = tuple(sorted(p.stem for p in CONFIGS.glob("demo*.yaml")))
 
 
 class _ParseOnly(OIACLI):

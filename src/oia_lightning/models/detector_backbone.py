@@ -28,6 +28,7 @@ DetectorArchitecture = Literal[
     "fasterrcnn_resnet50_fpn_v2",
     "fasterrcnn_mobilenet_v3_large_fpn",
     "fasterrcnn_mobilenet_v3_large_320_fpn",
+    "fasterrcnn_small_fpn",  # the project's, for small frames (oia_lightning.models.detector_architectures)
 ]
 
 

@@ -22,6 +22,7 @@ from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 
 from oia_lightning.errors import UncacheableBackbone, WeightsError
+from oia_lightning.models.detector_architectures import ARCHITECTURES
 
 # torchvision's COCO detectors predict 91 classes (0 = background).
 COCO_NUM_CLASSES = 91
@@ -164,7 +165,7 @@ def build_torchvision_model(
     those a detector export records. ``export``: a dict that receives what a local export file
     records beside its state dict (classes, anchors, its heads' weights).
     """
-    builder = torchvision.models.get_model_builder(architecture)
+    builder = ARCHITECTURES.get(architecture) or torchvision.models.get_model_builder(architecture)
     detector = architecture.startswith("fasterrcnn")
     if detector:
         kwargs.setdefault("weights_backbone", None)
@@ -190,6 +191,11 @@ def build_torchvision_model(
             model.load_state_dict(state)
         except RuntimeError as err:
             raise WeightsError(f"{weights} does not fit {architecture}: {str(err).splitlines()[0]}") from err
+    elif architecture in ARCHITECTURES:
+        raise WeightsError(
+            f"{architecture} has no named weights ({weights!r}): use a file of `oia detector export`, or null "
+            f"to train it from scratch."
+        )
     else:
         model, classes = _named_weights(builder, architecture, weights, detector, **kwargs)
     if detector and anchor_sizes:

@@ -11,14 +11,16 @@ frozen (docs/BDD-OIA-FACTS.md sections 5 and 7). :class:`DetectorModule` is that
      "state_dict": <the torchvision model's state dict>,
      "heads": {"colour": <state dict>, "lanes": <state dict>}}   # the optional heads it had, if any
 
-Evaluation is COCO-style mAP (torchmetrics' ``MeanAveragePrecision``, pycocotools), logged as
-``{stage}/map`` (IoU 0.5:0.95), ``{stage}/map_50``, ``{stage}/map_75``, by size, recall, and per
-class ``{stage}/ap_<class>`` (0.5:0.95) and ``{stage}/ap50_<class>`` (classes without a
-ground-truth box in the split are not logged).
+Evaluation logs :class:`~oia_lightning.detector.metrics.DetectionScores` as ``{stage}/<score>``:
+COCO-style mAP (``map``, ``map_50``, by size, per class ``ap_<class>`` and ``ap50_<class>``), AP@0.5
+of the small objects (``ap50_small``) and of every box whatever its class (``ap50_agnostic``), and
+the share of labelled objects among each image's k best boxes (``recall50_top<k>``).
 
 Optional heads (``oia_lightning.detector.heads``), each switched on by its loss weight: with
 ``colour_weight`` > 0 a traffic-light colour head on the lights' RoI features, logged as
-``{stage}/colour_acc`` (accuracy over the labelled lights) and ``train/colour_loss``; with
+``{stage}/colour_acc`` (accuracy over the labelled lights), ``{stage}/colour_acc_detected`` (over
+the detected lights that overlap a labelled one, as the OIA model sees lights), ``{stage}/lights_detected``
+(the share of labelled lights so detected) and ``train/colour_loss``; with
 ``lane_weight`` > 0 a lane-marking head on the global feature map, logged as ``{stage}/lane_iou_<class>``
 and ``{stage}/lane_miou`` (cells, logit > 0) and ``train/lane_loss``. A frame without lane labels adds
 no lane loss. The export records the heads and keeps their weights under ``"heads"``.
@@ -34,13 +36,13 @@ import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
-from torchmetrics.detection import MeanAveragePrecision
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 
 from oia_lightning.compat import cli_hyperparameters
 from oia_lightning.detector.cpu_training import prepare_for_cpu_training
 from oia_lightning.detector.heads import LaneHead, LaneIoU, LightColourHead, lane_cells
 from oia_lightning.detector.labels import LIGHT_CLASS
+from oia_lightning.detector.metrics import DetectionScores, match_labels
 from oia_lightning.errors import NonFiniteLossError, WeightsError
 from oia_lightning.labels import DETECTION_CLASSES
 from oia_lightning.models.detector_backbone import DetectorArchitecture, NoResizeTransform, global_level
@@ -50,10 +52,6 @@ from oia_lightning.models.weights import build_torchvision_model
 STATE_PREFIX = "detector."
 HEADS_PREFIX = "heads."
 ANCHORS_KEY = "anchor_sizes"  # in a checkpoint of DetectorModule
-
-
-def _metric_name(class_name: str) -> str:
-    return class_name.replace(" ", "_")
 
 
 def build_detector(
@@ -139,6 +137,9 @@ class DetectorModule(LightningModule):
         lane_weight: weight of the lane-marking head's loss (binary cross-entropy per cell and
             class); 0 for no lane head.
         lane_pos_weight: weight of a lane cell that is on, against one that is off (markings are thin).
+        recall_at: the box counts k at which ``{stage}/recall50_top<k>`` is logged, the share of
+            labelled objects among an image's k best boxes (default 5 and 10; set it to the OIA
+            model's number of kept objects).
     """
 
     def __init__(
@@ -158,6 +159,7 @@ class DetectorModule(LightningModule):
         colour_weight: float = 0.0,
         lane_weight: float = 0.0,
         lane_pos_weight: float = 4.0,
+        recall_at: list[int] | None = None,
     ) -> None:
         super().__init__()
         if colour_weight < 0 or lane_weight < 0 or lane_pos_weight <= 0:
@@ -190,13 +192,11 @@ class DetectorModule(LightningModule):
         self.scheduler_interval = scheduler_interval
         self.warmup_steps = warmup_steps
         self.metrics = nn.ModuleDict(
-            {
-                stage: MeanAveragePrecision(box_format="xyxy", class_metrics=True, extended_summary=True)
-                for stage in ("val", "test")
-            }
+            {stage: DetectionScores(self.classes, recall_at or (5, 10)) for stage in ("val", "test")}
         )
         self.lane_iou = nn.ModuleDict({stage: LaneIoU() for stage in ("val", "test")})
-        self._colour_counts = {stage: [0, 0] for stage in ("val", "test")}  # right, labelled lights
+        # right, labelled lights; then right and matched among the lights the detector found
+        self._colour_counts = {stage: [0, 0, 0, 0] for stage in ("val", "test")}
 
     # ------------------------------------------------------------------- forward
     def forward(self, images: list[Tensor]) -> list[dict[str, Tensor]]:
@@ -225,9 +225,11 @@ class DetectorModule(LightningModule):
         detections, detector_losses = det.roi_heads(
             features, proposals, image_list.image_sizes, targets_t if self.training else None
         )
+        heads: dict[str, Tensor] = {}
+        if not self.training and "colour" in self.heads and targets_t is not None:
+            heads.update(self._detected_light_colours(features, image_list.image_sizes, detections, targets_t, batch))
         if not self.training:
             detections = det.transform.postprocess(detections, image_list.image_sizes, original_sizes)
-        heads: dict[str, Tensor] = {}
         if "colour" in self.heads and targets_t is not None:
             lights = [t["boxes"][t["labels"] == LIGHT_CLASS] for t in targets_t]
             colours = [c[lab == LIGHT_CLASS] for c, lab in zip(batch["colours"], batch["labels"], strict=True)]
@@ -246,6 +248,26 @@ class DetectorModule(LightningModule):
                 heads["lane_target"] = torch.stack([c for c, _ in cells])
                 heads["lane_valid"] = torch.stack([v for _, v in cells])
         return {**proposal_losses, **detector_losses}, detections, heads
+
+    def _detected_light_colours(
+        self, features: dict[str, Tensor], sizes: list, detections: list[dict], targets: list[dict], batch: dict
+    ) -> dict[str, Tensor]:
+        """The colour head on the detected lights that overlap a labelled one (IoU >= 0.5, the
+        detection overlapping it most), as the OIA model sees a light: ``colour_detected`` (M, colours)
+        logits and ``colour_detected_target`` (M,)."""
+        boxes, colours = [], []
+        for d, t, c, lab in zip(detections, targets, batch["colours"], batch["labels"], strict=True):
+            lights = t["boxes"][t["labels"] == LIGHT_CLASS]
+            found = d["boxes"][d["labels"] == LIGHT_CLASS]
+            matched, index = match_labels(lights, found)
+            boxes.append(found[index[matched]] if len(found) else found)
+            colours.append(c[lab == LIGHT_CLASS][matched])
+        out = {}
+        if sum(len(b) for b in boxes):
+            pooled = self.detector.roi_heads.box_roi_pool(features, boxes, sizes)
+            out["colour_detected"] = self.heads["colour"](pooled)
+            out["colour_detected_target"] = torch.cat(colours)
+        return out
 
     def _head_losses(self, heads: dict[str, Tensor]) -> dict[str, Tensor]:
         """{head name: its loss} of the heads that had labels in the batch."""
@@ -284,36 +306,27 @@ class DetectorModule(LightningModule):
             _, preds, heads = self._run(batch, with_targets=bool(self.heads))
         targets = [{"boxes": b, "labels": c} for b, c in zip(batch["boxes"], batch["labels"], strict=True)]
         self.metrics[stage].update(preds, targets)
+        counts = self._colour_counts[stage]
         if "colour" in heads:
-            counts = self._colour_counts[stage]
             counts[0] += int((heads["colour"].argmax(1) == heads["colour_target"]).sum())
             counts[1] += len(heads["colour_target"])
+        if "colour_detected" in heads:
+            counts[2] += int((heads["colour_detected"].argmax(1) == heads["colour_detected_target"]).sum())
+            counts[3] += len(heads["colour_detected_target"])
         if "lanes" in heads:
             self.lane_iou[stage].update(heads["lanes"], heads["lane_target"], heads["lane_valid"])
 
     def _log_metrics(self, stage: str) -> None:
         metric = self.metrics[stage]
-        result = metric.compute()
+        values = {f"{stage}/{k}": v for k, v in metric.compute().items()}
         metric.reset()
-        values = {
-            f"{stage}/{k}": result[k]
-            for k in ("map", "map_50", "map_75", "map_small", "map_medium", "map_large", "mar_100")
-        }
-        present = [int(c) for c in result["classes"].flatten().tolist()]
-        # precision: (IoU thresholds, recall points, classes present, areas, max detections);
-        # AP@0.5 of a class = the mean precision over recall at the first IoU, all areas, 100 dets.
-        precision = result["precision"]
-        for k, (cls, ap) in enumerate(zip(present, result["map_per_class"].flatten().tolist(), strict=True)):
-            if not 1 <= cls <= len(self.classes) or ap < 0:
-                continue
-            name = _metric_name(self.classes[cls - 1])
-            values[f"{stage}/ap_{name}"] = ap
-            p = precision[0, :, k, 0, -1]
-            values[f"{stage}/ap50_{name}"] = p[p > -1].mean() if (p > -1).any() else p.new_tensor(0.0)
-        right, lights = self._colour_counts[stage]
+        right, lights, right_found, found = self._colour_counts[stage]
         if lights:
-            values[f"{stage}/colour_acc"] = right / lights
-        self._colour_counts[stage] = [0, 0]
+            values[f"{stage}/colour_acc"] = right / lights  # on the labelled boxes
+            # on the detected lights, as the OIA model sees them, and the share of lights detected
+            values[f"{stage}/colour_acc_detected"] = right_found / found if found else 0.0
+            values[f"{stage}/lights_detected"] = found / lights
+        self._colour_counts[stage] = [0, 0, 0, 0]
         if "lanes" in self.heads:
             ious = self.lane_iou[stage].compute()
             self.lane_iou[stage].reset()

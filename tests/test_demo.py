@@ -51,10 +51,13 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
     ]
     assert demo.main(args) == 0
     out = capsys.readouterr()
-    assert "precision: auto -> " in out.err  # the detector config's auto, resolved and said
     results = json.loads((in_tmp_cwd / "out" / "demo.json").read_text())
     assert detector.is_file() and results["detector"]["how"].startswith("pre-trained")
-    assert all(isinstance(results["detector"][k], float) for k in ("val_map_50", "val_colour_acc", "val_lane_miou"))
+    scores = [key for _, key in demo.DETECTOR_SCORES]
+    assert "val_recall50_top12" in scores and "val_ap50_agnostic" in scores
+    assert all(isinstance(results["detector"][k], float) for k in scores), results["detector"]
+    for name, key in demo.DETECTOR_SCORES:
+        assert f"{name} {results['detector'][key]:.3f}" in out.out
     assert set(results["minutes"]) == {"detector", "cache", "models", "total"}
     assert results["cpu"] and results["cpu"] in out.out and results["precision"]["auto"] in ("32-true", "bf16-mixed")
     val, chosen = results["val_action_mf1"], results["chosen"]
@@ -72,7 +75,5 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
     assert demo.main(args) == 0
     again = json.loads((in_tmp_cwd / "out" / "demo.json").read_text())
     assert detector.stat().st_mtime_ns == before and again["detector"]["how"] == "kept"
-    assert all(
-        again["detector"][k] == results["detector"][k] for k in ("val_map_50", "val_colour_acc", "val_lane_miou")
-    )
+    assert all(again["detector"][k] == results["detector"][k] for k in scores)
     assert again["runs"]["demo"] != results["runs"]["demo"]

@@ -55,15 +55,25 @@ def _trainer(args: list[str]) -> list[dict]:
     return [yaml.safe_load(a)["trainer"] for i, a in enumerate(args) if i and args[i - 1] == "--config"]
 
 
-def test_auto_in_the_demo_detector_config_is_resolved_and_said(monkeypatch, capsys):
+def test_auto_in_a_config_is_resolved_and_said(monkeypatch, capsys, tmp_path):
+    config = tmp_path / "c.yaml"
+    config.write_text(f"base: {CONFIGS / 'detector' / 'demo.yaml'}\ntrainer:\n  precision: auto\n")
     _cpu(monkeypatch)
-    args, _ = expand_configs(["--config", str(CONFIGS / "detector" / "demo.yaml")])
+    args, _ = expand_configs(["--config", str(config)])
     assert _trainer(args)[0]["precision"] == "32-true"
     assert "precision: auto -> 32-true (this CPU: no AVX512-BF16 or AMX" in capsys.readouterr().err
     _cpu(monkeypatch, avx512_bf16=True)
-    args, _ = expand_configs(["--config", str(CONFIGS / "detector" / "demo.yaml")])
+    args, _ = expand_configs(["--config", str(config)])
     assert _trainer(args)[0]["precision"] == "bf16-mixed"
     assert "precision: auto -> bf16-mixed (this CPU: AVX512-BF16)" in capsys.readouterr().err
+
+
+def test_the_demo_detector_trains_in_float32_on_every_cpu(monkeypatch):
+    """Its target is a time on a CPU without bf16; the same numbers on a CPU with it."""
+    for native in (False, True):
+        _cpu(monkeypatch, avx512_bf16=native)
+        args, _ = expand_configs(["--config", str(CONFIGS / "detector" / "demo.yaml")])
+        assert _trainer(args)[0]["precision"] == "32-true"
 
 
 def test_auto_on_the_command_line_and_overridden(monkeypatch, capsys, tmp_path):

@@ -189,14 +189,7 @@ def summary(results: dict) -> str:
     lines = [f"Demo finished in {minutes['total']:.1f} min ({stages}) on {results['cpu']}."]
     detector = results["detector"]
     if detector["file"]:
-        scores = [
-            (name, detector.get(key))
-            for name, key in (
-                ("mAP@0.5", "val_map_50"),
-                ("light colour accuracy", "val_colour_acc"),
-                ("lane mIoU", "val_lane_miou"),
-            )
-        ]
+        scores = [(name, detector.get(key)) for name, key in DETECTOR_SCORES]
         shown = ", ".join(f"{name} {value:.3f}" for name, value in scores if value is not None) or "mAP not recorded"
         lines.append(f"Detector {detector['file']} ({detector['how']}; val {shown}).")
     names = list(results["models"])
@@ -252,9 +245,9 @@ def pretrain_detector(path: str, config: str, data: str) -> dict:
     cli, _ = detector_cli.fit(["--config", config, "--data.root", data], out=path)
     score = cli.trainer.checkpoint_callback.best_model_score
     record = {"config": config, "data": data, "val_map_50": None if score is None else float(score)}
-    # The heads' last val scores (the demo's detector is validated once, at its last epoch).
-    for key, metric in HEAD_METRICS.items():
-        value = cli.trainer.callback_metrics.get(metric)
+    # Its other last val scores (the demo's detector is validated once, at its last epoch).
+    for key, _ in DETECTOR_SCORES[1:]:
+        value = cli.trainer.callback_metrics.get(key.replace("_", "/", 1))
         record[key] = None if value is None else float(value)
     Path(path + ".json").write_text(json.dumps(record) + "\n")
     return {
@@ -264,8 +257,19 @@ def pretrain_detector(path: str, config: str, data: str) -> dict:
     }
 
 
-#: The detector heads' val scores the demo reports (``oia_lightning.detector.heads``).
-HEAD_METRICS = {"val_colour_acc": "val/colour_acc", "val_lane_miou": "val/lane_miou"}
+#: The detector's val scores the demo reports, (what it prints, key; ``val_x`` is the metric
+#: ``val/x``): its boxes (``oia_lightning.detector.metrics``; the recall at the most objects the demo's
+#: OIA models keep) and its heads (``oia_lightning.detector.heads``), on the labelled lights and on
+#: the detected ones.
+DETECTOR_SCORES = (
+    ("mAP@0.5", "val_map_50"),
+    ("class-agnostic AP@0.5", "val_ap50_agnostic"),
+    ("small-object AP@0.5", "val_ap50_small"),
+    ("recall of the labelled objects among the 12 best boxes", "val_recall50_top12"),
+    ("light colour accuracy", "val_colour_acc"),
+    ("on the detected lights", "val_colour_acc_detected"),
+    ("lane mIoU", "val_lane_miou"),
+)
 
 
 def _recorded(path: str) -> dict:
@@ -274,7 +278,7 @@ def _recorded(path: str) -> dict:
         record = json.loads(Path(path + ".json").read_text())
     except (OSError, ValueError):
         record = {}
-    return {k: record.get(k) for k in ("val_map_50", *HEAD_METRICS)}
+    return {k: record.get(k) for _, k in DETECTOR_SCORES}
 
 
 if __name__ == "__main__":

@@ -246,7 +246,7 @@ def pretrain_detector(path: str, config: str, data: str) -> dict:
     score = cli.trainer.checkpoint_callback.best_model_score
     record = {"config": config, "data": data, "val_map_50": None if score is None else float(score)}
     # Its other last val scores (the demo's detector is validated once, at its last epoch).
-    for key, _ in DETECTOR_SCORES[1:]:
+    for _, key in DETECTOR_SCORES[1:]:
         value = cli.trainer.callback_metrics.get(key.replace("_", "/", 1))
         record[key] = None if value is None else float(value)
     Path(path + ".json").write_text(json.dumps(record) + "\n")

@@ -223,14 +223,15 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     record = json.loads(out.read_text()) if out.is_file() else {"candidates": {}}
     record["machine"] = {"cpu": precision.cpu_name(), "cores": threads.available_cores(), "torch": torch.__version__}
-    record["command"] = "python benchmarks/detector_candidates.py" + "".join(
-        f" {flag} {value}"
-        for flag, value in (("--data", args.data), ("--steps", args.steps))
-        if value != parser.get_default(flag.strip("-"))
-    )
     record["platform"] = platform.platform()
-    for name in args.only or CANDIDATES:
-        record["candidates"][name] = {"steps": args.steps, **run(name, args.data, args.steps)}
+    names = args.only or list(CANDIDATES)
+    command = "python benchmarks/detector_candidates.py" + "".join(
+        f" {flag} {value}"
+        for flag, value in (("--data", args.data), ("--steps", args.steps), ("--only", " ".join(names)))
+        if value != parser.get_default(flag.strip("-")) and not (flag == "--only" and args.only is None)
+    )
+    for name in names:
+        record["candidates"][name] = {"command": command, "steps": args.steps, **run(name, args.data, args.steps)}
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(record, indent=1) + "\n")  # after each, so a stopped run keeps the rest
     print(f"Wrote {out}")

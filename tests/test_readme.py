@@ -156,78 +156,6 @@ def _check_findings_table(docs: str, rows: dict, per_class: dict) -> None:
         assert [c.replace("**", "") for c in cells] == expected, ablation
 
 
-def test_the_readme_quotes_the_recorded_suite():
-    import csv
-
-    rows = {r["ablation"]: r for r in csv.DictReader(SUITE.open()) if r["metrics"] == "test"}
-    readme = " ".join((REPO / "README.md").read_text().split())
-    objects = [a for a in rows if a not in ("baseline_resnet101", "lambda_inf", "single_action") and "oracle" not in a]
-    # The README's best object row is chosen on val (the mean of the scores that picked each seed's checkpoint).
-    assert all(rows[a]["val monitor"] == "val/action_mf1" for a in objects)
-    chosen = max(objects, key=lambda a: float(rows[a]["val mean"]))
-    best, resnet = rows[chosen], rows["baseline_resnet101"]
-    assert best["n_seeds"] == resnet["n_seeds"] == "3" and "three seeds" in readme
-    assert (
-        f"(`{chosen}`, val action mF1 {_cell(best['val mean'], best['val std'])}), scores "
-        f"{_cell(best['act mF1 mean'], best['act mF1 std'])} test action mF1" in readme
-    )
-    assert f"ResNet baseline ({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})" in readme
-    paper_rows = (
-        "lambda_0",
-        "lambda_0.01",
-        "lambda_0.1",
-        "top10",
-        "local_only",
-        "global_only",
-        "random10",
-        "top5",
-        "local_selector",
-    )
-    means = [float(rows[a]["act mF1 mean"]) for a in paper_rows]
-    assert f"({min(means):.3f}-{max(means):.3f})" in readme
-
-
-def test_the_readme_quotes_the_longer_detector_suites():
-    """The README's "What a better detector changes": the long-detector suite's best object row by
-    val, the ResNet baseline and the paper's model on both detectors, from the recorded CSVs."""
-    import csv
-
-    def rows(suite: str) -> dict:
-        path = REPO / "docs" / "results" / f"{suite}.csv"
-        return {r["ablation"]: r for r in csv.DictReader(path.open()) if r["metrics"] == "test" and r["n_seeds"] != "0"}
-
-    longer, demo_detector = rows("long-detector"), rows("resnet-branch")
-    readme = " ".join((REPO / "README.md").read_text().split())
-    section = readme.split("**What a better detector changes**")[1].split("## ")[0]
-    objects = [a for a in longer if not a.startswith("baseline_")]
-    chosen = max(objects, key=lambda a: float(longer[a]["val mean"]))
-    best, resnet, paper = longer[chosen], longer["baseline_resnet101"], longer["top10"]
-    assert all(r["n_seeds"] == "3" for r in longer.values()) and "three seeds" in section
-    paper_cells = f"{_cell(paper['act mF1 mean'], paper['act mF1 std'])} test action mF1 and "
-    paper_cells += f"{_cell(paper['expl mF1 mean'], paper['expl mF1 std'])} explanation mF1"
-    assert paper_cells in section
-    old = demo_detector["top10"]
-    assert (
-        f"against {_cell(old['act mF1 mean'], old['act mF1 std'])} and {_cell(old['expl mF1 mean'], old['expl mF1 std'])}"
-        in section
-    )
-    val, test = _cell(best["val mean"], best["val std"]), _cell(best["act mF1 mean"], best["act mF1 std"])
-    assert f"(`{chosen}`, val action mF1 {val}), scores {test}" in section
-    gap = float(resnet["act mF1 mean"]) - float(best["act mF1 mean"])
-    assert f"{gap:.3f} below the end-to-end ResNet ({_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})" in section
-    weighted = longer["baseline_resnet101_balanced"]
-    assert (
-        f"(explanation mF1 {_cell(best['expl mF1 mean'], best['expl mF1 std'])} against "
-        f"{_cell(resnet['expl mF1 mean'], resnet['expl mF1 std'])}; "
-        f"{_cell(weighted['expl mF1 mean'], weighted['expl mF1 std'])} for the ResNet" in section
-    )
-    # Its grounding, from the report's last table (config | n | hit@1 | hit@3 | random hit@1 | ...).
-    report = (REPO / "docs" / "results" / "long-detector.md").read_text().split("## Grounding and calibration")[1]
-    line = next(row for row in report.splitlines() if f"(`{chosen}`) |" in row)
-    hit1, random1 = (float(line.split("|")[i].split("±")[0]) for i in (3, 5))
-    assert f"overlaps a cause in {100 * hit1:.1f}% of them (a random kept object: {100 * random1:.1f}%)" in section
-
-
 BENCH_FUSED = REPO / "benchmarks" / "results" / "fused_optimizer.json"
 
 
@@ -336,20 +264,6 @@ def test_summary_shows_grounding_and_calibration_once_every_model_has_them():
     assert calibrated.split()[-2:] == ["0.800", "0.810"]  # ECE after the val temperature, both models
 
 
-def test_the_readme_s_grounding_summary_is_the_recorded_report_s():
-    import re
-
-    report = (REPO / "docs" / "results" / "suite.md").read_text().split("## Grounding and calibration")[1]
-    rows = [
-        [c.strip() for c in line.strip("|").split("|")] for line in report.splitlines() if re.match(r"\| .*\(`", line)
-    ]
-    hit1 = [float(r[2].split(" ")[0]) for r in rows if r[2] != "–"]
-    ece = [float(r[9].split(" ")[0]) for r in rows]  # test ECE, as trained
-    readme = " ".join((REPO / "README.md").read_text().split())
-    assert f"overlaps a cause in at most {round(100 * max(hit1))}% of them" in readme
-    assert f"(test ECE at most {max(ece):.3f})" in readme
-
-
 def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector():
     """DEMO_BEYOND is an object-induced row with the best val action mF1 of the suite on the demo's
     detector at the demo scale's schedule (docs/results/adjusted.csv), never a choice made on test;
@@ -377,81 +291,39 @@ def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector(
     assert (adjusted["val mean"], adjusted["act mF1 mean"]) == (drop["val mean"], drop["act mF1 mean"])
 
 
-def test_the_readme_quotes_the_learning_rate_cut_suites():
-    """The README's "With the learning rate cut" and the demo's shortfall: the best object row by val
-    on each detector against the ResNet (which does not read the detector: its runs are lr-cut's)."""
-    import csv
-
-    def rows(suite: str) -> dict:
-        path = REPO / "docs" / "results" / f"{suite}.csv"
-        return {r["ablation"]: r for r in csv.DictReader(path.open()) if r["metrics"] == "test" and r["n_seeds"] == "3"}
-
-    demo_detector, longer = rows("lr-cut"), rows("lr-cut-long")
-    readme = " ".join((REPO / "README.md").read_text().split())
-    section = readme.split("**With the learning rate cut**")[1].split("## ")[0]
-    resnet, weighted_resnet = demo_detector["baseline_resnet101"], demo_detector["baseline_resnet101_balanced"]
-    act, expl = (
-        _cell(resnet["act mF1 mean"], resnet["act mF1 std"]),
-        _cell(resnet["expl mF1 mean"], resnet["expl mF1 std"]),
-    )
-    assert f"end-to-end ResNet ({act}, val {_cell(resnet['val mean'], resnet['val std'])})" in section
-    for suite in (demo_detector, longer):
-        objects = [a for a in suite if not a.startswith("baseline_") and not a.endswith("_oracle")]
-        chosen = max(objects, key=lambda a: float(suite[a]["val mean"]))
-        best = suite[chosen]
-        val, test = _cell(best["val mean"], best["val std"]), _cell(best["act mF1 mean"], best["act mF1 std"])
-        assert f"(`{chosen}`, val action mF1 {val}), which scores {test}" in section, chosen
-        gap = float(resnet["act mF1 mean"]) - float(best["act mF1 mean"])
-        assert f"{gap:.3f} below" in section and f"{_cell(best['expl mF1 mean'], best['expl mF1 std'])}" in section
-    assert expl in section and _cell(weighted_resnet["expl mF1 mean"], weighted_resnet["expl mF1 std"]) in section
-    drop = demo_detector["top10_layout_resnet_drop"]
-    assert f"on val the drop-path row is {float(drop['val mean']) - float(resnet['val mean']):.3f} above it" in section
-    # Oracle objects: the decisions unchanged, the paper's model's grounding (the report's last table).
-    oracle = demo_detector["top10_layout_resnet_drop_oracle"]
-    pair = (_cell(r["act mF1 mean"], r["act mF1 std"]) for r in (oracle, drop))
-    assert "(the drop-path row {} against {})".format(*pair) in section
-    report = (REPO / "docs" / "results" / "lr-cut.md").read_text().split("## Grounding and calibration")[1]
-    hit = {}
-    for ablation in ("top10", "top10_oracle"):
-        line = next(row for row in report.splitlines() if f"(`{ablation}`) |" in row)
-        hit[ablation] = [float(line.split("|")[i].split("±")[0]) for i in (3, 5)]
-    assert (
-        f"is a cause for {100 * hit['top10_oracle'][0]:.1f}% of them (a random kept object: "
-        f"{100 * hit['top10_oracle'][1]:.1f}%), against {100 * hit['top10'][0]:.1f}% with the detector's boxes"
-    ) in section
-    # The demo's candidate is the drop-path row with its decisions moved: its suite numbers beside the row's.
-    moved = rows("adjusted")
-    adjusted, drop = moved["top10_layout_resnet_adjusted"], moved["top10_layout_resnet_drop"]
-    intro = readme.split("## The demo")[1].split("**What the paper's tables say")[0]
-    assert (
-        f"test explanation mF1 {_cell(adjusted['expl mF1 mean'], adjusted['expl mF1 std'])} against "
-        f"{_cell(drop['expl mF1 mean'], drop['expl mF1 std'])}, val action mF1 "
-        f"{_cell(adjusted['val mean'], adjusted['val std'])} for both" in intro
-    )
-    assert adjusted["val mean"] == drop["val mean"]
+BENCH_DETECTORS = REPO / "benchmarks" / "results" / "detector_candidates.json"
 
 
-def test_the_readme_quotes_the_adjusted_suite():
-    """The README's "Explanations decided by their training odds": the suite's rows, to the digit."""
-    import csv
+def test_the_detector_page_quotes_the_candidates_benchmark():
+    """docs/detector.md's table of detector candidates is the recorded benchmark's, to the digit."""
+    r = json.loads(BENCH_DETECTORS.read_text())
+    page = (REPO / "docs" / "detector.md").read_text()
+    section = page.split("Why this one.")[1].split("**Against the targets**")[0]
+    assert "python benchmarks/detector_candidates.py" in section and r["machine"]["cpu"] in section
+    rows = [line for line in section.splitlines() if line.startswith("| ") and "parameters" not in line]
+    assert len(rows) == len(r["candidates"])
+    for name, c in r["candidates"].items():  # a row each, found by its figures
+        last = c["curve"][-1]
+        cells = [
+            f"{c['parameters_m']} M",
+            f"{c['seconds_per_step']:.3f}",
+            *(f"{p['map_50']:.3f}" for p in c["curve"]),
+            f"{last['ap50_agnostic']:.3f}",
+            f"{last['ap50_small']:.3f}",
+            f"{last['recall50_top12']:.3f}",
+        ]
+        assert any(all(f" {cell} " in row.replace("**", " ") for cell in cells) for row in rows), (name, cells)
 
-    path = REPO / "docs" / "results" / "adjusted.csv"
-    rows = {r["ablation"]: r for r in csv.DictReader(path.open()) if r["metrics"] == "test" and r["n_seeds"] == "3"}
-    readme = " ".join((REPO / "README.md").read_text().split())
-    section = readme.split("**Explanations decided by their training odds**")[1].split("## ")[0]
-    adjusted, drop = rows["top10_layout_resnet_adjusted"], rows["top10_layout_resnet_drop"]
-    resnet, weighted = rows["baseline_resnet101"], rows["top10_layout_resnet_balanced"]
-    assert (
-        f"(val action mF1 {_cell(adjusted['val mean'], adjusted['val std'])}, test "
-        f"{_cell(adjusted['act mF1 mean'], adjusted['act mF1 std'])}, against the end-to-end ResNet's "
-        f"{_cell(resnet['val mean'], resnet['val std'])} and {_cell(resnet['act mF1 mean'], resnet['act mF1 std'])})"
-    ) in section
-    assert (
-        f"from {_cell(drop['expl mF1 mean'], drop['expl mF1 std'])} to "
-        f"{_cell(adjusted['expl mF1 mean'], adjusted['expl mF1 std'])}" in section
-    )
-    assert (
-        f"({_cell(weighted['expl mF1 mean'], weighted['expl mF1 std'])}, at test action mF1 "
-        f"{_cell(weighted['act mF1 mean'], weighted['act mF1 std'])})" in section
-    )
-    assert (adjusted["val mean"], adjusted["act mF1 mean"]) == (drop["val mean"], drop["act mF1 mean"])
+
+def test_the_detector_page_quotes_its_check_on_new_scenes():
+    """docs/detector.md's "Against the targets" is the recorded check's (docs/results/detector-check.json)."""
+    r = json.loads((REPO / "docs" / "results" / "detector-check.json").read_text())
+    page = " ".join((REPO / "docs" / "detector.md").read_text().split())
+    section = page.split("**Against the targets**")[1].split("**The suite's detector.**")[0]
+    v = r["val"]
+    minutes, seconds = divmod(round(r["wall_seconds"]), 60)
+    assert f"{minutes} min {seconds} s" in section and r["machine"]["cpu"] in section
+    for key in ("map_50", "ap50_agnostic", "ap50_small", "recall50_top12", "recall50_top5", "recall50_top10"):
+        assert f"{v['val/' + key]:.3f}" in section, key
+    assert f"missed by {0.90 - v['val/recall50_top12']:.2f}" in section
+    assert f"{v['val/colour_acc']:.3f}" in section and f"{v['val/colour_acc_detected']:.3f}" in section

@@ -25,7 +25,7 @@ Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/
 if absent), and so does it on any other folder of synthetic scenes (``--scale auto``; ``--scale
 paper`` runs the shipped configs there as they are), so that it finishes on a 2-core CPU: each
 shipped config composed with the demo-scale configs under ``configs/scale/demo/`` (``run.yaml``,
-then the file named after each of its components' classes): a MobileNetV3 detector with at most
+then the file named after each of its components' classes): the small detector (``fasterrcnn_small_fpn``) with at most
 12 objects, as in ``configs/demo.yaml``, so that the suite shares the demo's feature cache
 (``--detector FILE``: the demo's detector pre-trained on the scenes' labels; without one a random
 detector, whose features carry almost nothing), a narrower global module and selector, more

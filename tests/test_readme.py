@@ -327,3 +327,36 @@ def test_the_detector_page_quotes_its_check_on_new_scenes():
         assert f"{v['val/' + key]:.3f}" in section, key
     assert f"missed by {0.90 - v['val/recall50_top12']:.2f}" in section
     assert f"{v['val/colour_acc']:.3f}" in section and f"{v['val/colour_acc_detected']:.3f}" in section
+
+
+def test_the_new_detector_suite_is_its_recorded_report():
+    """docs/tables.md's "The paper's model on the new detector": the small-detector suite's
+    report (docs/results/small-detector.csv and .md), to the digit."""
+    import csv
+    import re
+
+    results = REPO / "docs" / "results"
+    rows = {
+        r["ablation"]: r
+        for r in csv.DictReader((results / "small-detector.csv").open())
+        if r["metrics"] == "test" and r["n_seeds"] == "3"
+    }
+    grounding = {}
+    for line in (results / "small-detector.md").read_text().split("## Grounding and calibration")[1].splitlines():
+        m = re.match(r"\| .*\(`([^`]+)`\) \| (.+) \|$", line)
+        if m:
+            grounding[m.group(1)] = [c.strip() for c in m.group(2).split("|")]
+    page = (REPO / "docs" / "tables.md").read_text().split("**The paper's model on the new detector**")[1]
+    page = page.split("**What it found on the synthetic scenes.**")[0]
+    for objects, name in (("detected", "top10"), ("labelled boxes", "top10_oracle")):
+        r, g = rows[name], grounding[name]
+        cells = [
+            _cell(r["val mean"], r["val std"]),
+            _cell(r["act mF1 mean"], r["act mF1 std"]),
+            _cell(r["expl mF1 mean"], r["expl mF1 std"]),
+            *g[1:2],
+            *g[3:6],
+        ]
+        assert f"| {objects} | " + " | ".join(cells) + " |" in page, name
+    assert abs(float(rows["top10"]["act mF1 mean"]) - float(rows["top10_oracle"]["act mF1 mean"])) <= 0.02
+    assert f"{100 * float(grounding['top10'][1].split(' ')[0]):.1f}%" in page

@@ -359,4 +359,8 @@ def test_the_new_detector_suite_is_its_recorded_report():
         ]
         assert f"| {objects} | " + " | ".join(cells) + " |" in page, name
     assert abs(float(rows["top10"]["act mF1 mean"]) - float(rows["top10_oracle"]["act mF1 mean"])) <= 0.02
-    assert f"{100 * float(grounding['top10'][1].split(' ')[0]):.1f}%" in page
+    hit1 = f"{100 * float(grounding['top10'][1].split(' ')[0]):.1f}%"
+    assert hit1 in page
+    readme = " ".join((REPO / "README.md").read_text().split())
+    actions = [_cell(rows[n]["act mF1 mean"], rows[n]["act mF1 std"]) for n in ("top10", "top10_oracle")]
+    assert f"(test action mF1 {actions[0]} against {actions[1]})" in readme and f"in {hit1} of them" in readme

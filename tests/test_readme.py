@@ -364,3 +364,13 @@ def test_the_new_detector_suite_is_its_recorded_report():
     readme = " ".join((REPO / "README.md").read_text().split())
     actions = [_cell(rows[n]["act mF1 mean"], rows[n]["act mF1 std"]) for n in ("top10", "top10_oracle")]
     assert f"(test action mF1 {actions[0]} against {actions[1]})" in readme and f"in {hit1} of them" in readme
+
+
+def test_the_detector_page_quotes_the_suite_detectors_curve():
+    r = json.loads((REPO / "docs" / "results" / "suite-detector.json").read_text())
+    page = " ".join((REPO / "docs" / "detector.md").read_text().split())
+    section = page.split("**The suite's detector.**")[1].split("**Training on a CPU.**")[0]
+    minutes, seconds = divmod(round(r["wall_seconds"]), 60)
+    assert f"{minutes} min {seconds} s" in section and r["machine"]["cpu"] in section
+    for key in ("map_50", "ap50_agnostic", "ap50_small", "recall50_top12", "lane_miou"):
+        assert " / ".join(f"{p['val/' + key]:.3f}" for p in r["curve"]) in section, key

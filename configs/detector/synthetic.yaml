@@ -1,6 +1,6 @@
 # The synthetic suite's detector: the demo's detector (demo.yaml: the architecture the demo scale
 # freezes, both heads) trained four times as long, for runs that are not held to the demo's
-# 10 minutes (about 14 minutes on a 2-core CPU, docs/detector.md):
+# 10 minutes (18 minutes on a 2-core CPU without bf16, docs/detector.md: val mAP@0.5 0.834):
 #   oia detector fit --config configs/detector/synthetic.yaml --out data/detector/synthetic.pt
 #   oia ablations --detector data/detector/synthetic.pt ...
 base: demo.yaml

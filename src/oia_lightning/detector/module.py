@@ -260,7 +260,7 @@ class DetectorModule(LightningModule):
             lights = t["boxes"][t["labels"] == LIGHT_CLASS]
             found = d["boxes"][d["labels"] == LIGHT_CLASS]
             matched, index = match_labels(lights, found)
-            boxes.append(found[index[matched]] if len(found) else found)
+            boxes.append(found[index[matched]])
             colours.append(c[lab == LIGHT_CLASS][matched])
         out = {}
         if sum(len(b) for b in boxes):

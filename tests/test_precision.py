@@ -102,3 +102,9 @@ def test_the_accelerator_in_force_decides(monkeypatch):
         ["--trainer.accelerator", "cpu", "--trainer.accelerator", "gpu", "--trainer.precision", "auto"]
     )
     assert args[-1] == "bf16-mixed"
+
+
+def test_the_cpu_is_named_with_its_family_and_model():
+    text = "processor\t: 0\ncpu family\t: 26\nmodel\t\t: 2\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n\nprocessor\t: 1\n"
+    assert precision.cpu_name(text) == "AMD EPYC family 26 model 2"
+    assert precision.cpu_name("model name\t: Apple M2\n") == "Apple M2"  # no family line: the name alone

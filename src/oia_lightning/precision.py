@@ -37,15 +37,25 @@ def _cpuinfo_flags() -> set[str]:
     return flags
 
 
-def cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo``; the platform's processor string elsewhere)."""
+def cpu_name(cpuinfo: str | None = None) -> str:
+    """The CPU's model name with its family and model numbers where ``/proc/cpuinfo`` gives them
+    ("AMD EPYC family 26 model 2": one model name covers CPUs of several generations, whose
+    timings differ); the platform's processor string elsewhere. ``cpuinfo``: that file's text."""
     import platform
 
-    try:
-        text = Path("/proc/cpuinfo").read_text(errors="replace")
-        return next(line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or platform.machine()
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text(errors="replace")
+        except OSError:
+            cpuinfo = ""
+    fields: dict[str, str] = {}
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())  # the first processor's
+    name = fields.get("model name") or platform.processor() or platform.machine()
+    if fields.get("cpu family") and fields.get("model"):
+        name += f" family {fields['cpu family']} model {fields['model']}"
+    return name
 
 
 def native_cpu_bf16() -> tuple[bool, str]:

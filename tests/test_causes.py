@@ -12,7 +12,7 @@ from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.causes import Cause, cause_entries, causes_path, read_causes
 from oia_lightning.data.lanes import lane_labels_path
 from oia_lightning.data.synthetic import Agent, Light, Road, Scene, SideLane, Sign, reasons_for
-from oia_lightning.labels import EXPLANATION_KEYS
+from oia_lightning.labels import EXPLANATION_KEYS, EXPLANATIONS, OBJECT_CAUSED, CausedBy
 
 H, W = 224, 384
 
@@ -165,3 +165,15 @@ def test_a_malformed_file_is_named_with_its_frame_and_explanation(tmp_path: Path
     with pytest.raises(DatasetError, match=message.replace("[", r"\[").replace("(", r"\(")) as err:
         read_causes(path)
     assert str(path) in str(err.value)
+
+
+def test_the_label_schema_says_which_explanations_objects_cause_as_the_scenes_rules_do() -> None:
+    """labels.EXPLANATIONS' ``caused_by`` (OBJECT_CAUSED: what an object-induced model must lose
+    without its objects) is what the rules give as sources over many scenes."""
+    seen: dict[str, set[CausedBy]] = {k: set() for k in EXPLANATION_KEYS}
+    for i in range(600):
+        for key, sources in reasons_for(syn.sample_image(0, "train", i).scene).items():
+            kinds = {CausedBy.LANES if s.startswith("line:") else CausedBy.OBJECTS for s in sources}
+            seen[key] |= kinds or {CausedBy.NOTHING}
+    assert {k: {e.caused_by} for k, e in zip(EXPLANATION_KEYS, EXPLANATIONS, strict=True)} == seen
+    assert [EXPLANATION_KEYS[i] for i in OBJECT_CAUSED] == [k for k, v in seen.items() if v == {CausedBy.OBJECTS}]

@@ -22,6 +22,15 @@ class Group(str, Enum):
     NOT_RIGHT = "not R"
 
 
+class CausedBy(str, Enum):
+    """What makes an explanation true in a frame: the synthetic scenes' rules and BDD-OIA's
+    sentences agree on it (``oia data synth`` writes each frame's causes: oia_lightning.data.causes)."""
+
+    OBJECTS = "objects"  # things a detector can box: a car, a person, a light, a sign, an obstacle
+    LANES = "lane markings"  # the solid or double line towards a side lane
+    NOTHING = "no single cause"  # an absence ("the road is clear", "no lane") or the painted turn arrow
+
+
 @dataclass(frozen=True)
 class Action:
     key: str
@@ -34,6 +43,7 @@ class Explanation:
     key: str
     sentence: str  # a clause a person can read ("the traffic light is red")
     group: Group
+    caused_by: CausedBy
 
 
 ACTIONS: tuple[Action, ...] = (
@@ -44,33 +54,36 @@ ACTIONS: tuple[Action, ...] = (
 )
 
 EXPLANATIONS: tuple[Explanation, ...] = (
-    Explanation("f_follow_traffic", "follow the traffic", Group.FORWARD),
-    Explanation("f_road_clear", "the road is clear", Group.FORWARD),
-    Explanation("f_traffic_light_green", "the traffic light is green", Group.FORWARD),
-    Explanation("s_obstacle_car", "a car is in the way", Group.STOP),
-    Explanation("s_obstacle_person", "a pedestrian is in the way", Group.STOP),
-    Explanation("s_obstacle_rider", "a rider is in the way", Group.STOP),
-    Explanation("s_obstacle_other", "another obstacle is in the way", Group.STOP),
-    Explanation("s_traffic_light", "the traffic light is red", Group.STOP),
-    Explanation("s_traffic_sign", "a traffic sign says so", Group.STOP),
-    Explanation("l_front_car_turning", "the car in front is turning left", Group.LEFT),
-    Explanation("l_on_turn_lane", "on the left-turn lane", Group.LEFT),
-    Explanation("l_traffic_light_allows", "the traffic light allows a left turn", Group.LEFT),
-    Explanation("r_front_car_turning", "the car in front is turning right", Group.RIGHT),
-    Explanation("r_on_turn_lane", "on the right-turn lane", Group.RIGHT),
-    Explanation("r_traffic_light_allows", "the traffic light allows a right turn", Group.RIGHT),
-    Explanation("no_l_obstacle", "obstacles on the left lane", Group.NOT_LEFT),
-    Explanation("no_l_lane", "no lane on the left", Group.NOT_LEFT),
-    Explanation("no_l_solid_line", "solid line on the left", Group.NOT_LEFT),
-    Explanation("no_r_obstacle", "obstacles on the right lane", Group.NOT_RIGHT),
-    Explanation("no_r_lane", "no lane on the right", Group.NOT_RIGHT),
-    Explanation("no_r_solid_line", "solid line on the right", Group.NOT_RIGHT),
+    Explanation("f_follow_traffic", "follow the traffic", Group.FORWARD, CausedBy.OBJECTS),
+    Explanation("f_road_clear", "the road is clear", Group.FORWARD, CausedBy.NOTHING),
+    Explanation("f_traffic_light_green", "the traffic light is green", Group.FORWARD, CausedBy.OBJECTS),
+    Explanation("s_obstacle_car", "a car is in the way", Group.STOP, CausedBy.OBJECTS),
+    Explanation("s_obstacle_person", "a pedestrian is in the way", Group.STOP, CausedBy.OBJECTS),
+    Explanation("s_obstacle_rider", "a rider is in the way", Group.STOP, CausedBy.OBJECTS),
+    Explanation("s_obstacle_other", "another obstacle is in the way", Group.STOP, CausedBy.OBJECTS),
+    Explanation("s_traffic_light", "the traffic light is red", Group.STOP, CausedBy.OBJECTS),
+    Explanation("s_traffic_sign", "a traffic sign says so", Group.STOP, CausedBy.OBJECTS),
+    Explanation("l_front_car_turning", "the car in front is turning left", Group.LEFT, CausedBy.OBJECTS),
+    Explanation("l_on_turn_lane", "on the left-turn lane", Group.LEFT, CausedBy.NOTHING),
+    Explanation("l_traffic_light_allows", "the traffic light allows a left turn", Group.LEFT, CausedBy.OBJECTS),
+    Explanation("r_front_car_turning", "the car in front is turning right", Group.RIGHT, CausedBy.OBJECTS),
+    Explanation("r_on_turn_lane", "on the right-turn lane", Group.RIGHT, CausedBy.NOTHING),
+    Explanation("r_traffic_light_allows", "the traffic light allows a right turn", Group.RIGHT, CausedBy.OBJECTS),
+    Explanation("no_l_obstacle", "obstacles on the left lane", Group.NOT_LEFT, CausedBy.OBJECTS),
+    Explanation("no_l_lane", "no lane on the left", Group.NOT_LEFT, CausedBy.NOTHING),
+    Explanation("no_l_solid_line", "solid line on the left", Group.NOT_LEFT, CausedBy.LANES),
+    Explanation("no_r_obstacle", "obstacles on the right lane", Group.NOT_RIGHT, CausedBy.OBJECTS),
+    Explanation("no_r_lane", "no lane on the right", Group.NOT_RIGHT, CausedBy.NOTHING),
+    Explanation("no_r_solid_line", "solid line on the right", Group.NOT_RIGHT, CausedBy.LANES),
 )
 
 NUM_ACTIONS = len(ACTIONS)
 NUM_EXPLANATIONS = len(EXPLANATIONS)
 ACTION_KEYS: tuple[str, ...] = tuple(a.key for a in ACTIONS)
 EXPLANATION_KEYS: tuple[str, ...] = tuple(e.key for e in EXPLANATIONS)
+#: The explanations made true by objects (14 of the 21), in file order: the ones a model induced by
+#: its objects must lose when its objects are taken away.
+OBJECT_CAUSED: tuple[int, ...] = tuple(i for i, e in enumerate(EXPLANATIONS) if e.caused_by == CausedBy.OBJECTS)
 
 # Sentence heads used when explanations are grouped under the action they speak for.
 GROUP_HEADINGS: dict[Group, str] = {

@@ -57,6 +57,13 @@ def store(mlflow_store, tmp_path_factory):
         "test/grounding_count": 100,
         "test/ece_all": 0.08,
         "test_calibrated/ece_all": 0.03,
+        "test/objects_kept": 10.0,
+        "test/object_explanation_mf1": 0.5,
+        "test/objects_removed/object_explanation_mf1": 0.1,
+        "test/object_explanation_rate": 0.3,
+        "test/objects_removed/object_explanation_rate": 0.05,
+        "test/objects_removed/explanation_mf1": 0.2,
+        "test/objects_removed/action_mf1": 0.4,
     }
     _run(exp, "top10_layout", 0, {**_metrics(0.45), **per_class, **grounding}, tags=synthetic)
     _run(
@@ -215,6 +222,19 @@ def test_grounding_and_calibration_table_has_the_rows_that_logged_them(store, tm
     assert "pointing game" in md and "RISE" in md
     path = next(p for p in report.write_figures(rep, tmp_path) if p.name == "grounding.png")
     assert cv2.imread(str(path)) is not None
+
+
+def test_the_objects_removed_table_has_the_rows_that_logged_it(store):
+    md = report.build_report(store, "known").markdown
+    table = md.split("## Objects removed (not in the paper)")[1]
+    header = "| config | n | objects kept | object-caused mF1 | without objects | object-caused predicted |"
+    assert table.lstrip().startswith(header)
+    # seeds 10 / 10.1, 0.5 / 0.6, 0.1 / 0.2, ...
+    assert (
+        "| + scene layout (`top10_layout`) | 2 | 10.050 ± 0.071 | 0.550 ± 0.071 | 0.150 ± 0.071 | 0.350 ± 0.071 | "
+        "0.100 ± 0.071 | 0.250 ± 0.071 | 0.450 ± 0.071 |"
+    ) in table
+    assert "(`top10`)" not in table and "loses nothing" in table
 
 
 def test_a_row_in_two_tables_is_named_in_the_grounding_table_as_where_it_comes_first():

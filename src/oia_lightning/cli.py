@@ -42,6 +42,7 @@ from oia_lightning.callbacks import (
 from oia_lightning.compat import check_cli_hooks
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
+from oia_lightning.faithfulness import ObjectsRemoved
 from oia_lightning.grounding import GroundingScore
 from oia_lightning.models.detector_record import DETECTOR_KEY
 from oia_lightning.models.oia_module import OIAModule
@@ -493,7 +494,7 @@ class OIACLI(LightningCLI):
             )
         if sub == "test" and isinstance(self.model, OIAModule):
             callbacks.append(TestFigures(logger, cfg.num_renders))
-            callbacks += [GroundingScore(cells=cfg.grounding_cells), Calibration(logger)]
+            callbacks += [GroundingScore(cells=cfg.grounding_cells), ObjectsRemoved(), Calibration(logger)]
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)

@@ -7,7 +7,8 @@ numbers (see :mod:`oia_lightning.paper`).
 
 After them, a table of grounding and calibration (``test/grounding_...``, ``test/ece_all``; see
 :mod:`oia_lightning.grounding` and :mod:`oia_lightning.calibration`) for the rows that logged them,
-with a figure.
+with a figure, and one of the test split with the objects removed (``test/objects_removed/...``,
+:mod:`oia_lightning.faithfulness`).
 
 One row per config: F, S, L, R (per-action F1), action mF1 and F1_all, explanation mF1 and
 F1_all, as mean +- sample standard deviation over the finished seeds, with the number of seeds;
@@ -179,9 +180,33 @@ GROUNDING_COLUMNS = (
 )
 
 
-def grounding_results(runs: list, rows: list[paper.Row]) -> list[tuple[paper.Row, int, dict[str, Cell]]]:
+#: The objects-removed table (oia_lightning.faithfulness): (column, test metric).
+OBJECTS_REMOVED_COLUMNS = (
+    ("objects kept", "test/objects_kept"),
+    ("object-caused mF1", "test/object_explanation_mf1"),
+    ("without objects", "test/objects_removed/object_explanation_mf1"),
+    ("object-caused predicted", "test/object_explanation_rate"),
+    ("predicted without objects", "test/objects_removed/object_explanation_rate"),
+    ("explanation mF1 without objects", "test/objects_removed/explanation_mf1"),
+    ("action mF1 without objects", "test/objects_removed/action_mf1"),
+)
+
+OBJECTS_REMOVED_NOTE = (
+    "The test split again with every object the backbone gave the model removed (none to select; the "
+    "scene map as it was). *object-caused mF1*: the mean F1 of the 14 explanations that objects cause (a car "
+    "or a person in the way, the lights, a sign, obstacles on a side lane, the car ahead), as the model sees "
+    "the frame and *without objects*; *object-caused predicted*: the share of (frame, such explanation) pairs "
+    "predicted on. A model induced by its objects loses them without its objects; a row without objects "
+    "(*objects kept* 0) loses nothing."
+)
+
+
+def grounding_results(
+    runs: list, rows: list[paper.Row], columns: tuple[tuple[str, str], ...] = GROUNDING_COLUMNS
+) -> list[tuple[paper.Row, int, dict[str, Cell]]]:
     """Per row (each ablation once, where and as it first appears in ``rows``) with any finished run
-    that logged grounding or ECE: (row, finished seeds, {column: Cell}) for :data:`GROUNDING_COLUMNS`."""
+    that logged one of ``columns``' metrics (grounding or ECE by default): (row, finished seeds,
+    {column: Cell})."""
     first: dict[str, paper.Row] = {}
     for r in rows:
         first.setdefault(r.ablation, r)
@@ -195,21 +220,22 @@ def grounding_results(runs: list, rows: list[paper.Row]) -> list[tuple[paper.Row
         ):
             finished.setdefault(r.data.tags.get(SEED_TAG, "?"), r)
         cells = {
-            c: Cell([r.data.metrics[m] for r in finished.values() if m in r.data.metrics], None)
-            for c, m in GROUNDING_COLUMNS
+            c: Cell([r.data.metrics[m] for r in finished.values() if m in r.data.metrics], None) for c, m in columns
         }
         if any(cell.values for cell in cells.values()):
             out.append((row, len(finished), cells))
     return out
 
 
-def grounding_markdown(results: list[tuple[paper.Row, int, dict[str, Cell]]]) -> str:
-    header = ["config", "n", *(c for c, _ in GROUNDING_COLUMNS)]
+def grounding_markdown(
+    results: list[tuple[paper.Row, int, dict[str, Cell]]], columns: tuple[tuple[str, str], ...] = GROUNDING_COLUMNS
+) -> str:
+    header = ["config", "n", *(c for c, _ in columns)]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row, n, cells in results:
         values = [
             (f"{cells[c].mean:.0f}" if c == "scored" and cells[c].mean is not None else _mean_std(cells[c]))
-            for c, _ in GROUNDING_COLUMNS
+            for c, _ in columns
         ]
         lines.append(f"| {row.label} (`{row.ablation}`) | {n} | " + " | ".join(values) + " |")
     return "\n".join(lines)
@@ -445,6 +471,16 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
             grounding_markdown(grounding),
             "",
             GROUNDING_NOTE,
+            "",
+        ]
+    removed = grounding_results(runs, [row for table in wanted for row in table.rows], OBJECTS_REMOVED_COLUMNS)
+    if removed:
+        md += [
+            "## Objects removed (not in the paper)",
+            "",
+            grounding_markdown(removed, OBJECTS_REMOVED_COLUMNS),
+            "",
+            OBJECTS_REMOVED_NOTE,
             "",
         ]
     buf = io.StringIO()

@@ -90,6 +90,7 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     # oracle objects
     "top10_oracle": ("top10", _ORACLE),
     "query_head_oracle": ("query_head", _ORACLE),
+    "object_tokens_oracle": ("object_tokens", _ORACLE),
     "top10_layout_resnet_drop_oracle": ("top10_layout_resnet_drop", _ORACLE),
     "top10_layout_resnet_balanced_oracle": ("top10_layout_resnet_balanced", _ORACLE),
     # beyond the paper
@@ -97,6 +98,7 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "top10_layout": ("top10", ("model.head",)),
     "top10_layout_geometry": ("top10", ("model.geometry", "model.head")),
     "query_head": ("top10", ("model.selector", "model.geometry", "model.head")),
+    "object_tokens": ("top10", ("model.selector", "model.geometry", "model.head")),
     # the scene branch: the reduced frames the backbone keeps for it, the branch, its learning rate
     "top10_branch": ("top10", ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr")),
     "top10_layout_branch": (
@@ -194,6 +196,8 @@ TABLES: tuple[Table, ...] = (
             Row("ResNet scene branch, read-out alone on half, oracle objects", "top10_layout_resnet_drop_oracle", NONE),
             Row("the same, explanations weighted, detected objects", "top10_layout_resnet_balanced", NONE),
             Row("the same, explanations weighted, oracle objects", "top10_layout_resnet_balanced_oracle", NONE),
+            Row("object tokens, detected objects", "object_tokens", NONE),
+            Row("object tokens, oracle objects", "object_tokens_oracle", NONE),
         ),
         "Oracle objects: ROI features pooled from the same frozen feature maps at the labelled boxes, class "
         "from the label, score 1. The gap between a detected row and its oracle row is the detector's share "
@@ -214,6 +218,7 @@ TABLES: tuple[Table, ...] = (
             Row("+ scene layout", "top10_layout", NONE),
             Row("+ object geometry + scene layout", "top10_layout_geometry", NONE),
             Row("label queries (objects with geometry + 49 scene tokens)", "query_head", NONE),
+            Row("object tokens (object-caused explanations scored per object, pooled)", "object_tokens", NONE),
             Row("+ scene branch", "top10_branch", NONE),
             Row("+ scene layout + scene branch", "top10_layout_branch", NONE),
             Row("+ scene layout + ResNet-18 scene branch, read out directly", "top10_layout_resnet", NONE),

@@ -556,7 +556,7 @@ def label_frequency_chart(
 
 
 # ----------------------------------------------------------------------- the paper's tables
-ROW_COLOURS = (  # as many as the longest table has rows (table 8: 15), so that no two rows share one
+ROW_COLOURS = (  # as many as the longest table has rows (table 8: 16), so that no two rows share one
     "#1565c0",
     "#ef6c00",
     "#2e7d32",
@@ -572,6 +572,7 @@ ROW_COLOURS = (  # as many as the longest table has rows (table 8: 15), so that 
     "#f9a825",
     "#283593",
     "#7cb342",
+    "#d81b60",
 )
 
 

@@ -1,0 +1,20 @@
+# Beyond the paper: explanations that go through the objects (oia_lightning/models/object_tokens.py).
+# Every kept object (up to 100, with its box, class and score) is a token; each of the 14
+# explanations that objects cause is scored per object and pooled over the frame's objects (a
+# smooth maximum), so without objects they are off; the scene's 7x7 map gives the other 7
+# explanations and, with all 21, the actions.
+base: top10.yaml
+model:
+  selector:
+    class_path: oia_lightning.models.selectors.AllObjectsSelector
+    init_args:
+      k: 100
+  geometry:
+    class_path: oia_lightning.models.geometry.ObjectGeometry
+  head:
+    class_path: oia_lightning.models.object_tokens.ObjectTokenHead
+    init_args:
+      hidden: 128
+      dropout: 0.2
+      pool: lse
+      temperature: 1.0

@@ -98,7 +98,7 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "top10_layout": ("top10", ("model.head",)),
     "top10_layout_geometry": ("top10", ("model.geometry", "model.head")),
     "query_head": ("top10", ("model.selector", "model.geometry", "model.head")),
-    "object_tokens": ("top10", ("model.selector", "model.geometry", "model.head")),
+    "object_tokens": ("top10", ("model.selector", "model.geometry", "model.head", "model.explanation_balance")),
     # the scene branch: the reduced frames the backbone keeps for it, the branch, its learning rate
     "top10_branch": ("top10", ("model.backbone.init_args.scene_image", "model.scene_branch", "model.scene_branch_lr")),
     "top10_layout_branch": (

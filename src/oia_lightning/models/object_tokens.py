@@ -41,7 +41,12 @@ SCENE_CAUSED: tuple[int, ...] = tuple(i for i in range(NUM_EXPLANATIONS) if i no
 
 class ObjectTokenHead(nn.Module):
     """Object-caused explanations scored per object and pooled; the rest, and the actions, from the
-    scene (module docstring). ``forward(selection)`` -> (B, 4) action and (B, 21) explanation logits."""
+    scene (module docstring). ``forward(selection)`` -> (B, 4) action and (B, 21) explanation logits.
+
+    ``prior``: the starting logit of "no object says so" and of every object's score (their
+    biases), so that at the start an explanation is off however many objects a frame has (12 objects
+    at -4 pool to about -1.4) and learning raises the objects that cause it, as multiple-instance
+    learning starts from the label's rarity."""
 
     reads_scene = True
 
@@ -54,6 +59,7 @@ class ObjectTokenHead(nn.Module):
         scene_reduce: int = 16,
         scene_hidden: int = 128,
         action_hidden: int = 64,
+        prior: float = -4.0,
     ) -> None:
         super().__init__()
         if pool not in ("lse", "max"):
@@ -67,6 +73,7 @@ class ObjectTokenHead(nn.Module):
         self.scene_reduce = scene_reduce
         self.scene_hidden = scene_hidden
         self.action_hidden = action_hidden
+        self.prior = prior
         self.token_mlp: nn.Module | None = None
 
     def build(self, in_channels: int, num_objects: int, scene_channels: int = 0, scene_size: int = 0) -> None:
@@ -86,7 +93,8 @@ class ObjectTokenHead(nn.Module):
             nn.Linear(h, h), nn.ReLU(inplace=True),
         )  # fmt: skip
         self.object_logits = nn.Linear(h, len(OBJECT_CAUSED))
-        self.no_object = nn.Parameter(torch.full((len(OBJECT_CAUSED),), -2.0))
+        nn.init.constant_(self.object_logits.bias, self.prior)
+        self.no_object = nn.Parameter(torch.full((len(OBJECT_CAUSED),), float(self.prior)))
         self.scene_layout = nn.Sequential(
             nn.Conv2d(scene_channels, self.scene_reduce, 1), nn.ReLU(inplace=True), nn.Flatten(1),
             nn.Linear(self.scene_reduce * scene_size, self.scene_hidden), nn.ReLU(inplace=True),

@@ -132,6 +132,26 @@ def test_the_longer_detector_findings_are_their_recorded_reports():
         _check_findings_table(part, rows, per_class)
 
 
+def test_the_tables_on_the_demo_s_detector_are_their_recorded_report():
+    """docs/tables.md's first suite: its findings table is the recorded report's CSVs
+    (docs/results/small-fpn*), and its objects-removed rows are lines of that report."""
+    import csv
+
+    section = (REPO / "docs" / "tables.md").read_text().split("<!-- suite: small-fpn -->")[1]
+    findings, removed = section.split("**Objects removed**")
+    results = REPO / "docs" / "results"
+    rows = {r["ablation"]: r for r in csv.DictReader((results / "small-fpn.csv").open()) if r["metrics"] == "test"}
+    per_class = {r["ablation"]: r for r in csv.DictReader((results / "small-fpn-per-class.csv").open())}
+    _check_findings_table(findings, rows, per_class)
+    report = (results / "small-fpn.md").read_text().split("## Objects removed")[1].splitlines()
+    table = [
+        line
+        for line in removed.split("**The paper's model on the new detector**")[0].splitlines()
+        if line.startswith("|")
+    ]
+    assert len(table) >= 6 and all(line in report for line in table)
+
+
 def _check_findings_table(docs: str, rows: dict, per_class: dict) -> None:
     import re
 

@@ -281,34 +281,48 @@ def test_summary_shows_grounding_and_calibration_once_every_model_has_them():
     first, second = results["models"]
     assert "  grounding hit@1" in text and f"{results['models'][second]['grounding_hit1']:.3f}" in text
     calibrated = next(line for line in text.splitlines() if line.startswith("    val temperature"))
-    assert calibrated.split()[-2:] == ["0.800", "0.810"]  # ECE after the val temperature, both models
+    assert calibrated.split()[-2:] == ["1.000", "1.010"]  # ECE after the val temperature, both models
+    removed = next(line for line in text.splitlines() if line.startswith("    objects removed"))
+    assert removed.split()[-2:] == ["0.800", "0.810"]  # the object-caused explanations without objects
 
 
-def test_the_demo_candidate_is_the_best_object_row_by_val_on_the_demos_detector():
-    """DEMO_BEYOND is an object-induced row with the best val action mF1 of the suite on the demo's
-    detector at the demo scale's schedule (docs/results/adjusted.csv), never a choice made on test;
-    with its explanations decided above their training rate, it is the drop-path row trained the same,
-    so the two share their val action mF1."""
+def _objects_removed(report: Path) -> dict[str, tuple[float, float]]:
+    """{ablation: (object-caused mF1, the same without objects)} from a report's objects-removed table."""
+    import re
+
+    table = report.read_text().split("## Objects removed")[1].split("\n\n")[1]
+    out = {}
+    for line in table.splitlines()[2:]:
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        ablation = re.search(r"\(`([^`]+)`\)", cells[0]).group(1)
+        out[ablation] = (float(cells[3].split()[0]), float(cells[4].split()[0]))
+    return out
+
+
+def test_the_demo_candidate_is_the_best_object_induced_row_by_val():
+    """DEMO_BEYOND is, of the rows of the suite on the demo's detector (docs/results/small-fpn.*)
+    that are induced by their objects (without them, their object-caused explanation mF1 falls to
+    less than half), the one with the best val action mF1: never a choice made on test."""
     import csv
 
     import yaml
 
     from oia_lightning.demo import DEMO_BEYOND
 
+    removed = _objects_removed(REPO / "docs" / "results" / "small-fpn.md")
+    induced = {a for a, (seen, without) in removed.items() if without < seen / 2}
     rows = {
-        r["ablation"]: r
-        for r in csv.DictReader((REPO / "docs" / "results" / "adjusted.csv").open())
+        r["ablation"]: float(r["val mean"])
+        for r in csv.DictReader((REPO / "docs" / "results" / "small-fpn.csv").open())
         if r["metrics"] == "test"
         and r["n_seeds"] == "3"
-        and not r["ablation"].startswith("baseline_")
+        and r["ablation"] in induced
         and not r["ablation"].endswith("_oracle")  # oracle objects need the box labels at test time
     }
-    best = max(float(r["val mean"]) for r in rows.values())
     (candidate,) = DEMO_BEYOND
     row = Path(yaml.safe_load((REPO / candidate).read_text())["base"][0]).stem
-    assert float(rows[row]["val mean"]) == best, (row, best)
-    adjusted, drop = rows["top10_layout_resnet_adjusted"], rows["top10_layout_resnet_drop"]
-    assert (adjusted["val mean"], adjusted["act mF1 mean"]) == (drop["val mean"], drop["act mF1 mean"])
+    assert rows[row] == max(rows.values()), (row, rows)
+    assert "top10_layout_resnet_drop" in removed and "top10_layout_resnet_drop" not in induced  # the ResNet decides
 
 
 BENCH_DETECTORS = REPO / "benchmarks" / "results" / "detector_candidates.json"

@@ -28,17 +28,16 @@ from oia_lightning.labels import ACTION_KEYS
 from oia_lightning.metrics import all_positive_baseline, majority_baseline
 
 #: The demo's candidates beyond the paper (suite rows at demo scale); the one with the best val
-#: action mF1 is shown. The default is the object-induced row with the best val action mF1 in the
-#: synthetic suite on the demo's detector at the demo scale's schedule (docs/tables.md, suites lr-cut
-#: and adjusted): the scene-layout model with the ResNet-18 scene branch and drop-path on its
-#: read-out, its explanations decided by their training odds (configs/demo_resnet_adjusted.yaml: the
-#: drop-path model, trained and checkpointed the same, its explanation decisions moved by
-#: post-hoc logit adjustment of a strength chosen on val). Without the adjustment
-#: (configs/demo_resnet_drop.yaml), with explanations weighted by their rarity in the loss
-#: (configs/demo_resnet_balanced.yaml), without drop-path (configs/demo_resnet.yaml), the
-#: scene-layout model alone (configs/demo_beyond.yaml) and the light scene branch
-#: (configs/demo_branch.yaml): pass them with --beyond.
-DEMO_BEYOND = ("configs/demo_resnet_adjusted.yaml",)
+#: action mF1 is shown. The default is the object-token model (configs/demo_object_tokens.yaml:
+#: every explanation that objects cause scored per object and pooled, so that it goes with its
+#: objects; its settings chosen on val, docs/explanations.md). Others to pass with --beyond: the
+#: scene-layout model with the ResNet-18 scene branch and drop-path on its read-out, its
+#: explanations decided by their training odds (configs/demo_resnet_adjusted.yaml; it decides
+#: through the ResNet beside its objects: objects removed, it keeps its object-caused explanations),
+#: the same without the adjustment (configs/demo_resnet_drop.yaml) or with explanations weighted by
+#: their rarity (configs/demo_resnet_balanced.yaml), the scene-layout model alone
+#: (configs/demo_beyond.yaml) and the light scene branch (configs/demo_branch.yaml).
+DEMO_BEYOND = ("configs/demo_object_tokens.yaml",)
 DETECTOR = "data/detector/demo.pt"
 DETECTOR_CONFIG = "configs/detector/demo.yaml"
 RESULTS = "outputs/demo.json"
@@ -167,7 +166,9 @@ TABLE_ROWS = (
 
 
 #: Rows the demo prints when every model shown has them (a model with object slots, on scenes with
-#: causes): how its explanations ground (oia_lightning.grounding) and how calibrated it is.
+#: causes): how its explanations ground (oia_lightning.grounding), what is left of the 14
+#: explanations objects cause when its objects are removed (oia_lightning.faithfulness) and how
+#: calibrated it is.
 QUALITY_ROWS = (
     ("grounding hit@1", "grounding_hit1"),
     ("  random object", "grounding_hit1_random"),
@@ -175,6 +176,8 @@ QUALITY_ROWS = (
     ("grounding hit@3", "grounding_hit3"),
     ("deletion: top", "grounding_deletion_top"),
     ("  random object", "grounding_deletion_random"),
+    ("object-caused mF1", "object_explanation_mf1"),
+    ("  objects removed", "objects_removed/object_explanation_mf1"),
     ("ECE (25 labels)", "ece_all"),
     ("  val temperature", "calibrated_ece_all"),
     ("cell hit@1", "grounding_cell_hit1"),
@@ -220,7 +223,7 @@ def summary(results: dict) -> str:
         scored = " / ".join(f"{results['models'][n].get('grounding_count', 0):.0f}" for n in names)
         lines.append(
             f"Grounding: the object each true, predicted explanation leans on most (IoU >= 0.5 with a cause;"
-            f" {scored} explanations scored), and calibration:"
+            f" {scored} explanations scored), the 14 object-caused explanations with the objects removed, and calibration:"
         )
         for row, key in quality:
             lines.append(f"  {row:<20} " + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names))

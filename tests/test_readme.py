@@ -395,9 +395,29 @@ def test_the_new_detector_suite_is_its_recorded_report():
     assert abs(float(rows["top10"]["act mF1 mean"]) - float(rows["top10_oracle"]["act mF1 mean"])) <= 0.02
     hit1 = f"{100 * float(grounding['top10'][1].split(' ')[0]):.1f}%"
     assert hit1 in page
-    readme = " ".join((REPO / "README.md").read_text().split())
-    actions = [_cell(rows[n]["act mF1 mean"], rows[n]["act mF1 std"]) for n in ("top10", "top10_oracle")]
-    assert f"(test action mF1 {actions[0]} against {actions[1]})" in readme and f"in {hit1} of them" in readme
+
+
+def test_the_readme_s_summary_of_the_tables_is_the_recorded_report():
+    """The README's "What the paper's tables say": the small-fpn suite's CSV, to the digit."""
+    import csv
+
+    rows = {
+        r["ablation"]: r
+        for r in csv.DictReader((REPO / "docs" / "results" / "small-fpn.csv").open())
+        if r["metrics"] == "test" and r["n_seeds"] == "3"
+    }
+    readme = " ".join((REPO / "README.md").read_text().split("**What the paper's tables say")[1].split("##")[0].split())
+    cell = lambda name, column: _cell(rows[name][f"{column} mean"], rows[name][f"{column} std"])  # noqa: E731
+    assert f"test action mF1 {cell('top10', 'act mF1')} and explanation mF1 {cell('top10', 'expl mF1')}" in readme
+    assert (
+        f"best val action mF1 of the object rows ({_cell(rows['object_tokens']['val mean'], rows['object_tokens']['val std'])})"
+        in readme
+    )
+    tokens, resnet = "object_tokens", "baseline_resnet101"
+    assert f"({cell(tokens, 'act mF1')} against {cell(resnet, 'act mF1')})" in readme
+    assert f"({cell(tokens, 'expl mF1')} against {cell(resnet, 'expl mF1')})" in readme
+    best_object_val = max(float(r["val mean"]) for a, r in rows.items() if a != resnet and not a.endswith("_oracle"))
+    assert float(rows[tokens]["val mean"]) == best_object_val
 
 
 def test_the_detector_page_quotes_the_suite_detectors_curve():
@@ -408,3 +428,21 @@ def test_the_detector_page_quotes_the_suite_detectors_curve():
     assert f"{minutes} min {seconds} s" in section and r["machine"]["cpu"] in section
     for key in ("map_50", "ap50_agnostic", "ap50_small", "recall50_top12", "lane_miou"):
         assert " / ".join(f"{p['val/' + key]:.3f}" for p in r["curve"]) in section, key
+
+
+def test_the_detector_page_shows_the_kept_objects_choice_as_recorded():
+    """docs/detector.md's min_objects table is benchmarks/results/kept_objects.json, and the
+    shipped demo scale keeps the setting with the best val action mF1."""
+    import yaml
+
+    r = json.loads((REPO / "benchmarks" / "results" / "kept_objects.json").read_text())
+    page = (REPO / "docs" / "detector.md").read_text().split("**How many objects the OIA models keep.**")[1]
+    page = page.split("**The suite's detector.**")[0]
+    assert r["machine"]["cpu"] in " ".join(page.split())
+    for m, v in r["settings"].items():
+        seeds = " / ".join(f"{x['action_mf1']:.3f}" for x in v["seeds"].values())
+        assert f"| {m} | {v['kept']:.1f} | {v['recall']:.3f} | {seeds} | {v['val_action_mf1']:.3f} |" in page, m
+    best = max(r["settings"].values(), key=lambda v: v["val_action_mf1"])["min_objects"]
+    shipped = yaml.safe_load((REPO / "configs" / "top10.yaml").read_text())["model"]["backbone"]["init_args"]
+    scale = yaml.safe_load((REPO / "configs" / "scale" / "demo" / "FasterRCNNBackbone.yaml").read_text())
+    assert scale["model"]["backbone"]["init_args"].get("min_objects", shipped["min_objects"]) == best

@@ -46,6 +46,7 @@ def tested(tiny_root, mlflow_store, tmp_path_factory):
     folder = tmp_path_factory.mktemp("faithfulness")
     configs = {
         "top10": f"base: {CONFIGS / 'demo.yaml'}\nexperiment: faithfulness-test\n",
+        "object_tokens": f"base: {CONFIGS / 'demo_object_tokens.yaml'}\nexperiment: faithfulness-test\n",
         "global_only": f"base: [{', '.join(str(CONFIGS / c) for c in ['global_only.yaml', *SCALE])}]\n"
         "experiment: faithfulness-test\n",
     }
@@ -128,3 +129,11 @@ def test_the_removed_scores_are_the_model_s_decisions_without_its_objects():
     assert m["test/object_explanation_mf1"] == pytest.approx(0.8)  # each: 2 of 3 found, F1 2*2/(2+3)
     assert m[f"{PREFIX}explanation_mf1"] == pytest.approx(7 / 21) and m[f"{PREFIX}action_mf1"] == 1
     assert m["test/objects_kept"] == 0  # no selection: nothing counted as kept
+
+
+def test_every_model_with_objects_is_grounded_on_the_same_explanations(tested):
+    """The recall form: every true explanation with a cause box, predicted or not, for every model."""
+    counts = {name: m["test/grounding_all_count"] for name, m in tested.items() if "test/grounding_all_count" in m}
+    assert set(counts) == {"top10", "object_tokens"} and counts["top10"] == counts["object_tokens"] > 0
+    for m in (tested["top10"], tested["object_tokens"]):
+        assert 0 <= m["test/grounding_all_hit1_random"] <= 1 and 0 <= m["test/grounding_all_point1_label_mean"] <= 1

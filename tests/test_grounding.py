@@ -17,7 +17,8 @@ from oia_lightning.calibration import (
     reliability,
 )
 from oia_lightning.data.causes import Cause
-from oia_lightning.grounding import explanation_scores, frame_scores
+from oia_lightning.grounding import ALL as ALL_NAMES
+from oia_lightning.grounding import RECALL_NAMES, explanation_scores, frame_scores, near_boxes, recall_scores
 from oia_lightning.labels import EXPLANATION_KEYS
 from oia_lightning.models.oia_module import OIAModule, OIAOutput
 from oia_lightning.models.selectors import Selection
@@ -110,7 +111,10 @@ def test_a_frame_scores_its_true_predicted_explanations_with_a_cause_in_the_fram
     scored = frame_scores(_row([RED, CLEAR], [RED, CLEAR]), causes)
     assert [key for key, _ in scored] == ["s_traffic_light"]  # road clear has no single cause
     assert scored[0][1]["hit1"] == 1.0  # box 1 at twice its size is the cause box
-    assert frame_scores(_row([], [RED]), causes) == []  # not predicted
+    # Not predicted: scored in the one set every model shares (the recall form) only.
+    ((key, values),) = frame_scores(_row([], [RED]), causes)
+    assert key == "s_traffic_light" and set(values) == set(RECALL_NAMES)
+    assert values["all_hit1"] == 1.0 and values["all_hit1_random"] == 0.5  # its evidence still points at the light
     assert frame_scores(_row([RED], []), causes) == []  # not true
     assert frame_scores(_row([RED], [RED]), {"s_traffic_light": Cause()}) == []  # its cause is out of the frame
 
@@ -315,3 +319,40 @@ def test_a_frame_scores_the_top_cell_against_a_lane_cause() -> None:
     assert 0 < scored["no_l_solid_line"]["cell_hit1_random"] < 0.3
     cells[7 * 0 + 6, LEFT_SOLID] = 3.0  # the top-right cell wins: a miss
     assert dict(frame_scores(row, {"no_l_solid_line": line}))["no_l_solid_line"]["cell_hit1"] == 0.0
+
+
+def test_the_pointing_game_counts_a_box_whose_centre_is_within_15_px_of_a_cause() -> None:
+    cause = torch.tensor([[100.0, 100, 120, 140]])
+    boxes = torch.tensor([
+        [105.0, 110, 115, 120],  # centre inside
+        [130.0, 110, 140, 120],  # centre 15 px right of the box: within
+        [131.0, 110, 141, 120],  # 16 px: out
+        [125.0, 150, 135, 160],  # centre (130, 155): sqrt(10^2 + 15^2) = 18 px diagonally: out
+    ])  # fmt: skip
+    assert near_boxes(boxes, cause).tolist() == [True, True, False, False]
+    weights = torch.tensor([0.0, 2.0, 1.0, 3.0])  # the top evidence is the far diagonal box
+    got = recall_scores(boxes, weights, cause)
+    assert got == {"all_hit1": 0.0, "all_hit1_random": 0.0, "all_point1": 0.0, "all_point1_random": 0.5}
+    assert recall_scores(None, None, cause) == dict.fromkeys(RECALL_NAMES, 0.0)  # no kept object: a miss
+
+
+def test_every_true_explanation_counts_once_and_the_label_mean_weighs_labels_alike() -> None:
+    from types import SimpleNamespace
+
+    from oia_lightning.grounding import GroundingScore
+
+    callback = GroundingScore()
+    callback.causes = {}
+    callback.sums = torch.zeros(21, len(ALL_NAMES), dtype=torch.float64)
+    callback.counts = torch.zeros(21, len(ALL_NAMES), dtype=torch.float64)
+    callback.cells = False
+    n = ALL_NAMES.index("all_hit1")
+    red, car = EXPLANATION_KEYS.index("s_traffic_light"), EXPLANATION_KEYS.index("s_obstacle_car")
+    callback.sums[red, n], callback.counts[red, n] = 9, 9  # 9 lights, all hit
+    callback.sums[car, n], callback.counts[car, n] = 0, 1  # 1 car, missed
+    logged = {}
+    module = SimpleNamespace(device=torch.device("cpu"), log_dict=lambda values, sync_dist: logged.update(values))
+    callback.on_test_epoch_end(SimpleNamespace(world_size=1), module)
+    assert logged["test/grounding_all_count"] == 10
+    assert logged["test/grounding_all_hit1"] == pytest.approx(0.9)  # per instance
+    assert logged["test/grounding_all_hit1_label_mean"] == pytest.approx(0.5)  # per label

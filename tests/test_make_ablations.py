@@ -104,4 +104,4 @@ def test_make_ablations_skips_oracle_rows_without_box_labels(tmp_path):
     assert f"Oracle rows skipped ({', '.join(oracle)})" in log and f"{detected}/{detected} runs ok" in log
     rows = _report_rows(work / "outputs" / "ablations-main.md")
     assert rows["top10"] == "1" and rows["query_head"] == "1" and rows["top10_oracle"].startswith("0")
-    assert all(rows[a].startswith("0") for a in oracle) and detected == 4
+    assert all(rows[a].startswith("0") for a in oracle) and detected == 5

@@ -216,7 +216,7 @@ def test_grounding_and_calibration_table_has_the_rows_that_logged_them(store, tm
     # seeds 0.6 / 0.7 -> 0.650 +- 0.071; scored 100 / 100.1 -> 100
     assert (
         "| + scene layout (`top10_layout`) | 2 | 0.650 ± 0.071 | 0.950 ± 0.071 | 0.250 ± 0.071 | 0.350 ± 0.071 | "
-        "0.300 ± 0.071 | 0.100 ± 0.071 | 100 | 0.130 ± 0.071 | 0.080 ± 0.071 | – | – |"
+        "0.300 ± 0.071 | 0.100 ± 0.071 | 100 | 0.130 ± 0.071 | 0.080 ± 0.071 | – | – | – | – | – | – | – | – | – |"
     ) in md
     assert "(`top10`) | 3 | 0.6" not in md.split("## Grounding")[1]  # rows without grounding are left out
     assert "pointing game" in md and "RISE" in md

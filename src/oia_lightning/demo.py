@@ -182,6 +182,9 @@ QUALITY_ROWS = (
     ("  val temperature", "calibrated_ece_all"),
     ("cell hit@1", "grounding_cell_hit1"),
     ("  random cell", "grounding_cell_hit1_random"),
+    ("every true one: hit@1", "grounding_all_hit1"),
+    ("  per label", "grounding_all_hit1_label_mean"),
+    ("  random object", "grounding_all_hit1_random"),
 )
 
 

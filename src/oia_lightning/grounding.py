@@ -23,6 +23,19 @@ object is removed), and:
 scored explanations, ``test/grounding_count`` and ``test/grounding_cell_count`` of them, and
 ``test/grounding_hit1_<key>`` / ``cell_hit1_<key>`` per explanation); nothing is logged for a model
 with neither object slots nor a global module, or on a data root without causes.
+
+The scores above count only the explanations a model predicts, so each model is scored on a set of
+its own. Beside them, on **one set for every model** (the recall form): every explanation that is on
+and has a cause box in the frame, predicted or not (``test/grounding_all_count``, the same for every
+model with object slots on a split; a frame without kept objects counts as a miss):
+
+* ``all_hit1``: the top evidence box overlaps a cause box (IoU >= 0.5), ``all_hit1_random`` the
+  same for a random kept object;
+* ``all_point1``: the top evidence box's centre lies within ``POINT_TOLERANCE`` (15) pixels of a
+  cause box, the pointing game as TorchRay implements it (a hit within 15 px of the object), and
+  ``all_point1_random``;
+* ``all_hit1_label_mean`` / ``all_point1_label_mean``: the mean over the explanations of each one's
+  own mean, so that the lights (most instances) do not decide alone.
 """
 
 from __future__ import annotations
@@ -42,7 +55,37 @@ PREFIX = "test/grounding_"
 IOU = 0.5
 NAMES = ("hit1", "hit3", "hit1_random", "hit1_score", "deletion_top", "deletion_random")
 CELL_NAMES = ("cell_hit1", "cell_hit1_random")
-ALL = NAMES + CELL_NAMES
+RECALL_NAMES = ("all_hit1", "all_hit1_random", "all_point1", "all_point1_random")
+ALL = NAMES + CELL_NAMES + RECALL_NAMES
+#: The pointing game's tolerance in frame pixels (TorchRay's: a hit within 15 px of the object).
+POINT_TOLERANCE = 15.0
+
+
+def near_boxes(boxes: Tensor, cause_boxes: Tensor, tolerance: float = POINT_TOLERANCE) -> Tensor:
+    """(m,) bool: each of ``boxes`` (m, 4) has its centre within ``tolerance`` pixels of one of
+    ``cause_boxes`` (c, 4) (0 inside it)."""
+    cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
+    dx = (cause_boxes[None, :, 0] - cx[:, None]).clamp(min=0) + (cx[:, None] - cause_boxes[None, :, 2]).clamp(min=0)
+    dy = (cause_boxes[None, :, 1] - cy[:, None]).clamp(min=0) + (cy[:, None] - cause_boxes[None, :, 3]).clamp(min=0)
+    return ((dx**2 + dy**2).sqrt() <= tolerance).any(dim=1)
+
+
+def recall_scores(
+    boxes: Tensor | None, weights: Tensor | None, cause_boxes: Tensor, iou: float = IOU
+) -> dict[str, float]:
+    """One true explanation of one frame, predicted or not: :data:`RECALL_NAMES` for the kept
+    objects' ``boxes`` (m, 4) and their evidence ``weights`` (m,); all 0 without kept objects."""
+    if boxes is None or len(boxes) == 0:
+        return dict.fromkeys(RECALL_NAMES, 0.0)
+    hits = (box_iou(boxes.float(), cause_boxes.float()) >= iou).any(dim=1).float()
+    near = near_boxes(boxes.float(), cause_boxes.float()).float()
+    top = int(torch.argsort(weights, descending=True, stable=True)[0])
+    return {
+        "all_hit1": float(hits[top]),
+        "all_hit1_random": float(hits.mean()),
+        "all_point1": float(near[top]),
+        "all_point1_random": float(near.mean()),
+    }
 
 
 def cause_cells(cause: Cause, grid: tuple[int, int], size: tuple[int, int], samples: int = 64) -> set[int]:
@@ -107,9 +150,22 @@ def frame_scores(
     out = []
     for j, key in enumerate(EXPLANATION_KEYS):
         cause = causes.get(key)
-        if cause is None or row["true_explanations"][j] < 0.5 or not bool(row["explanation_decisions"][j]):
+        if cause is None or row["true_explanations"][j] < 0.5:
             continue
         values: dict[str, float] = {}
+        if cause.boxes and "evidence_objects" in row:  # the one set: every true explanation, predicted or not
+            values.update(
+                recall_scores(
+                    boxes if objects else None,
+                    row["evidence"][:, j] if objects else None,
+                    torch.tensor(cause.boxes),
+                    iou,
+                )
+            )
+        if not bool(row["explanation_decisions"][j]):
+            if values:
+                out.append((key, values))
+            continue
         if objects and cause.boxes:
             values.update(
                 explanation_scores(
@@ -174,7 +230,7 @@ class GroundingScore(Callback):
         sums, counts = both.cpu()
         total, n_total = sums.sum(0), counts.sum(0)
         values = {}
-        for first, label in ((NAMES[0], "count"), (CELL_NAMES[0], "cell_count")):
+        for first, label in ((NAMES[0], "count"), (CELL_NAMES[0], "cell_count"), (RECALL_NAMES[0], "all_count")):
             values[f"{PREFIX}{label}"] = float(n_total[ALL.index(first)])
         for n, name in enumerate(ALL):
             if n_total[n] > 0:
@@ -188,6 +244,11 @@ class GroundingScore(Callback):
                     if counts[j, n] > 0
                 }
             )
+        for name in ("all_hit1", "all_point1"):
+            n = ALL.index(name)
+            labelled = counts[:, n] > 0
+            if labelled.any():
+                values[f"{PREFIX}{name}_label_mean"] = float((sums[labelled, n] / counts[labelled, n]).mean())
         if not self.cells:
             del values[f"{PREFIX}cell_count"]
         pl_module.log_dict(values, sync_dist=False)

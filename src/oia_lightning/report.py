@@ -177,6 +177,13 @@ GROUNDING_COLUMNS = (
     ("ECE val T", "test_calibrated/ece_all"),
     ("cell hit@1", "test/grounding_cell_hit1"),
     ("cell random", "test/grounding_cell_hit1_random"),
+    ("every true: hit@1", "test/grounding_all_hit1"),
+    ("per label", "test/grounding_all_hit1_label_mean"),
+    ("random", "test/grounding_all_hit1_random"),
+    ("pointing", "test/grounding_all_point1"),
+    ("pointing per label", "test/grounding_all_point1_label_mean"),
+    ("pointing random", "test/grounding_all_point1_random"),
+    ("scored all", "test/grounding_all_count"),
 )
 
 
@@ -234,7 +241,7 @@ def grounding_markdown(
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row, n, cells in results:
         values = [
-            (f"{cells[c].mean:.0f}" if c == "scored" and cells[c].mean is not None else _mean_std(cells[c]))
+            (f"{cells[c].mean:.0f}" if c.startswith("scored") and cells[c].mean is not None else _mean_std(cells[c]))
             for c, _ in columns
         ]
         lines.append(f"| {row.label} (`{row.ablation}`) | {n} | " + " | ".join(values) + " |")
@@ -251,7 +258,11 @@ GROUNDING_NOTE = (
     "deletion metric of RISE (Petsiuk et al., BMVC 2018). *ECE*: expected calibration error of all 25 labels' "
     "probabilities (15 bins); *ECE val T*: after a temperature per kind fitted on val. *cell hit@1*: over the "
     "explanations with any cause in the frame (a box, or a lane marking's curve), the 7x7 scene cell whose "
-    "occlusion lowers the logit most holds part of a cause; *cell random*: the share of cells that do. Rows "
+    "occlusion lowers the logit most holds part of a cause; *cell random*: the share of cells that do. "
+    "*every true*: the same set for every model, each explanation that is on and has a cause box, predicted or "
+    "not (*scored all*; no kept object is a miss): *hit@1* as above, *per label* its mean over the explanations "
+    "(each label weighs the same), *random* for a random kept object; *pointing*: the top evidence box's centre "
+    "within 15 px of a cause box (the pointing game as TorchRay implements it). Rows "
     "without object slots have no object grounding, rows without a global module no cell grounding (–)."
 )
 

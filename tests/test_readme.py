@@ -150,6 +150,16 @@ def test_the_tables_on_the_demo_s_detector_are_their_recorded_report():
         if line.startswith("|")
     ]
     assert len(table) >= 6 and all(line in report for line in table)
+    # The one-set grounding quoted for three rows: "every true: hit@1 / per label" and its random reference.
+    grounding = (results / "small-fpn.md").read_text().split("## Grounding and calibration")[1].split("## ")[0]
+    first = next(x for x in grounding.splitlines() if x.startswith("| config"))
+    header = [c.strip() for c in first.strip("|").split("|")]
+    text = " ".join(removed.split())
+    for ablation in ("object_tokens", "top10", "top10_layout_resnet_drop"):
+        line = next(x for x in grounding.splitlines() if f"(`{ablation}`)" in x)
+        cells = dict(zip(header, (c.strip() for c in line.strip("|").split("|")), strict=True))
+        assert f"{cells['every true: hit@1']} / {cells['per label']} (" in text, ablation
+        assert f"random {cells['random']}" in text or f"random kept object {cells['random']}" in text, ablation
 
 
 def _check_findings_table(docs: str, rows: dict, per_class: dict) -> None:

@@ -4,7 +4,9 @@ candidate models beyond the paper, keep the candidate with the best val action m
 checkpoint's; the test split plays no part in the choice), test the paper's model and that one, and
 show them side by side with two constant predictions: each label's training-set majority, and every
 label always (the better constant for F1 when a label is rare). Says how long each stage took on
-which CPU, and writes it all to ``outputs/demo.json``.
+which CPU, and writes it all to ``outputs/demo.json``; the test predictions of the shown model with
+the better val score, with their evidence, go to a page to browse (``outputs/demo-page/index.html``,
+``oia predict --html``), named at the end.
 
 The detector is frozen, so it runs once over the three splits (``oia cache``, keyed on its
 weights) and every model trains from its stored outputs."""
@@ -106,6 +108,15 @@ def main(argv: list[str] | None = None) -> int:
     for config in shown:  # only the models shown see the test split
         cli_main(["test", "--config", config, *data, "--ckpt_path", f"run:{runs[config]}/best"])  # this run's
     minutes["models"] = (time.time() - stage) / 60
+    stage = time.time()
+    # A page of the test predictions of the shown model with the better val score, with their evidence.
+    better = max(shown, key=lambda c: val[c] if val[c] is not None else float("-inf"))
+    page = Path(args.results).parent / "demo-page"
+    cli_main(
+        ["predict", "--config", better, *data, "--ckpt_path", f"run:{runs[better]}/best",
+         "--output", str(page.with_suffix(".jsonl")), "--html", str(page)]
+    )  # fmt: skip
+    minutes["page"] = (time.time() - stage) / 60
     minutes["total"] = (time.time() - start) / 60
 
     metrics = {c: tracking.client().get_run(runs[c]).data.metrics for c in shown}
@@ -142,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         "runs": {Path(c).stem: r for c, r in runs.items()},
         "val_action_mf1": {Path(c).stem: v for c, v in val.items()},
         "chosen": None if chosen is None else Path(chosen).stem,
+        "page": {"model": Path(better).stem, "index": str(page / "index.html")},
         "constants": {name: {"majority": float(b), "all_on": float(p)} for name, (b, p) in constants.items()},
     }
     print("\n" + summary(results))
@@ -152,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1) + "\n")
     print(f"Numbers in {out}")
+    print(f"The test predictions of {Path(better).stem} with their evidence, to browse: {page / 'index.html'}")
     return 0
 
 

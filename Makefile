@@ -102,6 +102,6 @@ paper: $(STAMP)
 	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(filter command line environment,$(origin SEEDS)),--seeds $(SEEDS)) \
 	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(JOBS),--jobs $(JOBS)) $(if $(QUICK),--quick)
 
-# The demo's scenes, its pre-trained detector and the detector outputs cached from them.
+# The demo's scenes, its pre-trained detector, the detector outputs cached from them and what it wrote.
 clean-demo:
-	rm -rf $(DEMO_DATA) $(DEMO_DETECTOR) $(DEMO_DETECTOR).json data/cache
+	rm -rf $(DEMO_DATA) $(DEMO_DETECTOR) $(DEMO_DETECTOR).json data/cache outputs/demo.json outputs/demo-page outputs/demo-page.jsonl

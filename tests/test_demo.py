@@ -58,7 +58,13 @@ def test_demo_pretrains_its_detector_once_and_writes_its_numbers(tiny_root, mlfl
     assert all(isinstance(results["detector"][k], float) for k in scores), results["detector"]
     for name, key in demo.DETECTOR_SCORES:
         assert f"{name} {results['detector'][key]:.3f}" in out.out
-    assert set(results["minutes"]) == {"detector", "cache", "models", "total"}
+    assert set(results["minutes"]) == {"detector", "cache", "models", "page", "total"}
+    # The page of the better model by val (of the two shown), named at the end: one record per test frame.
+    shown_val = {n: results["val_action_mf1"][n] for n in results["models"]}
+    assert results["page"]["model"] == max(shown_val, key=shown_val.get)
+    page = in_tmp_cwd / results["page"]["index"]
+    assert page.is_file() and f"with their evidence, to browse: {results['page']['index']}" in out.out
+    assert len(page.parent.with_suffix(".jsonl").read_text().splitlines()) == results["test_images"]
     assert results["cpu"] and results["cpu"] in out.out and results["precision"]["auto"] in ("32-true", "bf16-mixed")
     val, chosen = results["val_action_mf1"], results["chosen"]
     assert set(val) == {"demo", "demo_beyond", "demo_branch"} and val[chosen] == max(

@@ -25,6 +25,20 @@ from oia_lightning.models.lazy import build_once
 from oia_lightning.models.selectors import Selection
 
 
+def scene_layout(channels: int, reduce: int, positions: int, hidden: int, dropout: float) -> nn.Sequential:
+    """The scene's map (B, ``channels``, h, w) read position by position: a 1x1 convolution to
+    ``reduce`` channels, flattened (``reduce`` * ``positions``), linear to ``hidden`` with ReLU and
+    dropout -> (B, ``hidden``)."""
+    return nn.Sequential(
+        nn.Conv2d(channels, reduce, 1),
+        nn.ReLU(inplace=True),
+        nn.Flatten(1),
+        nn.Linear(reduce * positions, hidden),
+        nn.ReLU(inplace=True),
+        nn.Dropout(dropout),
+    )
+
+
 class OIAHead(nn.Module):
     """The paper's head on the k selected object-scene tensors.
 
@@ -154,14 +168,7 @@ class LayoutOIAHead(OIAHead):
     def _build_extra(self, scene_channels: int, scene_size: int) -> int:
         if not scene_channels or not scene_size:
             raise ValueError("LayoutOIAHead reads the scene's layout: it needs a global module")
-        self.scene_layout = nn.Sequential(
-            nn.Conv2d(scene_channels, self.scene_reduce, 1),
-            nn.ReLU(inplace=True),
-            nn.Flatten(1),
-            nn.Linear(self.scene_reduce * scene_size, self.scene_hidden),
-            nn.ReLU(inplace=True),
-            nn.Dropout(self.dropout),
-        )
+        self.scene_layout = scene_layout(scene_channels, self.scene_reduce, scene_size, self.scene_hidden, self.dropout)
         if self.scene_logits:
             self.scene_readout = nn.Linear(scene_channels, NUM_ACTIONS + NUM_EXPLANATIONS)
         return self.scene_hidden

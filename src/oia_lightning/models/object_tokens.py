@@ -32,6 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS, OBJECT_CAUSED
+from oia_lightning.models.heads import scene_layout
 from oia_lightning.models.lazy import build_once
 from oia_lightning.models.selectors import Selection
 
@@ -95,11 +96,7 @@ class ObjectTokenHead(nn.Module):
         self.object_logits = nn.Linear(h, len(OBJECT_CAUSED))
         nn.init.constant_(self.object_logits.bias, self.prior)
         self.no_object = nn.Parameter(torch.full((len(OBJECT_CAUSED),), float(self.prior)))
-        self.scene_layout = nn.Sequential(
-            nn.Conv2d(scene_channels, self.scene_reduce, 1), nn.ReLU(inplace=True), nn.Flatten(1),
-            nn.Linear(self.scene_reduce * scene_size, self.scene_hidden), nn.ReLU(inplace=True),
-            nn.Dropout(self.dropout),
-        )  # fmt: skip
+        self.scene_layout = scene_layout(scene_channels, self.scene_reduce, scene_size, self.scene_hidden, self.dropout)
         self.scene_logits = nn.Linear(self.scene_hidden, len(SCENE_CAUSED))
         self.action_branch = nn.Sequential(
             nn.Linear(self.scene_hidden + NUM_EXPLANATIONS, self.action_hidden), nn.ReLU(inplace=True),

@@ -99,7 +99,8 @@ class _ObjectsOrNothing:
         has = torch.tensor([n > 0 for n in feats.num_objects])
         explanations = torch.ones(len(has), 21)
         explanations[:, list(OBJECT_CAUSED)] = torch.where(has[:, None], 1.0, -1.0)
-        return OIAOutput(torch.ones(len(has), 4), explanations, feats, None)
+        kept = SimpleNamespace(mask=feats.objects.mask, scene=None)  # every object kept, no scene
+        return OIAOutput(torch.ones(len(has), 4), explanations, feats, kept)
 
     def action_decision_logits(self, out):
         return out.action_logits
@@ -128,7 +129,7 @@ def test_the_removed_scores_are_the_model_s_decisions_without_its_objects():
     assert m[f"{PREFIX}object_explanation_rate"] == 0 and m[f"{PREFIX}object_explanation_mf1"] == 0
     assert m["test/object_explanation_mf1"] == pytest.approx(0.8)  # each: 2 of 3 found, F1 2*2/(2+3)
     assert m[f"{PREFIX}explanation_mf1"] == pytest.approx(7 / 21) and m[f"{PREFIX}action_mf1"] == 1
-    assert m["test/objects_kept"] == 0  # no selection: nothing counted as kept
+    assert m["test/objects_kept"] == 1  # 2 + 1 + 0 kept over 3 frames
 
 
 def test_every_model_with_objects_is_grounded_on_the_same_explanations(tested):

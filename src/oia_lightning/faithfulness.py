@@ -69,8 +69,12 @@ class ObjectsRemoved(Callback):
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         if outputs is None or not hasattr(outputs, "features"):
             return
-        feats = outputs.features
-        removed = pl_module.decide(without_objects(feats), pl_module.scene(feats), batch.get("file_name"))
+        if outputs.selection is None:  # no objects to remove: the model's outputs as they are
+            removed = outputs
+        else:  # the scene the selection was made with, not computed again
+            removed = pl_module.decide(
+                without_objects(outputs.features), outputs.selection.scene, batch.get("file_name")
+            )
         keep = ~batch["padding"] if "padding" in batch else torch.ones(len(batch["actions"]), dtype=torch.bool)
         keep = keep.to(self.sums.device)
         predicted = []

@@ -503,7 +503,7 @@ def test_lone_half_names_its_partner(tmp_path, kept, partner):
 def test_unknown_split(tmp_path):
     with pytest.raises(DatasetError) as err:
         read_split(make_root(tmp_path), "dev")
-    assert str(err.value) == "Unknown split 'dev': expected one of train, val, test."
+    assert str(err.value) == "Unknown split 'dev': expected one of train, val, test, sealed, test_edits, sealed_edits."
 
 
 def test_label_files_of_each_format(tmp_path):

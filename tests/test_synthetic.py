@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from oia_lightning.data import synthetic as syn
+from oia_lightning.data.counterfactuals import edits_path
 from oia_lightning.data.synthetic import Agent, Light, Road, Scene, SideLane, Sign, labels_for
 from oia_lightning.labels import (
     ACTION_KEYS,
@@ -22,9 +23,10 @@ from oia_lightning.labels import (
     explanation_indices,
 )
 
-SIZES = {"train": 10, "val": 4, "test": 5}  # train > ALL_ZERO_INDEX
+SIZES = {"train": 10, "val": 4, "test": 5, "sealed": 3}  # train > ALL_ZERO_INDEX
 H, W = 72, 128
 NAME = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{8}\.jpg$")
+EDITED_NAME = re.compile(r"^[0-9a-f]{8}-[0-9a-f]{8}-(remove_cause|switch_light|move_front_car|remove_bystander)\.jpg$")
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +54,10 @@ def keys(scene: Scene) -> tuple[set[str], set[str]]:
 
 def test_layout_and_json_formats(root):
     names = sorted(p.name for p in (root / "data").iterdir())
-    assert len(names) == sum(SIZES.values()) and all(NAME.match(n) for n in names)
+    originals = [n for n in names if NAME.match(n)]
+    listed = [e["name"] for split in ("test_edits", "sealed_edits") for e in _load(edits_path(root, split))]
+    assert len(originals) == sum(SIZES.values()) and sorted(set(names) - set(originals)) == sorted(listed)
+    assert listed and all(EDITED_NAME.match(n) for n in listed)
     assert (root / "README.md").is_file() and "labels/det_20/det_" in (root / "README.md").read_text()
     seen = set()
     for split_no, (split, n) in enumerate(SIZES.items()):  # noqa: B007 (split_no: read after the loop)
@@ -84,7 +89,7 @@ def test_layout_and_json_formats(root):
             else:
                 assert category == [*expected_actions, int(image.confuse)]
             assert reason == list(expected_reasons)
-    assert split_no == 2
+    assert split_no == 3
 
 
 def test_reader_round_trip(root):

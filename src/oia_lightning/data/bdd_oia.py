@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -27,7 +28,24 @@ from typing import Any, Literal
 from oia_lightning.errors import DatasetError
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
 
-SPLITS: tuple[str, ...] = ("train", "val", "test")
+SPLITS: tuple[str, ...] = ("train", "val", "test")  # the release's
+# Beyond the release, in the same format (``oia data synth`` writes them): the sealed test split,
+# scenes no one trains or tunes on, read only by the final tables of a finished piece of work; and
+# the counterfactual copies of each test split's scenes (``<split>_edits``).
+SEALED_SPLIT = "sealed"
+TEST_SPLITS: tuple[str, ...] = ("test", SEALED_SPLIT)
+EDITS_SUFFIX = "_edits"
+
+
+def edits_split(split: str) -> str:
+    """The split holding the counterfactual copies of the test split ``split``: ``test_edits``."""
+    return f"{split}{EDITS_SUFFIX}"
+
+
+ALL_SPLITS: tuple[str, ...] = SPLITS + (SEALED_SPLIT,) + tuple(edits_split(s) for s in TEST_SPLITS)
+# What one iterates on: the release's splits and the test split's counterfactual copies (the
+# sealed split and its copies are read only when asked for by name).
+DEV_SPLITS: tuple[str, ...] = SPLITS + (edits_split("test"),)
 
 ACTIONS_FILE = "{split}_25k_images_actions.json"
 REASONS_FILE = "{split}_25k_images_reasons.json"
@@ -173,8 +191,8 @@ def find_label_files(root: str | os.PathLike[str], split: str) -> LabelFiles | N
 
     Raises DatasetError when only one file of an actions/reasons pair exists.
     """
-    if split not in SPLITS:
-        raise DatasetError(f"Unknown split {split!r}: expected one of {', '.join(SPLITS)}.")
+    if split not in ALL_SPLITS:
+        raise DatasetError(f"Unknown split {split!r}: expected one of {', '.join(ALL_SPLITS)}.")
     found, half = _locate(Path(root), split)
     if found is None and half is not None:
         other = REASONS_FILE if half.name.endswith("actions.json") else ACTIONS_FILE
@@ -188,10 +206,11 @@ def image_dir(root: str | os.PathLike[str]) -> Path:
     return root / "data" if (root / "data").is_dir() else root
 
 
-def available_splits(root: str | os.PathLike[str]) -> list[str]:
-    """The splits with label files under ``root`` (a lone half of a pair counts: it is reported)."""
+def available_splits(root: str | os.PathLike[str], splits: Sequence[str] = SPLITS) -> list[str]:
+    """Those of ``splits`` (the release's three unless given) with label files under ``root`` (a
+    lone half of a pair counts: it is reported)."""
     root = require_root(root)
-    return [s for s in SPLITS if any(_locate(root, s))]
+    return [s for s in splits if any(_locate(root, s))]
 
 
 # --- Parsing ---------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
     oia data check --root DIR [--strict] [--keep-confused] [--quick]
     oia data stats --root DIR [--json] [--keep-confused] [--plot FILE.png]
-    oia data synth --out DIR [--train N] [--val N] [--test N] [--height H] [--width W] [--seed S]
+    oia data synth --out DIR [--train N] [--val N] [--test N] [--sealed N] [--no-edits] [--height H] [--width W] [--seed S]
 
 :func:`main` takes the arguments after ``data`` and returns the exit status; errors are one line
 on stderr, never a traceback.
@@ -41,6 +41,11 @@ def _parser() -> argparse.ArgumentParser:
     # Unset options are left to the generator's own defaults.
     for split in ("train", "val", "test"):
         synth.add_argument(f"--{split}", type=int, metavar="N", help=f"number of {split} scenes")
+    synth.add_argument("--sealed", type=int, metavar="N", help="number of scenes of the sealed test split (default: as test)")
+    synth.add_argument(
+        "--no-edits", dest="edits", action="store_false", default=None,
+        help="write no counterfactual copies of the test and sealed scenes",
+    )
     synth.add_argument("--height", type=int, metavar="H", help="image height in pixels")
     synth.add_argument("--width", type=int, metavar="W", help="image width in pixels")
     synth.add_argument("--seed", type=int, metavar="S", help="random seed")
@@ -74,7 +79,7 @@ def _stats(args: argparse.Namespace) -> int:
 def _synth(args: argparse.Namespace) -> int:
     from oia_lightning.data.synthetic import generate  # imported here: it pulls in drawing code
 
-    options = {k: getattr(args, k) for k in ("train", "val", "test", "height", "width", "seed")}
+    options = {k: getattr(args, k) for k in ("train", "val", "test", "sealed", "edits", "height", "width", "seed")}
     generate(args.out, **{k: v for k, v in options.items() if v is not None})
     print(f"Wrote synthetic BDD-OIA scenes to {args.out}; check them with `oia data check --root {args.out}`.")
     return EXIT_OK

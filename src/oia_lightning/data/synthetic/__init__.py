@@ -14,7 +14,12 @@ What :func:`generate` writes (the released layout, docs/BDD-OIA-FACTS.md section
     <out>/labels/det_20/det_{train,val,test}.json     BDD100K detection boxes (section 7)
     <out>/labels/lane/polygons/lane_{train,val,test}.json   BDD100K lane markings
     <out>/labels/causes/causes_{train,val,test}.json   what makes each explanation true
+    <out>/labels/edits/edits_{test,sealed}_edits.json  each counterfactual copy's original and edit
     <out>/README.md
+
+and the same files for the splits ``sealed`` (the sealed test split: a random stream of its own)
+and ``test_edits`` / ``sealed_edits`` (the counterfactual copies of those two, made by
+:mod:`oia_lightning.data.synthetic.edits`).
 
 The detection boxes are at ``detection_labels_path(out, split)``: a list of frames
 ``{"name", "attributes", "labels": [{"id", "category", "box2d": {"x1","y1","x2","y2"},
@@ -66,6 +71,7 @@ The modules (everything other code uses is importable from the package itself):
 ``draw``         vehicles, pedestrians, riders, obstacles, signs and traffic lights
 ``rendering``    background, road markings and render, which draws a whole scene and its boxes
 ``lane_labels``  the BDD100K lane labels of the painted markings: lane_markings
+``edits``        the counterfactual copies: edit_scene, EDIT_KINDS
 ``writing``      the dataset writer: sample_image, generate, detection_labels_path
 ===============  ===================================================================================
 """

@@ -14,10 +14,12 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from oia_lightning.data.bdd_oia import ACTIONS_FILE, REASONS_FILE, SPLITS
+from oia_lightning.data.bdd_oia import ACTIONS_FILE, REASONS_FILE, SEALED_SPLIT, SPLITS, TEST_SPLITS, edits_split
 from oia_lightning.data.causes import cause_entries, causes_path
+from oia_lightning.data.counterfactuals import edits_path
 from oia_lightning.data.lanes import lane_labels_path
 from oia_lightning.data.synthetic.lane_labels import lane_markings
+from oia_lightning.data.synthetic.edits import EDIT_KINDS, edit_scene
 from oia_lightning.data.synthetic.rendering import render
 from oia_lightning.data.synthetic.rules import decide
 from oia_lightning.data.synthetic.sampling import sample_scene
@@ -29,6 +31,9 @@ DETECTION_FILE = "labels/det_20/det_{split}.json"
 CONFUSE_RATE = 0.015
 ALL_ZERO_INDEX = 7
 JPEG_QUALITY = 90
+# The random stream of each split's scenes: image i of split s is drawn from [seed, stream, i]. The
+# sealed split has a stream of its own, so no other split's scenes (or sizes) say anything about it.
+SPLIT_STREAMS = {"train": 0, "val": 1, "test": 2, SEALED_SPLIT: 3}
 
 
 def detection_labels_path(root: str | os.PathLike[str], split: str) -> Path:
@@ -56,7 +61,7 @@ def sample_image(seed: int, split: str, index: int, taken: set[str] | None = Non
     ``taken`` holds the file names already used (a new name is drawn on a clash, which at 64
     random bits does not happen in practice); the name chosen is added to it.
     """
-    rng = np.random.default_rng([seed, SPLITS.index(split), index])
+    rng = np.random.default_rng([seed, SPLIT_STREAMS[split], index])
     taken = set() if taken is None else taken
     while True:  # a BDD100K-like video id, e.g. 3f9a1c2e-0b7d44a1
         a, b = (int(v) for v in rng.integers(0, 2**32, size=2, dtype=np.uint64))
@@ -96,10 +101,105 @@ The same seed and sizes give byte-identical files.
 * `labels/causes/causes_{{train,val,test}}.json`: for every explanation that is on, the boxes and
   lane markings that make it true, or `null` when it has no single cause (not part of BDD-OIA;
   the format is in the docstring of `oia_lightning.data.causes`).
+* `sealed_*`: the sealed test split ({summary['splits'].get('sealed', {}).get('images', 0)} scenes of a random stream of their own),
+  for final tables only; `test_edits_*` and `sealed_edits_*`: counterfactual copies of the test and
+  sealed scenes, one object edited and relabelled, listed with their originals in `labels/edits/`
+  (not part of BDD-OIA).
 
 As in the release, about {CONFUSE_RATE:.1%} of the images have the confuse bit set (the reader drops
 them by default) and one train image has an all-zero action row.
 """
+
+
+class _SplitWriter:
+    """The label files of one split, frame by frame: :meth:`add` renders a scene and keeps its
+    records, :meth:`write` writes them in the release's three orders."""
+
+    def __init__(self, root: Path, split: str, height: int, width: int) -> None:
+        self.root, self.split, self.height, self.width = root, split, height, width
+        self.images: list[dict] = []
+        self.annotations: list[dict] = []
+        self.reasons: list[dict] = []
+        self.frames: list[dict] = []
+        self.lane_frames: list[dict] = []
+        self.cause_frames: list[dict] = []
+        self.box_id = self.lane_id = 0
+
+    def add(self, name: str, scene: Scene, confuse: bool, all_zero: bool = False) -> None:
+        actions, why = decide(scene)
+        explanations = tuple(int(key in why) for key in EXPLANATION_KEYS)
+        category = [0] * (NUM_ACTIONS + 1) if all_zero else list(actions) + [int(confuse)]
+        img, boxes = render(scene, self.height, self.width)
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+        if not ok:
+            raise RuntimeError(f"JPEG encoding failed for {name}")
+        (self.root / IMAGE_DIR / name).write_bytes(jpeg.tobytes())
+
+        i = len(self.images)
+        self.images.append({"file_name": name, "id": i, "width": self.width, "height": self.height})
+        self.annotations.append({"id": i, "category": category})
+        self.reasons.append({"file_name": name, "reason": list(explanations)})
+        labels = []
+        drawn = []  # (source, label id, category, box) of every drawn box, for the causes
+        for box in boxes:
+            xyxy = (box.x1, box.y1, box.x2, box.y2)
+            if box.category is None:
+                kind = scene.agents[int(box.source.split(":")[1])].kind if box.source.startswith("agent:") else None
+                drawn.append((box.source, None, kind, xyxy))
+                continue
+            drawn.append((box.source, str(self.box_id), box.category, xyxy))
+            labels.append({
+                "id": str(self.box_id),
+                "category": box.category,
+                "attributes": {"occluded": box.occluded, "truncated": box.truncated,
+                               "trafficLightColor": box.light_colour},
+                "box2d": {"x1": box.x1, "y1": box.y1, "x2": box.x2, "y2": box.y2},
+            })
+            self.box_id += 1
+        self.frames.append({
+            "name": name,
+            "attributes": {"weather": _WEATHER[scene.time_of_day], "scene": _SCENE_TYPE[scene.surroundings],
+                           "timeofday": _TIME_OF_DAY[scene.time_of_day]},
+            "timestamp": 10000,
+            "labels": labels,
+        })
+        lane_sources: list[str] = []
+        lanes = lane_markings(scene, self.height, self.width, first_id=self.lane_id, sources=lane_sources)
+        self.lane_id += len(lanes)
+        self.lane_frames.append({"name": name, "labels": lanes})
+        marked = [(src, lane["id"], lane["category"], lane["poly2d"][0]["vertices"])
+                  for src, lane in zip(lane_sources, lanes, strict=True)]
+        self.cause_frames.append({"name": name, "explanations": cause_entries(why, drawn, marked)})
+
+    def write(self, shuffle_seed: list[int]) -> dict[str, Path]:
+        # The release's three lists are in three orders: annotations shuffled against the images
+        # (join by id), reasons by file name (join by name). Small splits could come out in image
+        # order by chance, so that is ruled out.
+        images, reasons = self.images, sorted(self.reasons, key=lambda r: r["file_name"])
+        order = list(np.random.default_rng(shuffle_seed).permutation(len(self.annotations)))
+        if len(images) > 1 and order == sorted(order):
+            order = order[1:] + order[:1]
+        if len(images) > 1 and [r["file_name"] for r in reasons] == [img["file_name"] for img in images]:
+            reasons = reasons[1:] + reasons[:1]
+        root, split = self.root, self.split
+        paths = {
+            "actions": root / ACTIONS_FILE.format(split=split),
+            "reasons": root / REASONS_FILE.format(split=split),
+            "detections": detection_labels_path(root, split),
+            "lanes": lane_labels_path(root, split),
+            "causes": causes_path(root, split),
+        }
+        _write_json(paths["actions"], {"images": images, "annotations": [self.annotations[j] for j in order]})
+        _write_json(paths["reasons"], reasons)
+        _write_json(paths["detections"], self.frames)
+        _write_json(paths["lanes"], self.lane_frames)
+        _write_json(paths["causes"], self.cause_frames)
+        return paths
+
+
+def edited_name(original: str, kind: str) -> str:
+    """The file name of the ``kind`` edit of the image ``original``: ``<stem>-<kind>.jpg``."""
+    return f"{Path(original).stem}-{kind}.jpg"
 
 
 def generate(
@@ -108,17 +208,24 @@ def generate(
     train: int = 800,
     val: int = 200,
     test: int = 300,
+    sealed: int | None = None,
+    edits: bool = True,
     height: int = 224,
     width: int = 384,
     seed: int = 0,
     progress: bool = True,
 ) -> dict:
-    """Render the three splits into ``out`` in the released layout (see :mod:`oia_lightning.data.synthetic`).
+    """Render the splits into ``out`` in the released layout (see :mod:`oia_lightning.data.synthetic`):
+    train, val and test, the sealed test split (``sealed`` scenes of their own random stream; None:
+    as many as ``test``), and
+    with ``edits`` the counterfactual copies of the test and sealed scenes (:func:`edit_scene`, every
+    kind that applies to a scene whose confuse bit is clear) as the splits ``test_edits`` and
+    ``sealed_edits``, each listed with its original and kind in ``edits_path(out, split)``.
 
     Returns a summary: ``{"root", "seed", "height", "width", "splits": {split: {"images",
-    "confuse", "actions", "reasons", "detections", "lanes", "causes"}}}`` (paths as strings).
+    "confuse", "actions", "reasons", "detections", "lanes", "causes"[, "edits"]}}}`` (paths as strings).
     """
-    counts = {"train": train, "val": val, "test": test}
+    counts = {"train": train, "val": val, "test": test, SEALED_SPLIT: test if sealed is None else sealed}
     if any(n < 0 for n in counts.values()):
         raise ValueError(f"split sizes must not be negative, got {counts}")
     if seed < 0:
@@ -126,93 +233,40 @@ def generate(
     if height < 16 or width < 16:
         raise ValueError(f"images must be at least 16x16 pixels, got {height}x{width}")
     root = Path(out)
-    images_dir = root / IMAGE_DIR
-    images_dir.mkdir(parents=True, exist_ok=True)
-    detection_labels_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
-    lane_labels_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
-    causes_path(root, "train").parent.mkdir(parents=True, exist_ok=True)
+    (root / IMAGE_DIR).mkdir(parents=True, exist_ok=True)
+    for path in (detection_labels_path(root, "train"), lane_labels_path(root, "train"), causes_path(root, "train"),
+                 edits_path(root, "train")):
+        path.parent.mkdir(parents=True, exist_ok=True)
 
     summary: dict = {"root": str(root), "seed": seed, "height": height, "width": width, "splits": {}}
     taken: set[str] = set()
-    with tqdm(total=sum(counts.values()), desc="synthetic scenes", unit="img", disable=not progress) as bar:
-        for split_no, split in enumerate(SPLITS):
-            images, annotations, reasons, frames, lane_frames, cause_frames = [], [], [], [], [], []
+    total = sum(counts.values())
+    with tqdm(total=total, desc="synthetic scenes", unit="img", disable=not progress) as bar:
+        for split, count in counts.items():
+            writer = _SplitWriter(root, split, height, width)
+            edit_writer = _SplitWriter(root, edits_split(split), height, width) if edits and split in TEST_SPLITS else None
+            edit_list = []
             confused = 0
-            box_id = lane_id = 0
-            for i in range(counts[split]):
+            for i in range(count):
                 image = sample_image(seed, split, i, taken)
-                name, scene, confuse = image.file_name, image.scene, image.confuse
-                actions, why = decide(scene)
-                explanations = tuple(int(key in why) for key in EXPLANATION_KEYS)
-                category = list(actions) + [int(confuse)]
-                if split == "train" and i == ALL_ZERO_INDEX:
-                    category = [0] * (NUM_ACTIONS + 1)
-                confused += confuse
-                img, boxes = render(scene, height, width)
-                ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
-                                        [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-                if not ok:
-                    raise RuntimeError(f"JPEG encoding failed for {name}")
-                (images_dir / name).write_bytes(jpeg.tobytes())
-
-                images.append({"file_name": name, "id": i, "width": width, "height": height})
-                annotations.append({"id": i, "category": category})
-                reasons.append({"file_name": name, "reason": list(explanations)})
-                labels = []
-                drawn = []  # (source, label id, category, box) of every drawn box, for the causes
-                for box in boxes:
-                    xyxy = (box.x1, box.y1, box.x2, box.y2)
-                    if box.category is None:
-                        kind = scene.agents[int(box.source.split(":")[1])].kind if box.source.startswith("agent:") else None
-                        drawn.append((box.source, None, kind, xyxy))
-                        continue
-                    drawn.append((box.source, str(box_id), box.category, xyxy))
-                    labels.append({
-                        "id": str(box_id),
-                        "category": box.category,
-                        "attributes": {"occluded": box.occluded, "truncated": box.truncated,
-                                       "trafficLightColor": box.light_colour},
-                        "box2d": {"x1": box.x1, "y1": box.y1, "x2": box.x2, "y2": box.y2},
-                    })
-                    box_id += 1
-                frames.append({
-                    "name": name,
-                    "attributes": {"weather": _WEATHER[scene.time_of_day], "scene": _SCENE_TYPE[scene.surroundings],
-                                   "timeofday": _TIME_OF_DAY[scene.time_of_day]},
-                    "timestamp": 10000,
-                    "labels": labels,
-                })
-                lane_sources: list[str] = []
-                lanes = lane_markings(scene, height, width, first_id=lane_id, sources=lane_sources)
-                lane_id += len(lanes)
-                lane_frames.append({"name": name, "labels": lanes})
-                marked = [(src, lane["id"], lane["category"], lane["poly2d"][0]["vertices"])
-                          for src, lane in zip(lane_sources, lanes, strict=True)]
-                cause_frames.append({"name": name, "explanations": cause_entries(why, drawn, marked)})
+                confused += image.confuse
+                writer.add(image.file_name, image.scene, image.confuse, all_zero=split == "train" and i == ALL_ZERO_INDEX)
+                if edit_writer is not None and not image.confuse:
+                    for kind in EDIT_KINDS:
+                        edited = edit_scene(image.scene, kind)
+                        if edited is not None:
+                            name = edited_name(image.file_name, kind)
+                            edit_writer.add(name, edited, confuse=False)
+                            edit_list.append({"name": name, "original": image.file_name, "edit": kind})
                 bar.update(1)
-
-            # The release's three lists are in three orders: annotations shuffled against the
-            # images (join by id), reasons by file name (join by name). Small splits could come
-            # out in image order by chance, so that is ruled out.
-            order = list(np.random.default_rng([seed, split_no]).permutation(len(annotations)))
-            reasons.sort(key=lambda r: r["file_name"])
-            if len(images) > 1 and order == sorted(order):
-                order = order[1:] + order[:1]
-            if len(images) > 1 and [r["file_name"] for r in reasons] == [img["file_name"] for img in images]:
-                reasons = reasons[1:] + reasons[:1]
-            paths = {
-                "actions": root / ACTIONS_FILE.format(split=split),
-                "reasons": root / REASONS_FILE.format(split=split),
-                "detections": detection_labels_path(root, split),
-                "lanes": lane_labels_path(root, split),
-                "causes": causes_path(root, split),
-            }
-            _write_json(paths["actions"], {"images": images, "annotations": [annotations[j] for j in order]})
-            _write_json(paths["reasons"], reasons)
-            _write_json(paths["detections"], frames)
-            _write_json(paths["lanes"], lane_frames)
-            _write_json(paths["causes"], cause_frames)
-            summary["splits"][split] = {"images": len(images), "confuse": confused,
-                                        **{k: str(v) for k, v in paths.items()}}
+            paths = writer.write([seed, SPLIT_STREAMS[split]])
+            summary["splits"][split] = {"images": count, "confuse": confused, **{k: str(v) for k, v in paths.items()}}
+            if edit_writer is not None:
+                name = edits_split(split)
+                paths = edit_writer.write([seed, SPLIT_STREAMS[split], 1])
+                _write_json(edits_path(root, name), edit_list)
+                summary["splits"][name] = {"images": len(edit_list), "confuse": 0,
+                                           **{k: str(v) for k, v in paths.items()},
+                                           "edits": str(edits_path(root, name))}
     (root / "README.md").write_text(_readme(summary), encoding="utf-8")
     return summary

@@ -55,7 +55,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from oia_lightning.data.bdd_oia import SPLITS, Sample
+from oia_lightning.data.bdd_oia import ALL_SPLITS, DEV_SPLITS, Sample, edits_split
+from oia_lightning.data.datamodule import test_split_of
 from oia_lightning.data.features import (
     DTYPES,
     KEY_FILE,
@@ -291,11 +292,15 @@ def _build_locked(
     if not key_path.is_file():
         _write_json(key_path, {"key": key, "command": command})
 
-    splits = list(splits) if splits is not None else list(available_splits(datamodule.root))
+    if splits is None:  # what the config reads: the dev splits, and the sealed ones when it tests on them
+        tested = test_split_of(datamodule)
+        wanted = DEV_SPLITS if tested in DEV_SPLITS else (*DEV_SPLITS, tested, edits_split(tested))
+        splits = available_splits(datamodule.root, wanted)
+    splits = list(splits)
     backbone = backbone.to(device).eval()
     for split in splits:
-        if split not in SPLITS:
-            raise CacheError(f"Unknown split {split!r}: expected some of {', '.join(SPLITS)}")
+        if split not in ALL_SPLITS:
+            raise CacheError(f"Unknown split {split!r}: expected some of {', '.join(ALL_SPLITS)}")
         samples = datamodule.split_data(split).samples
         images = [{"file_name": s.image_path.name, "bytes": s.image_path.stat().st_size} for s in samples]
         split_folder = split_dir(folder, split)
@@ -442,7 +447,12 @@ def main(argv: list[str] | None = None) -> int:
         "are those of `oia fit`.",
     )
     parser.add_argument("--out", help="cache folder (default: data/cache/<dataset>-<key digest>)")
-    parser.add_argument("--splits", nargs="+", choices=SPLITS, help="splits to cache (default: all that exist)")
+    parser.add_argument(
+        "--splits",
+        nargs="+",
+        choices=ALL_SPLITS,
+        help="splits to cache (default: those of train, val, test and test_edits that exist; the sealed ones by name)",
+    )
     parser.add_argument(
         "--dtype", choices=DTYPES, default="float16", help="storage dtype of the feature maps (default: %(default)s)"
     )

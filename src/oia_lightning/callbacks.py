@@ -27,6 +27,7 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from tqdm import tqdm
 
 from oia_lightning.data.bdd_oia import DatasetError
+from oia_lightning.data.datamodule import test_split_of
 from oia_lightning.explain import Thresholds, prediction_record
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 
@@ -377,7 +378,7 @@ class TestFigures(Callback):
         self._explanations: list[torch.Tensor] = []
         self._dir = tempfile.TemporaryDirectory(prefix="oia-figures-")
         self._rendered = 0
-        self._paths = _image_paths(trainer, "test") if self.num_renders > 0 else {}
+        self._paths = _image_paths(trainer, test_split_of(trainer.datamodule)) if self.num_renders > 0 else {}
 
     def on_test_batch_end(
         self,
@@ -437,7 +438,7 @@ class TestFigures(Callback):
         try:  # the whole split, as the reader has it
             from oia_lightning.data.inspect import LabelStats
 
-            stats = LabelStats.of(trainer.datamodule.split_data("test").samples)
+            stats = LabelStats.of(trainer.datamodule.split_data(test_split_of(trainer.datamodule)).samples)
             counts = (stats.samples, stats.actions, stats.explanations)
         except AttributeError:  # a data module without the reader: the labels this test saw
             expl = torch.cat(self._explanations)

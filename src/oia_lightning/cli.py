@@ -40,17 +40,18 @@ from oia_lightning.callbacks import (
     add_test_arguments,
 )
 from oia_lightning.compat import check_cli_hooks
-from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.counterfactual import Counterfactuals
+from oia_lightning.data.datamodule import OIADataModule, test_split_of
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.faithfulness import ObjectsRemoved
 from oia_lightning.grounding import GroundingScore
 from oia_lightning.models.detector_record import DETECTOR_KEY
 from oia_lightning.models.oia_module import OIAModule
+from oia_lightning.runs import CHECKPOINT_RUN_TAG, TEST_SPLIT_TAG
 
 BASE_KEY = "base"
 CHECKPOINT_ALIASES = ("last", "best")
 RUN_PREFIX = "run:"  # --ckpt_path run:<id>[/last|/best]
-CHECKPOINT_RUN_TAG = "oia.checkpoint_run"  # on a validate run: the training run whose checkpoint it scored
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
 # (The frozen detector's weights and seed are checked by the model: see OIAModule.check_detector.)
 _NON_ARCHITECTURE_KEYS = {"weights", "precision", "seed"}
@@ -288,6 +289,7 @@ class OIACLI(LightningCLI):
         config: the config (and command line) is what runs."""
         self.resume_run_id = None
         self.ablated = False
+        self.other_split = False
         self.checkpoint_detector = None
         sub = self.config.get("subcommand")
         if not sub:
@@ -324,6 +326,9 @@ class OIACLI(LightningCLI):
             if isinstance(current.get(part), dict)
             for switch in _ABLATION_SWITCHES
         )
+        # Another test split (the sealed one) is scored in a run of its own: the training run keeps
+        # its dev test figures, and a table names the split it is from.
+        self.other_split = (cfg.get("data") or {}).get("test_split", "test") != "test"
         if DETECTOR_KEY in checkpoint:
             self.checkpoint_detector = {k: checkpoint.get(k) for k in (DETECTOR_KEY, "oia_backbone_omitted")}
 
@@ -453,12 +458,16 @@ class OIACLI(LightningCLI):
         # fit resumes into the checkpoint's run; test logs its test/ metrics there too, leaving the
         # run's status alone; validate gets a run of its own, so that a training run's val history
         # is the training's only.
-        joined = self.resume_run_id if sub == "fit" or (sub == "test" and not self.ablated) else None
+        joined = (
+            self.resume_run_id if sub == "fit" or (sub == "test" and not (self.ablated or self.other_split)) else None
+        )
         run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or joined
         if run_id is None and rank == 0:
             tags = {**self._run_identity(cfg), tracking.SUBCOMMAND_TAG: sub, **cfg.tags}
             if self.resume_run_id is not None:
                 tags[CHECKPOINT_RUN_TAG] = self.resume_run_id
+            if sub in ("fit", "test"):
+                tags[TEST_SPLIT_TAG] = test_split_of(self.datamodule)
             run_id = tracking.create_run(cfg.experiment, cfg.run_name or self._run_name(), tags, source=self._command())
         if run_id is not None:
             os.environ[tracking.RUN_ID_ENV] = run_id
@@ -494,7 +503,12 @@ class OIACLI(LightningCLI):
             )
         if sub == "test" and isinstance(self.model, OIAModule):
             callbacks.append(TestFigures(logger, cfg.num_renders))
-            callbacks += [GroundingScore(cells=cfg.grounding_cells), ObjectsRemoved(), Calibration(logger)]
+            callbacks += [
+                GroundingScore(cells=cfg.grounding_cells),
+                ObjectsRemoved(),
+                Counterfactuals(),
+                Calibration(logger),
+            ]
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)

@@ -17,6 +17,10 @@ FIT_DONE_TAG = "oia.fit_done"
 MONITOR_TAG = "checkpoint_monitor"
 DATA_TAG = "data"  # "synthetic" on runs of the synthetic scenes
 DETECTOR_TAG = "detector"  # the detector weights of a detector config (file name and sha256 prefix)
+# On a run that tests: the split it scored ("test", or "sealed" for a final table: a run of its own
+# beside the training run, whose checkpoint it names with ``oia.checkpoint_run``). No tag: "test".
+TEST_SPLIT_TAG = "oia.test_split"
+CHECKPOINT_RUN_TAG = "oia.checkpoint_run"
 DONE_METRIC = "test/action_mf1"
 DEFAULT_EXPERIMENT = "oia-ablations"
 
@@ -30,14 +34,23 @@ def search(experiment: str, filter_string: str = "") -> list:
     return tracking.search_runs(experiment, filter_string)
 
 
-def find_runs(experiment: str, suite: str, ablation: str | None = None, seed: int | None = None) -> list:
-    """The active training runs of ``suite`` (optionally one ablation / seed), newest first."""
+def test_split(run) -> str:
+    """The split ``run`` was tested on (``test`` unless tagged otherwise)."""
+    return run.data.tags.get(TEST_SPLIT_TAG) or "test"
+
+
+def find_runs(
+    experiment: str, suite: str, ablation: str | None = None, seed: int | None = None, split: str = "test"
+) -> list:
+    """The active runs of ``suite`` (optionally one ablation / seed) tested on ``split``, newest
+    first: its training runs for ``test``, the runs that scored their checkpoints for ``sealed``."""
     clauses = [f"tags.{SUITE_TAG} = '{suite}'"]
     if ablation is not None:
         clauses.append(f"tags.{ABLATION_TAG} = '{ablation}'")
     if seed is not None:
         clauses.append(f"tags.{SEED_TAG} = '{seed}'")
-    return [r for r in search(experiment, " and ".join(clauses)) if r.data.tags.get(KIND_TAG) != "summary"]
+    found = search(experiment, " and ".join(clauses))
+    return [r for r in found if r.data.tags.get(KIND_TAG) != "summary" and test_split(r) == split]
 
 
 def is_done(run) -> bool:

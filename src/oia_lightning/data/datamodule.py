@@ -37,7 +37,9 @@ from lightning.pytorch.utilities import rank_zero_info
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDataset
 
 from oia_lightning.data.bdd_oia import (
+    ALL_SPLITS,
     SPLITS,
+    TEST_SPLITS,
     DatasetError,
     Sample,
     SplitData,
@@ -261,6 +263,13 @@ def read_single_actions(path: str | os.PathLike[str]) -> dict[str, int]:
     return out
 
 
+def test_split_of(datamodule: Any) -> str:
+    """The split ``oia test`` scores on ``datamodule``: its ``test_split`` hyperparameter, or
+    ``test`` for a data module without one."""
+    hparams = getattr(datamodule, "hparams", None)
+    return getattr(hparams, "test_split", None) or "test"
+
+
 class SplitLoaders:
     """The train/val/test DataLoaders of a data module that has ``dataset(split)`` and the hparams
     ``batch_size``, ``num_workers`` and ``pin_memory``; ``collate_fn`` makes its batches."""
@@ -315,7 +324,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         keep_confused: keep samples whose confuse bit is set (dropped by default, as the authors do).
         strict: refuse data with any problem (missing images, records in one label file only, ...)
             instead of dropping those records.
-        predict_split: the split served by ``predict_dataloader`` when ``images`` is not given.
+        predict_split: the split served by ``predict_dataloader`` when ``images`` is not given (any
+            split the data has, the counterfactual ``test_edits`` included).
+        test_split: the split ``oia test`` scores: ``test`` (the split to iterate on) or ``sealed``
+            (the sealed test split, for the final tables of a finished piece of work only).
         images: a folder of unlabelled images (any size) to predict on instead of a split, or a
             video file (:mod:`oia_lightning.data.video`: ``.mp4``, ``.avi``, ``.mov``, ...).
         frame_step: for a video in ``images``, predict every ``frame_step``-th frame (1: all).
@@ -351,11 +363,14 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         features: str | None = None,
         features_device: str | None = None,
         frame_step: int = 1,
+        test_split: str = "test",
     ) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)  # logged as flat `data.*` params by the tracking callback
-        if predict_split not in SPLITS:
-            raise ValueError(f"predict_split must be one of {', '.join(SPLITS)}, got {predict_split!r}")
+        if predict_split not in ALL_SPLITS:
+            raise ValueError(f"predict_split must be one of {', '.join(ALL_SPLITS)}, got {predict_split!r}")
+        if test_split not in TEST_SPLITS:
+            raise ValueError(f"test_split must be one of {', '.join(TEST_SPLITS)}, got {test_split!r}")
         if batch_size < 1 or num_workers < 0:
             raise ValueError(f"batch_size must be >= 1 and num_workers >= 0, got {batch_size} and {num_workers}")
         self.root = Path(root).expanduser()
@@ -381,8 +396,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         if stage == PREDICT:
             self.dataset(PREDICT)
             return
-        if stage in _STAGE_SPLITS:
-            splits: Sequence[str] = _STAGE_SPLITS[stage]
+        if stage == "test":
+            splits: Sequence[str] = (self.hparams.test_split,)
+        elif stage in _STAGE_SPLITS:
+            splits = _STAGE_SPLITS[stage]
         else:
             splits = available_splits(self.root)
             if not splits:
@@ -406,7 +423,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         return self._splits[split]
 
     def dataset(self, split: str) -> Dataset:
-        """The dataset of ``split`` (one of ``SPLITS``), or of ``"predict"``."""
+        """The dataset of ``split`` (one of ``ALL_SPLITS``), or of ``"predict"``."""
         if split not in self._datasets:
             if split == PREDICT:
                 if self.hparams.images is not None and is_video(self.hparams.images):
@@ -415,7 +432,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
                     ds = ImageFolderDataset(self.hparams.images, self.eval_transform)
                 else:
                     ds = self.dataset(self.hparams.predict_split)
-            elif split in SPLITS:
+            elif split in ALL_SPLITS:
                 transform = self.train_transform if split == "train" else self.eval_transform
                 samples = self.split_data(split).samples
                 cached = self.feature_cache.split(split) if self.feature_cache is not None else None
@@ -423,7 +440,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
                     cached.check_samples(samples)
                 ds = OIADataset(samples, transform, self._single_actions, cached)
             else:
-                raise ValueError(f"Unknown split {split!r}: expected one of {', '.join(SPLITS)} or {PREDICT!r}")
+                raise ValueError(f"Unknown split {split!r}: expected one of {', '.join(ALL_SPLITS)} or {PREDICT!r}")
             self._datasets[split] = ds
         return self._datasets[split]
 
@@ -447,9 +464,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         return self._loader("val", sampler=self._eval_sampler("val"))
 
     def test_dataloader(self) -> DataLoader | ResidentLoader:
+        split = self.hparams.test_split
         if self.hparams.features_device is not None:
-            return self._resident_loader("test")
-        return self._loader("test", sampler=self._eval_sampler("test"))
+            return self._resident_loader(split)
+        return self._loader(split, sampler=self._eval_sampler(split))
 
     def split_loader(self, split: str) -> DataLoader:
         """The whole of ``split`` in order, in every process (not a DDP rank's share)."""

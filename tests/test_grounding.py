@@ -356,3 +356,24 @@ def test_every_true_explanation_counts_once_and_the_label_mean_weighs_labels_ali
     assert logged["test/grounding_all_count"] == 10
     assert logged["test/grounding_all_hit1"] == pytest.approx(0.9)  # per instance
     assert logged["test/grounding_all_hit1_label_mean"] == pytest.approx(0.5)  # per label
+
+
+def test_a_deletion_curve_removes_objects_in_each_order_and_reads_the_deciding_probability() -> None:
+    from oia_lightning.grounding import deletion_curves
+
+    # One image, 4 slots (the last empty); the explanation's logit is the sum of the kept slots' values - 2.
+    values = torch.tensor([[3.0, 1.0, 0.5, 7.0]])
+    mask = torch.tensor([[True, True, True, False]])
+    sel = Selection(values[:, :, None, None, None].expand(-1, -1, 1, 7, 7), mask, torch.arange(4)[None])
+
+    def head(s: Selection):
+        logit = (s.pooled()[..., 0] * s.mask).sum(dim=1, keepdim=True) - 2
+        return torch.zeros(len(logit), 4), logit.expand(-1, len(EXPLANATION_KEYS))
+
+    module = SimpleNamespace(head=head, explanation_decision_logits=lambda out: out.explanation_logits + 1)
+    out = OIAOutput(torch.zeros(1, 4), torch.zeros(1, len(EXPLANATION_KEYS)), None, sel)
+    keys = torch.tensor([[[3.0, 1.0, 0.5, 9.0], [0.5, 1.0, 3.0, 9.0]]])  # biggest first; reversed
+    curves = deletion_curves(module, out, [(0, RED)], keys, steps=4)
+    sums = torch.tensor([[4.5, 1.5, 0.5, 0.0, 0.0], [4.5, 4.0, 3.0, 0.0, 0.0]])  # the empty slot never removed
+    assert torch.allclose(curves[0], torch.sigmoid(sums - 1), atol=1e-6)
+    assert curves[0, 0].mean() < curves[0, 1].mean()  # the order of what the logit rests on falls sooner

@@ -35,11 +35,21 @@ model with object slots on a split; a frame without kept objects counts as a mis
   cause box, the pointing game as TorchRay implements it (a hit within 15 px of the object), and
   ``all_point1_random``;
 * ``all_hit1_label_mean`` / ``all_point1_label_mean``: the mean over the explanations of each one's
-  own mean, so that the lights (most instances) do not decide alone.
+  own mean, so that the lights (most instances) do not decide alone;
+* ``deletion_auc_evidence`` / ``_score`` / ``_random``: deletion as a curve (RISE's, on objects): the
+  kept objects removed one after another (up to ``DELETION_STEPS``) in the order of the model's
+  evidence for the explanation, of the detector's scores, and at random; after each removal the
+  probability that decides the explanation (``sigmoid`` of ``explanation_decision_logits``, the
+  head run again on what is left); the area under that curve is its mean over the removals 0 ..
+  ``DELETION_STEPS`` (lower: the order finds what the explanation rests on sooner). The evidence
+  order must beat the detector's, not only random, for the evidence to say more than "the surest
+  objects". A frame without kept objects has no curve (``test/grounding_deletion_count`` counts the
+  curves).
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Mapping
 
 import torch
@@ -49,6 +59,7 @@ from torch import Tensor
 from torchvision.ops import box_iou
 
 from oia_lightning.data.causes import Cause, causes_path, read_causes
+from oia_lightning.data.datamodule import test_split_of
 from oia_lightning.labels import EXPLANATION_KEYS
 
 PREFIX = "test/grounding_"
@@ -56,7 +67,11 @@ IOU = 0.5
 NAMES = ("hit1", "hit3", "hit1_random", "hit1_score", "deletion_top", "deletion_random")
 CELL_NAMES = ("cell_hit1", "cell_hit1_random")
 RECALL_NAMES = ("all_hit1", "all_hit1_random", "all_point1", "all_point1_random")
-ALL = NAMES + CELL_NAMES + RECALL_NAMES
+DELETION_ORDERS = ("evidence", "score", "random")
+DELETION_NAMES = tuple(f"deletion_auc_{order}" for order in DELETION_ORDERS)
+ALL = NAMES + CELL_NAMES + RECALL_NAMES + DELETION_NAMES
+#: Removals a deletion curve runs to (its area: the mean of the probability after 0 .. this many).
+DELETION_STEPS = 5
 #: The pointing game's tolerance in frame pixels (TorchRay's: a hit within 15 px of the object).
 POINT_TOLERANCE = 15.0
 
@@ -182,6 +197,28 @@ def frame_scores(
     return out
 
 
+def deletion_curves(
+    pl_module: LightningModule, out, pairs: list[tuple[int, int]], keys: Tensor, steps: int = DELETION_STEPS
+) -> Tensor:
+    """(P, O, steps + 1): for each ``(image, explanation)`` of ``pairs``, the deciding probability of
+    the explanation after removing 0 .. ``steps`` kept objects of the image in each of O orders, the
+    objects ranked by ``keys`` (P, O, k) (highest first; empty slots never). One run of the head."""
+    sel = out.selection
+    frames = torch.tensor([i for i, _ in pairs], device=sel.mask.device)
+    labels = torch.tensor([j for _, j in pairs], device=sel.mask.device)
+    mask = sel.mask[frames]  # (P, k)
+    ranked = keys.masked_fill(~mask[:, None], float("-inf")).argsort(dim=-1, descending=True, stable=True)
+    rank = ranked.argsort(dim=-1)  # (P, O, k): each slot's place in each order
+    removed = torch.arange(steps + 1, device=rank.device)
+    drop = (rank[:, :, None, :] < removed[None, None, :, None]) & mask[:, None, None, :]  # (P, O, S+1, k)
+    p, o, n, k = drop.shape
+    rows = frames[:, None, None].expand(p, o, n).reshape(-1)
+    actions, explanations = pl_module.head(sel.without(drop.reshape(-1, k), rows))
+    decided = pl_module.explanation_decision_logits(type(out)(actions, explanations, out.features))
+    chosen = decided.float().reshape(p, o, n, -1).gather(3, labels[:, None, None, None].expand(p, o, n, 1))
+    return torch.sigmoid(chosen[..., 0])
+
+
 class GroundingScore(Callback):
     """At ``oia test``: the grounding score of the test split (module docstring), when the data root
     has a cause file for it and the model has object slots; with ``cells`` (``oia test
@@ -201,7 +238,7 @@ class GroundingScore(Callback):
         self.cells = self.with_cells and getattr(pl_module, "global_module", None) is not None
         if not (getattr(pl_module, "has_object_slots", False) or self.cells) or root is None:
             return
-        path = causes_path(root, "test")
+        path = causes_path(root, test_split_of(trainer.datamodule))
         if not path.is_file():
             rank_zero_info(f"No grounding score: {path} does not exist (only `oia data synth` writes causes).")
             return
@@ -211,15 +248,37 @@ class GroundingScore(Callback):
         if self.causes is None or outputs is None or not hasattr(outputs, "selection"):
             return
         padding = batch.get("padding")
+        curves = []  # (image, explanation, evidence of the kept slots, their detection scores)
         for i, row in enumerate(pl_module.prediction_rows(outputs, batch, cells=self.cells)):
             if padding is not None and bool(padding[i]):
                 continue  # DDP's repeated frames: counted once
             for key, values in frame_scores(row, self.causes.get(row["file_name"], {}), self.iou):
                 j = EXPLANATION_KEYS.index(key)
+                if "all_hit1" in values and len(row.get("evidence_objects", ())) > 0:
+                    curves.append((i, j, row["evidence"][:, j], row["scores"][row["evidence_objects"]]))
                 for n, name in enumerate(ALL):
                     if name in values:
                         self.sums[j, n] += values[name]
                         self.counts[j, n] += 1
+        if curves:
+            self._add_curves(pl_module, outputs, curves, batch["file_name"])
+
+    def _add_curves(self, pl_module, outputs, curves: list, names: list[str]) -> None:
+        """Add the deletion areas of ``curves`` to the sums (the random order seeded by frame name)."""
+        mask = outputs.selection.mask
+        keys = torch.zeros(len(curves), len(DELETION_ORDERS), mask.shape[1], dtype=torch.float32)
+        for c, (i, j, evidence, scores) in enumerate(curves):
+            slots = mask[i].nonzero()[:, 0].cpu()
+            seed = zlib.crc32(f"{names[i]}:{j}".encode())
+            random = torch.rand(len(slots), generator=torch.Generator().manual_seed(seed))
+            keys[c, :, slots] = torch.stack([evidence.float(), scores.float(), random])
+        pairs = [(i, j) for i, j, _, _ in curves]
+        areas = deletion_curves(pl_module, outputs, pairs, keys.to(mask.device)).mean(dim=-1).cpu()  # (P, O)
+        for c, (_, j) in enumerate(pairs):
+            for o, name in enumerate(DELETION_NAMES):
+                n = ALL.index(name)
+                self.sums[j, n] += float(areas[c, o])
+                self.counts[j, n] += 1
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if self.causes is None:
@@ -230,7 +289,8 @@ class GroundingScore(Callback):
         sums, counts = both.cpu()
         total, n_total = sums.sum(0), counts.sum(0)
         values = {}
-        for first, label in ((NAMES[0], "count"), (CELL_NAMES[0], "cell_count"), (RECALL_NAMES[0], "all_count")):
+        counted = ((NAMES[0], "count"), (CELL_NAMES[0], "cell_count"), (RECALL_NAMES[0], "all_count"))
+        for first, label in (*counted, (DELETION_NAMES[0], "deletion_count")):
             values[f"{PREFIX}{label}"] = float(n_total[ALL.index(first)])
         for n, name in enumerate(ALL):
             if n_total[n] > 0:

@@ -106,23 +106,26 @@ class Selection:
     def emptied(self, slot: int) -> Selection:
         """A copy with slot ``slot`` of every image emptied (zero features, masked), as a slot past
         an image's last object is."""
-        mask = self.mask.clone()
-        mask[:, slot] = False
+        drop = torch.zeros_like(self.mask)
+        drop[:, slot] = True
+        return self.without(drop)
+
+    def without(self, drop: Tensor, rows: Tensor | None = None) -> Selection:
+        """A copy of the images ``rows`` ((R,) indices into the batch, repeats allowed; None: every
+        image) with the slots where ``drop`` (R, k) is True emptied (zero features, masked)."""
+        pick = (lambda t: t) if rows is None else (lambda t: None if t is None else t[rows])
+        keep = pick(self.mask) & ~drop
+        factor = keep.to(self.dtype)
+        extra = (pick(self.indices), pick(self.scores), pick(self.object_mask), pick(self.scene))
         if self._features is not None:
-            features = self._features.clone()
-            features[:, slot] = 0
-            return Selection(features, mask, self.indices, self.scores, self.object_mask, self.scene)
-        vectors, build = self._vectors.clone(), self._build
-        vectors[:, slot] = 0
+            return Selection(pick(self._features) * factor[..., None, None, None], keep, *extra)
+        build = self._build
         return Selection(
             None,
-            mask,
-            self.indices,
-            self.scores,
-            self.object_mask,
-            self.scene,
-            vectors=vectors,
-            build=lambda: build().index_fill(1, torch.tensor([slot], device=mask.device), 0),
+            keep,
+            *extra,
+            vectors=pick(self._vectors) * factor[..., None],
+            build=lambda: pick(build()) * factor[..., None, None, None],
         )
 
     def image_scores(self, i: int) -> Tensor | None:

@@ -62,6 +62,12 @@ class FakeCLI:
             folder.mkdir(parents=True, exist_ok=True)
             for f in ("best.ckpt", "last.ckpt"):
                 (folder / f).write_bytes(b"")
+        elif "--data.test_split" in args:  # another split: a run of its own, as `oia test` makes it
+            tags = json.loads(args[args.index("--tags") + 1])
+            split = args[args.index("--data.test_split") + 1]
+            tags.update({runs.TEST_SPLIT_TAG: split, runs.CHECKPOINT_RUN_TAG: self._run_of(ckpt)})
+            run_id = tracking.create_run(self.experiment, name, tags)
+            c.log_metric(run_id, runs.DONE_METRIC, 0.6)
         else:
             run_id = self._run_of(ckpt)
             c.log_metric(run_id, runs.DONE_METRIC, 0.7)
@@ -187,6 +193,26 @@ def test_fit_done_is_marked_and_test_failure_reported(mlflow_store, in_tmp_cwd):
     cli2 = FakeCLI(exp)
     out = execute(_suite(exp, in_tmp_cwd), "top10", 0, runner=cli2)
     assert out.ok and [c[0] for c in cli2.calls] == ["test"]
+
+
+def test_the_sealed_split_scores_each_finished_checkpoint_once_in_a_run_of_its_own(mlflow_store, in_tmp_cwd):
+    exp = _experiment()
+    suite = _suite(exp, in_tmp_cwd)
+    cli = FakeCLI(exp)
+    assert execute(suite, "top10", 0, runner=cli).ok  # the dev suite: fit and test
+    suite.test_split = "sealed"
+    cli2 = FakeCLI(exp)
+    out = execute(suite, "top10", 0, runner=cli2)
+    assert out.ok and out.action == "skip + sealed" and [c[0] for c in cli2.calls] == ["test"]
+    trained = runs.find_runs(exp, "s", "top10", 0)
+    sealed = runs.find_runs(exp, "s", "top10", 0, split="sealed")
+    assert len(trained) == 1 and len(sealed) == 1 and sealed[0].info.run_id != trained[0].info.run_id
+    assert sealed[0].data.tags[runs.CHECKPOINT_RUN_TAG] == trained[0].info.run_id
+    cli3 = FakeCLI(exp)
+    assert execute(suite, "top10", 0, runner=cli3).ok and cli3.calls == []  # scored once
+    command = suite.test_command("top10", 0, Path("best.ckpt"), "sealed")
+    assert command[command.index("--data.test_split") + 1] == "sealed"
+    assert "--data.test_split" not in suite.test_command("top10", 0, Path("best.ckpt"))
 
 
 def test_commands_carry_tags_seed_scale_and_extra(tmp_path):

@@ -281,3 +281,29 @@ def test_report_says_how_many_runs_ran_uncommitted_code(mlflow_store):
     assert "commit(s) abc, 2 run(s) with uncommitted changes to src/ or configs/;" in md
     _run(exp, "top5", 0, _metrics(0.5), suite="clean", tags={tracking.GIT_DIRTY_TAG: "false"})
     assert "uncommitted" not in report.build_report(exp, "clean").markdown
+
+
+def test_the_sealed_split_is_tabled_from_its_own_runs_and_named(store):
+    """A checkpoint scored on the sealed split is a run of its own: the dev tables never mix it in,
+    `--test-split sealed` tables only those runs (their val score read from the training run), and the
+    protocol line says which split; the counterfactual table comes with the metrics."""
+    trained = _run(store, "object_tokens", 0, {**_metrics(0.60), "val/action_mf1": 0.8}, suite="sealing")
+    sealed = {runs.TEST_SPLIT_TAG: "sealed", runs.CHECKPOINT_RUN_TAG: trained}
+    flips = {
+        "test/counterfactual/flip_accuracy": 0.9,
+        "test/counterfactual/stability": 0.95,
+        "test/counterfactual/pairs": 800,
+    }
+    _run(store, "object_tokens", 0, {**_metrics(0.20), **flips}, suite="sealing", tags=sealed)
+    dev = report.build_report(store, "sealing").markdown
+    assert "**test** split" in dev and "0.640 |" in dev and "0.240 |" not in dev
+    assert "Counterfactual scenes" not in dev
+    md = report.build_report(store, "sealing", test_split="sealed").markdown
+    assert "suite `sealing`, sealed split" in md and "the **sealed** test split" in md
+    assert "0.240 |" in md and "0.640 |" not in md  # act mF1 of the sealed run only
+    rows = list(csv.DictReader(io.StringIO(report.build_report(store, "sealing", test_split="sealed").csv)))
+    tokens = next(r for r in rows if r["ablation"] == "object_tokens" and r["metrics"] == "test")
+    assert float(tokens["val mean"]) == 0.8  # the val score that picked the checkpoint: the training run's
+    assert "## Counterfactual scenes" in md and "| 0.900 | 0.950 |" in md and "| 800 |" in md
+    with pytest.raises(report.ReportError, match="--test-split sealed"):
+        report.build_report(store, "known", test_split="sealed")

@@ -133,6 +133,7 @@ class Suite:
     log_dir: Path = LOG_DIR
     use_cache: bool = True
     offline: bool = False  # no backbone downloads weights: random initial weights instead
+    test_split: str = "test"  # "sealed": each finished run's checkpoint scored on the sealed split too
     _caches: dict[str, list[str]] = field(default_factory=dict, repr=False)
     _verified: set[str] = field(default_factory=set, repr=False)
     _detector_id: str | None = field(default=None, repr=False)
@@ -205,6 +206,7 @@ class Suite:
             return []
         if ablation not in self._caches:
             args = ["--config", str(self.config_path(ablation)), *self.scale_args(ablation), *self.extra]
+            args += ["--data.test_split", self.test_split]  # the sealed splits are cached only when scored
             try:
                 from oia_lightning import cache
 
@@ -261,8 +263,9 @@ class Suite:
         cmd = ["fit", *self.common_args(ablation, seed, features)]
         return cmd + (["--ckpt_path", str(checkpoint)] if checkpoint else [])
 
-    def test_command(self, ablation: str, seed: int, checkpoint: Path) -> list[str]:
-        return ["test", *self.common_args(ablation, seed), *TUNED, "--ckpt_path", str(checkpoint)]
+    def test_command(self, ablation: str, seed: int, checkpoint: Path, split: str = "test") -> list[str]:
+        cmd = ["test", *self.common_args(ablation, seed), *TUNED, "--ckpt_path", str(checkpoint)]
+        return cmd + (["--data.test_split", split] if split != "test" else [])
 
     def log_file(self, ablation: str, seed: int) -> Path:
         return self.log_dir / self.experiment / self.suite / f"{ablation}-s{seed}.log"
@@ -280,7 +283,31 @@ class Outcome:
 
 
 def execute(suite: Suite, ablation: str, seed: int, dry_run: bool = False, runner=run_cli) -> Outcome:
-    """Bring one (ablation, seed) to "finished with test metrics", doing only what is missing."""
+    """Bring one (ablation, seed) to "finished with test metrics", doing only what is missing; with
+    ``suite.test_split`` sealed, then its checkpoint scored on the sealed split (once)."""
+    out = _execute_dev(suite, ablation, seed, dry_run, runner)
+    if suite.test_split == "test" or not out.ok or dry_run:
+        return out
+    return _execute_split(suite, ablation, seed, out, runner)
+
+
+def _execute_split(suite: Suite, ablation: str, seed: int, dev: Outcome, runner) -> Outcome:
+    """Score the finished run ``dev``'s checkpoint on ``suite.test_split`` in a run of its own."""
+    start = time.time()
+    split, code, log = suite.test_split, 0, suite.log_file(ablation, seed).with_suffix(f".{suite.test_split}.log")
+    if not any(is_done(r) for r in find_runs(suite.experiment, suite.suite, ablation, seed, split)):
+        ckpt = tracking.checkpoint_dir(dev.run_id)
+        checkpoint = ckpt / "best.ckpt" if (ckpt / "best.ckpt").is_file() else ckpt / "last.ckpt"
+        suite.feature_args(ablation)
+        code = runner(suite.test_command(ablation, seed, checkpoint, split), log)
+        dev.action, dev.seconds = f"{dev.action} + {split}", dev.seconds + time.time() - start
+    if code != 0 or not any(is_done(r) for r in find_runs(suite.experiment, suite.suite, ablation, seed, split)):
+        dev.ok = False
+        dev.detail = "; ".join(filter(None, [dev.detail, f"{split} test failed (exit {code}); log {log}"]))
+    return dev
+
+
+def _execute_dev(suite: Suite, ablation: str, seed: int, dry_run: bool, runner) -> Outcome:
     start = time.time()
     plan = plan_run(find_runs(suite.experiment, suite.suite, ablation, seed))
     out = Outcome(ablation, seed, plan.action, True, plan.run_id)
@@ -489,6 +516,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         default=1,
         help="runs at a time (each its own process; with --threads 1 on a 2-core CPU, 2 jobs finish a suite sooner)",
     )
+    sealed = "sealed: also score each finished run's checkpoint on the sealed test split (a run of its own) and report"
+    sealed += " from those runs: only for the final tables of a finished piece of work (default: %(default)s)"
+    parser.add_argument("--test-split", choices=("test", "sealed"), default="test", help=sealed)
     parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     parser.add_argument("--report-out", default=None, help="report file (default: outputs/ablations-<suite>.md)")
@@ -523,6 +553,7 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
         extra=list(args.extra),
         use_cache=not args.no_cache,
         offline=args.offline,
+        test_split=args.test_split,
     )
     missing = [a for a in ablations if not suite.config_path(a).is_file()]
     if missing:
@@ -603,8 +634,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_report and not args.dry_run:
         from oia_lightning import report
 
-        out = args.report_out or f"outputs/ablations-{suite.suite}.md"
-        report.main(["--experiment", suite.experiment, "--suite", suite.suite, "--out", out])
+        name = suite.suite if suite.test_split == "test" else f"{suite.suite}-{suite.test_split}"
+        out = args.report_out or f"outputs/ablations-{name}.md"
+        report.main(
+            ["--experiment", suite.experiment, "--suite", suite.suite, "--out", out, "--test-split", suite.test_split]
+        )
     return 0 if all(o.ok for o in outcomes) else 1
 
 

@@ -38,8 +38,17 @@ from pathlib import Path
 
 from oia_lightning import paper, tracking
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, SINGLE_ACTION_RULE
+from oia_lightning.report_columns import (
+    COUNTERFACTUAL_COLUMNS,
+    COUNTERFACTUAL_NOTE,
+    GROUNDING_COLUMNS,
+    GROUNDING_NOTE,
+    OBJECTS_REMOVED_COLUMNS,
+    OBJECTS_REMOVED_NOTE,
+)
 from oia_lightning.runs import (
     ABLATION_TAG,
+    CHECKPOINT_RUN_TAG,
     DATA_TAG,
     DEFAULT_EXPERIMENT,
     DETECTOR_TAG,
@@ -157,55 +166,13 @@ def row_result(
 
 
 def checkpoint_score(run, monitor: str) -> float | None:
-    """The best value ``run`` logged of ``monitor`` (lowest for a loss): its checkpoint's score on val."""
-    history = [m.value for m in tracking.client().get_metric_history(run.info.run_id, monitor)]
+    """The best value ``run`` logged of ``monitor`` (lowest for a loss): its checkpoint's score on val
+    (for a run that scored another run's checkpoint, a sealed test, that run's)."""
+    trained = run.data.tags.get(CHECKPOINT_RUN_TAG) or run.info.run_id
+    history = [m.value for m in tracking.client().get_metric_history(trained, monitor)]
     if not history:
         return None
     return min(history) if monitor.endswith("loss") else max(history)
-
-
-#: The grounding and calibration table (not in the paper): (column, test metric).
-GROUNDING_COLUMNS = (
-    ("hit@1", "test/grounding_hit1"),
-    ("hit@3", "test/grounding_hit3"),
-    ("random hit@1", "test/grounding_hit1_random"),
-    ("detector-score hit@1", "test/grounding_hit1_score"),
-    ("deletion top", "test/grounding_deletion_top"),
-    ("deletion random", "test/grounding_deletion_random"),
-    ("scored", "test/grounding_count"),
-    ("ECE", "test/ece_all"),
-    ("ECE val T", "test_calibrated/ece_all"),
-    ("cell hit@1", "test/grounding_cell_hit1"),
-    ("cell random", "test/grounding_cell_hit1_random"),
-    ("every true: hit@1", "test/grounding_all_hit1"),
-    ("per label", "test/grounding_all_hit1_label_mean"),
-    ("random", "test/grounding_all_hit1_random"),
-    ("pointing", "test/grounding_all_point1"),
-    ("pointing per label", "test/grounding_all_point1_label_mean"),
-    ("pointing random", "test/grounding_all_point1_random"),
-    ("scored all", "test/grounding_all_count"),
-)
-
-
-#: The objects-removed table (oia_lightning.faithfulness): (column, test metric).
-OBJECTS_REMOVED_COLUMNS = (
-    ("objects kept", "test/objects_kept"),
-    ("object-caused mF1", "test/object_explanation_mf1"),
-    ("without objects", "test/objects_removed/object_explanation_mf1"),
-    ("object-caused predicted", "test/object_explanation_rate"),
-    ("predicted without objects", "test/objects_removed/object_explanation_rate"),
-    ("explanation mF1 without objects", "test/objects_removed/explanation_mf1"),
-    ("action mF1 without objects", "test/objects_removed/action_mf1"),
-)
-
-OBJECTS_REMOVED_NOTE = (
-    "The test split again with every object the backbone gave the model removed (none to select; the "
-    "scene map as it was). *object-caused mF1*: the mean F1 of the 14 explanations that objects cause (a car "
-    "or a person in the way, the lights, a sign, obstacles on a side lane, the car ahead), as the model sees "
-    "the frame and *without objects*; *object-caused predicted*: the share of (frame, such explanation) pairs "
-    "predicted on. A model induced by its objects loses them without its objects; a row without objects "
-    "(*objects kept* 0) loses nothing."
-)
 
 
 def grounding_results(
@@ -246,25 +213,6 @@ def grounding_markdown(
         ]
         lines.append(f"| {row.label} (`{row.ablation}`) | {n} | " + " | ".join(values) + " |")
     return "\n".join(lines)
-
-
-GROUNDING_NOTE = (
-    "Over the test explanations that are on, predicted, and have a cause box (the synthetic scenes' "
-    "`labels/causes/`; *scored*: how many, mean over seeds). *hit@1* / *hit@3*: the kept object whose removal "
-    "lowers the explanation's logit most (any of the three most) overlaps a cause box (IoU >= 0.5), the "
-    "pointing game (Zhang et al., ECCV 2016) on objects; *random hit@1*: a kept object drawn at random; "
-    "*detector-score hit@1*: the kept object the detector scores highest. *deletion top* / *random*: the "
-    "explanation's probability drop when its top evidence object (a random kept object) is removed, the "
-    "deletion metric of RISE (Petsiuk et al., BMVC 2018). *ECE*: expected calibration error of all 25 labels' "
-    "probabilities (15 bins); *ECE val T*: after a temperature per kind fitted on val. *cell hit@1*: over the "
-    "explanations with any cause in the frame (a box, or a lane marking's curve), the 7x7 scene cell whose "
-    "occlusion lowers the logit most holds part of a cause; *cell random*: the share of cells that do. "
-    "*every true*: the same set for every model, each explanation that is on and has a cause box, predicted or "
-    "not (*scored all*; no kept object is a miss): *hit@1* as above, *per label* its mean over the explanations "
-    "(each label weighs the same), *random* for a random kept object; *pointing*: the top evidence box's centre "
-    "within 15 px of a cause box (the pointing game as TorchRay implements it). Rows "
-    "without object slots have no object grounding, rows without a global module no cell grounding (–)."
-)
 
 
 def per_class_csv(tables: list[tuple[paper.Table, list[RowResult]]]) -> str:
@@ -352,6 +300,7 @@ class Report:
     csv: str
     tables: list[tuple[paper.Table, list[RowResult]]] = field(default_factory=list)  # at threshold 0.5
     grounding: list[tuple[paper.Row, int, dict[str, Cell]]] = field(default_factory=list)
+    test_split: str = "test"
 
 
 def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
@@ -372,7 +321,8 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
             if res.seeds or any(v is not None for v in res.row.paper.values())  # a row with a bar to draw
         ]
         path = folder / f"{prefix}table{table.number}.png"
-        table_chart(f"{table.heading.split(' (not in')[0]} (test split, threshold 0.5)", paper.COLUMN_NAMES, rows, path)
+        title = f"{table.heading.split(' (not in')[0]} ({report.test_split} split, threshold 0.5)"
+        table_chart(title, paper.COLUMN_NAMES, rows, path)
         paths.append(path)
     rows = [
         (f"{row.ablation}", {c: cells[c].mean for c, _ in GROUNDING_COLUMNS})
@@ -388,12 +338,27 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
     return paths
 
 
-def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = None) -> Report:
-    runs = find_runs(experiment, suite)
+SPLIT_NOTES = {
+    "test": "the dev **test** split, the one the project iterates on (its figures have been read while methods were chosen)",
+    "sealed": "the **sealed** test split: scenes of their own random stream that no run trained or was tuned on, "
+    "scored once per finished run (in a run of its own) for the final tables",
+}
+
+
+def build_report(
+    experiment: str, suite: str, tables: tuple[int, ...] | None = None, test_split: str = "test"
+) -> Report:
+    runs = find_runs(experiment, suite, split=test_split)
     if not runs:
         known = _suites(experiment)
         raise ReportError(
-            f"no runs of suite {suite!r} in experiment {experiment!r}; suites there: {', '.join(known) or 'none'}"
+            f"no runs of suite {suite!r} tested on the {test_split} split in experiment {experiment!r}; "
+            f"suites there: {', '.join(known) or 'none'}"
+            + (
+                ""
+                if test_split == "test"
+                else f" (score them with `oia ablations --suite {suite} --test-split {test_split}`)"
+            )
         )
     seeds = sorted({r.data.tags.get(SEED_TAG, "?") for r in runs}, key=_seed_key)
     synthetic = any(r.data.tags.get(DATA_TAG) == "synthetic" for r in runs)
@@ -415,7 +380,7 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
     minutes = sum(((r.info.end_time or r.info.start_time) - r.info.start_time) for r in runs if r.info.start_time) / 6e4
     run_time = f"{minutes:.0f} min" if minutes < 120 else f"{minutes / 60:.1f} h"
 
-    md = [f"# The paper's tables: suite `{suite}`", ""]
+    md = [f"# The paper's tables: suite `{suite}`, {test_split} split", ""]
     md.append(
         f"Experiment `{experiment}` in `{tracking.tracking_uri()}`; {len(done)} of {len(runs)} runs finished, "
         f"seeds {', '.join(seeds)}; {run_time} of run time in all; commit(s) {', '.join(commits)}; data {', '.join(roots)}."
@@ -438,7 +403,7 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
         )
         md.append("")
     md.append(
-        f"**Protocol.** Every number is on the **test** split, evaluated once per run with the checkpoint of the "
+        f"**Protocol.** Every number is on {SPLIT_NOTES.get(test_split, test_split)}, evaluated once per run with the checkpoint of the "
         f"epoch with the best {' / '.join(f'`{m}`' for m in monitors)} on **val** (the explanations-only model is "
         f"picked by `val/explanation_f1_all`). Each cell: mean ± sample standard deviation over the finished "
         f"seeds (n); one seed shows no ±. Under each row, *paper*: the paper's published test result "
@@ -474,32 +439,23 @@ def build_report(experiment: str, suite: str, tables: tuple[int, ...] | None = N
             flags = [f"- `{r.row.ablation}` {f}" for r in results for f in r.flags]
             if flags and prefix == "test":
                 md += ["Unfinished or missing:", *dict.fromkeys(flags), ""]
-    grounding = grounding_results(runs, [row for table in wanted for row in table.rows])
-    if grounding:
-        md += [
-            "## Grounding and calibration (not in the paper)",
-            "",
-            grounding_markdown(grounding),
-            "",
-            GROUNDING_NOTE,
-            "",
-        ]
-    removed = grounding_results(runs, [row for table in wanted for row in table.rows], OBJECTS_REMOVED_COLUMNS)
-    if removed:
-        md += [
-            "## Objects removed (not in the paper)",
-            "",
-            grounding_markdown(removed, OBJECTS_REMOVED_COLUMNS),
-            "",
-            OBJECTS_REMOVED_NOTE,
-            "",
-        ]
+    shown = [row for table in wanted for row in table.rows]
+    grounding = grounding_results(runs, shown)
+    extra_tables = (
+        ("Grounding and calibration", GROUNDING_COLUMNS, GROUNDING_NOTE),
+        ("Objects removed", OBJECTS_REMOVED_COLUMNS, OBJECTS_REMOVED_NOTE),
+        ("Counterfactual scenes", COUNTERFACTUAL_COLUMNS, COUNTERFACTUAL_NOTE),
+    )
+    for heading, columns, note in extra_tables:
+        results = grounding if columns is GROUNDING_COLUMNS else grounding_results(runs, shown, columns)
+        if results:
+            md += [f"## {heading} (not in the paper)", "", grounding_markdown(results, columns), "", note, ""]
     buf = io.StringIO()
     if csv_records:
         writer = csv.DictWriter(buf, fieldnames=list(csv_records[0]))
         writer.writeheader()
         writer.writerows(csv_records)
-    return Report("\n".join(md).rstrip() + "\n", buf.getvalue(), charted, grounding)
+    return Report("\n".join(md).rstrip() + "\n", buf.getvalue(), charted, grounding, test_split)
 
 
 def summary_run(experiment: str, suite: str) -> str:
@@ -522,12 +478,13 @@ def summary_run(experiment: str, suite: str) -> str:
 def log_report(experiment: str, suite: str, report: Report) -> str:
     c = tracking.client()
     run_id = summary_run(experiment, suite)
-    c.log_text(run_id, report.markdown, "report.md")
-    c.log_text(run_id, report.csv, "report.csv")
-    c.log_text(run_id, per_class_csv(report.tables), "report-per-class.csv")
+    name = "report" if report.test_split == "test" else f"report-{report.test_split}"
+    c.log_text(run_id, report.markdown, f"{name}.md")
+    c.log_text(run_id, report.csv, f"{name}.csv")
+    c.log_text(run_id, per_class_csv(report.tables), f"{name}-per-class.csv")
     with tempfile.TemporaryDirectory(prefix="oia-report-") as folder:
         write_figures(report, Path(folder))
-        c.log_artifacts(run_id, folder, "figures")
+        c.log_artifacts(run_id, folder, "figures" if report.test_split == "test" else f"figures-{report.test_split}")
     c.set_tag(run_id, "report.updated", time.strftime("%Y-%m-%d %H:%M:%S"))
     c.set_terminated(run_id, "FINISHED")
     return run_id
@@ -542,6 +499,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tables", type=int, nargs="+", default=None, help="only these tables (default: all)")
     parser.add_argument("--out", default=None, help="also write the Markdown here (and a .csv beside it)")
     parser.add_argument("--no-log", action="store_true", help="do not log the report to the suite's summary run")
+    parser.add_argument(
+        "--test-split",
+        choices=("test", "sealed"),
+        default="test",
+        help="the split whose figures to table: test (the dev split, default) or sealed (the runs that scored "
+        "the suite's checkpoints on the sealed split)",
+    )
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
         suite = args.suite
@@ -555,7 +519,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"(suite {suite!r}, the newest; others: {', '.join(suites[1:])}; pick one with --suite)",
                     file=sys.stderr,
                 )
-        report = build_report(args.experiment, suite, tuple(args.tables) if args.tables else None)
+        report = build_report(args.experiment, suite, tuple(args.tables) if args.tables else None, args.test_split)
     except ReportError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

@@ -180,8 +180,8 @@ TABLE_ROWS = (
 
 #: Rows the demo prints when every model shown has them (a model with object slots, on scenes with
 #: causes): how its explanations ground (oia_lightning.grounding), what is left of the 14
-#: explanations objects cause when its objects are removed (oia_lightning.faithfulness) and how
-#: calibrated it is.
+#: explanations objects cause when its objects are removed (oia_lightning.faithfulness), how
+#: calibrated it is, and whether it follows the counterfactual scenes (oia_lightning.counterfactual).
 QUALITY_ROWS = (
     ("grounding hit@1", "grounding_hit1"),
     ("  random object", "grounding_hit1_random"),
@@ -198,6 +198,11 @@ QUALITY_ROWS = (
     ("every true one: hit@1", "grounding_all_hit1"),
     ("  per label", "grounding_all_hit1_label_mean"),
     ("  random object", "grounding_all_hit1_random"),
+    ("deletion AUC", "grounding_deletion_auc_evidence"),
+    ("  detector's order", "grounding_deletion_auc_score"),
+    ("  random order", "grounding_deletion_auc_random"),
+    ("counterfactual flips", "counterfactual/flip_accuracy"),
+    ("  stability", "counterfactual/stability"),
 )
 
 
@@ -239,7 +244,8 @@ def summary(results: dict) -> str:
         scored = " / ".join(f"{results['models'][n].get('grounding_count', 0):.0f}" for n in names)
         lines.append(
             f"Grounding: the object each true, predicted explanation leans on most (IoU >= 0.5 with a cause;"
-            f" {scored} explanations scored), the 14 object-caused explanations with the objects removed, and calibration:"
+            f" {scored} explanations scored), the 14 object-caused explanations with the objects removed, calibration,"
+            " and the counterfactual scenes (flips: a label an edit changes is followed; stability: one it keeps stays):"
         )
         for row, key in quality:
             lines.append(f"  {row:<20} " + " ".join(f"{results['models'][n][key]:{width}.3f}" for n in names))

@@ -140,3 +140,12 @@ def test_oia_test_logs_the_counterfactual_metrics_and_the_sealed_split_is_a_run_
     assert sealed_run.data.tags["oia.checkpoint_run"] == run.info.run_id
     assert sealed_run.data.metrics["test/counterfactual/pairs"] == len(read_edits(tiny_root, "sealed_edits"))
     assert tracking.client().get_run(run.info.run_id).data.metrics["test/counterfactual/pairs"] == pairs
+
+
+def test_oracle_objects_know_the_boxes_of_the_edited_and_sealed_frames(tiny_root):
+    from oia_lightning.data.object_labels import OracleObjects
+
+    frames = OracleObjects(str(tiny_root)).frames
+    edited = {e.name for split in ("test_edits", "sealed_edits") for e in read_edits(tiny_root, split)}
+    sealed = {s.file_name for s in read_split(tiny_root, "sealed").samples}
+    assert edited | sealed <= set(frames)  # an oracle row sees the copies' boxes, not none

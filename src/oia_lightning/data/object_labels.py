@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from oia_lightning.data.bdd_oia import SPLITS
+from oia_lightning.data.bdd_oia import ALL_SPLITS
 from oia_lightning.detector.labels import find_image_dir, find_label_file, read_detection_labels
 from oia_lightning.errors import DatasetError
 
@@ -37,7 +37,7 @@ class OracleObjects:
         if path.is_file():
             return [(path, path.parent.parent.parent if path.parent.name == "det_20" else path.parent)]
         if path.is_dir():
-            return [(f, path) for f in (find_label_file(path, s) for s in SPLITS) if f is not None]
+            return [(f, path) for f in (find_label_file(path, s) for s in ALL_SPLITS) if f is not None]
         return []
 
     def __init__(self, source: str) -> None:

@@ -53,6 +53,17 @@ def test_readme_reads_the_recorded_demo_run_right():
     ):
         assert f"{100 * paper[key]:.1f}%" in readme and f"{100 * beyond[key]:.1f}%" in readme and words in readme, key
     assert f"(ECE {paper['ece_all']:.3f} and {beyond['ece_all']:.3f}" in readme
+    areas = [
+        f"{m[f'grounding_deletion_auc_{o}']:.3f}" for m in (beyond, paper) for o in ("evidence", "score", "random")
+    ]
+    assert (
+        f"(deletion area {areas[0]} against {areas[1]} and {areas[2]}; the paper's model {', '.join(areas[3:])})"
+        in readme
+    )
+    flips = [f"{100 * m[f'counterfactual/{k}']:.1f}%" for m in (beyond, paper) for k in ("flip_accuracy", "stability")]
+    assert f"follows {flips[0]} of the labels an edit changes, and keeps {flips[1]}" in readme
+    assert f"(the paper's model {flips[2]} and {flips[3]})" in readme
+    assert f"({beyond['counterfactual/pairs']:.0f} edited copies of the test scenes)" in readme
 
 
 def test_summary_is_what_the_demo_prints():

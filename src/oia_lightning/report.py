@@ -540,7 +540,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     if not args.no_log:
         run_id = log_report(args.experiment, suite, report)
-        print(f"Logged as report.md of run {run_id} (suite {suite!r}, experiment {args.experiment!r})", file=sys.stderr)
+        name = "report" if args.test_split == "test" else f"report-{args.test_split}"
+        print(f"Logged as {name}.md of run {run_id} (suite {suite!r}, experiment {args.experiment!r})", file=sys.stderr)
     return 0
 
 

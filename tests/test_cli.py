@@ -3,6 +3,8 @@ refusal of a mismatched checkpoint, and clear errors for bad input."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
 
@@ -401,3 +403,40 @@ def test_an_ablation_switch_tests_a_checkpoint_into_a_run_of_its_own(tiny_root, 
     assert tracking.client().get_run(ablated).data.tags[CHECKPOINT_RUN_TAG] == trained
     assert "test/action_mf1" in tracking.client().get_run(ablated).data.metrics
     assert tracking.client().get_run(trained).data.metrics["test/action_mf1"] == as_trained
+
+
+def test_a_checkpoint_brings_its_own_detector_and_c_is_config(tiny_root, mlflow_store, in_tmp_cwd, capsys):
+    """`--ckpt_path last` without the detector override uses the weights file the run was trained on
+    (found where it was, or by name in data/detector/, checked by its sha256); `-c` is `--config`."""
+    import shutil
+
+    import torch
+
+    from oia_lightning.models.backbones import FasterRCNNBackbone
+
+    arch = "fasterrcnn_mobilenet_v3_large_320_fpn"
+    trained_with = in_tmp_cwd / "elsewhere" / "tiny.pt"
+    trained_with.parent.mkdir()
+    det = FasterRCNNBackbone(arch, weights=None, seed=3).detector
+    torch.save({"architecture": arch, "state_dict": det.state_dict()}, trained_with)
+    small = [a for a in TINY_DETECTOR if a not in ("--model.backbone.init_args.weights", "null")]
+    base = ["-c", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *small]
+    base += ["--experiment", "own-detector"]
+    cli_main(["fit", *base, "--model.backbone.init_args.weights", str(trained_with), "--trainer.max_steps", "1"])
+    capsys.readouterr()
+    out = in_tmp_cwd / "pred.jsonl"
+    tested = cli_main(["predict", *base, "--ckpt_path", "last", "--output", str(out)])  # the config says weights: null
+    assert tested.model.backbone.weights == str(trained_with.resolve()) and out.is_file()
+    assert "the one checkpoint last.ckpt was trained on" in capsys.readouterr().err
+    # Moved: found by its name in data/detector/; a file of that name with other content is not it.
+    (in_tmp_cwd / "data" / "detector").mkdir(parents=True)
+    shutil.move(trained_with, in_tmp_cwd / "data" / "detector" / "tiny.pt")
+    tested = cli_main(["predict", *base, "--ckpt_path", "last", "--output", str(out)])
+    assert tested.model.backbone.weights == str(Path("data/detector/tiny.pt"))
+    torch.save(
+        {"architecture": arch, "state_dict": FasterRCNNBackbone(arch, weights=None, seed=4).detector.state_dict()},
+        in_tmp_cwd / "data" / "detector" / "tiny.pt",
+    )
+    with pytest.raises(SystemExit):
+        main(["predict", *base, "--ckpt_path", "last", "--output", str(out)])
+    assert "trained on" in capsys.readouterr().err  # not found: refused, as before

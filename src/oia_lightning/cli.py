@@ -45,11 +45,13 @@ from oia_lightning.data.datamodule import OIADataModule, test_split_of
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.faithfulness import ObjectsRemoved
 from oia_lightning.grounding import GroundingScore
-from oia_lightning.models.detector_record import DETECTOR_KEY
+from oia_lightning.models.detector_record import DETECTOR_KEY, find_recorded_detector
 from oia_lightning.models.oia_module import OIAModule
+from oia_lightning.models.weights import file_sha256
 from oia_lightning.runs import CHECKPOINT_RUN_TAG, TEST_SPLIT_TAG
 
 BASE_KEY = "base"
+WEIGHTS_ARG = "--model.backbone.init_args.weights"
 CHECKPOINT_ALIASES = ("last", "best")
 RUN_PREFIX = "run:"  # --ckpt_path run:<id>[/last|/best]
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
@@ -109,14 +111,15 @@ def merge_configs(base: dict, override: dict) -> dict:
 
 
 def expand_configs(args: list[str]) -> tuple[list[str], list[str]]:
-    """Replace each ``--config FILE`` by its merged content, with ``trainer.precision: auto``
-    resolved (:mod:`oia_lightning.precision`); returns (args, config file names)."""
+    """Replace each ``--config FILE`` (or ``-c FILE``, the Lightning CLI's short form) by its merged
+    content, with ``trainer.precision: auto`` resolved (:mod:`oia_lightning.precision`); returns
+    (args, config file names)."""
     out: list[str | dict] = []
     names = []
     i = 0
     while i < len(args):
         arg = args[i]
-        if arg == "--config" or arg.startswith("--config="):
+        if arg in ("--config", "-c") or arg.startswith(("--config=", "-c=")):
             if "=" in arg:
                 value = arg.split("=", 1)[1]
             elif i + 1 < len(args):
@@ -245,6 +248,7 @@ class OIACLI(LightningCLI):
     """The Lightning CLI with MLflow tracking, resume into the same run, and safe checkpoint loading."""
 
     config_names: list[str] = []
+    raw_args: list[str] = []  # the command line as given (before the config files are expanded)
     checkpoint_monitor: str = "val/action_mf1"  # the default of --checkpoint_monitor (set by cli_main)
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -331,6 +335,26 @@ class OIACLI(LightningCLI):
         self.other_split = (cfg.get("data") or {}).get("test_split", "test") != "test"
         if DETECTOR_KEY in checkpoint:
             self.checkpoint_detector = {k: checkpoint.get(k) for k in (DETECTOR_KEY, "oia_backbone_omitted")}
+            self._use_recorded_detector(checkpoint[DETECTOR_KEY], cfg, path)
+
+    def _use_recorded_detector(self, record: dict | None, cfg, checkpoint: Path) -> None:
+        """Without a detector on the command line, the checkpoint's own: the weights file it was
+        trained on (found by its recorded path, or by name in ``data/detector/`` or beside the
+        checkpoint, and checked by its sha256) replaces a config's other or missing one."""
+        init = cfg.get("model.backbone.init_args") if cfg.get("model.backbone") is not None else None
+        if init is None or cfg.get("allow_other_detector") or any(a.startswith(WEIGHTS_ARG) for a in self.raw_args):
+            return
+        sha = ((record or {}).get("weights") or {}).get("sha256")
+        current = init.get("weights")
+        if sha is None or (current and Path(current).is_file() and file_sha256(current) == sha):
+            return
+        found = find_recorded_detector(record, [Path("data/detector"), checkpoint.parent])
+        if found is not None:
+            init.weights = str(found)
+            print(
+                f"Detector {found}: the one checkpoint {checkpoint.name} was trained on (sha256 {sha[:12]}).",
+                file=sys.stderr,
+            )
 
     def _resolve_checkpoint(self, ckpt: str, sub: str, cfg) -> Path:
         """``last``/``best`` of the one training run of this experiment (same config files,
@@ -530,7 +554,7 @@ def cli_main(
     """Run a Lightning subcommand in-process (the tests call this). ``oia detector`` passes its
     own module, data module and default ``--checkpoint_monitor``."""
     expanded, names = expand_configs(args)
-    OIACLI.config_names = names
+    OIACLI.config_names, OIACLI.raw_args = names, [a for a in args if isinstance(a, str)]
     OIACLI.checkpoint_monitor = checkpoint_monitor
     return OIACLI(
         model_class,

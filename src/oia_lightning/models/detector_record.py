@@ -3,13 +3,14 @@ the check that refuses it with another detector (the heads learnt that detector'
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import nn
 
 from oia_lightning.errors import DetectorMismatchError
-from oia_lightning.models.weights import backbone_key
+from oia_lightning.models.weights import backbone_key, file_sha256
 
 # Where a checkpoint records the frozen detector its heads were trained on (see detector_record).
 DETECTOR_KEY = "oia_detector"
@@ -26,14 +27,30 @@ def detector_record(backbone: nn.Module) -> dict | None:
         return None
     key = backbone_key(backbone)
     weights = getattr(backbone, "weights", None)
-    name = Path(weights).name if "sha256" in key["weights"] else None
+    from_file = "sha256" in key["weights"]
     return {
         "class": key["class"],
         "architecture": key["settings"].get("architecture"),
         "weights": key["weights"],
         "heads": key.get("detector_heads", []),
-        "file": name,
+        "file": Path(weights).name if from_file else None,
+        "path": str(Path(weights).resolve()) if from_file else None,  # where it was: found there again
     }
+
+
+def find_recorded_detector(record: dict | None, folders: Sequence[str | Path] = ()) -> Path | None:
+    """The weights file a checkpoint's detector ``record`` names, found by its content: the path
+    it was trained from, else a file of its name in one of ``folders``, whichever has the recorded
+    sha256. None for a record of no file (random or torchvision weights) or when none matches."""
+    if not record or "sha256" not in record.get("weights", {}):
+        return None
+    name = record.get("file") or record["weights"].get("file")
+    candidates = [Path(record["path"])] if record.get("path") else []
+    candidates += [Path(folder) / name for folder in folders if name]
+    for candidate in candidates:
+        if candidate.is_file() and file_sha256(candidate) == record["weights"]["sha256"]:
+            return candidate
+    return None
 
 
 def _identity(record: dict) -> tuple:

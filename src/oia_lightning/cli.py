@@ -249,6 +249,7 @@ class OIACLI(LightningCLI):
 
     config_names: list[str] = []
     raw_args: list[str] = []  # the command line as given (before the config files are expanded)
+    runs_subcommand = True  # False: parse, check and build, then stop (oia export)
     checkpoint_monitor: str = "val/action_mf1"  # the default of --checkpoint_monitor (set by cli_main)
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
@@ -277,6 +278,10 @@ class OIACLI(LightningCLI):
             default=False,
             help="load a checkpoint with another frozen detector than the one it was trained on (refused otherwise)",
         )
+
+    def _run_subcommand(self, subcommand: str) -> None:
+        if self.runs_subcommand:
+            super()._run_subcommand(subcommand)
 
     def _prepare_subcommand_parser(self, klass: type, subcommand: str, **kwargs: Any):
         parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
@@ -550,13 +555,15 @@ def cli_main(
     model_class: type = OIAModule,
     datamodule_class: type = OIADataModule,
     checkpoint_monitor: str = "val/action_mf1",
+    cli_class: type[OIACLI] | None = None,
 ) -> OIACLI:
     """Run a Lightning subcommand in-process (the tests call this). ``oia detector`` passes its
-    own module, data module and default ``--checkpoint_monitor``."""
+    own module, data module and default ``--checkpoint_monitor``; ``oia export`` a ``cli_class``
+    that parses and builds without running."""
     expanded, names = expand_configs(args)
     OIACLI.config_names, OIACLI.raw_args = names, [a for a in args if isinstance(a, str)]
     OIACLI.checkpoint_monitor = checkpoint_monitor
-    return OIACLI(
+    return (cli_class or OIACLI)(
         model_class,
         datamodule_class,
         args=expanded,
@@ -575,6 +582,7 @@ _COMMAND_GROUPS = {
     "report": "oia_lightning.report",
     "ablations": "oia_lightning.ablations",
     "paper": "oia_lightning.pipeline",
+    "export": "oia_lightning.export",
 }
 
 
@@ -591,6 +599,7 @@ COMMANDS = (
     ("ablations", "the paper's tables as MLflow runs, resumable (make ablations)"),
     ("report", "the tables from the runs of a suite, beside the paper's numbers, with figures"),
     ("paper", "from the downloaded data to the paper's tables: detector, check, tables, report (make paper)"),
+    ("export", "a trained model as an MLflow model (pyfunc): detector, network, config and label order"),
 )
 
 

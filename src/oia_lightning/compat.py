@@ -11,7 +11,8 @@ a private name of these libraries (``tests/test_layout.py`` refuses it).
 * :data:`LIGHTNING_CLI_HOOKS`: the ``LightningCLI`` methods :class:`oia_lightning.cli.OIACLI`
   overrides: ``_prepare_subcommand_parser`` (arguments of one subcommand: ``add_arguments_to_parser``
   does not say which it is building) and ``_parse_ckpt_path`` (Lightning's own loads a checkpoint's
-  hyper-parameters over the config; here the config is what runs). :func:`check_cli_hooks` names
+  hyper-parameters over the config; here the config is what runs), and ``_run_subcommand``, which
+  ``oia export`` skips (the config parsed, the checkpoint resolved, nothing run). :func:`check_cli_hooks` names
   a missing one or one whose signature changed.
 * :func:`shared_empty`: an uninitialised tensor in shared memory, allocated there as
   ``default_collate`` does (the public ``share_memory_()`` would allocate, then copy); falls back to
@@ -35,6 +36,7 @@ __all__ = ["LIGHTNING_CLI_HOOKS", "check_cli_hooks", "cli_hyperparameters", "roi
 LIGHTNING_CLI_HOOKS: dict[str, tuple[str, ...]] = {
     "_prepare_subcommand_parser": ("klass", "subcommand", "kwargs"),
     "_parse_ckpt_path": (),
+    "_run_subcommand": ("subcommand",),
 }
 
 

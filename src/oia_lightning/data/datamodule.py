@@ -263,6 +263,12 @@ def read_single_actions(path: str | os.PathLike[str]) -> dict[str, int]:
     return out
 
 
+def frame_batch(paths: Sequence[str | os.PathLike[str]], transform: OIATransform | None) -> dict[str, Any]:
+    """The batch ``oia predict`` makes of these image files: each decoded and transformed as the
+    data module's frames are, then collated (an undecodable one listed under ``unreadable``)."""
+    return collate([_load(Path(p), transform) for p in paths])
+
+
 def test_split_of(datamodule: Any) -> str:
     """The split ``oia test`` scores on ``datamodule``: its ``test_split`` hyperparameter, or
     ``test`` for a data module without one."""

@@ -440,3 +440,20 @@ def test_a_checkpoint_brings_its_own_detector_and_c_is_config(tiny_root, mlflow_
     with pytest.raises(SystemExit):
         main(["predict", *base, "--ckpt_path", "last", "--output", str(out)])
     assert "trained on" in capsys.readouterr().err  # not found: refused, as before
+
+
+def test_a_run_records_what_ran_it_and_system_metrics_when_asked(tiny_root, mlflow_store, in_tmp_cwd, monkeypatch):
+    import torch
+
+    from oia_lightning.precision import cpu_name
+
+    monkeypatch.setenv("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "true")
+    monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "0.2")
+    base = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    fit = cli_main(["fit", *base, "--experiment", "provenance", "--trainer.max_steps", "2"])
+    run = tracking.client().get_run(fit.trainer.logger.run_id)
+    tags = run.data.tags
+    assert tags["oia.fit.torch"] == torch.__version__ and tags["oia.fit.device"] == cpu_name()
+    assert tags["oia.fit.cuda"] == (torch.version.cuda or "none") and "oia.fit.cudnn" in tags
+    assert tags["mlflow.source.git.commit"]  # the commit, as before
+    assert any(k.startswith("system/") for k in run.data.metrics), sorted(run.data.metrics)

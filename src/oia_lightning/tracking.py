@@ -241,9 +241,39 @@ class OIAMLFlowLogger(MLFlowLogger):
         super().finalize(status)
 
 
+def runtime_tags(stage: str) -> dict[str, str]:
+    """What ran a stage, as tags ``oia.<stage>.<what>``: the torch, torchvision and Lightning
+    versions, CUDA and cuDNN (``none`` without), and the device (the GPU's name, else the CPU's
+    with its family and model). Fit and test may run on different machines: each says its own."""
+    import lightning
+    import torch
+    import torchvision
+
+    from oia_lightning.precision import cpu_name
+
+    cuda = torch.cuda.is_available()
+    cudnn = torch.backends.cudnn.version() if cuda else None
+    values = {
+        "torch": torch.__version__,
+        "torchvision": torchvision.__version__,
+        "lightning": lightning.__version__,
+        "cuda": torch.version.cuda or "none",
+        "cudnn": str(cudnn) if cudnn else "none",
+        "device": torch.cuda.get_device_name() if cuda else cpu_name(),
+    }
+    return {f"oia.{stage}.{k}": v for k, v in values.items()}
+
+
+def system_metrics_wanted() -> bool:
+    """MLflow's switch for system metrics (CPU, memory, GPU every few seconds), off by default."""
+    return os.environ.get("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "").lower() in ("1", "true")
+
+
 class TrackingCallback(Callback):
-    """Logs the resolved config, flat parameters, tags and the dataset; stamps checkpoints with the run id;
-    on Ctrl-C or SIGTERM leaves a resumable ``last.ckpt`` and marks the run KILLED."""
+    """Logs the resolved config, flat parameters, tags (what ran it: :func:`runtime_tags`) and the
+    dataset; stamps checkpoints with the run id; on Ctrl-C or SIGTERM leaves a resumable
+    ``last.ckpt`` and marks the run KILLED. With ``MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING=true``,
+    MLflow's system metrics are logged to the run while the stage runs."""
 
     def __init__(
         self, logger: OIAMLFlowLogger, config_yaml: str, params: dict[str, str], checkpoint_dir: Path | None
@@ -278,6 +308,21 @@ class TrackingCallback(Callback):
             n += 1
         c.log_text(run_id, self.config_yaml, name)
         log_dataset(run_id, describe_dataset(trainer.datamodule), stage)
+        for key, value in runtime_tags(getattr(stage, "value", stage)).items():
+            c.set_tag(run_id, key, value)
+        self.monitor = None
+        if system_metrics_wanted():
+            from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+
+            every = float(os.environ.get("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL") or 10)
+            self.monitor = SystemMetricsMonitor(run_id, sampling_interval=every, resume_logging=True)
+            self.monitor.start()
+
+    def teardown(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        monitor = getattr(self, "monitor", None)
+        if monitor is not None:
+            monitor.finish()
+            self.monitor = None
 
     def on_save_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict) -> None:
         checkpoint[RUN_ID_KEY] = self.logger.run_id

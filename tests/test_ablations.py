@@ -13,6 +13,7 @@ from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR
 
 from oia_lightning import ablations, runs, tracking
 from oia_lightning.ablations import Suite, execute, plan_run, run_suite, suite_lock
+from oia_lightning.data.object_labels import box_label_coverage
 from oia_lightning.runs import FIT_DONE_TAG
 
 
@@ -114,7 +115,7 @@ def test_plan_from_hand_made_runs(mlflow_store, in_tmp_cwd):
     assert runs.find_runs(exp, "other") == [] and {done, cut} <= {r.info.run_id for r in runs.find_runs(exp, "s")}
 
 
-def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
+def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd, capsys):
     exp = _experiment()
     done = _run(exp, "top10", 0, metrics=[runs.DONE_METRIC])
     fitted = _run(exp, "top10", 1, checkpoints=["best.ckpt", "last.ckpt"], tags={FIT_DONE_TAG: "true"})
@@ -127,6 +128,10 @@ def test_suite_resumes_skips_and_never_duplicates(mlflow_store, in_tmp_cwd):
 
     by_job = {(o.ablation, o.seed): o for o in outcomes}
     assert [o.action for o in outcomes] == ["skip", "test", "resume", "new", "new", "new"]
+    printed = capsys.readouterr().out
+    assert f"(log {suite.log_file('top5', 0)})" in printed  # where each run's output goes, named as it starts
+    ended = [line for line in printed.splitlines() if line.startswith("[") and (": ok" in line or ": FAILED" in line)]
+    assert len(ended) == 6 and "min left]" in ended[2] and "min left]" not in ended[-1]  # an estimate until the last
     killed_ckpt = str(tracking.checkpoint_dir(killed) / "last.ckpt")
     assert cli.calls[:3] == [
         ("test", "top10-s1", str(tracking.checkpoint_dir(fitted) / "best.ckpt")),
@@ -364,10 +369,7 @@ def test_suite_skips_oracle_rows_on_a_root_without_box_labels(tiny_root, tmp_pat
     assert not set(oracle) & {a for a, _ in jobs} and len(jobs) == 2 * (len(ablations.paper.ablations()) - len(oracle))
     out = capsys.readouterr().out
     assert f"Oracle rows skipped ({', '.join(oracle)})" in out and f"0 of {total} frames" in out
-    assert ablations.box_label_coverage(tiny_root / "labels" / "det_20" / "det_val.json", tiny_root) == (
-        n["val"],
-        total,
-    )
+    assert box_label_coverage(tiny_root / "labels" / "det_20" / "det_val.json", tiny_root) == (n["val"], total)
 
 
 def test_scale_follows_the_data_unless_told(tiny_root):

@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from oia_lightning import paper, tracking
+from oia_lightning.data.object_labels import box_label_coverage
 from oia_lightning.processes import inherited_by_children, run_cli, tail, terminate_children
 from oia_lightning.runs import (
     DATA_TAG,
@@ -412,16 +413,21 @@ def run_suite(
     """Bring every (ablation, seed) of ``jobs`` to finished; ``parallel`` runs at a time (in order of
     ``jobs``; the feature caches are built first, one at a time)."""
 
+    worked: list[float] = []  # minutes of each run that trained or tested, for the time left
+
     def one(i: int, ablation: str, seed: int) -> Outcome:
-        print(f"[{i}/{len(jobs)}] {ablation} seed {seed} ...", flush=True)
+        print(f"[{i}/{len(jobs)}] {ablation} seed {seed} ... (log {suite.log_file(ablation, seed)})", flush=True)
         try:
             out = execute(suite, ablation, seed, dry_run, runner)
         except Exception as err:  # noqa: BLE001 - one broken run must not stop the suite
             out = Outcome(ablation, seed, "error", False, detail=f"{type(err).__name__}: {err}")
         state = "ok" if out.ok else "FAILED"
+        if out.action != "skip":
+            worked.append(out.seconds / 60)
+        left = (len(jobs) - i) * sum(worked) / len(worked) / max(parallel, 1) if worked else 0.0
         print(
             f"[{i}/{len(jobs)}] {ablation} seed {seed} {out.action}: {state} ({out.seconds / 60:.1f} min) "
-            f"run {out.run_id or '-'} {out.detail}",
+            f"run {out.run_id or '-'} {out.detail}" + (f" [about {left:.0f} min left]" if left else ""),
             flush=True,
         )
         if not out.ok and out.detail and "log " in out.detail:
@@ -576,21 +582,6 @@ def build_suite(args: argparse.Namespace) -> tuple[Suite, list[tuple[str, int]]]
             )
     # Seed by seed: a suite stopped early has whole tables for its first seeds.
     return suite, [(a, s) for s in args.seeds for a in ablations]
-
-
-def box_label_coverage(label_root: Path, data_root: Path | None = None) -> tuple[int, int]:
-    """(frames of ``data_root``'s splits with box labels under ``label_root``, frames in all).
-
-    The box labels are BDD100K's ``labels/det_20/det_{split}.json`` layout (as ``oia data synth``
-    writes it), or one such JSON file, read as the oracle rows read them (:class:`OracleObjects`);
-    frames are matched by file name. Malformed label files are reported as the oracle run would."""
-    from oia_lightning.data.bdd_oia import available_splits, read_split
-    from oia_lightning.data.object_labels import OracleObjects
-
-    data_root = label_root if data_root is None else data_root
-    names = set(OracleObjects(str(label_root)).frames) if OracleObjects.label_files(str(label_root)) else set()
-    frames = [s.file_name for split in available_splits(data_root) for s in read_split(data_root, split).samples]
-    return sum(n in names for n in frames), len(frames)
 
 
 def main(argv: list[str] | None = None) -> int:

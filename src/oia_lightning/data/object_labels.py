@@ -82,3 +82,17 @@ class OracleObjects:
             boxes.append((b[:limit] * scale).to(device))
             classes.append(c[:limit].to(device))
         return boxes, classes
+
+
+def box_label_coverage(label_root: Path, data_root: Path | None = None) -> tuple[int, int]:
+    """(frames of ``data_root``'s splits with box labels under ``label_root``, frames in all).
+
+    The box labels are BDD100K's ``labels/det_20/det_{split}.json`` layout (as ``oia data synth``
+    writes it), or one such JSON file, read as the oracle rows read them (:class:`OracleObjects`);
+    frames are matched by file name. Malformed label files are reported as the oracle run would."""
+    from oia_lightning.data.bdd_oia import available_splits, read_split
+
+    data_root = label_root if data_root is None else data_root
+    names = set(OracleObjects(str(label_root)).frames) if OracleObjects.label_files(str(label_root)) else set()
+    frames = [s.file_name for split in available_splits(data_root) for s in read_split(data_root, split).samples]
+    return sum(n in names for n in frames), len(frames)

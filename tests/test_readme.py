@@ -467,3 +467,92 @@ def test_the_detector_page_shows_the_kept_objects_choice_as_recorded():
     shipped = yaml.safe_load((REPO / "configs" / "top10.yaml").read_text())["model"]["backbone"]["init_args"]
     scale = yaml.safe_load((REPO / "configs" / "scale" / "demo" / "FasterRCNNBackbone.yaml").read_text())
     assert scale["model"]["backbone"]["init_args"].get("min_objects", shipped["min_objects"]) == best
+
+
+def _report_cells(md: str, section: str, ablation: str) -> dict[str, str]:
+    """One row of a table of an `oia report` Markdown, by column."""
+    part = md.split(section)[1].split("\n## ")[0]
+    lines = [line for line in part.splitlines() if line.startswith("|")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    line = next(x for x in lines if f"(`{ablation}`)" in x)
+    return dict(zip(header, (c.strip() for c in line.strip("|").split("|")), strict=True))
+
+
+def test_the_sealed_rows_are_their_recorded_report():
+    """docs/tables.md's sealed-split table: every cell from docs/results/sealed-tokens-sealed.*."""
+    import csv
+
+    results = REPO / "docs" / "results"
+    md = (results / "sealed-tokens-sealed.md").read_text()
+    assert "sealed split" in md.splitlines()[0] and "the **sealed** test split" in md
+    rows = {}
+    for r in csv.DictReader((results / "sealed-tokens-sealed.csv").open()):
+        if r["metrics"] == "test":
+            rows.setdefault(r["ablation"], r)
+    section = (REPO / "docs" / "tables.md").read_text().split("<!-- suite: sealed-tokens -->")[1].split("\n## ")[0]
+    shown = [line for line in section.splitlines() if line.startswith("| ") and "(`" in line]
+    assert len(shown) == 4
+    mean = lambda c: c.split(" ±")[0]  # noqa: E731
+    for line in shown:
+        ablation = line.split("(`")[1].split("`)")[0]
+        r = rows[ablation]
+        g = _report_cells(md, "## Grounding and calibration", ablation)
+        o = _report_cells(md, "## Objects removed", ablation)
+        c = _report_cells(md, "## Counterfactual scenes", ablation)
+        ground = (
+            "–"
+            if g["per label"] == "–"
+            else f"{mean(g['every true: hit@1'])} / {mean(g['per label'])} ({mean(g['random'])})"
+        )
+        deletion = (
+            "–"
+            if g["per label"] == "–"
+            else " / ".join(mean(g[k]) for k in ("deletion AUC: evidence", "detector order", "random order"))
+        )
+        expected = [
+            r["n_seeds"],
+            _cell(r["val mean"], r["val std"]),
+            _cell(r["act mF1 mean"], r["act mF1 std"]),
+            _cell(r["expl mF1 mean"], r["expl mF1 std"]),
+            ground,
+            deletion,
+            f"{mean(o['object-caused mF1'])} -> {mean(o['without objects'])}",
+            f"{mean(c['flip accuracy'])} / {mean(c['stability'])}",
+        ]
+        assert [x.strip() for x in line.strip("|").split("|")][1:] == expected, ablation
+    tokens, resnet = rows["object_tokens"], rows["baseline_resnet101"]
+    text = " ".join(section.split())
+    assert f"{float(tokens['expl mF1 mean']):.3f} against {float(resnet['expl mF1 mean']):.3f}" in text
+    assert f"missed by {float(resnet['act mF1 mean']) - float(tokens['act mF1 mean']):.3f}" in text
+
+
+def test_the_readme_s_sealed_findings_are_the_recorded_report():
+    import csv
+
+    results = REPO / "docs" / "results"
+    md = (results / "sealed-tokens-sealed.md").read_text()
+    rows = {}
+    for r in csv.DictReader((results / "sealed-tokens-sealed.csv").open()):
+        if r["metrics"] == "test":
+            rows.setdefault(r["ablation"], r)
+    readme = " ".join(
+        (REPO / "README.md").read_text().split("**The final rows, on the sealed split**")[1].split("##")[0].split()
+    )
+    cell = lambda name, column: _cell(rows[name][f"{column} mean"], rows[name][f"{column} std"])  # noqa: E731
+    tokens, resnet = "object_tokens", "baseline_resnet101"
+    assert f"(explanation mF1 {cell(tokens, 'expl mF1')} against {cell(resnet, 'expl mF1')})" in readme
+    assert (
+        f"(action mF1 {cell(tokens, 'act mF1')} against {cell(resnet, 'act mF1')}; the paper's model {cell('top10', 'act mF1')})"
+        in readme
+    )
+    mean = lambda c: c.split(" ±")[0]  # noqa: E731
+    g, o = _report_cells(md, "## Grounding and calibration", tokens), _report_cells(md, "## Objects removed", tokens)
+    c, rc = _report_cells(md, "## Counterfactual scenes", tokens), _report_cells(md, "## Counterfactual scenes", resnet)
+    pct = lambda v: f"{100 * float(mean(v)):.1f}%"  # noqa: E731
+    assert f"falls from {mean(o['object-caused mF1'])} to {mean(o['without objects'])}" in readme
+    assert f"a cause in {pct(g['per label'])} per label (a random kept object {pct(g['random'])})" in readme
+    assert f"(area {mean(g['deletion AUC: evidence'])} against {mean(g['detector order'])})" in readme
+    assert (
+        f"keeps {pct(c['stability'])} of the labels" in readme and f"only {pct(c['flip accuracy'])} of those" in readme
+    )
+    assert f"below the ResNet's {pct(rc['flip accuracy'])}" in readme

@@ -333,7 +333,7 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
         from oia_lightning.viz import grounding_chart
 
         path = folder / f"{prefix}grounding.png"
-        grounding_chart(rows, path)
+        grounding_chart(rows, path, report.test_split)
         paths.append(path)
     return paths
 

@@ -385,10 +385,12 @@ def reliability_diagram(
 
 
 def grounding_chart(
-    rows: Sequence[tuple[str, Mapping[str, float | None]]], path: str | os.PathLike[str] | None = None
+    rows: Sequence[tuple[str, Mapping[str, float | None]]],
+    path: str | os.PathLike[str] | None = None,
+    split: str = "test",
 ) -> Figure:
     """Per row (label, {"hit@1", "hit@3", "random hit@1", "detector-score hit@1", ...}): the model's
-    grounding hit rates beside the two references, as grouped horizontal bars."""
+    grounding hit rates beside the two references, as grouped horizontal bars (on ``split``)."""
     series = (
         ("hit@1", "#1565c0"),
         ("hit@3", "#90caf9"),
@@ -408,8 +410,10 @@ def grounding_chart(
     ax.invert_yaxis()
     ax.set_xlim(0, 1.05)
     ax.set_xlabel("share of explanations whose evidence box overlaps a cause (IoU >= 0.5)", fontsize=8)
-    ax.set_title("Grounding on the test split: the model's evidence against two references", fontsize=9.5, loc="left")
-    ax.legend(fontsize=7.5, loc="lower right")
+    ax.set_title(
+        f"Grounding on the {split} split: the model's evidence against two references", fontsize=9.5, loc="left"
+    )
+    ax.legend(fontsize=7.5, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the bars, never over them
     ax.grid(axis="x", alpha=0.3)
     return save(fig, path)
 

@@ -15,10 +15,15 @@ the model's outputs) and this package's code. Used elsewhere::
 
 returns one row per image: ``path``, then one column per action and explanation key (``forward``,
 ``stop``, ..., ``s_traffic_light``, ...), each the probability ``oia predict`` gives that image (the
-same frame decoding, resizing and float32 network; equal within 1e-4, tested). ``mlflow models serve
--m DIR`` serves it over HTTP. ``--ckpt_path best|last|run:<id>`` is resolved as by ``oia predict``,
-and the detector is the one the checkpoint was trained on (found by its record) unless the command
-line names one. An oracle row (objects from box labels) cannot be exported: it needs the labels.
+same frame decoding, resizing and float32 network, batched by the config's batch size as ``oia
+predict`` batches; equal within 1e-4, tested: another batching moves a probability by about that
+much). ``mlflow models serve -m DIR --env-manager local`` serves it over HTTP in this environment
+(its ``bin`` on ``PATH``: the server is the environment's ``uvicorn``); ``POST /invocations`` with
+``{"dataframe_split": {"columns": ["path"], "data": [["frame1.jpg"]]}}`` answers ``{"predictions":
+[{"path", "forward", ...}]}``. ``--ckpt_path best|last|run:<id>`` is resolved as by ``oia
+predict``, and the detector is the one the checkpoint was trained on (found by its record) unless
+the command line names one. An oracle row (objects from box labels) cannot be exported: it needs
+the labels.
 
 No TorchScript or ONNX file is written beside it: the frozen detector is torchvision's Faster R-CNN,
 whose variable-length detections and RoI pooling per image do not trace to one static graph, and

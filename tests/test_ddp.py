@@ -128,7 +128,11 @@ def test_two_processes_score_every_sample_once(ddp_args, in_tmp_cwd):
     quality = {k for k in one_test if k.startswith(beside)}
     assert {"test/ece_all", "test/ece_explanations", "test/grounding_count", "test/grounding_all_count"} <= quality
     assert {"test/objects_kept", "test/objects_removed/object_explanation_mf1"} <= quality
-    assert {"test/counterfactual/flip_accuracy", "test/counterfactual/pairs", "test/grounding_deletion_count"} <= quality
+    assert {
+        "test/counterfactual/flip_accuracy",
+        "test/counterfactual/pairs",
+        "test/grounding_deletion_count",
+    } <= quality
     assert {k.replace("test/", "val/", 1) for k in set(one_test) - quality} == set(one_val)
     assert len({round(v, 4) for v in one_test.values()}) > 3  # real numbers, not all zeros
     # Every F1 and the loss: each sample once, the padding nowhere, a short batch weighed by its samples.

@@ -463,6 +463,11 @@ def test_predict_a_video_every_nth_frame_to_jsonl_and_an_annotated_mp4(trained, 
     video = cv2.VideoCapture(str(out.with_suffix(".mp4")))
     assert video.isOpened() and int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
     assert (int(video.get(cv2.CAP_PROP_FRAME_WIDTH)), int(video.get(cv2.CAP_PROP_FRAME_HEIGHT))) == (112, 64)
+    import av
+
+    with av.open(str(out.with_suffix(".mp4"))) as container:  # H.264, which browsers play, decoded back
+        stream = container.streams.video[0]
+        assert stream.codec_context.name == "h264" and len(list(container.decode(stream))) == 3
 
 
 @pytest.mark.slow  # seconds: the CLI end to end
@@ -496,3 +501,25 @@ def test_a_video_opencv_cannot_open_or_that_ends_early_is_named(trained, in_tmp_
     err = capsys.readouterr().err
     assert "skipped short.avi: the video ends early" in err
     assert int(cv2.VideoCapture(str(out.with_suffix(".mp4"))).get(cv2.CAP_PROP_FRAME_COUNT)) == len(records)
+
+
+def test_the_annotated_video_is_h264_and_an_odd_size_is_padded_to_an_even_one(tmp_path):
+    import av
+
+    from oia_lightning.annotate import VideoOut
+
+    out = VideoOut(tmp_path / "v.mp4", fps=10)
+    frames = [np.full((21, 33, 3), 40 * i, np.uint8) for i in range(4)]
+    for frame in frames:
+        out.write(frame)
+    out.close()
+    with av.open(str(tmp_path / "v.mp4")) as container:
+        stream = container.streams.video[0]
+        decoded = [f.to_ndarray(format="bgr24") for f in container.decode(stream)]
+        assert stream.codec_context.name == "h264" and float(stream.average_rate) == 10
+    assert len(decoded) == 4 and decoded[0].shape == (22, 34, 3)
+    assert abs(int(decoded[3][:21, :33].mean()) - 120) <= 10 and decoded[0].mean() < 10  # the pictures, lossy
+    with pytest.raises(ValueError, match="frame 1 is 40x30, the video 34x22"):
+        again = VideoOut(tmp_path / "w.mp4", fps=10)
+        again.write(frames[0])
+        again.write(np.zeros((30, 40, 3), np.uint8))

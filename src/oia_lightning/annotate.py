@@ -4,6 +4,7 @@ evidence boxes (OpenCV drawing: fast enough for every frame), written as an MP4 
 from __future__ import annotations
 
 import os
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -68,25 +69,42 @@ def annotate_frame(image: np.ndarray, record: dict) -> np.ndarray:
 
 
 class VideoOut:
-    """An MP4 written frame by frame (``mp4v``), opened at the first frame with its size."""
+    """An MP4 of H.264 video (what browsers play), written frame by frame through PyAV, whose wheels
+    ship FFmpeg with the libx264 encoder; opened at the first frame with its size (an odd width or
+    height is padded by one black pixel: H.264 in 4:2:0 needs even ones)."""
 
     def __init__(self, path: str | os.PathLike[str], fps: float) -> None:
         self.path = Path(path)
         self.fps = fps
         self.frames = 0
-        self._writer: cv2.VideoWriter | None = None
+        self._container = None
+        self._stream = None
 
     def write(self, frame_bgr: np.ndarray) -> None:
-        if self._writer is None:
+        import av
+
+        h, w = frame_bgr.shape[:2]
+        if self._container is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            h, w = frame_bgr.shape[:2]
-            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-            if not self._writer.isOpened():
-                raise OSError(f"OpenCV cannot write an MP4 at {self.path}")
-        self._writer.write(frame_bgr)
+            try:
+                self._container = av.open(str(self.path), "w")
+            except (OSError, av.error.FFmpegError) as err:
+                raise OSError(f"cannot write an MP4 at {self.path}: {err}") from err
+            self._stream = self._container.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1000))
+            self._stream.width, self._stream.height = w + w % 2, h + h % 2
+            self._stream.pix_fmt = "yuv420p"
+        if (w + w % 2, h + h % 2) != (self._stream.width, self._stream.height):
+            raise ValueError(f"frame {self.frames} is {w}x{h}, the video {self._stream.width}x{self._stream.height}")
+        if w % 2 or h % 2:
+            frame_bgr = cv2.copyMakeBorder(frame_bgr, 0, h % 2, 0, w % 2, cv2.BORDER_CONSTANT, value=0)
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame_bgr), format="bgr24")
+        for packet in self._stream.encode(frame):
+            self._container.mux(packet)
         self.frames += 1
 
     def close(self) -> None:
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
+        if self._container is not None:
+            for packet in self._stream.encode():  # the frames the encoder still holds
+                self._container.mux(packet)
+            self._container.close()
+            self._container = self._stream = None

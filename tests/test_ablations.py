@@ -241,6 +241,7 @@ def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
         "checkpoint_monitor": "val/action_mf1",
         "data": "synthetic",
         "detector": "det.pt",
+        "oia.epochs": "2",  # its schedule: --epochs 2
     }
     assert fit[fit.index("--seed_everything") + 1] == "3"
     assert fit[fit.index("--model.backbone.init_args.weights") + 1] == "det.pt"
@@ -441,3 +442,18 @@ def test_an_oracle_checkpoint_tests_with_the_config_that_trained_it(tiny_root, m
     run_id = fit.trainer.logger.run_id
     test = cli_main(["test", *common, "--ckpt_path", f"run:{run_id}/best", "--trainer.limit_test_batches", "1"])
     assert test.model.backbone.object_labels == str(tiny_root)
+
+
+def test_a_run_s_schedule_is_part_of_its_identity(mlflow_store, in_tmp_cwd):
+    """`make paper EPOCHS=5` then `make paper` must not reuse the 5-epoch runs: the suite says so."""
+    exp = _experiment()
+    suite = _suite(exp, in_tmp_cwd)
+    suite.epochs = 5
+    assert suite.tags("top10", 0)[runs.EPOCHS_TAG] == "5" and suite.schedule("top5") == "5"
+    assert execute(suite, "top10", 0, runner=FakeCLI(exp)).ok
+    again = _suite(exp, in_tmp_cwd)  # the shipped configs' own schedule
+    assert again.schedule("top10") != "5"
+    with pytest.raises(ablations.SuiteError, match="top10 has runs of 5 epochs"):
+        run_suite(again, [("top10", 0)], runner=FakeCLI(exp))
+    again.extra = ["--trainer.max_epochs", "5"]  # the same schedule, said in EXTRA
+    assert again.schedule("top10") == "5" and run_suite(again, [("top10", 0)], runner=FakeCLI(exp))[0].action == "skip"

@@ -307,3 +307,10 @@ def test_the_sealed_split_is_tabled_from_its_own_runs_and_named(store):
     assert "## Counterfactual scenes" in md and "| 0.900 | 0.950 |" in md and "| 800 |" in md
     with pytest.raises(report.ReportError, match="--test-split sealed"):
         report.build_report(store, "known", test_split="sealed")
+
+
+def test_runs_of_different_schedules_in_one_row_are_flagged(store):
+    _run(store, "top5", 0, _metrics(0.4), suite="schedules", tags={runs.EPOCHS_TAG: "5"})
+    _run(store, "top5", 1, _metrics(0.4), suite="schedules", tags={runs.EPOCHS_TAG: "50"})
+    md = report.build_report(store, "schedules").markdown
+    assert "`top5` runs of different schedules pooled (epochs 5, 50): not one row" in md

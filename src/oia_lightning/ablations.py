@@ -20,6 +20,8 @@ a run whose fit finished, continues an interrupted run from its ``last.ckpt`` (s
 replaces a run that died before its first checkpoint (it is deleted, so no duplicate remains).
 Only one runner per suite at a time (a lock file): a run left RUNNING is therefore a dead one.
 A finished run is never retrained, even if the arguments change: name a new ``--suite`` for that.
+A run's schedule (``trainer.max_epochs``, tagged ``oia.epochs``) is part of its identity: a suite
+whose runs trained on another number of epochs is refused before anything runs, naming it.
 
 Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
 if absent), and so does it on any other folder of synthetic scenes (``--scale auto``; ``--scale
@@ -54,10 +56,12 @@ from oia_lightning.runs import (
     DEFAULT_EXPERIMENT,
     DETECTOR_TAG,
     DONE_METRIC,
+    EPOCHS_TAG,
     FIT_DONE_TAG,
     MONITOR_TAG,
     find_runs,
     is_done,
+    plan_run,
     run_tags,
 )
 
@@ -81,41 +85,6 @@ TUNED = ["--trainer.callbacks+=oia_lightning.thresholds.ValTunedThresholds"]
 
 class SuiteError(Exception):
     """The suite cannot start (bad arguments, another runner holds the suite); the message says why."""
-
-
-@dataclass
-class Plan:
-    """What to do for one (ablation, seed): ``skip``, ``test``, ``resume`` or ``new``."""
-
-    action: str
-    run_id: str | None = None
-    checkpoint: Path | None = None
-    stale: list[str] = field(default_factory=list)  # dead runs without a checkpoint, to delete
-    duplicates: list[str] = field(default_factory=list)  # other resumable runs left alone
-
-
-def plan_run(runs: list) -> Plan:
-    """Decide from the runs of one (ablation, seed), newest first (see the module docstring)."""
-    done = [r for r in runs if is_done(r)]
-    if done:
-        return Plan("skip", done[0].info.run_id, duplicates=[r.info.run_id for r in runs if r is not done[0]])
-    resumable = []
-    stale = []
-    for r in runs:
-        ckpt = tracking.checkpoint_dir(r.info.run_id)
-        best, last = ckpt / "best.ckpt", ckpt / "last.ckpt"
-        if r.data.tags.get(FIT_DONE_TAG) == "true" and (best.is_file() or last.is_file()):
-            resumable.append(Plan("test", r.info.run_id, best if best.is_file() else last))
-        elif last.is_file():
-            resumable.append(Plan("resume", r.info.run_id, last))
-        else:
-            stale.append(r.info.run_id)
-    if resumable:
-        chosen = resumable[0]
-        chosen.stale = stale
-        chosen.duplicates = [p.run_id for p in resumable[1:]]
-        return chosen
-    return Plan("new", stale=stale)
 
 
 # ------------------------------------------------------------------------- commands
@@ -187,6 +156,34 @@ class Suite:
                 files.append(folder / f"{name}.yaml")
         return files
 
+    def schedule(self, ablation: str) -> str:
+        """``trainer.max_epochs`` as the run gets it (its config, the demo scale, ``--epochs``, then
+        ``EXTRA``): part of a run's identity, so that runs of another schedule are never reused."""
+        from oia_lightning.cli import load_config
+
+        epochs = None
+        for f in [self.config_path(ablation), *self.scale_files(ablation)]:
+            epochs = (load_config(f).get("trainer") or {}).get("max_epochs", epochs)
+        epochs = self.epochs if self.epochs is not None else epochs
+        for i, arg in enumerate(self.extra):
+            if arg == "--trainer.max_epochs" and i + 1 < len(self.extra):
+                epochs = self.extra[i + 1]
+            elif arg.startswith("--trainer.max_epochs="):
+                epochs = arg.split("=", 1)[1]
+        return str(epochs)
+
+    def check_schedules(self, ablations: list[str]) -> None:
+        """Refuse a suite whose existing runs of an ablation trained on another schedule."""
+        for ablation in dict.fromkeys(ablations):
+            wanted = self.schedule(ablation)
+            found = find_runs(self.experiment, self.suite, ablation)
+            other = sorted({r.data.tags[EPOCHS_TAG] for r in found if r.data.tags.get(EPOCHS_TAG, wanted) != wanted})
+            if other:
+                raise SuiteError(
+                    f"suite {self.suite!r}: {ablation} has runs of {', '.join(other)} epochs and this command asks "
+                    f"{wanted}; a suite's runs share one schedule: name another --suite"
+                )
+
     def scale_args(self, ablation: str) -> list[str]:
         args = [a for f in self.scale_files(ablation) for a in ("--config", str(f))]
         args += ["--data.root", str(self.data)]
@@ -233,7 +230,11 @@ class Suite:
         return self._detector_id
 
     def tags(self, ablation: str, seed: int) -> dict[str, str]:
-        tags = {**run_tags(self.suite, ablation, seed), MONITOR_TAG: self.monitor(ablation)}
+        tags = {
+            **run_tags(self.suite, ablation, seed),
+            MONITOR_TAG: self.monitor(ablation),
+            EPOCHS_TAG: self.schedule(ablation),
+        }
         if self.uses_detector(ablation):
             tags[DETECTOR_TAG] = self.detector_id()
         if self.demo or is_synthetic(self.data):
@@ -434,6 +435,7 @@ def run_suite(
             print(tail(suite.log_file(ablation, seed)), flush=True)
         return out
 
+    suite.check_schedules([a for a, _ in jobs])
     with suite_lock(suite.experiment, suite.suite):
         if parallel <= 1 or dry_run:
             return [one(i, a, s) for i, (a, s) in enumerate(jobs, 1)]

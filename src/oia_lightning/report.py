@@ -52,6 +52,7 @@ from oia_lightning.runs import (
     DATA_TAG,
     DEFAULT_EXPERIMENT,
     DETECTOR_TAG,
+    EPOCHS_TAG,
     KIND_TAG,
     MONITOR_TAG,
     SEED_TAG,
@@ -140,6 +141,9 @@ def row_result(
     missing = [s for s in expected_seeds if s not in present]
     if missing:
         flags.append(f"seed{'s' if len(missing) > 1 else ''} {', '.join(missing)}: missing (no run)")
+    schedules = sorted({r.data.tags[EPOCHS_TAG] for r in finished.values() if EPOCHS_TAG in r.data.tags})
+    if len(schedules) > 1:
+        flags.append(f"runs of different schedules pooled (epochs {', '.join(schedules)}): not one row")
     cells = {}
     for column, metric in paper.COLUMNS:
         values = [

@@ -7,6 +7,9 @@ their runs here, so neither imports the other for them.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from pathlib import Path
+
 from oia_lightning import tracking
 
 SUITE_TAG = "suite"
@@ -15,6 +18,7 @@ SEED_TAG = "seed"
 KIND_TAG = "oia.kind"  # "summary" on the report's run
 FIT_DONE_TAG = "oia.fit_done"
 MONITOR_TAG = "checkpoint_monitor"
+EPOCHS_TAG = "oia.epochs"  # the schedule a suite's run trained on (trainer.max_epochs)
 DATA_TAG = "data"  # "synthetic" on runs of the synthetic scenes
 DETECTOR_TAG = "detector"  # the detector weights of a detector config (file name and sha256 prefix)
 # On a run that tests: the split it scored ("test", or "sealed" for a final table: a run of its own
@@ -55,3 +59,38 @@ def find_runs(
 
 def is_done(run) -> bool:
     return run.info.status == "FINISHED" and DONE_METRIC in run.data.metrics
+
+
+@dataclass
+class Plan:
+    """What to do for one (ablation, seed): ``skip``, ``test``, ``resume`` or ``new``."""
+
+    action: str
+    run_id: str | None = None
+    checkpoint: Path | None = None
+    stale: list[str] = field(default_factory=list)  # dead runs without a checkpoint, to delete
+    duplicates: list[str] = field(default_factory=list)  # other resumable runs left alone
+
+
+def plan_run(runs: list) -> Plan:
+    """Decide from the runs of one (ablation, seed), newest first (see the module docstring)."""
+    done = [r for r in runs if is_done(r)]
+    if done:
+        return Plan("skip", done[0].info.run_id, duplicates=[r.info.run_id for r in runs if r is not done[0]])
+    resumable = []
+    stale = []
+    for r in runs:
+        ckpt = tracking.checkpoint_dir(r.info.run_id)
+        best, last = ckpt / "best.ckpt", ckpt / "last.ckpt"
+        if r.data.tags.get(FIT_DONE_TAG) == "true" and (best.is_file() or last.is_file()):
+            resumable.append(Plan("test", r.info.run_id, best if best.is_file() else last))
+        elif last.is_file():
+            resumable.append(Plan("resume", r.info.run_id, last))
+        else:
+            stale.append(r.info.run_id)
+    if resumable:
+        chosen = resumable[0]
+        chosen.stale = stale
+        chosen.duplicates = [p.run_id for p in resumable[1:]]
+        return chosen
+    return Plan("new", stale=stale)

@@ -44,3 +44,17 @@ class InterruptTestAt(InterruptPredictAt):
 
     def on_test_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0) -> None:
         self.on_predict_batch_start(trainer, pl_module, batch, batch_idx, dataloader_idx)
+
+
+class HardExitAt(Callback):
+    """Ends the process at once, as a kill -9 or a lost node would (no hook, no checkpoint), when
+    training step ``step`` starts."""
+
+    def __init__(self, step: int = 3) -> None:
+        self.step = step
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if trainer.global_step == self.step:
+            import os
+
+            os._exit(9)

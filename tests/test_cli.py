@@ -457,3 +457,37 @@ def test_a_run_records_what_ran_it_and_system_metrics_when_asked(tiny_root, mlfl
     assert tags["oia.fit.cuda"] == (torch.version.cuda or "none") and "oia.fit.cudnn" in tags
     assert tags["mlflow.source.git.commit"]  # the commit, as before
     assert any(k.startswith("system/") for k in run.data.metrics), sorted(run.data.metrics)
+
+
+@pytest.mark.slow  # seconds: a process killed and one resumed
+def test_a_killed_run_resumes_from_its_step_checkpoint(tiny_root, mlflow_store, in_tmp_cwd):
+    """--checkpoint_every_n_steps: a process that dies without a hook (kill -9) leaves last.ckpt at
+    most N steps back, and --ckpt_path last continues the same run from it."""
+    import os
+    import subprocess
+    import sys
+
+    import torch
+
+    tests = Path(__file__).resolve().parent
+    env = {k: v for k, v in os.environ.items() if k != tracking.RUN_ID_ENV}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tests), env.get("PYTHONPATH")]))
+    base = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    base += ["--experiment", "step-checkpoints", "--trainer.max_epochs", "1", "--checkpoint_every_n_steps", "2"]
+    killed = [*base, "--trainer.callbacks+=cli_helpers.HardExitAt", "--trainer.callbacks.step", "5"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "oia_lightning.cli", "fit", *killed],
+        cwd=in_tmp_cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 9, proc.stderr[-3000:]
+    (run,) = _runs("step-checkpoints")
+    last = tracking.checkpoint_dir(run.info.run_id) / "last.ckpt"
+    assert torch.load(last, map_location="cpu", weights_only=True)["global_step"] == 4  # 5 steps in, 4 saved
+    resumed = cli_main(["fit", *base, "--ckpt_path", "last"])
+    assert (
+        resumed.trainer.logger.run_id == run.info.run_id and resumed.trainer.global_step == 6
+    )  # the epoch's 6 batches

@@ -273,6 +273,13 @@ class OIACLI(LightningCLI):
             help="metric that picks the best checkpoint",
         )
         parser.add_argument(
+            "--checkpoint_every_n_steps",
+            type=int | None,
+            default=None,
+            help="also save last.ckpt every N training steps (default: at each epoch's end only), "
+            "so that a killed run (a lost node, an out-of-memory kill) resumes from at most N steps back",
+        )
+        parser.add_argument(
             "--allow_other_detector",
             type=bool,
             default=False,
@@ -530,6 +537,17 @@ class OIACLI(LightningCLI):
                     enable_version_counter=False,
                 )
             )
+            every = cfg.get("checkpoint_every_n_steps")
+            if every:  # last.ckpt again every N steps, overwritten in place (--ckpt_path last resumes it)
+                callbacks.append(
+                    ModelCheckpoint(
+                        dirpath=ckpt_dir,
+                        filename="last",
+                        every_n_train_steps=every,
+                        save_top_k=1,
+                        enable_version_counter=False,
+                    )
+                )
         if sub == "test" and isinstance(self.model, OIAModule):
             callbacks.append(TestFigures(logger, cfg.num_renders))
             callbacks += [

@@ -6,6 +6,8 @@
 # The ImageNet backbone (`weights_backbone`) is downloaded on first use; `null` trains from scratch.
 seed_everything: 0
 experiment: oia-detector
+# last.ckpt every 2000 steps too (an epoch of BDD100K's 70k frames is about 17,500 at batch 4): a killed run loses at most that
+checkpoint_every_n_steps: 2000
 trainer:
   max_epochs: 12
   accelerator: auto

@@ -5,6 +5,8 @@
 #   oia detector fit --config configs/detector/bdd100k_heads.yaml --data.root data/bdd100k --out data/detector/bdd100k_heads.pt
 base: bdd100k.yaml
 experiment: oia-detector
+# last.ckpt every 2000 steps too (an epoch of BDD100K's 70k frames is about 17,500 at batch 4): a killed run loses at most that
+checkpoint_every_n_steps: 2000
 model:
   colour_weight: 1.0
   lane_weight: 1.0

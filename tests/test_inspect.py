@@ -266,3 +266,21 @@ def test_synth_failure_is_one_line(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "oia_lightning.data.synthetic", fake)
     code, _, err = run(capsys, "synth", "--out", str(tmp_path), "--height", "-1")
     assert code == 1 and err == "oia data synth: height must be positive\n"
+
+
+def test_check_release_requires_every_split_names_size_differences_and_missing_images(tmp_path, capsys):
+    from fixtures_oia import default_recs
+
+    root = make_root(tmp_path / "a", {s: default_recs(s) for s in ("train", "val")})  # no test split
+    code, out, err = run(capsys, "check", "--root", str(root), "--release")
+    assert code == 1 and "test_25k_images_actions.json" in out + err
+    assert "the train split has 4 records, the release 16082" in out  # named, a warning
+    code, out, _ = run(capsys, "check", "--root", str(root))
+    assert code == 0  # without --release a folder of some splits is fine
+
+    full = make_root(tmp_path / "b")
+    (full / "data" / default_recs("val")[0].name).unlink()  # 1 of 4: far above the release's share
+    code, out, err = run(capsys, "check", "--root", str(full), "--release", "--quick")
+    assert code == 1 and "1 of the val split's 4 images are missing (25.0%" in out
+    assert default_recs("val")[0].name in out  # which, named
+    assert run(capsys, "check", "--root", str(full), "--quick")[0] == 0  # a warning only, as before

@@ -94,7 +94,18 @@ def _bdd100k(root: Path, scenes: Path) -> Path:
 def test_make_paper_quick_end_to_end_on_the_real_layouts(tmp_path):
     from oia_lightning.data.synthetic import generate
 
-    oia = generate(tmp_path / "bdd-oia", train=6, val=3, test=3, height=720, width=1280, seed=1, progress=False)["root"]
+    oia = generate(
+        tmp_path / "bdd-oia",
+        train=6,
+        val=3,
+        test=3,
+        sealed=0,
+        edits=False,
+        height=720,
+        width=1280,
+        seed=1,
+        progress=False,
+    )["root"]
     scenes = generate(tmp_path / "scenes", train=4, val=2, test=0, height=720, width=1280, seed=2, progress=False)[
         "root"
     ]
@@ -133,3 +144,17 @@ def test_make_paper_quick_end_to_end_on_the_real_layouts(tmp_path):
     log = again.stdout + again.stderr
     assert again.returncode == 0, log[-5000:]
     assert "kept data/detector/bdd100k-quick.pt" in log and " skip: ok " in log  # nothing trained again
+
+
+def test_a_root_without_its_test_split_stops_make_paper_before_the_detector(tmp_path, monkeypatch, capsys):
+    from fixtures_oia import default_recs, make_root
+
+    root = make_root(tmp_path / "oia", {s: default_recs(s) for s in ("train", "val")})
+
+    def no_detector(plan):
+        raise AssertionError("the detector ran before the data check")
+
+    monkeypatch.setattr(pipeline, "ensure_detector", no_detector)
+    assert pipeline.main(["--data", str(root), "--bdd100k", str(tmp_path / "bdd"), "--quick"]) == 1
+    out, err = capsys.readouterr()
+    assert "test_25k_images_actions.json" in out + err and "cannot be trained on" in err

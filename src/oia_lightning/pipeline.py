@@ -5,13 +5,16 @@
 
 Four steps, each skipped when it is done, so that a re-run goes on where the last one stopped:
 
-1. **detector**: Faster R-CNN pre-trained on BDD100K's train boxes (``images/100k/train``,
+1. **data check**: ``oia data check --quick --release`` of the BDD-OIA root, before anything long:
+   every split required (a missing test split stops here, not after each run's 50 epochs), each
+   split's size set against the release's (16,082 / 2,270 / 4,572, a difference named), images
+   missing from more than 1% of a split an error naming some; the pipeline stops here if the
+   data cannot be trained on.
+2. **detector**: Faster R-CNN pre-trained on BDD100K's train boxes (``images/100k/train``,
    ``labels/det_20/det_train.json``; val for mAP, no test split needed) at the paper's settings
-   (``configs/detector/bdd100k.yaml``), exported to ``data/detector/bdd100k.pt``. Kept when that
-   file exists; an interrupted pre-training resumes from its last checkpoint; ``--detector FILE``
-   skips the step.
-2. **data check**: ``oia data check --quick`` of the BDD-OIA root; the pipeline stops here if it
-   cannot be trained on.
+   (``configs/detector/bdd100k.yaml``, a checkpoint every 2000 steps), exported to
+   ``data/detector/bdd100k.pt``. Kept when that file exists; an interrupted pre-training resumes
+   from its last checkpoint; ``--detector FILE`` skips the step.
 3. **tables**: ``oia ablations`` at the paper's settings (``--scale paper``) with that detector:
    the frozen detector runs once into the feature cache, each config x seed is an MLflow run
    (finished ones are skipped, interrupted ones resumed), oracle rows only where box labels exist.
@@ -33,7 +36,7 @@ from pathlib import Path
 from oia_lightning import tracking
 
 DETECTOR_CONFIG = "configs/detector/bdd100k.yaml"
-STEPS = ("detector", "data check", "tables", "report")
+STEPS = ("data check", "detector", "tables", "report")
 
 
 @dataclass(frozen=True)
@@ -192,14 +195,15 @@ def main(argv: list[str] | None = None) -> int:
         f"runs in {tracking.tracking_uri()}",
         flush=True,
     )
-    start = _step(1, "detector: pre-train on BDD100K's train boxes (val for mAP), export")
-    _done(start, ensure_detector(plan))
-
-    start = _step(2, f"data check: oia data check --root {plan.data} --quick")
-    if data_commands.main(["check", "--root", str(plan.data), "--quick"]) != 0:
+    # The data first: a wrong root or a split missing must show in minutes, not after the detector's day.
+    start = _step(1, f"data check: oia data check --root {plan.data} --quick --release")
+    if data_commands.main(["check", "--root", str(plan.data), "--quick", "--release"]) != 0:
         print(f"oia paper: {plan.data} cannot be trained on (above); fix it and run again.", file=sys.stderr)
         return 1
     _done(start, f"{plan.data} can be trained on")
+
+    start = _step(2, "detector: pre-train on BDD100K's train boxes (val for mAP), export")
+    _done(start, ensure_detector(plan))
 
     start = _step(3, f"tables: oia ablations {' '.join(plan.suite_args())}")
     rc = ablations.main(plan.suite_args())

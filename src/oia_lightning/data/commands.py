@@ -1,6 +1,6 @@
 """``oia data``: check, count and synthesise BDD-OIA data.
 
-    oia data check --root DIR [--strict] [--keep-confused] [--quick]
+    oia data check --root DIR [--strict] [--keep-confused] [--quick] [--release]
     oia data stats --root DIR [--json] [--keep-confused] [--plot FILE.png]
     oia data synth --out DIR [--train N] [--val N] [--test N] [--sealed N] [--no-edits] [--height H] [--width W] [--seed S]
 
@@ -29,6 +29,12 @@ def _parser() -> argparse.ArgumentParser:
     check.add_argument(
         "--quick", action="store_true", help="read only JPEG headers and end markers instead of decoding every image"
     )
+    check.add_argument(
+        "--release",
+        action="store_true",
+        help="check it as the released BDD-OIA: every split required, sizes against the release's, "
+        "missing images above 1%% of a split an error",
+    )
 
     stats = commands.add_parser("stats", help="count actions and explanations per split, by index")
     stats.add_argument("--root", required=True, help="the dataset folder")
@@ -55,7 +61,9 @@ def _parser() -> argparse.ArgumentParser:
 def _check(args: argparse.Namespace) -> int:
     from oia_lightning.data.inspect import check
 
-    report = check(args.root, strict=args.strict, keep_confused=args.keep_confused, decode=not args.quick)
+    report = check(
+        args.root, strict=args.strict, keep_confused=args.keep_confused, decode=not args.quick, release=args.release
+    )
     print(report.to_text())
     if report.ok:
         return EXIT_OK

@@ -18,6 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from oia_lightning.data.bdd_oia import (
+    DROP_MISSING_IMAGE,
     DatasetError,
     Problem,
     Sample,
@@ -269,6 +270,39 @@ def _cross_split_problems(read: dict[str, SplitData]) -> list[Problem]:
     return problems
 
 
+#: The released BDD-OIA's records per split (docs/data.md), which ``check(release=True)`` compares.
+RELEASE_SIZES = {"train": 16082, "val": 2270, "test": 4572}
+#: With ``release``, the share of a split's records whose image is missing above which it is an
+#: error: the release lacks a few images, which the authors' loader drops; more is a broken download.
+MAX_MISSING_SHARE = 0.01
+
+
+def _release_problems(root: Path, report: CheckReport) -> list[Problem]:
+    """What ``check(release=True)`` adds: a missing split is an error; a split whose size differs from
+    the release's is named (a warning); images missing above ``MAX_MISSING_SHARE`` are an error."""
+    problems = []
+    for split, size in RELEASE_SIZES.items():
+        s = report.splits.get(split)
+        if s is None:
+            problems.append(Problem(root, "", no_label_files_message(root, split)))
+            continue
+        if s.failure is None and s.records != size:
+            problems.append(Problem(root, "", f"the {split} split has {s.records} records, the release {size}", "warning"))
+        missing = s.dropped.get(DROP_MISSING_IMAGE, 0)
+        if s.records and missing / s.records > MAX_MISSING_SHARE:
+            names = [p.file.name for p in s.problems if p.message.endswith("is missing")][:5]
+            problems.append(
+                Problem(
+                    root,
+                    "",
+                    f"{missing} of the {split} split's {s.records} images are missing ({missing / s.records:.1%}, more "
+                    f"than the {MAX_MISSING_SHARE:.0%} the release lacks): an incomplete download or extraction? "
+                    f"First: {', '.join(names) or 'see the warnings'}",
+                )
+            )
+    return problems
+
+
 def check(
     root: str | os.PathLike[str],
     *,
@@ -276,6 +310,7 @@ def check(
     keep_confused: bool = False,
     decode: bool = True,
     progress: bool = True,
+    release: bool = False,
 ) -> CheckReport:
     """Validate a BDD-OIA folder: labels, label files against each other, and every image.
 
@@ -284,6 +319,9 @@ def check(
         keep_confused: check as if confused samples were kept.
         decode: decode every image fully; False reads only JPEG headers and end markers.
         progress: show a progress bar on stderr (only when stderr is a terminal).
+        release: check it as the released BDD-OIA (what ``make paper`` trains on): every split
+            required, each split's size against the release's, missing images above
+            ``MAX_MISSING_SHARE`` of a split an error.
 
     Raises:
         DatasetError: the root is missing or holds no label files at all.
@@ -301,7 +339,7 @@ def check(
             )
             if data is not None:
                 read[split] = data
-    report.problems = _cross_split_problems(read)
+    report.problems = _cross_split_problems(read) + (_release_problems(root, report) if release else [])
     return report
 
 

@@ -76,7 +76,7 @@ ui: $(STAMP)
 # The paper's Tables 3-6 and the project's 7-8 as MLflow runs, then `oia report` (resumable: run
 # it again to continue).
 #   make ablations [DATA_ROOT=DIR] [SEEDS="0 1 2"] [TABLES="3 4"] [SUITE=name] [EXTRA="cli overrides"]
-#                  [DETECTOR=FILE] [EPOCHS=N] [THREADS=N] [JOBS=N]
+#                  [DETECTOR=FILE] [EPOCHS=N] [THREADS=N] [JOBS=N] [LAUNCHER=local|submitit-local|slurm]
 # Without DATA_ROOT, or on a folder of synthetic scenes: demo scale. EXTRA is appended to every
 # run's command line.
 SEEDS ?= 0 1 2
@@ -88,10 +88,18 @@ EPOCHS ?=
 THREADS ?=
 JOBS ?=
 EXTRA ?=
+# LAUNCHER=slurm submits each run as a SLURM job through submitit (PARTITION, GPUS per job, TIMEOUT_MIN
+# minutes); LAUNCHER=submitit-local runs the same jobs here. The jobs need an MLflow store they reach.
+LAUNCHER ?=
+PARTITION ?=
+GPUS ?=
+TIMEOUT_MIN ?=
 ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.json)
 	$(PY) -m oia_lightning.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
 	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) \
-	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) $(if $(JOBS),--jobs $(JOBS)) -- $(EXTRA)
+	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) $(if $(JOBS),--jobs $(JOBS)) \
+	  $(if $(LAUNCHER),--launcher $(LAUNCHER)) $(if $(PARTITION),--partition $(PARTITION)) \
+	  $(if $(GPUS),--gpus-per-job $(GPUS)) $(if $(TIMEOUT_MIN),--timeout-min $(TIMEOUT_MIN)) -- $(EXTRA)
 
 # From the downloaded data to the paper's tables (oia_lightning/pipeline.py), resumable:
 #   make paper DATA_ROOT=<BDD-OIA> BDD100K_ROOT=<BDD100K> [DETECTOR=FILE] [SEEDS="0 1 2"] [EPOCHS=N]

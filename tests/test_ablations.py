@@ -457,3 +457,29 @@ def test_a_run_s_schedule_is_part_of_its_identity(mlflow_store, in_tmp_cwd):
         run_suite(again, [("top10", 0)], runner=FakeCLI(exp))
     again.extra = ["--trainer.max_epochs", "5"]  # the same schedule, said in EXTRA
     assert again.schedule("top10") == "5" and run_suite(again, [("top10", 0)], runner=FakeCLI(exp))[0].action == "skip"
+
+
+@pytest.mark.slow  # seconds: a process per job
+def test_the_suite_runs_its_rows_as_submitit_jobs(mlflow_store, in_tmp_cwd, capsys):
+    """--launcher submitit-local: each row x seed one submitit job (the same `execute`, in its own
+    process), two in flight; a second pass finds them finished and submits skips only."""
+    import sys
+
+    import cloudpickle
+
+    from oia_lightning.launchers import SubmititLauncher
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # FakeCLI travels with the job
+    exp = _experiment()
+    suite = _suite(exp, in_tmp_cwd)
+    launcher = SubmititLauncher(in_tmp_cwd / "submitit", "local", {"timeout_min": 10})
+    jobs = [("top10", 0), ("top5", 0)]
+    outcomes = run_suite(suite, jobs, runner=FakeCLI(exp), parallel=2, launcher=launcher)
+    assert [(o.action, o.ok) for o in outcomes] == [("new", True), ("new", True)]
+    assert "submitted as local job" in capsys.readouterr().out
+    for ablation, seed in jobs:
+        (run,) = runs.find_runs(exp, "s", ablation, seed)
+        assert runs.is_done(run)
+    again = run_suite(suite, jobs, runner=FakeCLI(exp), parallel=2, launcher=launcher)
+    assert [o.action for o in again] == ["skip", "skip"]
+    assert list((in_tmp_cwd / "submitit").glob("*_result.pkl"))  # submitit's own records of the jobs

@@ -105,3 +105,17 @@ def test_make_ablations_skips_oracle_rows_without_box_labels(tmp_path):
     rows = _report_rows(work / "outputs" / "ablations-main.md")
     assert rows["top10"] == "1" and rows["query_head"] == "1" and rows["top10_oracle"].startswith("0")
     assert all(rows[a].startswith("0") for a in oracle) and detected == 5
+
+
+def test_make_ablations_passes_the_launcher_and_its_options_through():
+    cmd = ["make", "-n", "--no-print-directory", "-f", str(REPO / "Makefile"), f"VENV={REPO / '.venv'}", "ablations"]
+    cmd += ["LAUNCHER=slurm", "PARTITION=gpu", "GPUS=2", "TIMEOUT_MIN=90", "DATA_ROOT=/data/bdd-oia"]
+    env = {k: v for k, v in os.environ.items() if k != "MAKEFLAGS"}
+    out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=60).stdout
+    line = next(x for x in out.splitlines() if "oia_lightning.ablations" in x or "--launcher" in x)
+    command = " ".join(out.replace("\\", " ").split())  # make -n keeps the recipe's line continuations
+    assert "--launcher slurm --partition gpu --gpus-per-job 2 --timeout-min 90" in command, line
+    from oia_lightning.ablations import parse_args
+
+    args = parse_args(["--launcher", "submitit-local", "--timeout-min", "5"])
+    assert (args.launcher, args.timeout_min, args.partition) == ("submitit-local", 5, None)

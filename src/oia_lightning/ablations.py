@@ -48,7 +48,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from oia_lightning import paper, tracking
+from oia_lightning import launchers, paper, tracking
 from oia_lightning.data.object_labels import box_label_coverage
 from oia_lightning.processes import inherited_by_children, run_cli, tail, terminate_children
 from oia_lightning.runs import (
@@ -409,17 +409,19 @@ def ensure_demo_data(root: Path) -> None:
 
 
 def run_suite(
-    suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli, parallel: int = 1
+    suite: Suite, jobs: list[tuple[str, int]], dry_run: bool = False, runner=run_cli, parallel: int = 1, launcher=None
 ) -> list[Outcome]:
     """Bring every (ablation, seed) of ``jobs`` to finished; ``parallel`` runs at a time (in order of
-    ``jobs``; the feature caches are built first, one at a time)."""
+    ``jobs``; the feature caches are built first, one at a time), each here or as a job of
+    ``launcher`` (:mod:`oia_lightning.launchers`)."""
 
     worked: list[float] = []  # minutes of each run that trained or tested, for the time left
 
     def one(i: int, ablation: str, seed: int) -> Outcome:
         print(f"[{i}/{len(jobs)}] {ablation} seed {seed} ... (log {suite.log_file(ablation, seed)})", flush=True)
         try:
-            out = execute(suite, ablation, seed, dry_run, runner)
+            call = (execute, suite, ablation, seed, dry_run, runner)
+            out = launcher(*call) if launcher is not None and not dry_run else execute(*call[1:])
         except Exception as err:  # noqa: BLE001 - one broken run must not stop the suite
             out = Outcome(ablation, seed, "error", False, detail=f"{type(err).__name__}: {err}")
         state = "ok" if out.ok else "FAILED"
@@ -527,6 +529,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     sealed = "sealed: also score each finished run's checkpoint on the sealed test split (a run of its own) and report"
     sealed += " from those runs: only for the final tables of a finished piece of work (default: %(default)s)"
     parser.add_argument("--test-split", choices=("test", "sealed"), default="test", help=sealed)
+    launchers.add_arguments(parser)
     parser.add_argument("--dry-run", action="store_true", help="print what would run, run nothing")
     parser.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     parser.add_argument("--report-out", default=None, help="report file (default: outputs/ablations-<suite>.md)")
@@ -612,7 +615,11 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         start = time.time()
-        outcomes = run_suite(suite, jobs, args.dry_run, parallel=args.jobs)
+        launcher = launchers.make_launcher(
+            args, suite.log_dir / suite.experiment / suite.suite, tracking.tracking_uri()
+        )
+        parallel = len(jobs) if args.launcher == "slurm" and args.jobs == 1 else args.jobs  # slurm: all queued
+        outcomes = run_suite(suite, jobs, args.dry_run, parallel=parallel, launcher=launcher)
     except SuiteError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1

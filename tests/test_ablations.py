@@ -483,3 +483,20 @@ def test_the_suite_runs_its_rows_as_submitit_jobs(mlflow_store, in_tmp_cwd, caps
     again = run_suite(suite, jobs, runner=FakeCLI(exp), parallel=2, launcher=launcher)
     assert [o.action for o in again] == ["skip", "skip"]
     assert list((in_tmp_cwd / "submitit").glob("*_result.pkl"))  # submitit's own records of the jobs
+
+
+def test_on_real_data_a_failed_cache_stops_the_suite_before_any_run(mlflow_store, in_tmp_cwd, monkeypatch):
+    from oia_lightning import cache
+
+    def broken(*args, **kwargs):
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(cache, "ensure_cache", broken)
+    exp = _experiment()
+    cli = FakeCLI(exp)
+    real = _suite(exp, in_tmp_cwd)  # a data root that is not synthetic scenes
+    with pytest.raises(ablations.SuiteError, match="feature cache of top10 failed .*No space left"):
+        run_suite(real, [("top10", 0)], runner=cli)
+    assert cli.calls == []
+    demo = Suite(suite="d", experiment=exp, data=in_tmp_cwd, demo=True, configs=CONFIGS, log_dir=in_tmp_cwd / "logs")
+    assert demo.feature_args("top10") == []  # at demo scale: said, and the runs go on inline

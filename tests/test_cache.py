@@ -367,3 +367,20 @@ def test_predicted_boxes_are_mapped_back_to_the_original_frame_when_resized(tiny
         assert record["image_size"] == [64, 112]
         for obj, box in zip(record["objects"], row["boxes"].tolist(), strict=True):
             assert obj["box"] == pytest.approx([box[0] * 2, box[1] * 2, box[2] * 2, box[3] * 2], abs=0.06)
+
+
+def test_a_cache_the_disk_cannot_hold_is_refused_before_any_shard(tiny_root, tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 1000, 1000))  # 1 kB free
+    out = tmp_path / "cache"
+    with pytest.raises(
+        cache.CacheError, match=r"the val split's cache \(\d+ frames\) needs about .* GB more and 0.0 GB"
+    ):
+        cache.ensure_cache(args, out=out, splits=["val"], progress=False)
+    assert not list(out.glob("val/shard-*"))  # nothing written
+    monkeypatch.undo()
+    assert cache.ensure_cache(args, out=out, splits=["val"], progress=False) == out  # with room: built

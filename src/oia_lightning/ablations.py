@@ -20,8 +20,8 @@ a run whose fit finished, continues an interrupted run from its ``last.ckpt`` (s
 replaces a run that died before its first checkpoint (it is deleted, so no duplicate remains).
 Only one runner per suite at a time (a lock file): a run left RUNNING is therefore a dead one.
 A finished run is never retrained, even if the arguments change: name a new ``--suite`` for that.
-A run's schedule (``trainer.max_epochs``, tagged ``oia.epochs``) is part of its identity: a suite
-whose runs trained on another number of epochs is refused before anything runs, naming it.
+A run's schedule (``trainer.max_epochs``, tag ``oia.epochs``) is part of its identity: a suite whose
+runs trained on other epochs is refused before anything runs. On real data a failed cache stops it.
 
 Without ``--data`` the suite runs at demo scale on the synthetic scenes (``data/synthetic``, made
 if absent), and so does it on any other folder of synthetic scenes (``--scale auto``; ``--scale
@@ -44,6 +44,7 @@ import os
 import signal
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -210,7 +211,12 @@ class Suite:
 
                 # The first build of the session checks every shard's checksum; later ones their sizes.
                 folder = str(cache.ensure_cache(args, verify=not self._verified, progress=False))
-            except Exception as err:  # noqa: BLE001 - without a cache the run still runs, slower
+            except Exception as err:
+                if not (self.demo or is_synthetic(self.data)):  # on real data inline is 12x slower: stop
+                    raise SuiteError(
+                        f"the feature cache of {ablation} failed ({type(err).__name__}: {err}); "
+                        "fix that, or --no-cache to run every detector inline"
+                    ) from err
                 print(f"      feature cache not used for {ablation}: {type(err).__name__}: {err}", flush=True)
                 folder = None
             if folder is not None:
@@ -439,12 +445,10 @@ def run_suite(
 
     suite.check_schedules([a for a, _ in jobs])
     with suite_lock(suite.experiment, suite.suite):
+        for ablation in dict.fromkeys(a for a, _ in jobs if not dry_run):
+            suite.feature_args(ablation)  # every cache first, one at a time (on real data a failure stops here)
         if parallel <= 1 or dry_run:
             return [one(i, a, s) for i, (a, s) in enumerate(jobs, 1)]
-        from concurrent.futures import ThreadPoolExecutor
-
-        for ablation in dict.fromkeys(a for a, _ in jobs):
-            suite.feature_args(ablation)  # every cache built before the runs share the cores
         previous = signal.signal(signal.SIGTERM, terminate_children)
         try:
             with ThreadPoolExecutor(max_workers=parallel) as pool:

@@ -160,6 +160,27 @@ def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
 
 
 # --------------------------------------------------------------------------------- build
+def record_bytes(records: list[dict], dtype: str) -> int:
+    """About what ``records`` take on disk: the feature maps in ``dtype``, the rest as written."""
+    item = np.dtype(dtype).itemsize
+    total = 0
+    for r in records:
+        total += sum(r[k].size * item for k in ("global", "objects") if r.get(k) is not None)
+        total += r["boxes"].size * 4 + r["scores"].size * 4 + r["classes"].size * 8 + 8
+        total += r["scene"].nbytes if r.get("scene") is not None else 0
+    return total
+
+
+def check_free_disk(folder: Path, need: int, what: str) -> None:
+    """Refuse, before writing, a cache that the disk under ``folder`` cannot hold (both sizes named)."""
+    free = shutil.disk_usage(folder).free
+    if need > free:
+        raise CacheError(
+            f"{folder}: {what} needs about {need / 1e9:.1f} GB more and {free / 1e9:.1f} GB are free: free some "
+            f"space, or put the cache on a larger disk (--out)"
+        )
+
+
 def _records(out: BackboneOutput, batch: dict) -> list[dict]:
     """One batch of backbone outputs -> per-image numpy records (float32; cast when written)."""
     objects = out.objects
@@ -353,7 +374,11 @@ def _build_locked(
                 images_in = (
                     images_in.to(device) if isinstance(images_in, Tensor) else [im.to(device) for im in images_in]
                 )
-                buffer += _records(backbone(images_in, file_names=batch["file_name"]), batch)
+                records = _records(backbone(images_in, file_names=batch["file_name"]), batch)
+                if bar.n == 0:  # sized from the first batch, before any shard is written
+                    need = record_bytes(records, dtype) * len(flat) // max(len(records), 1)
+                    check_free_disk(folder, need, f"the {split} split's cache ({len(flat)} frames)")
+                buffer += records
                 bar.update(len(batch["file_name"]))
                 while shard_index is not None and len(buffer) >= len(shard_samples):
                     n = len(shard_samples)

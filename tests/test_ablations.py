@@ -82,9 +82,16 @@ class FakeCLI:
         raise AssertionError(f"no run owns {ckpt}")
 
 
-def _suite(experiment, tmp_path):
+def _suite(experiment, tmp_path, use_cache=False):
+    """A suite on a (non-synthetic) folder; no feature cache unless asked (on such data one that fails stops it)."""
     return Suite(
-        suite="s", experiment=experiment, data=tmp_path, demo=False, configs=CONFIGS, log_dir=tmp_path / "logs"
+        suite="s",
+        experiment=experiment,
+        data=tmp_path,
+        demo=False,
+        configs=CONFIGS,
+        log_dir=tmp_path / "logs",
+        use_cache=use_cache,
     )
 
 
@@ -494,7 +501,7 @@ def test_on_real_data_a_failed_cache_stops_the_suite_before_any_run(mlflow_store
     monkeypatch.setattr(cache, "ensure_cache", broken)
     exp = _experiment()
     cli = FakeCLI(exp)
-    real = _suite(exp, in_tmp_cwd)  # a data root that is not synthetic scenes
+    real = _suite(exp, in_tmp_cwd, use_cache=True)  # a data root that is not synthetic scenes
     with pytest.raises(ablations.SuiteError, match="feature cache of top10 failed .*No space left"):
         run_suite(real, [("top10", 0)], runner=cli)
     assert cli.calls == []

@@ -103,12 +103,22 @@ ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.jso
 
 # From the downloaded data to the paper's tables (oia_lightning/pipeline.py), resumable:
 #   make paper DATA_ROOT=<BDD-OIA> BDD100K_ROOT=<BDD100K> [DETECTOR=FILE] [SEEDS="0 1 2"] [EPOCHS=N]
-#              [JOBS=N] [TABLES="3 4 5 6"] [QUICK=1]
+#              [JOBS=N] [TABLES="3 4 5 6"] [QUICK=1] [SUITE=name] [DETECTOR_CONFIG=FILE] [DEVICES=N]
+#              [STRATEGY=ddp] [PRECISION=bf16-mixed] [LAUNCHER=slurm PARTITION=p GPUS=N TIMEOUT_MIN=M]
+#              [EXTRA="cli overrides of every OIA run"]
 # DETECTOR skips the pre-training; QUICK=1 is an offline first look (random weights, 1 epoch, 1 seed).
+DETECTOR_CONFIG ?=
+DEVICES ?=
+STRATEGY ?=
+PRECISION ?=
 paper: $(STAMP)
 	$(PY) -m oia_lightning.pipeline --data $(DATA_ROOT) $(if $(BDD100K_ROOT),--bdd100k $(BDD100K_ROOT)) \
 	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(filter command line environment,$(origin SEEDS)),--seeds $(SEEDS)) \
-	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(JOBS),--jobs $(JOBS)) $(if $(QUICK),--quick)
+	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(JOBS),--jobs $(JOBS)) $(if $(QUICK),--quick) \
+	  $(if $(SUITE),--suite $(SUITE)) $(if $(DETECTOR_CONFIG),--detector-config $(DETECTOR_CONFIG)) \
+	  $(if $(DEVICES),--devices $(DEVICES)) $(if $(STRATEGY),--strategy $(STRATEGY)) $(if $(PRECISION),--precision $(PRECISION)) \
+	  $(if $(LAUNCHER),--launcher $(LAUNCHER)) $(if $(PARTITION),--partition $(PARTITION)) \
+	  $(if $(GPUS),--gpus-per-job $(GPUS)) $(if $(TIMEOUT_MIN),--timeout-min $(TIMEOUT_MIN)) -- $(EXTRA)
 
 # The demo's scenes, its pre-trained detector, the detector outputs cached from them and what it wrote.
 clean-demo:

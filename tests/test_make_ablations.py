@@ -119,3 +119,18 @@ def test_make_ablations_passes_the_launcher_and_its_options_through():
 
     args = parse_args(["--launcher", "submitit-local", "--timeout-min", "5"])
     assert (args.launcher, args.timeout_min, args.partition) == ("submitit-local", 5, None)
+
+
+def test_make_paper_passes_every_setting_through():
+    cmd = ["make", "-n", "--no-print-directory", "-f", str(REPO / "Makefile"), f"VENV={REPO / '.venv'}", "paper"]
+    cmd += ["DATA_ROOT=/d/oia", "BDD100K_ROOT=/d/bdd", "SUITE=mine", "DETECTOR_CONFIG=c.yaml", "DEVICES=2"]
+    cmd += ["STRATEGY=ddp", "PRECISION=bf16-mixed", "LAUNCHER=slurm", "EXTRA=--data.batch_size 4"]
+    env = {k: v for k, v in os.environ.items() if k != "MAKEFLAGS"}
+    out = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=60).stdout
+    command = " ".join(out.replace("\\", " ").split()).split("oia_lightning.pipeline", 1)[1]
+    from oia_lightning import pipeline
+
+    plan = pipeline.make_plan(pipeline.build_parser().parse_args(command.split()))
+    assert plan.suite == "mine" and plan.detector_config == "c.yaml"
+    assert plan.trainer == ("--trainer.devices", "2", "--trainer.strategy", "ddp", "--trainer.precision", "bf16-mixed")
+    assert plan.launch == ("--launcher", "slurm") and plan.extra == ("--data.batch_size", "4")

@@ -158,3 +158,46 @@ def test_a_root_without_its_test_split_stops_make_paper_before_the_detector(tmp_
     assert pipeline.main(["--data", str(root), "--bdd100k", str(tmp_path / "bdd"), "--quick"]) == 1
     out, err = capsys.readouterr()
     assert "test_25k_images_actions.json" in out + err and "cannot be trained on" in err
+
+
+def test_every_setting_passes_through_to_the_detector_and_the_runs():
+    plan = _plan(
+        "--bdd100k",
+        "bdd",
+        "--suite",
+        "mine",
+        "--detector-config",
+        "configs/detector/bdd100k_heads.yaml",
+        "--devices",
+        "2",
+        "--strategy",
+        "ddp",
+        "--precision",
+        "bf16-mixed",
+        "--launcher",
+        "slurm",
+        "--partition",
+        "gpu",
+        "--gpus-per-job",
+        "2",
+        "--",
+        "--data.batch_size",
+        "4",
+    )
+    trainer = ["--trainer.devices", "2", "--trainer.strategy", "ddp", "--trainer.precision", "bf16-mixed"]
+    detector = plan.detector_args()
+    assert detector[1] == "configs/detector/bdd100k_heads.yaml" and detector[-6:] == trainer
+    suite = plan.suite_args()
+    assert suite[suite.index("--suite") + 1] == "mine"
+    assert suite[suite.index("--") + 1 :] == [*trainer, "--data.batch_size", "4"]  # EXTRA last: it wins
+    assert suite[suite.index("--launcher") : suite.index("--")] == [
+        "--launcher",
+        "slurm",
+        "--partition",
+        "gpu",
+        "--gpus-per-job",
+        "2",
+    ]
+    args = ablations.parse_args(suite)  # what oia ablations makes of it
+    assert (args.launcher, args.partition, args.gpus_per_job, args.suite) == ("slurm", "gpu", 2, "mine")
+    assert args.extra == [*trainer, "--data.batch_size", "4"]

@@ -57,6 +57,9 @@ class Plan:
     epochs: int | None
     jobs: int
     quick: bool
+    trainer: tuple[str, ...] = ()  # --trainer.devices / strategy / precision flags, for every fit and test
+    extra: tuple[str, ...] = ()  # after `--`: appended to every OIA run's command line
+    launch: tuple[str, ...] = ()  # the suite's launcher options (oia ablations --launcher ...)
 
     def detector_args(self) -> list[str]:
         args = [
@@ -69,7 +72,7 @@ class Plan:
         ]
         if self.quick:  # offline, one epoch (--epochs is the OIA runs'; otherwise the paper's schedule)
             args += ["--model.weights_backbone", "null", "--trainer.max_epochs", "1"]
-        return args
+        return args + list(self.trainer)
 
     def suite_args(self) -> list[str]:
         args = [
@@ -95,7 +98,7 @@ class Plan:
             args += ["--epochs", str(self.epochs)]
         if self.quick:
             args += ["--offline"]
-        return args
+        return [*args, *self.launch, "--", *self.trainer, *self.extra]
 
 
 def make_plan(args: argparse.Namespace) -> Plan:
@@ -122,6 +125,19 @@ def make_plan(args: argparse.Namespace) -> Plan:
         epochs=args.epochs if args.epochs is not None else (1 if quick else None),
         jobs=args.jobs,
         quick=quick,
+        trainer=tuple(
+            a
+            for name in ("devices", "strategy", "precision")
+            if getattr(args, name) is not None
+            for a in (f"--trainer.{name}", str(getattr(args, name)))
+        ),
+        extra=tuple(args.extra[1:] if args.extra[:1] == ["--"] else args.extra),
+        launch=tuple(
+            a
+            for name in ("launcher", "partition", "gpus_per_job", "timeout_min")
+            if getattr(args, name, None) is not None
+            for a in (f"--{name.replace('_', '-')}", str(getattr(args, name)))
+        ),
     )
 
 
@@ -181,6 +197,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--suite", default=None, help="suite tag (default: paper, or paper-quick)")
     parser.add_argument("--out", default=None, help="report folder (default: outputs/paper, or outputs/paper-quick)")
     parser.add_argument("--quick", action="store_true", help="offline first look: random weights, 1 epoch, 1 seed")
+    for name, what in (
+        ("devices", "GPUs (or CPUs) per run"),
+        ("strategy", "e.g. ddp"),
+        ("precision", "e.g. bf16-mixed"),
+    ):
+        parser.add_argument(f"--{name}", default=None, help=f"trainer.{name} of the detector and every run ({what})")
+    parser.add_argument(
+        "--launcher", choices=("local", "submitit-local", "slurm"), default=None, help="see oia ablations"
+    )
+    parser.add_argument("--partition", default=None, help="slurm partition (--launcher slurm)")
+    parser.add_argument("--gpus-per-job", type=int, default=None, help="slurm GPUs per job (--launcher slurm)")
+    parser.add_argument("--timeout-min", type=int, default=None, help="time limit per job (--launcher slurm)")
+    parser.add_argument("extra", nargs=argparse.REMAINDER, help="after `--`: appended to every OIA run's command line")
     return parser
 
 

@@ -507,3 +507,30 @@ def test_on_real_data_a_failed_cache_stops_the_suite_before_any_run(mlflow_store
     assert cli.calls == []
     demo = Suite(suite="d", experiment=exp, data=in_tmp_cwd, demo=True, configs=CONFIGS, log_dir=in_tmp_cwd / "logs")
     assert demo.feature_args("top10") == []  # at demo scale: said, and the runs go on inline
+
+
+def test_local_runs_are_spread_one_per_visible_gpu(mlflow_store, in_tmp_cwd, monkeypatch, capsys):
+    """Two at a time on a machine with GPUs 4 and 7: each worker's runs see one of them."""
+    import threading
+
+    from oia_lightning import processes
+
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,7")
+    exp = _experiment()
+    seen: dict[str, set[str]] = {}
+    barrier = threading.Barrier(2, timeout=30)  # both workers busy at once
+
+    class GPUCLI(FakeCLI):
+        def __call__(self, args, log):
+            if args[0] == "fit":
+                barrier.wait()
+            seen.setdefault(threading.current_thread().name, set()).add(processes.child_env()["CUDA_VISIBLE_DEVICES"])
+            return super().__call__(args, log)
+
+    outcomes = run_suite(_suite(exp, in_tmp_cwd), [("top10", 0), ("top5", 0)], runner=GPUCLI(exp), parallel=2)
+    assert all(o.ok for o in outcomes)
+    assert sorted(g for gpus in seen.values() for g in gpus) == ["4", "7"]  # one GPU per worker, each its own
+    assert all(len(gpus) == 1 for gpus in seen.values())
+    assert "Runs spread over GPUs 4, 7" in capsys.readouterr().out
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "0")
+    assert processes.spread_over_gpus(2) is None  # one GPU: every run sees it

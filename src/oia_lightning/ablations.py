@@ -51,7 +51,7 @@ from pathlib import Path
 
 from oia_lightning import launchers, paper, tracking
 from oia_lightning.data.object_labels import box_label_coverage
-from oia_lightning.processes import inherited_by_children, run_cli, tail, terminate_children
+from oia_lightning.processes import inherited_by_children, run_cli, spread_over_gpus, tail, terminate_children
 from oia_lightning.runs import (
     DATA_TAG,
     DEFAULT_EXPERIMENT,
@@ -451,7 +451,7 @@ def run_suite(
             return [one(i, a, s) for i, (a, s) in enumerate(jobs, 1)]
         previous = signal.signal(signal.SIGTERM, terminate_children)
         try:
-            with ThreadPoolExecutor(max_workers=parallel) as pool:
+            with ThreadPoolExecutor(parallel, initializer=None if launcher else spread_over_gpus(parallel)) as pool:
                 futures = [pool.submit(one, i, a, s) for i, (a, s) in enumerate(jobs, 1)]
                 try:
                     return [f.result() for f in futures]

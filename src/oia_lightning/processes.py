@@ -1,7 +1,8 @@
 """``oia`` commands in child processes, as the ablation suite runs them: each command's output
 appended to its log, Ctrl-C and SIGTERM passed on so that a run saves its ``last.ckpt`` and marks
 itself KILLED, and a file descriptor (the suite's lock) inherited by every child, so that a run
-that outlives its runner still holds it."""
+that outlives its runner still holds it. With several GPUs visible and several runs at a time,
+each worker thread's children see one GPU of their own (:func:`spread_over_gpus`)."""
 
 from __future__ import annotations
 
@@ -15,11 +16,52 @@ from pathlib import Path
 
 from oia_lightning import tracking
 
-__all__ = ["inherited_by_children", "run_cli", "tail", "terminate_children"]
+__all__ = ["child_env", "inherited_by_children", "run_cli", "spread_over_gpus", "tail", "terminate_children"]
 
 # The descriptor every child inherits (the suite lock's: a run that outlives its runner, killed
 # with -9, still holds the suite, so no second runner can resume it meanwhile).
 _inherited_fd: int | None = None
+
+
+_slot = threading.local()  # .gpu: the GPU this thread's children see (None: every GPU the parent sees)
+
+
+def visible_gpus() -> list[str]:
+    """The GPUs this process may use, as CUDA_VISIBLE_DEVICES names them (or by index)."""
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None:
+        return [g.strip() for g in visible.split(",") if g.strip() and g.strip() != "-1"]
+    import torch
+
+    return [str(i) for i in range(torch.cuda.device_count())]
+
+
+def spread_over_gpus(parallel: int):
+    """A thread-pool initializer giving each of ``parallel`` worker threads one visible GPU in
+    turn (their runs' processes see only it), or None with fewer than two GPUs or one worker."""
+    gpus = visible_gpus() if parallel > 1 else []
+    if len(gpus) < 2:
+        return None
+    print(f"Runs spread over GPUs {', '.join(gpus)}: each of the {parallel} at a time sees one", flush=True)
+    taken = iter(range(1 << 30))
+    lock = threading.Lock()
+
+    def take_one() -> None:
+        with lock:
+            _slot.gpu = gpus[next(taken) % len(gpus)]
+
+    return take_one
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a child ``oia`` process: this one's, never its MLflow run, and the GPU
+    of this thread when :func:`spread_over_gpus` gave it one."""
+    env = {**os.environ, "NO_ALBUMENTATIONS_UPDATE": "1"}
+    env.pop(tracking.RUN_ID_ENV, None)  # never join the run of a parent process
+    gpu = getattr(_slot, "gpu", None)
+    if gpu is not None:
+        env["CUDA_VISIBLE_DEVICES"] = gpu
+    return env
 
 
 def run_cli(args: list[str], log: Path) -> int:
@@ -31,8 +73,7 @@ def run_cli(args: list[str], log: Path) -> int:
     with open(log, "a") as out:
         out.write(f"\n$ oia {' '.join(args)}\n")
         out.flush()
-        env = {**os.environ, "NO_ALBUMENTATIONS_UPDATE": "1"}
-        env.pop(tracking.RUN_ID_ENV, None)  # never join the run of a parent process
+        env = child_env()
         proc = subprocess.Popen(
             [sys.executable, "-m", "oia_lightning.cli", *args],
             stdout=out,

@@ -201,3 +201,30 @@ def test_every_setting_passes_through_to_the_detector_and_the_runs():
     args = ablations.parse_args(suite)  # what oia ablations makes of it
     assert (args.launcher, args.partition, args.gpus_per_job, args.suite) == ("slurm", "gpu", 2, "mine")
     assert args.extra == [*trainer, "--data.batch_size", "4"]
+
+
+def test_the_weights_the_plan_needs_are_fetched_first_and_offline_is_one_error(monkeypatch, tmp_path):
+    import urllib.error
+
+    import torchvision
+
+    full = _plan("--bdd100k", "bdd")
+    assert pipeline.needed_weights(full) == [
+        ("fasterrcnn_resnet50_fpn", "IMAGENET1K_V1", "weights_backbone"),  # the detector's ImageNet backbone
+        ("resnet101", "DEFAULT", "weights"),  # the ResNet-101 baseline of Table 5
+    ]
+    assert pipeline.needed_weights(_plan("--bdd100k", "bdd", "--quick")) == []  # random weights throughout
+    assert pipeline.needed_weights(_plan("--detector", "d.pt", "--tables", "3")) == []
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+
+    def offline(self, *args, **kwargs):
+        raise urllib.error.URLError("Name or service not known")
+
+    monkeypatch.setattr(torchvision.models.WeightsEnum, "get_state_dict", offline)
+    with pytest.raises(SystemExit) as err:
+        pipeline.ensure_weights(full)
+    message = str(err.value)
+    assert "resnet50-0676ba61.pth" in message and "resnet101" in message and str(tmp_path) in message
+    assert "QUICK=1" in message
+    monkeypatch.setattr(torchvision.models.WeightsEnum, "get_state_dict", lambda self, *a, **k: {})
+    assert pipeline.ensure_weights(full).startswith("2 weights files at hand")

@@ -9,7 +9,9 @@ Four steps, each skipped when it is done, so that a re-run goes on where the las
    every split required (a missing test split stops here, not after each run's 50 epochs), each
    split's size set against the release's (16,082 / 2,270 / 4,572, a difference named), images
    missing from more than 1% of a split an error naming some; the pipeline stops here if the
-   data cannot be trained on.
+   data cannot be trained on. Then every torchvision weights file the plan will load (the
+   detector's ImageNet backbone, the ResNet-101 baseline's) is fetched or found in torch's cache,
+   so that an offline machine fails now, once, naming each file and where it belongs.
 2. **detector**: Faster R-CNN pre-trained on BDD100K's train boxes (``images/100k/train``,
    ``labels/det_20/det_train.json``; val for mAP, no test split needed) at the paper's settings
    (``configs/detector/bdd100k.yaml``, a checkpoint every 2000 steps), exported to
@@ -141,6 +143,50 @@ def make_plan(args: argparse.Namespace) -> Plan:
     )
 
 
+def needed_weights(plan: Plan) -> list[tuple[str, str, str]]:
+    """The torchvision weights the plan will load, as (architecture, weights name, part): the
+    detector's ImageNet backbone when it is pre-trained, and every table row's backbone that names
+    torchvision weights (the ResNet baseline); none with ``--quick`` (random weights throughout)."""
+    from oia_lightning import paper
+    from oia_lightning.cli import load_config
+
+    if plan.quick:
+        return []
+    needed = []
+    if plan.train_detector:
+        model = load_config(plan.detector_config).get("model") or {}
+        if model.get("weights_backbone"):
+            needed.append((model["architecture"], model["weights_backbone"], "weights_backbone"))
+    for ablation in paper.ablations(plan.tables):
+        backbone = (load_config(Path("configs") / f"{ablation}.yaml").get("model") or {}).get("backbone") or {}
+        init = backbone.get("init_args") or {}
+        weights = init.get("weights")
+        if backbone.get("class_path", "").endswith("ResNetBackbone") and weights and not Path(str(weights)).suffix:
+            needed.append((init.get("architecture", "resnet101"), str(weights), "weights"))
+    return list(dict.fromkeys(needed))
+
+
+def ensure_weights(plan: Plan) -> str:
+    """Fetch (or find cached) every weights file the plan needs, before any long step; one error
+    naming each that cannot be had (offline: put the files where it says, or use --quick)."""
+    from oia_lightning.errors import WeightsError
+    from oia_lightning.models.weights import fetch_named_weights
+
+    found, missing = [], []
+    for architecture, weights, part in needed_weights(plan):
+        try:
+            found.append(str(fetch_named_weights(architecture, weights, part)))
+        except WeightsError as err:
+            missing.append(str(err))
+    if missing:
+        raise SystemExit(
+            "error: weights the plan needs cannot be downloaded (offline?): "
+            + "; ".join(missing)
+            + ". Put each file there, or run offline with QUICK=1 (random weights)."
+        )
+    return f"{len(found)} weights files at hand" + (f" ({', '.join(found)})" if found else "")
+
+
 def _step(number: int, what: str) -> float:
     print(f"\n[{number}/{len(STEPS)}] {what}", flush=True)
     return time.time()
@@ -230,6 +276,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"oia paper: {plan.data} cannot be trained on (above); fix it and run again.", file=sys.stderr)
         return 1
     _done(start, f"{plan.data} can be trained on")
+    start = time.time()
+    _done(start, ensure_weights(plan))  # the downloads now too, not when a row's turn comes
 
     start = _step(2, "detector: pre-train on BDD100K's train boxes (val for mAP), export")
     _done(start, ensure_detector(plan))

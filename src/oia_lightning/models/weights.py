@@ -224,3 +224,27 @@ def _named_weights(
         ) from err
     categories = list(enum.meta.get("categories", []))
     return model, (categories[1:] if detector else categories) or None
+
+
+def named_weights_enum(architecture: str, weights: str, part: str = "weights"):
+    """torchvision's weights entry ``weights`` of ``architecture`` (``part="weights_backbone"``: of
+    its backbone, e.g. ResNet-50's ImageNet weights for ``fasterrcnn_resnet50_fpn``)."""
+    import typing
+
+    if part == "weights":
+        return torchvision.models.get_model_weights(architecture)[weights]
+    hint = typing.get_type_hints(torchvision.models.get_model_builder(architecture))[part]
+    enum = next(a for a in typing.get_args(hint) if a is not type(None))
+    return enum[weights]
+
+
+def fetch_named_weights(architecture: str, weights: str, part: str = "weights") -> Path:
+    """Download (or find in torch's hub cache) torchvision's named weights; returns the cached file.
+    Raises WeightsError, naming the file and where it belongs, when it can be neither."""
+    enum = named_weights_enum(architecture, weights, part)
+    cached = Path(torch.hub.get_dir()) / "checkpoints" / Path(enum.url).name
+    try:
+        enum.get_state_dict(progress=True)
+    except Exception as err:  # a failed download shows up as many error types
+        raise WeightsError(f"{architecture} {part} {weights}: {enum.url} ({type(err).__name__}), to {cached}") from err
+    return cached

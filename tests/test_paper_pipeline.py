@@ -228,3 +228,19 @@ def test_the_weights_the_plan_needs_are_fetched_first_and_offline_is_one_error(m
     assert "QUICK=1" in message
     monkeypatch.setattr(torchvision.models.WeightsEnum, "get_state_dict", lambda self, *a, **k: {})
     assert pipeline.ensure_weights(full).startswith("2 weights files at hand")
+
+
+def test_quick_is_small_on_any_data(tiny_root):
+    from oia_lightning.data.datamodule import OIADataModule
+
+    quick = _plan("--bdd100k", "bdd", "--quick")
+    suite = quick.suite_args()
+    assert suite[suite.index("--data.max_samples") + 1] == str(pipeline.QUICK_SAMPLES)
+    detector = quick.detector_args()
+    assert detector[detector.index("--trainer.limit_train_batches") + 1] == str(pipeline.QUICK_STEPS)
+    assert "--data.max_samples" not in _plan("--bdd100k", "bdd").suite_args()  # never on a real run
+    small = OIADataModule(str(tiny_root), max_samples=3, num_workers=0)
+    assert (
+        len(small.split_data("train").samples) == 3
+        and len(OIADataModule(str(tiny_root)).split_data("train").samples) > 3
+    )

@@ -414,9 +414,11 @@ def load_components(config_args: Sequence[str]):
     return cli.model, cli.datamodule
 
 
-def default_folder(key: dict, data_root: Path) -> Path:
-    """``data/cache/<dataset folder>-<digest>``: one folder per key and dataset."""
-    digest = hashlib.sha256((key_digest(key) + str(Path(data_root).resolve())).encode()).hexdigest()[:12]
+def default_folder(key: dict, data_root: Path, max_samples: int | None = None) -> Path:
+    """``data/cache/<dataset folder>-<digest>``: one folder per key and dataset (and per
+    ``data.max_samples``, whose cache holds fewer frames)."""
+    what = key_digest(key) + str(Path(data_root).resolve()) + ("" if max_samples is None else f":{max_samples}")
+    digest = hashlib.sha256(what.encode()).hexdigest()[:12]
     return DEFAULT_ROOT / f"{Path(data_root).resolve().name}-{digest}"
 
 
@@ -447,7 +449,7 @@ def ensure_cache(
     # The cache being built is not read meanwhile: a `--data.features` among the arguments is dropped.
     model, datamodule = load_components([*config_args, "--data.features", "null"])
     key = cache_key(model.backbone, datamodule.hparams.image_size, dtype)
-    folder = Path(out) if out is not None else default_folder(key, datamodule.root)
+    folder = Path(out) if out is not None else default_folder(key, datamodule.root, datamodule.hparams.max_samples)
     command = " ".join(["oia cache", *config_args] + (["--out", str(folder)] if out is not None else []))
     return build(
         folder,

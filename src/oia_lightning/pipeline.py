@@ -23,8 +23,10 @@ Four steps, each skipped when it is done, so that a re-run goes on where the las
 4. **report**: the tables beside the paper's numbers, ``OUT/report.md`` (with a CSV and figures).
 
 ``--quick`` runs every step offline for a first look and for tests: random initial weights (no
-download), one epoch, one seed, its own experiment names, detector file and output folder, so it
-never mixes with a real run. ``MLFLOW_TRACKING_URI`` is honoured throughout.
+download), one epoch, one seed, ``QUICK_STEPS`` detector steps and val batches and the first
+``QUICK_SAMPLES`` frames of each BDD-OIA split (``--data.max_samples``; the feature cache of those
+only), its own experiment names, detector file and output folder, so it never mixes with a real run.
+``MLFLOW_TRACKING_URI`` is honoured throughout.
 """
 
 from __future__ import annotations
@@ -39,6 +41,14 @@ from oia_lightning import tracking
 
 DETECTOR_CONFIG = "configs/detector/bdd100k.yaml"
 STEPS = ("data check", "detector", "tables", "report")
+# --quick: the detector's steps and val batches, and the frames of each BDD-OIA split every run and
+# the cache read, so that a first look takes minutes on any data.
+QUICK_STEPS = 20
+QUICK_SAMPLES = 48
+QUICK_NOTE = (
+    f", quick: offline, 1 epoch, the first {QUICK_SAMPLES} frames of each split, {QUICK_STEPS} detector steps "
+    "(a first look at the pipeline, never the tables)"
+)
 
 
 @dataclass(frozen=True)
@@ -72,8 +82,9 @@ class Plan:
             "--experiment",
             self.detector_experiment,
         ]
-        if self.quick:  # offline, one epoch (--epochs is the OIA runs'; otherwise the paper's schedule)
+        if self.quick:  # offline, one short epoch (--epochs is the OIA runs'; otherwise the paper's schedule)
             args += ["--model.weights_backbone", "null", "--trainer.max_epochs", "1"]
+            args += ["--trainer.limit_train_batches", str(QUICK_STEPS), "--trainer.limit_val_batches", str(QUICK_STEPS)]
         return args + list(self.trainer)
 
     def suite_args(self) -> list[str]:
@@ -100,7 +111,8 @@ class Plan:
             args += ["--epochs", str(self.epochs)]
         if self.quick:
             args += ["--offline"]
-        return [*args, *self.launch, "--", *self.trainer, *self.extra]
+        quick = ["--data.max_samples", str(QUICK_SAMPLES)] if self.quick else []  # a first look, minutes
+        return [*args, *self.launch, "--", *quick, *self.trainer, *self.extra]
 
 
 def make_plan(args: argparse.Namespace) -> Plan:
@@ -266,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"oia paper: BDD-OIA {plan.data}, detector {plan.detector}, tables {' '.join(map(str, plan.tables))}, "
-        f"seeds {' '.join(map(str, plan.seeds))}{', quick (offline, 1 epoch)' if plan.quick else ''}; "
+        f"seeds {' '.join(map(str, plan.seeds))}{QUICK_NOTE if plan.quick else ''}; "
         f"runs in {tracking.tracking_uri()}",
         flush=True,
     )

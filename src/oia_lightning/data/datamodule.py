@@ -24,6 +24,8 @@ place of ``"image"``: nothing is decoded and the model skips its backbone.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 from collections.abc import Sequence
@@ -332,6 +334,8 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             instead of dropping those records.
         predict_split: the split served by ``predict_dataloader`` when ``images`` is not given (any
             split the data has, the counterfactual ``test_edits`` included).
+        max_samples: at most this many samples of each split, its first in label-file order: a first
+            look (``make paper QUICK=1``), never a table's. None (the default): every sample.
         test_split: the split ``oia test`` scores: ``test`` (the split to iterate on) or ``sealed``
             (the sealed test split, for the final tables of a finished piece of work only).
         images: a folder of unlabelled images (any size) to predict on instead of a split, or a
@@ -370,6 +374,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         features_device: str | None = None,
         frame_step: int = 1,
         test_split: str = "test",
+        max_samples: int | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)  # logged as flat `data.*` params by the tracking callback
@@ -425,6 +430,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             if data.dropped:
                 why = ", ".join(f"{reason} {len(names)}" for reason, names in sorted(data.dropped.items()))
                 rank_zero_info(f"BDD-OIA {split}: {len(data.samples)} samples, {data.num_dropped} dropped ({why})")
+            limit = self.hparams.max_samples
+            if limit is not None and len(data.samples) > limit:
+                rank_zero_info(f"BDD-OIA {split}: the first {limit} of its {len(data.samples)} samples (data.max_samples)")
+                data = dataclasses.replace(data, samples=data.samples[:limit])
             self._splits[split] = data
         return self._splits[split]
 

@@ -106,7 +106,8 @@ ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.jso
 #              [JOBS=N] [TABLES="3 4 5 6"] [QUICK=1] [SUITE=name] [DETECTOR_CONFIG=FILE] [DEVICES=N]
 #              [STRATEGY=ddp] [PRECISION=bf16-mixed] [LAUNCHER=slurm PARTITION=p GPUS=N TIMEOUT_MIN=M]
 #              [EXTRA="cli overrides of every OIA run"]
-# DETECTOR skips the pre-training; QUICK=1 is an offline first look (random weights, 1 epoch, 1 seed).
+# DETECTOR skips the pre-training; QUICK=1 is an offline first look (random weights, 1 epoch, 1 seed,
+# the first 48 frames of each split, 20 detector steps).
 DETECTOR_CONFIG ?=
 DEVICES ?=
 STRATEGY ?=

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import CONFIGS, TINY_DATA, synthetic_root
+from conftest import CONFIGS, TINY_DATA, TINY_DETECTOR, synthetic_root
 
 from oia_lightning import cache, tracking
 from oia_lightning.cli import cli_main
@@ -167,3 +167,31 @@ def test_a_non_finite_loss_on_one_rank_stops_both(ddp_args, in_tmp_cwd):
     assert "error: The training loss became nan at step 2 on rank 1" in proc.stderr, proc.stderr[-4000:]
     (run,) = _runs("ddp-nan")
     assert run.info.status == "FAILED"
+
+
+@pytest.mark.slow  # a minute: two processes started by torchrun
+def test_torchrun_starts_one_run_of_two_cpu_processes_on_a_new_store(tiny_root, tmp_path):
+    """As SLURM's srun or torchrun start a multi-node run: every rank at once, each told its RANK,
+    WORLD_SIZE and the master's address; only rank 0 makes the MLflow run, the new store made once."""
+    store = f"sqlite:///{tmp_path / 'new.db'}"
+    env = {
+        k: v for k, v in os.environ.items() if k not in (tracking.RUN_ID_ENV, "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE")
+    }
+    env.update(MLFLOW_TRACKING_URI=store, PYTHONPATH=os.pathsep.join(filter(None, [str(TESTS), env.get("PYTHONPATH")])))
+    torchrun = Path(sys.executable).with_name("torchrun")
+    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    args += [*DDP, "--trainer.max_epochs", "1", "--experiment", "torchrun-test"]
+    proc = subprocess.run(
+        [str(torchrun), "--nproc_per_node", "2", "--master_port", "29541", "-m", "oia_lightning.cli", "fit", *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    import mlflow
+
+    c = mlflow.MlflowClient(store)
+    (run,) = c.search_runs([c.get_experiment_by_name("torchrun-test").experiment_id])
+    assert run.info.status == "FINISHED" and "val/action_mf1" in run.data.metrics

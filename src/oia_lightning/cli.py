@@ -507,6 +507,7 @@ class OIACLI(LightningCLI):
             run_id = tracking.create_run(cfg.experiment, cfg.run_name or self._run_name(), tags, source=self._command())
         if run_id is not None:
             os.environ[tracking.RUN_ID_ENV] = run_id
+        tracking.client()  # the store ready before any logger opens it (torchrun's ranks start together)
         logger = tracking.OIAMLFlowLogger(
             experiment_name=cfg.experiment,
             tracking_uri=tracking.tracking_uri(),

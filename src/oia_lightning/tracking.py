@@ -60,10 +60,25 @@ def tracking_uri() -> str:
     return uri
 
 
+_ready_stores: set[str] = set()
+
+
 def client():
+    """An MlflowClient of :func:`tracking_uri`. A sqlite store is opened once per process under a
+    file lock first: processes started together (torchrun's ranks, a suite's jobs) would otherwise
+    race to create a new store's tables."""
     from mlflow.tracking import MlflowClient
 
-    return MlflowClient(tracking_uri())
+    uri = tracking_uri()
+    if uri.startswith("sqlite:///") and uri not in _ready_stores:
+        from filelock import FileLock
+
+        db = Path(uri.removeprefix("sqlite:///"))
+        db.parent.mkdir(parents=True, exist_ok=True)
+        with FileLock(f"{db}.lock"):
+            MlflowClient(uri).search_experiments(max_results=1)  # creates or migrates the tables, once
+        _ready_stores.add(uri)
+    return MlflowClient(uri)
 
 
 def local_path(uri: str) -> Path | None:

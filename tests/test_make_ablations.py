@@ -90,14 +90,15 @@ def test_make_ablations_on_scenes_outside_data(tmp_path):
 
 
 @pytest.mark.slow
-def test_make_ablations_skips_oracle_rows_without_box_labels(tmp_path):
+def test_make_ablations_skips_oracle_rows_without_box_labels_and_runs_the_rest_as_submitit_jobs(tmp_path):
     work = _work(tmp_path)
     scenes = synthetic_root(tmp_path / "scenes", 8, 4, 4)
     shutil.rmtree(scenes / "labels" / "det_20")  # as BDD-OIA is released: no boxes
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    done = _make(work, store, f"DATA_ROOT={scenes}", "TABLES=7")
+    done = _make(work, store, f"DATA_ROOT={scenes}", "TABLES=7", "LAUNCHER=submitit-local")  # each run a submitit job
     log = done.stdout + done.stderr
     assert done.returncode == 0, log[-4000:]
+    assert log.count("submitted as local job") == 5 and list(work.rglob("submitit/*_result.pkl"))
     table7 = paper.ablations((7,))
     oracle = [a for a in table7 if a.endswith("_oracle")]
     detected = len(table7) - len(oracle)

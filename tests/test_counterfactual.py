@@ -149,3 +149,43 @@ def test_oracle_objects_know_the_boxes_of_the_edited_and_sealed_frames(tiny_root
     edited = {e.name for split in ("test_edits", "sealed_edits") for e in read_edits(tiny_root, split)}
     sealed = {s.file_name for s in read_split(tiny_root, "sealed").samples}
     assert edited | sealed <= set(frames)  # an oracle row sees the copies' boxes, not none
+
+
+def test_oia_test_scores_each_driving_condition_and_the_counts_add_up(tiny_root, mlflow_store, in_tmp_cwd):
+    import json
+
+    from oia_lightning.conditions import group_name, read_conditions
+
+    test = {s.file_name for s in read_split(tiny_root, "test").samples}
+    conditions = {n: c for n, c in read_conditions(tiny_root, "test").items() if n in test}
+    assert set(conditions) == test and group_name("timeofday", "dawn/dusk") == "timeofday_dawn_dusk"
+    # One frame loses its attributes: counted as unlabelled, never guessed.
+    labels = tiny_root / "labels" / "det_20" / "det_test.json"
+    frames = json.loads(labels.read_text())
+    victim = next(f for f in frames if f["name"] in test)
+    saved = labels.read_text()
+    victim["attributes"] = {}
+    labels.write_text(json.dumps(frames))
+    try:
+        base = [
+            "--config",
+            str(CONFIGS / "demo.yaml"),
+            "--data.root",
+            str(tiny_root),
+            *TINY_DATA,
+            *TINY_DETECTOR,
+            "--experiment",
+            "conditions-test",
+        ]
+        fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
+        cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "0"])
+    finally:
+        labels.write_text(saved)
+    metrics = tracking.client().get_run(fit.trainer.logger.run_id).data.metrics
+    assert metrics["test/condition/unlabelled_frames"] == 1
+    for attribute in ("weather", "scene", "timeofday"):
+        counts = {
+            k: v for k, v in metrics.items() if k.startswith(f"test/condition/{attribute}_") and k.endswith("/frames")
+        }
+        assert counts and sum(counts.values()) + 1 == len(test), attribute  # every test frame once per attribute
+    assert any(k.endswith("/action_mf1") for k in metrics if k.startswith("test/condition/timeofday_"))

@@ -314,3 +314,20 @@ def test_runs_of_different_schedules_in_one_row_are_flagged(store):
     _run(store, "top5", 1, _metrics(0.4), suite="schedules", tags={runs.EPOCHS_TAG: "50"})
     md = report.build_report(store, "schedules").markdown
     assert "`top5` runs of different schedules pooled (epochs 5, 50): not one row" in md
+
+
+def test_the_report_tables_each_driving_condition(store):
+    values = {
+        "test/condition/timeofday_night/action_mf1": 0.61,
+        "test/condition/timeofday_night/explanation_mf1": 0.31,
+        "test/condition/weather_clear/action_mf1": 0.72,
+        "test/condition/weather_clear/explanation_mf1": 0.42,
+    }
+    _run(store, "top10", 0, {**_metrics(0.5), **values}, suite="conditions")
+    md = report.build_report(store, "conditions").markdown
+    table = md.split("## Driving conditions (not in the paper)")[1]
+    assert (
+        "| config | n | timeofday_night action | timeofday_night expl | weather_clear action | weather_clear expl |"
+        in table
+    )
+    assert "| 1 | 0.610 | 0.310 | 0.720 | 0.420 |" in table and "never guessed" in table

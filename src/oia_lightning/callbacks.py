@@ -74,6 +74,13 @@ def add_test_arguments(parser) -> None:
         help="also score the scene cells' grounding (test/grounding_cell_...; 49 more runs of the "
         "trainable part a batch)",
     )
+    parser.add_argument(
+        "--conditions",
+        type=str | None,
+        default=None,
+        help="BDD100K detection labels giving each frame's weather, scene and time of day (a root with "
+        "labels/det_20, or one det_*.json) for test/condition/...; default: the data root's own",
+    )
 
 
 # ----------------------------------------------------------------------------- helpers

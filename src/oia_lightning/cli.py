@@ -31,20 +31,11 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
 from oia_lightning import precision, threads, tracking
-from oia_lightning.calibration import Calibration
-from oia_lightning.callbacks import (
-    LearningRates,
-    PredictionWriter,
-    TestFigures,
-    add_predict_arguments,
-    add_test_arguments,
-)
+from oia_lightning.callbacks import LearningRates, PredictionWriter, add_predict_arguments, add_test_arguments
 from oia_lightning.compat import check_cli_hooks
-from oia_lightning.counterfactual import Counterfactuals
 from oia_lightning.data.datamodule import OIADataModule, test_split_of
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
-from oia_lightning.faithfulness import ObjectsRemoved
-from oia_lightning.grounding import GroundingScore
+from oia_lightning.measurements import measurements
 from oia_lightning.models.detector_record import DETECTOR_KEY, find_recorded_detector
 from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.weights import file_sha256
@@ -550,13 +541,7 @@ class OIACLI(LightningCLI):
                     )
                 )
         if sub == "test" and isinstance(self.model, OIAModule):
-            callbacks.append(TestFigures(logger, cfg.num_renders))
-            callbacks += [
-                GroundingScore(cells=cfg.grounding_cells),
-                ObjectsRemoved(),
-                Counterfactuals(),
-                Calibration(logger),
-            ]
+            callbacks += measurements(logger, cfg.num_renders, cfg.grounding_cells, cfg.get("conditions"))
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)

@@ -39,6 +39,7 @@ from pathlib import Path
 from oia_lightning import paper, tracking
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, SINGLE_ACTION_RULE
 from oia_lightning.report_columns import (
+    CONDITIONS_NOTE,
     COUNTERFACTUAL_COLUMNS,
     COUNTERFACTUAL_NOTE,
     GROUNDING_COLUMNS,
@@ -450,6 +451,21 @@ def build_report(
         ("Objects removed", OBJECTS_REMOVED_COLUMNS, OBJECTS_REMOVED_NOTE),
         ("Counterfactual scenes", COUNTERFACTUAL_COLUMNS, COUNTERFACTUAL_NOTE),
     )
+    conditions = sorted(
+        {
+            k.split("/")[2]
+            for r in runs
+            for k in r.data.metrics
+            if k.startswith("test/condition/") and k.endswith("_mf1")
+        }
+    )
+    if conditions:  # the values the data has, each an action and an explanation column
+        columns = tuple(
+            (f"{g} {what}", f"test/condition/{g}/{kind}_mf1")
+            for g in conditions
+            for what, kind in (("action", "action"), ("expl", "explanation"))
+        )
+        extra_tables += (("Driving conditions", columns, CONDITIONS_NOTE),)
     for heading, columns, note in extra_tables:
         results = grounding if columns is GROUNDING_COLUMNS else grounding_results(runs, shown, columns)
         if results:

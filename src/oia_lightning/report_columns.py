@@ -93,3 +93,10 @@ GROUNDING_NOTE = (
     "order finds what the explanation rests on sooner). Rows "
     "without object slots have no object grounding, rows without a global module no cell grounding (–)."
 )
+
+
+CONDITIONS_NOTE = (
+    "The test frames by the conditions their BDD100K detection labels record (`weather`, `scene`, `timeofday`; "
+    "`oia_lightning.conditions`): each value's action and explanation mF1 over its frames. A frame without "
+    "attributes is counted apart (`test/condition/unlabelled_frames`), never guessed."
+)

@@ -124,7 +124,14 @@ def test_two_processes_score_every_sample_once(ddp_args, in_tmp_cwd):
     one_test = _stage_metrics(dict(cli_main(["test", *common]).trainer.callback_metrics), "test")
     assert set(one_val) == set(ddp_val) and "val/loss" in one_val
     # Test: the same F1s and loss as val, and the calibration, grounding and objects-removed scores beside them.
-    beside = ("test/ece_", "test/grounding_", "test/objects_", "test/object_", "test/counterfactual/")
+    beside = (
+        "test/ece_",
+        "test/grounding_",
+        "test/objects_",
+        "test/object_",
+        "test/counterfactual/",
+        "test/condition/",
+    )
     quality = {k for k in one_test if k.startswith(beside)}
     assert {"test/ece_all", "test/ece_explanations", "test/grounding_count", "test/grounding_all_count"} <= quality
     assert {"test/objects_kept", "test/objects_removed/object_explanation_mf1"} <= quality

@@ -110,21 +110,19 @@ def test_counterfactual_metrics_per_kind_and_part():
     assert counterfactual_metrics(edits, {}, labels) == {}
 
 
+def _fit_and_test(root, experiment: str):
+    """The demo config, tiny, trained one step and tested: (its CLI arguments, the fit's CLI)."""
+    base = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(root), *TINY_DATA, *TINY_DETECTOR]
+    base += ["--experiment", experiment]
+    fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
+    cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "0"])
+    return base, fit
+
+
 def test_oia_test_logs_the_counterfactual_metrics_and_the_sealed_split_is_a_run_of_its_own(
     tiny_root, mlflow_store, in_tmp_cwd
 ):
-    base = [
-        "--config",
-        str(CONFIGS / "demo.yaml"),
-        "--data.root",
-        str(tiny_root),
-        *TINY_DATA,
-        *TINY_DETECTOR,
-        "--experiment",
-        "counterfactual-test",
-    ]
-    fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
-    cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "0"])
+    base, fit = _fit_and_test(tiny_root, "counterfactual-test")
     run = tracking.client().get_run(fit.trainer.logger.run_id)
     pairs = len(read_edits(tiny_root, "test_edits"))
     assert run.data.metrics["test/counterfactual/pairs"] == pairs
@@ -167,18 +165,7 @@ def test_oia_test_scores_each_driving_condition_and_the_counts_add_up(tiny_root,
     victim["attributes"] = {}
     labels.write_text(json.dumps(frames))
     try:
-        base = [
-            "--config",
-            str(CONFIGS / "demo.yaml"),
-            "--data.root",
-            str(tiny_root),
-            *TINY_DATA,
-            *TINY_DETECTOR,
-            "--experiment",
-            "conditions-test",
-        ]
-        fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
-        cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "0"])
+        _, fit = _fit_and_test(tiny_root, "conditions-test")
     finally:
         labels.write_text(saved)
     metrics = tracking.client().get_run(fit.trainer.logger.run_id).data.metrics

@@ -37,7 +37,7 @@ $(DEMO_DATA)/train_25k_images_actions.json: | $(STAMP)
 DEMO_DETECTOR ?= data/detector/demo.pt
 
 demo: $(STAMP) $(DEMO_DATA)/train_25k_images_actions.json
-	$(PY) -m oia_lightning.demo --data $(DEMO_DATA) --detector $(DEMO_DETECTOR)
+	$(PY) -m oia_lightning.experiments.demo --data $(DEMO_DATA) --detector $(DEMO_DETECTOR)
 
 test: $(DEV_STAMP)
 	$(PY) -m pytest -q
@@ -95,13 +95,13 @@ PARTITION ?=
 GPUS ?=
 TIMEOUT_MIN ?=
 ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.json)
-	$(PY) -m oia_lightning.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
+	$(PY) -m oia_lightning.experiments.ablations $(if $(DATA_ROOT),--data $(DATA_ROOT)) --seeds $(SEEDS) $(if $(SUITE),--suite $(SUITE)) \
 	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) \
 	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(THREADS),--threads $(THREADS)) $(if $(JOBS),--jobs $(JOBS)) \
 	  $(if $(LAUNCHER),--launcher $(LAUNCHER)) $(if $(PARTITION),--partition $(PARTITION)) \
 	  $(if $(GPUS),--gpus-per-job $(GPUS)) $(if $(TIMEOUT_MIN),--timeout-min $(TIMEOUT_MIN)) -- $(EXTRA)
 
-# From the downloaded data to the paper's tables (oia_lightning/pipeline.py), resumable:
+# From the downloaded data to the paper's tables (oia_lightning/experiments/pipeline.py), resumable:
 #   make paper DATA_ROOT=<BDD-OIA> BDD100K_ROOT=<BDD100K> [DETECTOR=FILE] [SEEDS="0 1 2"] [EPOCHS=N]
 #              [JOBS=N] [TABLES="3 4 5 6"] [QUICK=1] [SUITE=name] [DETECTOR_CONFIG=FILE] [DEVICES=N]
 #              [STRATEGY=ddp] [PRECISION=bf16-mixed] [LAUNCHER=slurm PARTITION=p GPUS=N TIMEOUT_MIN=M]
@@ -113,7 +113,7 @@ DEVICES ?=
 STRATEGY ?=
 PRECISION ?=
 paper: $(STAMP)
-	$(PY) -m oia_lightning.pipeline --data $(DATA_ROOT) $(if $(BDD100K_ROOT),--bdd100k $(BDD100K_ROOT)) \
+	$(PY) -m oia_lightning.experiments.pipeline --data $(DATA_ROOT) $(if $(BDD100K_ROOT),--bdd100k $(BDD100K_ROOT)) \
 	  $(if $(DETECTOR),--detector $(DETECTOR)) $(if $(filter command line environment,$(origin SEEDS)),--seeds $(SEEDS)) \
 	  $(if $(TABLES),--tables $(TABLES)) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(JOBS),--jobs $(JOBS)) $(if $(QUICK),--quick) \
 	  $(if $(SUITE),--suite $(SUITE)) $(if $(DETECTOR_CONFIG),--detector-config $(DETECTOR_CONFIG)) \

@@ -20,7 +20,7 @@ synthetic frames made for the purpose; timings are medians over repeated steps a
   forward hook in every process the suite starts (``benchmarks/hooks/sitecustomize.py``).
 
 The fast precision is bf16 where the CPU runs it natively and float32 elsewhere (emulated bf16 is
-about 11x slower: :mod:`oia_lightning.precision`); the results and the table say which ran. The
+about 11x slower: :mod:`oia_lightning.runtime.precision`); the results and the table say which ran. The
 detector is random (``weights: null``): its cost does not depend on its weights, and it
 needs no download. Absolute times on shared machines are noisy; the ratios are the result.
 """
@@ -170,7 +170,7 @@ def _trainer(steps: int, timer: StepTimer, precision: str | None = None):
 
 
 def _components(args: list[str]):
-    from oia_lightning.cache import load_components
+    from oia_lightning.experiments.cache import load_components
 
     return load_components(args)
 
@@ -233,7 +233,8 @@ def bench_cache(work: Path, rounds: int) -> dict:
 
     import torch
 
-    from oia_lightning import cache, precision
+    from oia_lightning.experiments import cache
+    from oia_lightning.runtime import precision
 
     folder = work / "cache"
     if folder.exists():
@@ -297,7 +298,7 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
     import torch
     from torch.utils.data import DataLoader
 
-    from oia_lightning import precision
+    from oia_lightning.runtime import precision
 
     model, dm = _components([*MODEL, "--data.root", str(work / "frames"), "--data.features", str(work / "cache")])
     dm.setup("fit")
@@ -399,7 +400,7 @@ def _demo_batches(work: Path, batch: int, count: int):
 
 
 def _per_image_forward(selector):
-    """``selector.forward`` the earlier way, image by image (tests/per_image_selection.py)."""
+    """``selector.forward`` the earlier way, image by image (tests/support/per_image_selection.py)."""
     sys.path.insert(0, str(ROOT / "tests"))
     from per_image_selection import per_image_select
 
@@ -561,7 +562,7 @@ def _fit_rate(work: Path, steps: int) -> float:
     model, dm = _components(
         [*DEMO, "--data.root", str(work / "detector-frames"), "--data.features", str(work / "demo-cache")]
     )
-    from oia_lightning import threads
+    from oia_lightning.runtime import threads
 
     threads.configure()  # as `oia fit` sets it
     timer = StepTimer()
@@ -573,7 +574,7 @@ def bench_two_at_once(work: Path, steps: int) -> dict:
     """Two trainings at once on this machine, each one's images/s over one alone: the demo config
     from its cache, each in its own process, started together; the solo figure measured before
     and after them (its median is the reference)."""
-    from oia_lightning import cache
+    from oia_lightning.experiments import cache
 
     folder = work / "demo-cache"
     model, dm = _components([*DEMO, "--data.root", str(work / "detector-frames")])
@@ -621,11 +622,11 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
     import torch
     from omegaconf import OmegaConf
 
-    from oia_lightning import precision
     from oia_lightning.detector.cpu_training import prepare_for_cpu_training
     from oia_lightning.detector.datamodule import DetectionDataModule
     from oia_lightning.detector.module import build_detector
     from oia_lightning.models.backbones import to_float_images
+    from oia_lightning.runtime import precision
 
     config = OmegaConf.to_container(OmegaConf.load(CONFIGS / "detector" / "demo.yaml"))  # the demo's settings
     batch_size = config["data"]["batch_size"]
@@ -707,7 +708,7 @@ def bench_suite(work: Path, quick: bool) -> dict:
     cmd = [
         sys.executable,
         "-m",
-        "oia_lightning.ablations",
+        "oia_lightning.experiments.ablations",
         "--data",
         str(root),
         "--seeds",
@@ -750,7 +751,7 @@ def bench_suite(work: Path, quick: bool) -> dict:
         "processes_counted": processes,
         "seconds": seconds,
         "peak_rss_of_its_processes_mb": peak,
-        "source": "oia_lightning.ablations",
+        "source": "oia_lightning.experiments.ablations",
     }
 
 
@@ -779,7 +780,7 @@ def run_one(name: str, work: Path, quick: bool, steps: int | None = None) -> dic
 def machine() -> dict:
     import torch
 
-    from oia_lightning.precision import cpu_name
+    from oia_lightning.runtime.precision import cpu_name
 
     cpu = cpu_name()
     commit = subprocess.run(
@@ -952,7 +953,7 @@ def main(argv: list[str] | None = None) -> int:
         print("BENCH-RESULT " + json.dumps(run_one(args.one, work, args.quick, args.steps)), flush=True)
         return 0
 
-    from oia_lightning import precision
+    from oia_lightning.runtime import precision
 
     chosen, why = precision.choose("cpu")
     print(f"fast precision: {chosen} ({why})", flush=True)

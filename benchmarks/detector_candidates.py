@@ -133,7 +133,7 @@ CANDIDATES = {
 def _frames(root: str, split: str) -> tuple[list[torch.Tensor], list[dict[str, torch.Tensor]]]:
     import cv2
 
-    from oia_lightning.detector.labels import read_detection_split
+    from oia_lightning.data.detection_labels import read_detection_split
 
     images, targets = [], []
     for frame in read_detection_split(root, split).frames:
@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="+", choices=sorted(CANDIDATES), help="these candidates (default: all)")
     parser.add_argument("--out", default=str(DEFAULT_OUT))
     args = parser.parse_args(argv)
-    from oia_lightning import precision, threads
+    from oia_lightning.runtime import precision, threads
 
     torch.set_num_threads(threads.available_cores())
     out = Path(args.out)

@@ -8,7 +8,7 @@ Each benchmark runs in its own process, so that the GPU's memory starts empty; i
 (``torch.cuda.max_memory_allocated``, reset before each measurement) is recorded per measurement.
 Training rates are those of the median step after warm-up (the mean rate is recorded beside it).
 
-* cache: images/s of ``oia cache`` (:func:`oia_lightning.cache.build`) with the detector on the
+* cache: images/s of ``oia cache`` (:func:`oia_lightning.experiments.cache.build`) with the detector on the
   GPU, batches of 8 read by DataLoader workers; the steady rate is taken between the detector's
   calls after the first two. And the detector alone, bf16 + channels_last vs float32, alternating;
 * train: images/s of Lightning training steps from the feature cache at batch sizes 32, 64, 128
@@ -80,7 +80,7 @@ MODEL = [
     "0",
 ]
 PRECISION = "bf16-mixed"
-# --quick: the tests' small random detector (tests/conftest.py TINY_DETECTOR).
+# --quick: the tests' small random detector (tests/support/tiny.py TINY_DETECTOR).
 TINY_DETECTOR = [
     "--model.backbone.init_args.architecture",
     "fasterrcnn_mobilenet_v3_large_320_fpn",
@@ -340,7 +340,7 @@ def _model_args(s: Settings, accelerator: str) -> list[str]:
 
 
 def _components(args: list[str]):
-    from oia_lightning.cache import load_components
+    from oia_lightning.experiments.cache import load_components
 
     return load_components(args)
 
@@ -351,7 +351,7 @@ def build_real_cache(work: Path, s: Settings, device) -> dict:
     warm-up pass of the detector; its calls are timed too (a forward pre-hook), for the steady rate."""
     import torch
 
-    from oia_lightning import cache
+    from oia_lightning.experiments import cache
 
     folder = work / "cache"
     if folder.exists():
@@ -441,7 +441,7 @@ def _template_shard(pool: Path, rows: int, index: int, shapes: dict, rng) -> Pat
     ``shapes["global"]`` and per frame N objects ``shapes["objects"]``, N uniform in ``shapes["counts"]``."""
     import numpy as np
 
-    from oia_lightning import cache
+    from oia_lightning.experiments import cache
 
     path = pool / f"rows{rows}-{index}"
     if path.is_dir():
@@ -488,11 +488,11 @@ def _link_shard(template: Path, path: Path, names: list[str], orig_size: list[in
 def generated_cache(work: Path, name: str, s: Settings, device, frames: dict) -> dict:
     """A data root of ``frames`` (split -> count) empty frames with random labels, and a feature
     cache of them with the real cache's key and shapes, in its format (key.json, plan.json and
-    shards as :func:`oia_lightning.cache.build` writes them); reused when already made."""
+    shards as :func:`oia_lightning.experiments.cache.build` writes them); reused when already made."""
     import numpy as np
 
-    from oia_lightning import cache
     from oia_lightning.data.features import KEY_FILE, MANIFEST_FILE, PLAN_FILE, shard_dir, split_dir
+    from oia_lightning.experiments import cache
 
     template = template_cache(work, s, device)
     key = json.loads((template / KEY_FILE).read_text())["key"]

@@ -61,7 +61,7 @@ def kept_on_val(cache: Path, root: str) -> dict[str, float]:
 
 def _best_val(run_id: str) -> dict[str, float]:
     """The best val action mF1 of a run and the val explanation mF1 at that epoch."""
-    from oia_lightning import tracking
+    from oia_lightning.runtime import tracking
 
     client = tracking.client()
     best = max(client.get_metric_history(run_id, "val/action_mf1"), key=lambda m: m.value)
@@ -70,8 +70,8 @@ def _best_val(run_id: str) -> dict[str, float]:
 
 
 def run(min_objects: int, seeds: list[int], root: str, detector: str) -> dict:
-    from oia_lightning.cache import ensure_cache
     from oia_lightning.cli import cli_main
+    from oia_lightning.experiments.cache import ensure_cache
 
     args = [
         "--config", CONFIG, "--data.root", root, "--model.backbone.init_args.weights", detector,
@@ -90,7 +90,7 @@ def run(min_objects: int, seeds: list[int], root: str, detector: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from oia_lightning import precision, threads
+    from oia_lightning.runtime import precision, threads
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default="data/synthetic")

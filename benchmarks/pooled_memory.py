@@ -36,10 +36,10 @@ def measure(scale: str, variant: str, batch: int, k: int, grad: bool) -> dict:
     import torch
     from torch.overrides import TorchFunctionMode
 
+    from oia_lightning.data.objects import BatchObjects
+    from oia_lightning.data.outputs import BackboneOutput
     from oia_lightning.models.geometry import ObjectGeometry
     from oia_lightning.models.heads import LabelQueryHead
-    from oia_lightning.models.objects import BatchObjects
-    from oia_lightning.models.outputs import BackboneOutput
     from oia_lightning.models.selectors import AllObjectsSelector
 
     class Largest(TorchFunctionMode):
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
 
         import torch
 
-        from oia_lightning.precision import cpu_name
+        from oia_lightning.runtime.precision import cpu_name
 
         machine = {
             "cpu": cpu_name(),

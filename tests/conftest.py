@@ -6,29 +6,9 @@ import os
 from pathlib import Path
 
 import pytest
+from tiny import synthetic_root
 
 os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-
-# Overrides that make any shipped config tiny: a small random detector, few objects, small batches.
-TINY_DETECTOR = [
-    "--model.backbone.init_args.architecture",
-    "fasterrcnn_mobilenet_v3_large_320_fpn",
-    "--model.backbone.init_args.weights",
-    "null",
-    "--model.backbone.init_args.max_objects",
-    "12",
-]
-TINY_DATA = ["--data.batch_size", "2", "--data.num_workers", "0", "--trainer.accelerator", "cpu"]
-
-
-def synthetic_root(root: Path, train: int, val: int, test: int) -> Path:
-    """Synthetic scenes of these split sizes at 64x112 (seed 0) in ``root``."""
-    from oia_lightning.data.synthetic import generate
-
-    generate(root, train=train, val=val, test=test, height=64, width=112, seed=0, progress=False)
-    return root
 
 
 @pytest.fixture(scope="session")
@@ -44,7 +24,7 @@ def mlflow_store(tmp_path_factory) -> str:
     uri = f"sqlite:///{folder}/mlflow.db"
     old = os.environ.get("MLFLOW_TRACKING_URI")
     os.environ["MLFLOW_TRACKING_URI"] = uri
-    from oia_lightning import tracking
+    from oia_lightning.runtime import tracking
 
     # The store fixes its default artifact root (./mlruns) when first opened: open it from its
     # own folder, so that no test run writes artifacts into the working tree.

@@ -5,7 +5,7 @@
 # about four minutes (docs/detector.md). `make demo` runs it once and keeps the result
 # (data/detector/demo.pt); by hand:
 #   oia detector fit --config configs/detector/demo.yaml --out data/detector/demo.pt
-#   python -m oia_lightning.demo --detector data/detector/demo.pt
+#   python -m oia_lightning.experiments.demo --detector data/detector/demo.pt
 base: bdd100k.yaml
 experiment: oia-detector-demo
 trainer:

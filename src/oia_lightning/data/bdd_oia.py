@@ -133,10 +133,7 @@ class SplitData:
 
 
 def _hint(root: Path) -> str:
-    return (
-        f"Run `oia data check --root {root}` for details, "
-        f"or `oia data synth --out {root}` to make synthetic scenes."
-    )
+    return f"Run `oia data check --root {root}` for details, or `oia data synth --out {root}` to make synthetic scenes."
 
 
 def no_label_files_message(root: str | os.PathLike[str], split: str | None = None) -> str:
@@ -160,9 +157,7 @@ def require_root(root: str | os.PathLike[str]) -> Path:
     path = Path(root).expanduser()
     if not path.is_dir():
         what = "is not a folder" if path.exists() else "does not exist"
-        raise DatasetError(
-            f"Dataset root {path} {what}: expected a folder holding BDD-OIA label files. {_hint(path)}"
-        )
+        raise DatasetError(f"Dataset root {path} {what}: expected a folder holding BDD-OIA label files. {_hint(path)}")
     return path
 
 
@@ -416,12 +411,7 @@ def list_image_names(folder: Path) -> set[str]:
 
 
 def _join(
-    split: str,
-    actions: _Parsed,
-    reasons: _Parsed,
-    images: Path,
-    keep_confused: bool,
-    problems: list[Problem],
+    split: str, actions: _Parsed, reasons: _Parsed, images: Path, keep_confused: bool, problems: list[Problem]
 ) -> SplitData:
     """Pair the two label sources by file name and keep the records that can be used."""
     on_disk = list_image_names(images)
@@ -458,11 +448,7 @@ def _join(
 
 
 def read_split(
-    root: str | os.PathLike[str],
-    split: str,
-    *,
-    keep_confused: bool = False,
-    strict: bool = False,
+    root: str | os.PathLike[str], split: str, *, keep_confused: bool = False, strict: bool = False
 ) -> SplitData:
     """Read the labels of one split.
 

@@ -81,11 +81,20 @@ def cause_entries(
             entries[key] = None
             continue
         entries[key] = {
-            "objects": [{"id": label_id, "category": category,
-                         "box2d": {"x1": box[0], "y1": box[1], "x2": box[2], "y2": box[3]}}
-                        for source, label_id, category, box in objects if source in sources],
-            "lanes": [{"id": lane_id, "category": category, "vertices": [list(v) for v in vertices]}
-                      for source, lane_id, category, vertices in lanes if source in sources],
+            "objects": [
+                {
+                    "id": label_id,
+                    "category": category,
+                    "box2d": {"x1": box[0], "y1": box[1], "x2": box[2], "y2": box[3]},
+                }
+                for source, label_id, category, box in objects
+                if source in sources
+            ],
+            "lanes": [
+                {"id": lane_id, "category": category, "vertices": [list(v) for v in vertices]}
+                for source, lane_id, category, vertices in lanes
+                if source in sources
+            ],
         }
     return entries
 
@@ -121,7 +130,9 @@ def read_causes(path: str | os.PathLike[str]) -> dict[str, dict[str, Cause | Non
     path = Path(path)
     data = load_json(path)
     if not isinstance(data, list):
-        raise DatasetError(f"{path}: expected a list of frames ({{'name', 'explanations'}}), got {type(data).__name__}.")
+        raise DatasetError(
+            f"{path}: expected a list of frames ({{'name', 'explanations'}}), got {type(data).__name__}."
+        )
     frames: dict[str, dict[str, Cause | None]] = {}
     for i, frame in enumerate(data):
         if not isinstance(frame, dict) or not isinstance(frame.get("name"), str):

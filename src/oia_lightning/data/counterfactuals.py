@@ -49,7 +49,9 @@ def read_edits(root: str | os.PathLike[str], split: str) -> list[Edit]:
         raise DatasetError(f"{path}: expected a JSON list of edited frames, got {type(records).__name__}.")
     edits = []
     for i, record in enumerate(records):
-        if not isinstance(record, dict) or not all(isinstance(record.get(k), str) for k in ("name", "original", "edit")):
-            raise DatasetError(f"{path}: record {i} is not {{\"name\", \"original\", \"edit\"}} strings: {record!r}")
+        if not isinstance(record, dict) or not all(
+            isinstance(record.get(k), str) for k in ("name", "original", "edit")
+        ):
+            raise DatasetError(f'{path}: record {i} is not {{"name", "original", "edit"}} strings: {record!r}')
         edits.append(Edit(record["name"], record["original"], record["edit"]))
     return edits

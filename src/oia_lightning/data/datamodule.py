@@ -18,14 +18,13 @@ A batch is a dict:
   :class:`EvalShardSampler`).
 
 With ``features`` (a folder made by ``oia cache``) the splits' batches carry ``"features"``, the
-frozen backbone's cached :class:`~oia_lightning.models.outputs.BackboneOutput` (float16), in
+frozen backbone's cached :class:`~oia_lightning.data.outputs.BackboneOutput` (float16), in
 place of ``"image"``: nothing is decoded and the model skips its backbone.
 """
 
 from __future__ import annotations
 
 import dataclasses
-
 import json
 import os
 from collections.abc import Sequence
@@ -40,7 +39,6 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, IterableDa
 
 from oia_lightning.data.bdd_oia import (
     ALL_SPLITS,
-    SPLITS,
     TEST_SPLITS,
     DatasetError,
     Sample,
@@ -50,7 +48,6 @@ from oia_lightning.data.bdd_oia import (
     read_split,
 )
 from oia_lightning.data.features import CachedSplit, FeatureCache, ResidentLoader, ResidentSplit, collate_features
-from oia_lightning.data.video import VideoFrames, is_video
 from oia_lightning.data.transforms import (
     AugmentConfig,
     OIATransform,
@@ -60,8 +57,9 @@ from oia_lightning.data.transforms import (
     seed_worker,
     stack_images,
 )
+from oia_lightning.data.video import VideoFrames, is_video
 from oia_lightning.labels import ACTION_FLIP, ACTIONS
-from oia_lightning.threads import single_threaded_workers
+from oia_lightning.runtime.threads import single_threaded_workers
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 PREDICT = "predict"
@@ -205,7 +203,9 @@ def collate(items: list[dict[str, Any]]) -> dict[str, Any]:
     items = [item for item in items if "unreadable" not in item]
     batch: dict[str, Any] = {
         "file_name": [item["file_name"] for item in items],
-        "orig_size": torch.stack([item["orig_size"] for item in items]) if items else torch.empty((0, 2), dtype=torch.long),
+        "orig_size": torch.stack([item["orig_size"] for item in items])
+        if items
+        else torch.empty((0, 2), dtype=torch.long),
     }
     if unreadable:
         batch["unreadable"] = unreadable
@@ -286,7 +286,9 @@ class SplitLoaders:
 
     def _loader(self, split: str, shuffle: bool = False, sampler: DistributedSampler | None = None) -> DataLoader:
         dataset = self.dataset(split)
-        workers = 0 if isinstance(dataset, IterableDataset) else self.hparams.num_workers  # a video: read once, in order
+        workers = (
+            0 if isinstance(dataset, IterableDataset) else self.hparams.num_workers
+        )  # a video: read once, in order
         single_threaded_workers(workers)
         return DataLoader(
             dataset if sampler is None else PaddingMarked(dataset),
@@ -392,9 +394,13 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         self._datasets: dict[str, Dataset] = {}
         self._single_actions = None if single_action_labels is None else read_single_actions(single_action_labels)
         if features is not None and (augment or hflip > 0):
-            raise ValueError("data.features serves cached features of unaugmented frames: set augment: null and hflip: 0")
+            raise ValueError(
+                "data.features serves cached features of unaugmented frames: set augment: null and hflip: 0"
+            )
         if features_device is not None and features is None:
-            raise ValueError("data.features_device holds a feature cache in memory: set data.features to the cache folder too")
+            raise ValueError(
+                "data.features_device holds a feature cache in memory: set data.features to the cache folder too"
+            )
         if features_device is not None and torch.device(features_device).type not in ("cuda", "cpu"):
             raise ValueError(f"data.features_device must be cuda or cpu, got {features_device!r}")
         self.feature_cache = FeatureCache(features) if features is not None else None
@@ -432,7 +438,9 @@ class OIADataModule(SplitLoaders, LightningDataModule):
                 rank_zero_info(f"BDD-OIA {split}: {len(data.samples)} samples, {data.num_dropped} dropped ({why})")
             limit = self.hparams.max_samples
             if limit is not None and len(data.samples) > limit:
-                rank_zero_info(f"BDD-OIA {split}: the first {limit} of its {len(data.samples)} samples (data.max_samples)")
+                rank_zero_info(
+                    f"BDD-OIA {split}: the first {limit} of its {len(data.samples)} samples (data.max_samples)"
+                )
                 data = dataclasses.replace(data, samples=data.samples[:limit])
             self._splits[split] = data
         return self._splits[split]
@@ -501,7 +509,12 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         if split not in self._resident:
             device = torch.device(self.hparams.features_device)
             trainer = getattr(self, "trainer", None)
-            if device.type == "cuda" and device.index is None and trainer is not None and trainer.strategy.root_device.type == "cuda":
+            if (
+                device.type == "cuda"
+                and device.index is None
+                and trainer is not None
+                and trainer.strategy.root_device.type == "cuda"
+            ):
                 device = trainer.strategy.root_device  # this rank's GPU
             if device.type == "cuda" and not torch.cuda.is_available():
                 raise DatasetError("data.features_device: cuda, but no GPU is available: use cpu, or leave it unset")
@@ -509,7 +522,9 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             samples = self.split_data(split).samples
             cached.check_samples(samples)
             self._resident[split] = resident = ResidentSplit(cached, samples, device, self._single_actions)
-            rank_zero_info(f"Feature cache, {split} split: {len(resident)} images held on {device} ({resident.nbytes / 1e9:.2f} GB)")
+            rank_zero_info(
+                f"Feature cache, {split} split: {len(resident)} images held on {device} ({resident.nbytes / 1e9:.2f} GB)"
+            )
         return self._resident[split]
 
     def _resident_loader(self, split: str, shuffle: bool = False) -> ResidentLoader:

@@ -1,11 +1,11 @@
 """Reading the feature cache: a split's cached backbone outputs, served instead of its frames.
 
-The cache is built by ``oia cache`` (:mod:`oia_lightning.cache`, which documents the folder's
+The cache is built by ``oia cache`` (:mod:`oia_lightning.experiments.cache`, which documents the folder's
 layout); this module is what training reads. :class:`FeatureCache` opens a folder and checks
 that it fits the config (its key); :class:`CachedSplit` serves one split's images by file name
 from memory-mapped shards, each shard opened once per process; :func:`collate_features` makes a
-batch's :class:`~oia_lightning.models.outputs.BackboneOutput` with its objects one
-:class:`~oia_lightning.models.objects.BatchObjects`, every object field one tensor (so that
+batch's :class:`~oia_lightning.data.outputs.BackboneOutput` with its objects one
+:class:`~oia_lightning.data.objects.BatchObjects`, every object field one tensor (so that
 pinning and the copy to a GPU are one operation per field, not per image);
 :class:`ResidentSplit` holds a whole split in (GPU) memory and serves batches by index there.
 """
@@ -24,13 +24,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from oia_lightning.data.bdd_oia import DatasetError, Sample
-from oia_lightning.errors import UncacheableBackbone
-from oia_lightning.models.objects import BatchObjects
-from oia_lightning.models.outputs import BackboneOutput
-from oia_lightning.models.weights import backbone_key, file_sha256, plain_value
+from oia_lightning.data.objects import BatchObjects
+from oia_lightning.data.outputs import BackboneOutput
+from oia_lightning.runtime.files import file_sha256, plain_value
 
 FORMAT_VERSION = 1
 DTYPES = ("float16", "float32")
@@ -47,15 +46,17 @@ class CacheError(DatasetError):
 
 
 # ------------------------------------------------------------------------------- the key
-def cache_key(backbone: nn.Module, image_size: Sequence[int] | None, dtype: str = "float16") -> dict:
-    """The key of the cache ``backbone`` makes of images resized to ``image_size`` (None: native)."""
+def cache_key(backbone: dict, image_size: Sequence[int] | None, dtype: str = "float16") -> dict:
+    """The key of the cache a backbone of key ``backbone`` (:func:`~oia_lightning.models.weights.backbone_cache_key`)
+    makes of images resized to ``image_size`` (None: native)."""
     if dtype not in DTYPES:
         raise CacheError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
-    try:
-        key = backbone_key(backbone)
-    except UncacheableBackbone as err:
-        raise CacheError(str(err)) from err
-    return {"format": FORMAT_VERSION, "backbone": key, "image_size": plain_value(list(image_size)) if image_size is not None else None, "dtype": dtype}
+    return {
+        "format": FORMAT_VERSION,
+        "backbone": backbone,
+        "image_size": plain_value(list(image_size)) if image_size is not None else None,
+        "dtype": dtype,
+    }
 
 
 def key_digest(key: dict) -> str:
@@ -180,7 +181,9 @@ class CachedSplit:
         self.num_shards = math.ceil(len(self.names) / self.shard_size)
         bad = []
         for s in range(self.num_shards):
-            why = check_shard(shard_dir(folder, split, s), self.names[s * self.shard_size : (s + 1) * self.shard_size], full=False)
+            why = check_shard(
+                shard_dir(folder, split, s), self.names[s * self.shard_size : (s + 1) * self.shard_size], full=False
+            )
             if why is not None:
                 bad.append(f"shard-{s:05d}: {why}")
         if bad:
@@ -276,7 +279,9 @@ class FeatureCache:
         self.key: dict = stored["key"]
         self.command: str | None = stored.get("command")
         if self.key.get("format") != FORMAT_VERSION:
-            raise CacheError(f"Feature cache {self.folder} has format {self.key.get('format')}; this version reads {FORMAT_VERSION}: rebuild it.")
+            raise CacheError(
+                f"Feature cache {self.folder} has format {self.key.get('format')}; this version reads {FORMAT_VERSION}: rebuild it."
+            )
         self._splits: dict[str, CachedSplit] = {}
 
     def split(self, name: str) -> CachedSplit:
@@ -297,12 +302,8 @@ class FeatureCache:
         if current != self.key["image_size"]:
             self._refuse("image size", [f"image_size: cache {self.key['image_size']}, config {current}"])
 
-    def check_backbone(self, backbone: nn.Module) -> None:
-        """Refuse the cache unless ``backbone`` would produce its content."""
-        try:
-            current = backbone_key(backbone)
-        except UncacheableBackbone as err:
-            raise CacheError(str(err)) from err
+    def check_backbone(self, current: dict) -> None:
+        """Refuse the cache unless a backbone of key ``current`` would produce its content."""
         diffs = describe_difference(self.key["backbone"], current, "backbone.")
         if diffs:
             self._refuse("backbone", diffs)
@@ -348,7 +349,13 @@ class ResidentSplit:
         CacheError: the split does not fit in what ``device`` has free (both sizes named).
     """
 
-    def __init__(self, cached: CachedSplit, samples: Sequence[Sample], device: torch.device | str, single_actions: dict[str, int] | None = None) -> None:
+    def __init__(
+        self,
+        cached: CachedSplit,
+        samples: Sequence[Sample],
+        device: torch.device | str,
+        single_actions: dict[str, int] | None = None,
+    ) -> None:
         device = torch.device(device)
         self.device = device
         self.file_names = [s.image_path.name for s in samples]
@@ -387,16 +394,26 @@ class ResidentSplit:
         # Scale of each image's scene map and each object row (1 unless a shard was stored scaled).
         image_exp = np.concatenate([np.full(len(s.offsets) - 1, s.exponents.get("global", 0)) for s in shards])[order]
         row_exp = np.concatenate([np.full(int(s.offsets[-1]), s.exponents.get("objects", 0)) for s in shards])
-        self._scene_scale = torch.from_numpy(np.exp2(image_exp).astype(np.float32)).to(device) if image_exp.any() else None
+        self._scene_scale = (
+            torch.from_numpy(np.exp2(image_exp).astype(np.float32)).to(device) if image_exp.any() else None
+        )
         self._row_scale = torch.from_numpy(np.exp2(row_exp).astype(np.float32)).to(device) if row_exp.any() else None
         orig = np.concatenate([np.asarray(s.orig_sizes, dtype=np.int64).reshape(-1, 2) for s in shards])[order]
         self.orig_sizes = torch.from_numpy(orig)
-        self.image_sizes = (self.orig_sizes if cached.image_size is None else cached.image_size.expand(len(order), 2)).to(device)
-        self.actions = torch.tensor(np.asarray([s.actions for s in samples], dtype=np.float32).reshape(-1, 4), device=device)
-        self.explanations = torch.tensor(np.asarray([s.explanations for s in samples], dtype=np.float32).reshape(-1, 21), device=device)
+        self.image_sizes = (
+            self.orig_sizes if cached.image_size is None else cached.image_size.expand(len(order), 2)
+        ).to(device)
+        self.actions = torch.tensor(
+            np.asarray([s.actions for s in samples], dtype=np.float32).reshape(-1, 4), device=device
+        )
+        self.explanations = torch.tensor(
+            np.asarray([s.explanations for s in samples], dtype=np.float32).reshape(-1, 21), device=device
+        )
         self.single_actions = None
         if single_actions is not None:
-            self.single_actions = torch.tensor([single_actions.get(s.file_name, -1) for s in samples], dtype=torch.long, device=device)
+            self.single_actions = torch.tensor(
+                [single_actions.get(s.file_name, -1) for s in samples], dtype=torch.long, device=device
+            )
 
     def __len__(self) -> int:
         return len(self.file_names)
@@ -447,7 +464,13 @@ class ResidentLoader:
     """
 
     def __init__(
-        self, split: ResidentSplit, batch_size: int, shuffle: bool = False, seed: int = 0, rank: int = 0, world_size: int = 1,
+        self,
+        split: ResidentSplit,
+        batch_size: int,
+        shuffle: bool = False,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
         epoch: Callable[[], int] | None = None,
     ) -> None:
         self.split, self.batch_size, self.shuffle, self.seed = split, batch_size, shuffle, seed

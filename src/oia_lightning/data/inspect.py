@@ -287,7 +287,9 @@ def _release_problems(root: Path, report: CheckReport) -> list[Problem]:
             problems.append(Problem(root, "", no_label_files_message(root, split)))
             continue
         if s.failure is None and s.records != size:
-            problems.append(Problem(root, "", f"the {split} split has {s.records} records, the release {size}", "warning"))
+            problems.append(
+                Problem(root, "", f"the {split} split has {s.records} records, the release {size}", "warning")
+            )
         missing = s.dropped.get(DROP_MISSING_IMAGE, 0)
         if s.records and missing / s.records > MAX_MISSING_SHARE:
             names = [p.file.name for p in s.problems if p.message.endswith("is missing")][:5]
@@ -432,13 +434,6 @@ class StatsReport:
             for i, key in enumerate(keys):
                 lines.append(f"{i:>3} {key:<26}" + "".join(f"{getattr(s, attr)[i]:>9}" for s in columns.values()))
         return "\n".join(lines)
-
-    def plot(self, path: str | os.PathLike[str]) -> None:
-        """Draw the label distribution of every split (share of its samples, with counts) as a PNG."""
-        from oia_lightning.viz import label_frequency_chart
-
-        splits = {name: (s.samples, s.actions, s.explanations) for name, s in self.splits.items()}
-        label_frequency_chart(splits, f"Label frequency of {self.root}", path)
 
 
 def stats(root: str | os.PathLike[str], *, keep_confused: bool = False) -> StatsReport:

@@ -38,8 +38,14 @@ from oia_lightning.data.bdd_oia import DatasetError, load_json
 
 LANE_FILE = "labels/lane/polygons/lane_{split}.json"
 LANE_CATEGORIES = (
-    "crosswalk", "double other", "double white", "double yellow", "road curb",
-    "single other", "single white", "single yellow",
+    "crosswalk",
+    "double other",
+    "double white",
+    "double yellow",
+    "road curb",
+    "single other",
+    "single white",
+    "single yellow",
 )
 LANE_STYLES = ("solid", "dashed")
 LANE_DIRECTIONS = ("parallel", "vertical")
@@ -92,10 +98,15 @@ def _vertices(where: str, label: dict) -> list[tuple[tuple[float, float], ...]]:
     out = []
     for c, curve in enumerate(curves):
         vertices = curve.get("vertices") if isinstance(curve, dict) else None
-        ok = isinstance(vertices, list) and len(vertices) >= 2 and all(
-            isinstance(v, list | tuple) and len(v) >= 2
-            and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v[:2])
-            for v in vertices
+        ok = (
+            isinstance(vertices, list)
+            and len(vertices) >= 2
+            and all(
+                isinstance(v, list | tuple)
+                and len(v) >= 2
+                and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v[:2])
+                for v in vertices
+            )
         )
         if not ok:
             raise DatasetError(f"{where}: poly2d[{c}] needs 'vertices' with at least two finite [x, y] points.")
@@ -128,7 +139,9 @@ def read_lane_labels(path: str | os.PathLike[str]) -> dict[str, tuple[LaneMarkin
             at = f"{where}, label {j}"
             if not isinstance(label, dict) or label.get("category") not in LANE_CATEGORIES:
                 got = label.get("category") if isinstance(label, dict) else label
-                raise DatasetError(f"{at}: category {got!r} is not a BDD100K lane category ({', '.join(LANE_CATEGORIES)}).")
+                raise DatasetError(
+                    f"{at}: category {got!r} is not a BDD100K lane category ({', '.join(LANE_CATEGORIES)})."
+                )
             style = _attribute(at, label, "laneStyle", LANE_STYLES)
             direction = _attribute(at, label, "laneDirection", LANE_DIRECTIONS)
             markings += [LaneMarking(label["category"], style, direction, v) for v in _vertices(at, label)]
@@ -136,7 +149,9 @@ def read_lane_labels(path: str | os.PathLike[str]) -> dict[str, tuple[LaneMarkin
     return out
 
 
-def lane_targets(markings: tuple[LaneMarking, ...], height: int, width: int, thickness: int | None = None) -> np.ndarray:
+def lane_targets(
+    markings: tuple[LaneMarking, ...], height: int, width: int, thickness: int | None = None
+) -> np.ndarray:
     """(height, width, len(LANE_CLASSES)) uint8 0/1: each marking drawn as a polyline into its class's map.
 
     ``thickness`` in pixels defaults to one 96th of the width (at least 2): thin enough to keep

@@ -2,7 +2,7 @@
 
 ``FasterRCNNBackbone(objects: labels, object_labels: ROOT)`` takes each frame's objects from its
 box labels instead of the detector's detections; :class:`OracleObjects` reads them (the detector
-stage's reader, :mod:`oia_lightning.detector.labels`) and serves them by file name, scaled to the
+stage's reader, :mod:`oia_lightning.data.detection_labels`) and serves them by file name, scaled to the
 input image. ``oia ablations`` reads them too, to count the frames that have labels.
 """
 
@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from oia_lightning.data.bdd_oia import ALL_SPLITS
-from oia_lightning.detector.labels import find_image_dir, find_label_file, read_detection_labels
+from oia_lightning.data.detection_labels import find_image_dir, find_label_file, read_detection_labels
 from oia_lightning.errors import DatasetError
 
 
@@ -58,13 +58,21 @@ class OracleObjects:
                 image_dir = root
             for f in read_detection_labels(file, image_dir, split).frames:
                 boxes = torch.tensor(f.boxes, dtype=torch.float32).reshape(-1, 4)
-                order = ((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])).argsort(descending=True, stable=True)
-                self.frames[f.name] = ((f.height, f.width), boxes[order], torch.tensor(f.classes, dtype=torch.long)[order])
+                order = ((boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])).argsort(
+                    descending=True, stable=True
+                )
+                self.frames[f.name] = (
+                    (f.height, f.width),
+                    boxes[order],
+                    torch.tensor(f.classes, dtype=torch.long)[order],
+                )
         self.digest = h.hexdigest()
         self.source = str(source)
         self._missing: set[str] = set()
 
-    def lookup(self, file_names: Sequence[str], image_sizes: Sequence[tuple[int, int]], limit: int, device) -> tuple[list[Tensor], list[Tensor]]:
+    def lookup(
+        self, file_names: Sequence[str], image_sizes: Sequence[tuple[int, int]], limit: int, device
+    ) -> tuple[list[Tensor], list[Tensor]]:
         """Per image: boxes (N_i, 4) in the input image's pixels and classes (N_i,), N_i <= ``limit``."""
         boxes, classes = [], []
         for name, (h, w) in zip(file_names, image_sizes, strict=True):

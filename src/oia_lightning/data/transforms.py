@@ -45,8 +45,8 @@ import cv2
 import numpy as np
 import torch
 
-from oia_lightning.compat import shared_empty
 from oia_lightning.labels import ACTION_FLIP, EXPLANATION_FLIP
+from oia_lightning.runtime.compat import shared_empty
 
 #: The ``augment`` option: a list of ``{"name": <albumentations class>, **arguments}`` mappings.
 AugmentConfig = list[dict[str, Any]]
@@ -238,10 +238,7 @@ class OIATransform:
             self.compose.set_random_seed(seed % 2**32)
 
     def __call__(
-        self,
-        image: np.ndarray,
-        actions: np.ndarray | None = None,
-        explanations: np.ndarray | None = None,
+        self, image: np.ndarray, actions: np.ndarray | None = None, explanations: np.ndarray | None = None
     ) -> Transformed:
         """image (H, W, 3) uint8 RGB -> (H', W', 3); labels permuted when the image is flipped."""
         if self.compose is None:

@@ -80,12 +80,19 @@ class VideoFrames(IterableDataset):
         finally:
             capture.release()
         if self.frame_count and index < self.frame_count:
-            yield {"file_name": self.path.name,
-                   "unreadable": f"the video ends early: frame {index} of the {self.frame_count} its header gives could not be read"}
+            yield {
+                "file_name": self.path.name,
+                "unreadable": f"the video ends early: frame {index} of the {self.frame_count} its header gives could not be read",
+            }
 
     def _item(self, image: np.ndarray, index: int) -> dict[str, Any]:
         orig_size = torch.tensor(image.shape[:2], dtype=torch.long)
         if self.transform is not None:
             image = self.transform(image, None, None).image
-        return {"image": chw_view(image), "file_name": self.frame_name(index), "orig_size": orig_size,
-                "frame_index": index, "time_s": round(index / self.fps, 4)}
+        return {
+            "image": chw_view(image),
+            "file_name": self.frame_name(index),
+            "orig_size": orig_size,
+            "frame_index": index,
+            "time_s": round(index / self.fps, 4),
+        }

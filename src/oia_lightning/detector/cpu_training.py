@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 from torchvision.ops import MultiScaleRoIAlign, roi_align
 
-from oia_lightning.compat import roi_align_inputs
+from oia_lightning.runtime.compat import roi_align_inputs
 
 __all__ = ["Float32DepthwiseConv2d", "SparseBackwardRoIAlign", "prepare_for_cpu_training", "roi_align_matrix"]
 

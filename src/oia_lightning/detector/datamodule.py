@@ -5,7 +5,7 @@ A batch is a dict of lists (frames may differ in size; torchvision's detectors t
 * ``"image"``: B (3, H_i, W_i) uint8 RGB tensors;
 * ``"boxes"``: B (N_i, 4) float32, x1, y1, x2, y2 in the served image's pixels (N_i may be 0);
 * ``"labels"``: B (N_i,) int64 detector classes (1 = ``labels.DETECTION_CLASSES[0]``);
-* ``"colours"``: B (N_i,) int64 traffic-light colours (``detector.labels.LIGHT_COLOURS``; 0 for other classes);
+* ``"colours"``: B (N_i,) int64 traffic-light colours (``data.detection_labels.LIGHT_COLOURS``; 0 for other classes);
 * ``"lanes"``: B (len(LANE_CLASSES), H_i, W_i) uint8 lane-marking maps (``data.lanes``), or ``None``
   for a frame without lane labels (a split without a lane label file has none);
 * ``"file_name"``: B str.
@@ -26,6 +26,7 @@ from torch.utils.data import Dataset
 
 from oia_lightning.data.bdd_oia import DatasetError
 from oia_lightning.data.datamodule import SplitLoaders
+from oia_lightning.data.detection_labels import DetectionFrame, DetectionSplit, read_detection_split
 from oia_lightning.data.lanes import (
     LANE_FILE,
     LaneMarking,
@@ -35,7 +36,6 @@ from oia_lightning.data.lanes import (
     read_lane_labels,
 )
 from oia_lightning.data.transforms import FLIP_STEP, AugmentConfig, decode_image, to_tensor, transform_steps
-from oia_lightning.detector.labels import DetectionFrame, DetectionSplit, read_detection_split
 from oia_lightning.labels import DETECTION_CLASSES
 
 _STAGE_SPLITS = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}
@@ -169,7 +169,7 @@ class DetectionDataModule(SplitLoaders, LightningDataModule):
 
     Args:
         root: BDD100K (``images/100k/{split}``, ``labels/det_20/det_{split}.json``) or a folder made
-            by ``oia data synth``; see ``oia_lightning.detector.labels`` for the layouts read.
+            by ``oia data synth``; see ``oia_lightning.data.detection_labels`` for the layouts read.
         batch_size: frames per batch.
         num_workers: DataLoader worker processes (each seeds its own augmentations).
         image_size: (H, W) to resize every frame to; None keeps the native size.

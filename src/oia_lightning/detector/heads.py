@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from oia_lightning.data.detection_labels import LIGHT_COLOURS
 from oia_lightning.data.lanes import LANE_CLASSES
-from oia_lightning.detector.labels import LIGHT_COLOURS
 
 HEAD_NAMES = ("colour", "lanes")
 

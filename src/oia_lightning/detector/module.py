@@ -38,16 +38,16 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
 from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
 
-from oia_lightning.compat import cli_hyperparameters
+from oia_lightning.data.detection_labels import LIGHT_CLASS
+from oia_lightning.data.outputs import to_float_images
 from oia_lightning.detector.cpu_training import prepare_for_cpu_training
 from oia_lightning.detector.heads import LaneHead, LaneIoU, LightColourHead, lane_cells
-from oia_lightning.detector.labels import LIGHT_CLASS
 from oia_lightning.detector.metrics import DetectionScores, match_labels
 from oia_lightning.errors import NonFiniteLossError, WeightsError
 from oia_lightning.labels import DETECTION_CLASSES
 from oia_lightning.models.detector_backbone import DetectorArchitecture, NoResizeTransform, global_level
-from oia_lightning.models.outputs import to_float_images
 from oia_lightning.models.weights import build_torchvision_model
+from oia_lightning.runtime.compat import cli_hyperparameters
 
 STATE_PREFIX = "detector."
 HEADS_PREFIX = "heads."

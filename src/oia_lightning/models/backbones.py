@@ -1,7 +1,7 @@
 """Backbones: what the trainable part of the network sees of an image.
 
 Every backbone maps a batch of images (and their file names) to a
-:class:`~oia_lightning.models.outputs.BackboneOutput`, which documents the fields.
+:class:`~oia_lightning.data.outputs.BackboneOutput`, which documents the fields.
 
 * :class:`FasterRCNNBackbone` (:mod:`oia_lightning.models.detector_backbone`): the paper's frozen
   detector; ``objects: labels`` takes the objects from box labels instead (oracle objects, read
@@ -17,9 +17,9 @@ this module only gathers them.
 
 from __future__ import annotations
 
+from oia_lightning.data.outputs import BackboneOutput, to_float_images
 from oia_lightning.errors import UncacheableBackbone, WeightsError
 from oia_lightning.models.detector_backbone import DetectorArchitecture, FasterRCNNBackbone, global_level
-from oia_lightning.models.outputs import BackboneOutput, to_float_images
 from oia_lightning.models.resnet import ResNetArchitecture, ResNetBackbone
 from oia_lightning.models.weights import backbone_key, build_torchvision_model, file_sha256, set_anchor_sizes
 

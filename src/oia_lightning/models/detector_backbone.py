@@ -3,7 +3,7 @@
 A torchvision Faster R-CNN (COCO weights, an ``oia detector export`` file, or random) run on the
 frame as served, without torchvision's resize: its FPN map closest to stride 16 is the global
 feature map, its detections (or, for *oracle objects*, the boxes of detection labels) the objects,
-their ROI features pooled from the same maps. It gives a :class:`~oia_lightning.models.outputs.BackboneOutput`.
+their ROI features pooled from the same maps. It gives a :class:`~oia_lightning.data.outputs.BackboneOutput`.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import torch
 from torch import Tensor, nn
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 
+from oia_lightning.data.objects import FIELDS, BatchObjects
+from oia_lightning.data.outputs import BackboneOutput, to_float_images
 from oia_lightning.labels import DETECTION_CLASSES
-from oia_lightning.models.objects import FIELDS, BatchObjects
-from oia_lightning.models.outputs import BackboneOutput, to_float_images
 from oia_lightning.models.weights import build_torchvision_model
 
 if TYPE_CHECKING:

@@ -11,8 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from oia_lightning.data.outputs import BackboneOutput
 from oia_lightning.models.lazy import build_once
-from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import Selection
 
 #: Per-box inputs: x1, y1, x2, y2, centre x, centre y, width, height (each over the image's

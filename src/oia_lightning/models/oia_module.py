@@ -1,13 +1,12 @@
 """The OIA LightningModule: backbone -> global module + selector -> head -> loss and metrics.
 
-One image's path: the frozen backbone gives a global feature map and N objects; the global
-module turns the map into scene context (B, C_g, 7, 7); the selector scores each object-scene
-tensor and keeps the k action-inducing objects; the head predicts 4 action and 21 explanation
-logits. Loss: ``action_weight * L_A + lambda * L_E`` (both BCE with logits; actions weighted
-per class by ``action_pos_weight``; explanations, optionally, by how rare each is in the training
-split: ``explanation_balance``). The explanations' decisions may be moved by the same odds after
-training instead (``explanation_adjustment``), the loss and the actions unchanged. ``lambda = 0``
-trains actions only; "lambda = infinity" (explanations only) is ``action_weight: 0``.
+One image's path: the frozen backbone gives a global feature map and N objects; the global module turns the map
+into scene context (B, C_g, 7, 7); the selector scores each object-scene tensor and keeps the k action-inducing
+objects; the head predicts 4 action and 21 explanation logits. Loss: ``action_weight * L_A + lambda * L_E``
+(both BCE with logits; actions weighted per class by ``action_pos_weight``; explanations, optionally, by how
+rare each is in the training split: ``explanation_balance``). The explanations' decisions may be moved by the
+same odds after training instead (``explanation_adjustment``), the loss and the actions unchanged. ``lambda =
+0`` trains actions only; "lambda = infinity" (explanations only) is ``action_weight: 0``.
 
 Ablations are configurations: ``selector: null`` with a :class:`GlobalHead` is the only-global
 branch (and, with a :class:`ResNetBackbone`, the paper's baseline); ``global_module: null``
@@ -25,15 +24,16 @@ from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from oia_lightning.compat import cli_hyperparameters
+from oia_lightning.data.outputs import BackboneOutput
 from oia_lightning.errors import NonFiniteLossError
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
 from oia_lightning.models.detector_record import DETECTOR_KEY, check_detector, detector_record
 from oia_lightning.models.heads import GlobalHead
 from oia_lightning.models.label_odds import explanation_pos_weight
-from oia_lightning.models.outputs import BackboneOutput
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
+from oia_lightning.models.weights import backbone_cache_key
+from oia_lightning.runtime.compat import cli_hyperparameters
 
 # Training steps between the checks for a non-finite loss. Each check is one collective over the
 # DDP ranks (and one host sync); between checks the steps queue on the device undisturbed.
@@ -240,7 +240,7 @@ class OIAModule(LightningModule):
             self.count_explanation_weights(datamodule, required=stage == "fit" and needed)
         cache = getattr(datamodule, "feature_cache", None)
         if cache is not None:
-            cache.check_backbone(self.backbone)
+            cache.check_backbone(backbone_cache_key(self.backbone))
         # Oracle objects come from box labels of the unmirrored frame.
         if getattr(self.backbone, "objects", None) == "labels" and stage == "fit":
             if (getattr(getattr(datamodule, "hparams", None), "hflip", 0) or 0) > 0:

@@ -8,7 +8,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from oia_lightning.models.outputs import BackboneOutput, to_float_images
+from oia_lightning.data.outputs import BackboneOutput, to_float_images
 from oia_lightning.models.weights import build_torchvision_model
 
 ResNetArchitecture = Literal["resnet18", "resnet34", "resnet50", "resnet101", "resnet152"]

@@ -13,7 +13,7 @@ Every selector takes the batch's objects and the scene's global features and ret
   real ones (N_max = the batch's largest N_i); ``None`` for selectors that do not score;
 * ``scene`` (B, C_g, 7, 7): the global features the slots were built with (``None`` without).
 
-Inputs: ``objects`` a :class:`~oia_lightning.models.objects.BatchObjects` (its ``features``
+Inputs: ``objects`` a :class:`~oia_lightning.data.objects.BatchObjects` (its ``features``
 (R, C_o, 7, 7), the rows of every image's N_i objects, N_i may be 0; a list of B tensors
 (N_i, C_o, 7, 7) is taken too), ``global_features`` (B, C_g, 7, 7) or ``None``.
 
@@ -43,8 +43,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from oia_lightning.data.objects import BatchObjects
 from oia_lightning.models.lazy import build_once
-from oia_lightning.models.objects import BatchObjects
 
 
 class Selection:

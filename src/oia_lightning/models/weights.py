@@ -9,9 +9,7 @@ on: the feature cache and checkpoints are keyed on it.
 
 from __future__ import annotations
 
-import hashlib
 import inspect
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -21,8 +19,10 @@ import torchvision
 from torch import Tensor, nn
 from torchvision.models.detection.anchor_utils import AnchorGenerator
 
+from oia_lightning.data.features import CacheError
 from oia_lightning.errors import UncacheableBackbone, WeightsError
 from oia_lightning.models.detector_architectures import ARCHITECTURES
+from oia_lightning.runtime.files import file_sha256, plain_value
 
 # torchvision's COCO detectors predict 91 classes (0 = background).
 COCO_NUM_CLASSES = 91
@@ -33,14 +33,6 @@ KEY_NAMES = {
     "oia_lightning.models.detector_backbone.FasterRCNNBackbone": "oia_lightning.models.backbones.FasterRCNNBackbone",
     "oia_lightning.models.resnet.ResNetBackbone": "oia_lightning.models.backbones.ResNetBackbone",
 }
-
-
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _load_weights_file(path: Path, architecture: str) -> tuple[dict[str, Tensor], dict[str, Any]]:
@@ -88,11 +80,6 @@ def set_anchor_sizes(detector: nn.Module, sizes: Sequence[int]) -> None:
 
 def _is_path(weights: str) -> bool:
     return bool(Path(weights).suffix) or Path(weights).exists() or "/" in weights
-
-
-def plain_value(value: Any) -> Any:
-    """JSON's view of a value (tuples become lists), so a stored key compares equal to a fresh one."""
-    return json.loads(json.dumps(value))
 
 
 def backbone_key(backbone: nn.Module) -> dict:
@@ -248,3 +235,12 @@ def fetch_named_weights(architecture: str, weights: str, part: str = "weights") 
     except Exception as err:  # a failed download shows up as many error types
         raise WeightsError(f"{architecture} {part} {weights}: {enum.url} ({type(err).__name__}), to {cached}") from err
     return cached
+
+
+def backbone_cache_key(backbone: nn.Module) -> dict:
+    """:func:`backbone_key` for a feature cache: a backbone whose outputs cannot be cached is a
+    :class:`~oia_lightning.data.features.CacheError` (the message says why)."""
+    try:
+        return backbone_key(backbone)
+    except UncacheableBackbone as err:
+        raise CacheError(str(err)) from err

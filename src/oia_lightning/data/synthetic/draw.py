@@ -18,8 +18,10 @@ _RED_LAMP, _AMBER_LAMP, _GREEN_LAMP = (255, 42, 30), (255, 168, 20), (60, 255, 1
 
 
 def _regular(n: int, r: float, cx: float, cy: float, phase: float) -> list[tuple[float, float]]:
-    return [(cx + r * math.cos(phase + 2 * math.pi * k / n), cy + r * math.sin(phase + 2 * math.pi * k / n))
-            for k in range(n)]
+    return [
+        (cx + r * math.cos(phase + 2 * math.pi * k / n), cy + r * math.sin(phase + 2 * math.pi * k / n))
+        for k in range(n)
+    ]
 
 
 def _vehicle_geometry(agent: Agent) -> tuple[float, float, float]:
@@ -64,8 +66,7 @@ def draw_vehicle(p: Painter, agent: Agent, x: float) -> tuple[float, float, floa
         tall = 1.05 if agent.pose > 0.7 else 0.95  # SUVs and saloons
         top = tall + 0.55
         solid.block(block(x, zc, yaw, w - 0.15, length - 0.3, 0.0, 0.45), _TYRE)
-        solid.block(block(x, zc, yaw, w, length, 0.3, tall), agent.colour,
-                    lambda n, f: car_lights(n, f, 0.5, 0.85))
+        solid.block(block(x, zc, yaw, w, length, 0.3, tall), agent.colour, lambda n, f: car_lights(n, f, 0.5, 0.85))
         cabin = block(x, zc, yaw, w - 0.22, length * 0.52, tall, top, lz0=-0.15 * length)
 
         def glass(name: str, f: list[Point]) -> None:
@@ -119,8 +120,9 @@ _TROUSERS = ((30, 35, 60), (25, 25, 28), (150, 130, 95), (90, 90, 95), (60, 70, 
 _SKIN = ((240, 200, 170), (200, 150, 110), (140, 95, 65), (90, 60, 45))
 
 
-def draw_person(b: Billboard, p: Painter, colour: Sequence[float], pose: float, base: float = 0.0,
-                 seated: bool = False) -> None:
+def draw_person(
+    b: Billboard, p: Painter, colour: Sequence[float], pose: float, base: float = 0.0, seated: bool = False
+) -> None:
     """A person standing at the billboard's foot (or seated at ``base`` metres, leaning forward)."""
     k = int(pose * 997)
     height = 1.58 + 0.3 * ((k * 7) % 10) / 10
@@ -136,8 +138,10 @@ def draw_person(b: Billboard, p: Painter, colour: Sequence[float], pose: float, 
         b.seg((-0.2, shoulder - 0.05), (-0.3, shoulder - 0.35), 0.1, shirt)
         b.disc(0.02, shoulder + 0.14, 0.13, skin)
         if pose < 0.6 or base > 0.75:  # helmets (always on motorcycles)
-            b.poly([(-0.15, shoulder + 0.16), (0.17, shoulder + 0.16), (0.12, shoulder + 0.3),
-                    (-0.11, shoulder + 0.3)], p.lit((40, 40, 45) if k % 2 else (230, 230, 230)))
+            b.poly(
+                [(-0.15, shoulder + 0.16), (0.17, shoulder + 0.16), (0.12, shoulder + 0.3), (-0.11, shoulder + 0.3)],
+                p.lit((40, 40, 45) if k % 2 else (230, 230, 230)),
+            )
         return
     stride = 0.06 + 0.22 * (k % 13) / 12
     hip, shoulder = 0.52 * height, 0.81 * height
@@ -148,8 +152,10 @@ def draw_person(b: Billboard, p: Painter, colour: Sequence[float], pose: float, 
     b.seg((-0.23, shoulder - 0.03), (-0.3 - swing, hip - 0.02), 0.1, shirt)
     b.seg((0.23, shoulder - 0.03), (0.3 + swing, hip - 0.02), 0.1, shirt)
     b.disc(0.0, 0.91 * height, 0.115, skin)
-    b.poly([(-0.12, 0.92 * height), (0.12, 0.92 * height), (0.09, 0.99 * height), (-0.09, 0.99 * height)],
-           p.lit((40, 30, 25) if k % 3 else (150, 120, 70)))
+    b.poly(
+        [(-0.12, 0.92 * height), (0.12, 0.92 * height), (0.09, 0.99 * height), (-0.09, 0.99 * height)],
+        p.lit((40, 30, 25) if k % 3 else (150, 120, 70)),
+    )
     if k % 4 == 0:  # a bag
         b.rect(0.22, hip - 0.05, 0.42, hip + 0.2, p.lit((70, 50, 40)))
 
@@ -172,7 +178,9 @@ def draw_rider(p: Painter, agent: Agent, x: float) -> tuple[tuple, tuple]:
     frame = p.lit(agent.colour if not motor else (50, 50, 55))
     if motor:
         body = p.lit((max(agent.colour[0] - 60, 20), 40, 45))
-        bike.poly([(-half * 0.8, r + 0.05), (half * 0.7, r + 0.1), (half * 0.6, r + 0.5), (-half * 0.6, r + 0.45)], body)
+        bike.poly(
+            [(-half * 0.8, r + 0.05), (half * 0.7, r + 0.1), (half * 0.6, r + 0.5), (-half * 0.6, r + 0.45)], body
+        )
         bike.rect(-0.2, 0.85 * r, 0.2, r + 0.55, body)  # seen from behind the body is a block
         bike.seg((half, r), (half * 0.85, 1.05), 0.07, frame)
         bike.rect(-0.08, 0.55, 0.08, 0.68, p.lamp(_RED_LAMP if p.night else (180, 30, 30)))
@@ -224,8 +232,10 @@ def draw_obstacle(p: Painter, agent: Agent, x: float) -> tuple[float, float, flo
     dx = -width / 2
     while dx < width / 2:
         x0, x1 = dx, min(dx + stripe, width / 2)
-        b.poly([(x0, 0.62), (x1, 0.62), (min(x1 + 0.12, width / 2), 1.0), (min(x0 + 0.12, width / 2), 1.0)],
-               p.lit(agent.colour))
+        b.poly(
+            [(x0, 0.62), (x1, 0.62), (min(x1 + 0.12, width / 2), 1.0), (min(x0 + 0.12, width / 2), 1.0)],
+            p.lit(agent.colour),
+        )
         dx += step
     return b.bounds()
 
@@ -299,9 +309,18 @@ def draw_light(p: Painter, light: Light) -> tuple[float, float, float, float]:
         cx, cy = sign * (w / 2 + 0.5), top - 2.0
         b.rect(cx - 0.45, cy - 0.45, cx + 0.45, cy + 0.45, dark)
         lit = p.lamp(_GREEN_LAMP) if light.state == "green" else p.lit((40, 60, 45))
-        b.poly([(cx - sign * 0.3, cy - 0.08), (cx + sign * 0.05, cy - 0.08), (cx + sign * 0.05, cy - 0.25),
-                (cx + sign * 0.35, cy), (cx + sign * 0.05, cy + 0.25), (cx + sign * 0.05, cy + 0.08),
-                (cx - sign * 0.3, cy + 0.08)], lit)
+        b.poly(
+            [
+                (cx - sign * 0.3, cy - 0.08),
+                (cx + sign * 0.05, cy - 0.08),
+                (cx + sign * 0.05, cy - 0.25),
+                (cx + sign * 0.35, cy),
+                (cx + sign * 0.05, cy + 0.25),
+                (cx + sign * 0.05, cy + 0.08),
+                (cx - sign * 0.3, cy + 0.08),
+            ],
+            lit,
+        )
     return b.bounds()
 
 

@@ -55,7 +55,11 @@ def _remove_cause(scene: Scene) -> Scene | None:
 def _switch_light(scene: Scene) -> Scene | None:
     for i, light in enumerate(scene.lights):
         if light.facing and light.state in ("red", "green"):
-            switched = replace(light, state="green", arrow=None) if light.state == "red" else replace(light, state="red", arrow=None)
+            switched = (
+                replace(light, state="green", arrow=None)
+                if light.state == "red"
+                else replace(light, state="red", arrow=None)
+            )
             return replace(scene, lights=scene.lights[:i] + (switched,) + scene.lights[i + 1 :])
     return None
 

@@ -27,8 +27,9 @@ if not set(_LANE_CATEGORIES) <= set(LANE_CATEGORIES):
     raise ImportError(f"lane categories {set(_LANE_CATEGORIES) - set(LANE_CATEGORIES)} not in lanes.LANE_CATEGORIES")
 
 
-def _clip_segment(a: tuple[float, float], b: tuple[float, float], width: int, height: int
-                  ) -> tuple[tuple[float, float], tuple[float, float]] | None:
+def _clip_segment(
+    a: tuple[float, float], b: tuple[float, float], width: int, height: int
+) -> tuple[tuple[float, float], tuple[float, float]] | None:
     """The part of the segment ``a``-``b`` in the image, [0, width - 1] x [0, height - 1] (pixel
     centres), or None when none is (Liang-Barsky)."""
     (u0, v0), (u1, v1) = a, b
@@ -47,8 +48,9 @@ def _clip_segment(a: tuple[float, float], b: tuple[float, float], width: int, he
     return (u0 + t0 * du, v0 + t0 * dv), (u0 + t1 * du, v0 + t1 * dv)
 
 
-def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: int = 0,
-                  sources: list[str] | None = None) -> list[dict]:
+def lane_markings(
+    scene: Scene, height: int = 224, width: int = 384, first_id: int = 0, sources: list[str] | None = None
+) -> list[dict]:
     """The BDD100K lane labels of what :func:`render` paints on the road of ``scene`` at this size.
 
     One label per marking (see :mod:`oia_lightning.data.synthetic`), in painting order, with ids
@@ -69,21 +71,24 @@ def lane_markings(scene: Scene, height: int = 224, width: int = 384, first_id: i
     left_edge, right_edge = road_edges(road)
     labels: list[dict] = []
 
-    def add(category: str, style: str, direction: str, a: tuple[float, float], b: tuple[float, float], source: str) -> None:
+    def add(
+        category: str, style: str, direction: str, a: tuple[float, float], b: tuple[float, float], source: str
+    ) -> None:
         """A marking from ground point ``a`` to ``b`` ((X, Z), metres, Z >= _LINE_NEAR)."""
         seg = _clip_segment(p.uv((a[0], 0.0, a[1])), p.uv((b[0], 0.0, b[1])), width, height)
         if seg is None:
             return
-        vertices = [[round(min(max(u, 0.0), width - 1.0), 3), round(min(max(v, 0.0), height - 1.0), 3)]
-                    for u, v in seg]
+        vertices = [[round(min(max(u, 0.0), width - 1.0), 3), round(min(max(v, 0.0), height - 1.0), 3)] for u, v in seg]
         if vertices[0] == vertices[1]:
             return  # less than a thousandth of a pixel of it in the frame
-        labels.append({
-            "id": str(first_id + len(labels)),
-            "category": category,
-            "attributes": {"laneDirection": direction, "laneStyle": style, "laneTypes": category},
-            "poly2d": [{"vertices": vertices, "types": "L" * len(vertices), "closed": False}],
-        })
+        labels.append(
+            {
+                "id": str(first_id + len(labels)),
+                "category": category,
+                "attributes": {"laneDirection": direction, "laneStyle": style, "laneTypes": category},
+                "poly2d": [{"vertices": vertices, "types": "L" * len(vertices), "closed": False}],
+            }
+        )
         if sources is not None:
             sources.append(source)
 

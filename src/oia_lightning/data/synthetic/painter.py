@@ -73,8 +73,18 @@ class Painter:
 
     def ellipse(self, u: float, v: float, ru: float, rv: float, colour: Colour, thickness: int = -1) -> None:
         s = 1 << _SHIFT
-        cv2.ellipse(self.img, (round(u * s), round(v * s)), (max(1, round(ru * s)), max(1, round(rv * s))),
-                    0, 0, 360, colour, thickness, cv2.LINE_AA, _SHIFT)
+        cv2.ellipse(
+            self.img,
+            (round(u * s), round(v * s)),
+            (max(1, round(ru * s)), max(1, round(rv * s))),
+            0,
+            0,
+            360,
+            colour,
+            thickness,
+            cv2.LINE_AA,
+            _SHIFT,
+        )
 
     def line(self, a: tuple[float, float], b: tuple[float, float], width_px: float, colour: Colour) -> None:
         """A thick segment as a polygon (cv2 line widths are whole pixels)."""
@@ -119,8 +129,9 @@ class Billboard:
         if box:
             self.grow([(u - r * self.s, v - r * self.s), (u + r * self.s, v + r * self.s)])
 
-    def seg(self, a: tuple[float, float], b: tuple[float, float], width: float, colour: Colour,
-            *, box: bool = True) -> None:
+    def seg(
+        self, a: tuple[float, float], b: tuple[float, float], width: float, colour: Colour, *, box: bool = True
+    ) -> None:
         ua, ub = self.pt(*a), self.pt(*b)
         self.p.line(ua, ub, max(1.0, width * self.s), colour)
         if box:
@@ -134,8 +145,9 @@ class Billboard:
 # u across the face as seen from outside it, v upwards.
 
 
-def block(x: float, zc: float, yaw: float, w: float, length: float, y0: float, y1: float,
-           lz0: float = 0.0) -> dict[str, tuple[list[Point], tuple[float, float, float]]]:
+def block(
+    x: float, zc: float, yaw: float, w: float, length: float, y0: float, y1: float, lz0: float = 0.0
+) -> dict[str, tuple[list[Point], tuple[float, float, float]]]:
     """Faces (name -> (corners, outward normal)) of a box with footprint centre (x, zc + lz0 along heading).
 
     ``yaw`` turns the heading from +Z towards +X (negative: turned left).
@@ -178,8 +190,9 @@ class Solid:
         self.pts: list[tuple[float, float]] = []
         self.cam = (p.cam_x, CAMERA_HEIGHT, 0.0)
 
-    def block(self, faces: dict, colour: Sequence[float],
-              details: Callable[[str, list[Point]], None] | None = None) -> None:
+    def block(
+        self, faces: dict, colour: Sequence[float], details: Callable[[str, list[Point]], None] | None = None
+    ) -> None:
         for name, (corners, n) in faces.items():
             centre = np.mean(np.asarray(corners), axis=0)
             to_cam = np.asarray(self.cam) - centre

@@ -80,9 +80,26 @@ def _draw_background(p: Painter, rng: np.random.Generator) -> None:
             blocks = []
             while z < 140:
                 length = rng.uniform(8, 26)
-                blocks.append((z, z + length, rng.uniform(5, 22), outer + sign * rng.uniform(0.5, 3.0),
-                               pick(rng, ((150, 140, 130), (120, 80, 70), (170, 165, 150), (90, 95, 110),
-                                           (185, 175, 160), (140, 60, 50), (110, 120, 115)))))
+                blocks.append(
+                    (
+                        z,
+                        z + length,
+                        rng.uniform(5, 22),
+                        outer + sign * rng.uniform(0.5, 3.0),
+                        pick(
+                            rng,
+                            (
+                                (150, 140, 130),
+                                (120, 80, 70),
+                                (170, 165, 150),
+                                (90, 95, 110),
+                                (185, 175, 160),
+                                (140, 60, 50),
+                                (110, 120, 115),
+                            ),
+                        ),
+                    )
+                )
                 z += length + rng.uniform(0, 8)
             for z0, z1, height, xf, colour in reversed(blocks):  # far first
                 _draw_building(p, rng, sign, z0, z1, height, xf, colour)
@@ -92,8 +109,16 @@ def _draw_background(p: Painter, rng: np.random.Generator) -> None:
                 _draw_tree(p, rng, outer + sign * rng.uniform(0.5, 4.0), float(z))
 
 
-def _draw_building(p: Painter, rng: np.random.Generator, sign: float, z0: float, z1: float, height: float,
-                   xf: float, colour: Sequence[float]) -> None:
+def _draw_building(
+    p: Painter,
+    rng: np.random.Generator,
+    sign: float,
+    z0: float,
+    z1: float,
+    height: float,
+    xf: float,
+    colour: Sequence[float],
+) -> None:
     face = [(xf, 0.0, z1), (xf, 0.0, z0), (xf, height, z0), (xf, height, z1)]
     if sign < 0:
         face = [(xf, 0.0, z0), (xf, 0.0, z1), (xf, height, z1), (xf, height, z0)]
@@ -174,13 +199,25 @@ def draw_markings(p: Painter, rng: np.random.Generator) -> None:
 def _draw_arrow(p: Painter, kind: str, z0: float, colour: Colour) -> None:
     """A painted lane arrow in the ego lane: a stem with a head ahead, or bent left / right."""
     if kind == "straight":
-        p.ground([(-0.15, z0), (0.15, z0), (0.15, z0 + 3.2), (0.45, z0 + 3.2), (0.0, z0 + 5.0),
-                  (-0.45, z0 + 3.2), (-0.15, z0 + 3.2)], colour)
+        p.ground(
+            [
+                (-0.15, z0),
+                (0.15, z0),
+                (0.15, z0 + 3.2),
+                (0.45, z0 + 3.2),
+                (0.0, z0 + 5.0),
+                (-0.45, z0 + 3.2),
+                (-0.15, z0 + 3.2),
+            ],
+            colour,
+        )
         return
     s = -1.0 if kind == "left" else 1.0
     p.ground([(-0.15, z0), (0.15, z0), (0.15, z0 + 2.6), (-0.15, z0 + 3.3)], colour)
-    p.ground([(0.15 * s, z0 + 2.2), (0.7 * s, z0 + 2.6), (0.7 * s, z0 + 3.3), (-0.15 * s, z0 + 3.3),
-              (-0.15 * s, z0 + 2.2)], colour)
+    p.ground(
+        [(0.15 * s, z0 + 2.2), (0.7 * s, z0 + 2.6), (0.7 * s, z0 + 3.3), (-0.15 * s, z0 + 3.3), (-0.15 * s, z0 + 2.2)],
+        colour,
+    )
     p.ground([(0.7 * s, z0 + 1.9), (1.3 * s, z0 + 2.95), (0.7 * s, z0 + 4.0)], colour)
 
 
@@ -261,7 +298,7 @@ def render(scene: Scene, height: int = 224, width: int = 384, *, noise: bool = T
 
     boxes: list[Box] = []
     clipped = []
-    for category, (u0, v0, u1, v1), source, colour in raw:
+    for _category, (u0, v0, u1, v1), _source, _colour in raw:
         c, truncated = _clip_box(u0, v0, u1, v1, width, height)
         clipped.append((c, truncated))
     for k, ((category, _, source, colour), (c, truncated)) in enumerate(zip(raw, clipped, strict=True)):
@@ -269,7 +306,7 @@ def render(scene: Scene, height: int = 224, width: int = 384, *, noise: bool = T
             continue  # not in the frame
         area = (c[2] - c[0]) * (c[3] - c[1])
         occluded = False
-        for (later, _), (_, _, later_source, _) in zip(clipped[k + 1:], raw[k + 1:], strict=True):
+        for (later, _), (_, _, later_source, _) in zip(clipped[k + 1 :], raw[k + 1 :], strict=True):
             if later_source == source:
                 continue
             iw = min(c[2], later[2]) - max(c[0], later[0])
@@ -277,8 +314,16 @@ def render(scene: Scene, height: int = 224, width: int = 384, *, noise: bool = T
             if iw > 0 and ih > 0 and iw * ih > 0.1 * area:
                 occluded = True
                 break
-        boxes.append(Box(category, *(round(v, 3) for v in c), source=source, light_colour=colour,
-                         occluded=occluded, truncated=truncated))
+        boxes.append(
+            Box(
+                category,
+                *(round(v, 3) for v in c),
+                source=source,
+                light_colour=colour,
+                occluded=occluded,
+                truncated=truncated,
+            )
+        )
 
     img = p.img
     sigma = 0.35 * width / 384

@@ -57,8 +57,12 @@ from oia_lightning.data.synthetic.scene import (
 )
 from oia_lightning.labels import EXPLANATION_KEYS
 
-_STOP_KEY = {**{k: "s_obstacle_car" for k in VEHICLES}, **{k: "s_obstacle_rider" for k in RIDERS},
-             PEDESTRIAN: "s_obstacle_person", **{k: "s_obstacle_other" for k in OBSTACLES}}
+_STOP_KEY = {
+    **{k: "s_obstacle_car" for k in VEHICLES},
+    **{k: "s_obstacle_rider" for k in RIDERS},
+    PEDESTRIAN: "s_obstacle_person",
+    **{k: "s_obstacle_other" for k in OBSTACLES},
+}
 
 
 def decide(scene: Scene) -> tuple[tuple[int, ...], dict[str, tuple[str, ...]]]:

@@ -34,14 +34,32 @@ from oia_lightning.data.synthetic.scene import (
 )
 
 _CAR_COLOURS = (  # (colour, weight): red is common on purpose, it must not mean "stop"
-    ((190, 28, 30), 0.13), ((120, 18, 24), 0.04), ((228, 228, 225), 0.17), ((25, 25, 28), 0.14),
-    ((160, 164, 170), 0.14), ((105, 108, 112), 0.1), ((38, 68, 150), 0.1), ((30, 78, 52), 0.05),
-    ((222, 178, 40), 0.05), ((200, 195, 175), 0.05), ((90, 40, 110), 0.03),
+    ((190, 28, 30), 0.13),
+    ((120, 18, 24), 0.04),
+    ((228, 228, 225), 0.17),
+    ((25, 25, 28), 0.14),
+    ((160, 164, 170), 0.14),
+    ((105, 108, 112), 0.1),
+    ((38, 68, 150), 0.1),
+    ((30, 78, 52), 0.05),
+    ((222, 178, 40), 0.05),
+    ((200, 195, 175), 0.05),
+    ((90, 40, 110), 0.03),
 )
 _BUS_COLOURS = ((222, 178, 40), (230, 230, 228), (40, 80, 160), (185, 30, 32), (40, 120, 70))
 _TRUCK_COLOURS = ((235, 235, 232), (150, 155, 160), (40, 70, 140), (180, 32, 30), (230, 200, 60))
-_SHIRT_COLOURS = ((200, 30, 35), (30, 60, 150), (240, 240, 235), (30, 30, 30), (60, 130, 60),
-                  (230, 180, 40), (130, 130, 130), (150, 60, 130), (230, 110, 40), (90, 150, 200))
+_SHIRT_COLOURS = (
+    (200, 30, 35),
+    (30, 60, 150),
+    (240, 240, 235),
+    (30, 30, 30),
+    (60, 130, 60),
+    (230, 180, 40),
+    (130, 130, 130),
+    (150, 60, 130),
+    (230, 110, 40),
+    (90, 150, 200),
+)
 
 
 def pick(rng: np.random.Generator, items: Sequence, p: Sequence[float] | None = None):
@@ -56,8 +74,15 @@ def _car_colour(rng: np.random.Generator) -> tuple[int, int, int]:
     return pick(rng, colours, weights)
 
 
-def _vehicle(rng: np.random.Generator, region: str, z: float, *, oncoming: bool = False,
-             kinds: Sequence[str] = VEHICLES, p: Sequence[float] = (0.78, 0.12, 0.1)) -> Agent:
+def _vehicle(
+    rng: np.random.Generator,
+    region: str,
+    z: float,
+    *,
+    oncoming: bool = False,
+    kinds: Sequence[str] = VEHICLES,
+    p: Sequence[float] = (0.78, 0.12, 0.1),
+) -> Agent:
     kind = pick(rng, kinds, p)
     colour = {"car": _car_colour(rng), "truck": pick(rng, _TRUCK_COLOURS), "bus": pick(rng, _BUS_COLOURS)}[kind]
     return Agent(kind, region, z, float(rng.uniform(-0.3, 0.3)), colour, oncoming=oncoming, pose=float(rng.random()))
@@ -76,8 +101,11 @@ def _rider(rng: np.random.Generator, region: str, z: float, *, crossing: bool) -
 
 def _obstacle(rng: np.random.Generator, region: str, z: float) -> Agent:
     kind = pick(rng, OBSTACLES, (0.45, 0.25, 0.3))
-    colour = {"cones": (240, 110, 20), "crate": pick(rng, ((140, 100, 60), (120, 120, 115), (70, 90, 120))),
-              "barrier": pick(rng, ((215, 30, 30), (235, 190, 30), (240, 120, 20)))}[kind]
+    colour = {
+        "cones": (240, 110, 20),
+        "crate": pick(rng, ((140, 100, 60), (120, 120, 115), (70, 90, 120))),
+        "barrier": pick(rng, ((215, 30, 30), (235, 190, 30), (240, 120, 20))),
+    }[kind]
     return Agent(kind, region, z, float(rng.uniform(-0.5, 0.5)), colour, pose=float(rng.random()))
 
 
@@ -106,16 +134,26 @@ def sample_scene(rng: np.random.Generator) -> Scene:
     time_of_day = pick(rng, ("day", "overcast", "dusk", "night"), (0.55, 0.15, 0.15, 0.15))
     lo, hi = {"day": (0.85, 1.15), "overcast": (0.7, 0.95), "dusk": (0.55, 0.8), "night": (0.3, 0.45)}[time_of_day]
     brightness = float(rng.uniform(lo, hi))
-    warm = {"day": (1.0, 1.0, 1.0), "overcast": (0.98, 1.0, 1.03), "dusk": (1.1, 0.95, 0.82),
-            "night": (0.92, 0.96, 1.12)}[time_of_day]
+    warm = {
+        "day": (1.0, 1.0, 1.0),
+        "overcast": (0.98, 1.0, 1.03),
+        "dusk": (1.1, 0.95, 0.82),
+        "night": (0.92, 0.96, 1.12),
+    }[time_of_day]
     tint = tuple(float(w * g) for w, g in zip(warm, 1 + rng.normal(0, 0.035, 3), strict=True))
     camera_offset = float(rng.uniform(-0.35, 0.35))
 
     left, right = _side_lane(rng, "left"), _side_lane(rng, "right")
     u = rng.random()
     arrow = "left" if u < 0.09 else "right" if u < 0.18 else "straight" if u < 0.26 else None
-    road = Road(lane_width=float(rng.uniform(3.2, 3.8)), left=left, right=right, arrow=arrow,
-                edge_lines=bool(rng.random() < 0.75), asphalt=int(rng.integers(70, 120)))
+    road = Road(
+        lane_width=float(rng.uniform(3.2, 3.8)),
+        left=left,
+        right=right,
+        arrow=arrow,
+        edge_lines=bool(rng.random() < 0.75),
+        asphalt=int(rng.integers(70, 120)),
+    )
     agents: list[Agent] = []
 
     # What is ahead in the ego lane (at most one thing).
@@ -163,8 +201,17 @@ def sample_scene(rng: np.random.Generator) -> Scene:
     # Traffic lights over the road, all heads facing the ego lane showing one state.
     lights: list[Light] = []
     u = rng.random()
-    state, light_arrow = (None, None) if u < 0.45 else ("red", None) if u < 0.67 else \
-        ("green", None) if u < 0.86 else ("green", "left") if u < 0.93 else ("green", "right")
+    state, light_arrow = (
+        (None, None)
+        if u < 0.45
+        else ("red", None)
+        if u < 0.67
+        else ("green", None)
+        if u < 0.86
+        else ("green", "left")
+        if u < 0.93
+        else ("green", "right")
+    )
     left_edge, right_edge = road_edges(road)
     if state is not None:
         z = float(rng.uniform(18, 26))
@@ -173,8 +220,9 @@ def sample_scene(rng: np.random.Generator) -> Scene:
         if others and rng.random() < 0.5:
             lights.append(Light(state, light_arrow, pick(rng, others) + float(rng.uniform(-0.3, 0.3)), z))
     if rng.random() < 0.2:  # a cross-street light seen edge-on
-        lights.append(Light("none", None, float(rng.uniform(left_edge, right_edge)), float(rng.uniform(24, 40)),
-                            facing=False))
+        lights.append(
+            Light("none", None, float(rng.uniform(left_edge, right_edge)), float(rng.uniform(24, 40)), facing=False)
+        )
 
     signs: list[Sign] = []
     if rng.random() < 0.07:
@@ -182,10 +230,12 @@ def sample_scene(rng: np.random.Generator) -> Scene:
         signs.append(Sign("stop", side, float(rng.uniform(10, 22)), float(rng.uniform(2.1, 2.7))))
     for _ in range(min(3, int(rng.poisson(0.9)))):
         kind = pick(rng, SIGN_KINDS[1:], (0.2, 0.25, 0.2, 0.15, 0.2))
-        signs.append(Sign(kind, pick(rng, ("left", "right")), float(rng.uniform(9, 45)),
-                          float(rng.uniform(2.0, 3.0))))
-    signs = [s for s in signs if s.z >= _min_visible_z(
-        (left_edge - 0.8) if s.side == "left" else (right_edge + 0.8), camera_offset, 0.6)]
+        signs.append(Sign(kind, pick(rng, ("left", "right")), float(rng.uniform(9, 45)), float(rng.uniform(2.0, 3.0))))
+    signs = [
+        s
+        for s in signs
+        if s.z >= _min_visible_z((left_edge - 0.8) if s.side == "left" else (right_edge + 0.8), camera_offset, 0.6)
+    ]
 
     stops = [x.z for x in lights if x.facing] + [s.z for s in signs if s.kind == "stop"]
     stop_line = crosswalk = None

@@ -1,0 +1,1 @@
+"""The scores: F1, thresholds, calibration, grounding, faithfulness, counterfactuals, conditions."""

@@ -1,0 +1,1 @@
+"""What a prediction becomes: records with evidence, renders, charts, the page, the writers."""

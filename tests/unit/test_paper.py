@@ -1,18 +1,15 @@
 """The paper's numbers in ``paper.TABLES`` are those of the facts sheet (section 4), row by row.
 
-The facts sheet lives beside the clone (``../shared/docs/BDD-OIA-FACTS.md``); without it the test
-is skipped, saying so."""
+The facts sheet ships with the project (``docs/BDD-OIA-FACTS.md``), so the test runs on every clone."""
 
 from __future__ import annotations
 
 import re
 from pathlib import Path
 
-import pytest
-
 from oia_lightning.experiments import paper
 
-FACTS = Path(__file__).resolve().parents[2].parent / "shared" / "docs" / "BDD-OIA-FACTS.md"
+FACTS = Path(__file__).resolve().parents[2] / "docs" / "BDD-OIA-FACTS.md"
 
 # The facts sheet names Table 3's rows by lambda and Table 6's by output; the ablation each is.
 TABLE3_ROWS = {
@@ -27,8 +24,6 @@ TABLE6_ROWS = {"single action": "single_action", "multiple action": "top10"}
 
 def _facts_tables() -> list[tuple[list[str], dict[str, dict[str, float | None]]]]:
     """Section 4's markdown tables, in order: (column headings, {row label: {column: value}})."""
-    if not FACTS.is_file():
-        pytest.skip(f"the facts sheet {FACTS} is not beside the clone")
     text = FACTS.read_text(encoding="utf-8")
     section = text[text.index("## 4.") : text.index("## 5.")]
     tables, rows, header = [], None, None

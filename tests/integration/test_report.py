@@ -172,7 +172,7 @@ def test_report_errors_say_what_exists(store, capsys):
 
 
 def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
-    from oia_lightning.outputs.viz import table_chart
+    from oia_lightning.outputs.charts import table_chart
 
     rep = report.build_report(store, "known")
     assert [p.name for p in report.write_figures(rep, tmp_path)] == [f"table{t.number}.png" for t in paper.TABLES] + [
@@ -197,10 +197,10 @@ def test_table_figure_shows_every_row_beside_the_paper(store, tmp_path):
 
 
 def test_table_figures_leave_out_rows_with_nothing_to_draw_and_give_each_row_its_colour(store, tmp_path, monkeypatch):
-    from oia_lightning.outputs import viz
+    from oia_lightning.outputs import charts, viz
 
     drawn = {}
-    monkeypatch.setattr(viz, "table_chart", lambda title, columns, rows, path: drawn.setdefault(path.name, rows))
+    monkeypatch.setattr(charts, "table_chart", lambda title, columns, rows, path: drawn.setdefault(path.name, rows))
     rep = report.build_report(store, "known")
     report.write_figures(rep, tmp_path)
     for table, results in rep.tables:

@@ -7,7 +7,7 @@ from matplotlib.colors import to_hex
 
 from oia_lightning.data.transforms import decode_image
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
-from oia_lightning.outputs import viz
+from oia_lightning.outputs import charts, render, viz
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +57,7 @@ def _record(height, width, labelled=True):
 def test_render_boxes_colours_and_file(scene, tmp_path):
     h, w = scene.shape[:2]
     path = tmp_path / "r.png"
-    fig = viz.render_prediction(scene, _record(h, w), path)
+    fig = render.render_prediction(scene, _record(h, w), path)
     image_ax, panel = fig.axes[0], fig.axes[1]
     edges = [to_hex(p.get_edgecolor()) for p in image_ax.patches]
     assert len(edges) == 8  # every detected object gets a box
@@ -76,21 +76,21 @@ def test_render_boxes_colours_and_file(scene, tmp_path):
 
 def test_render_unlabelled(scene, tmp_path):
     h, w = scene.shape[:2]
-    fig = viz.render_prediction(scene, _record(h, w, labelled=False), tmp_path / "u.png")
+    fig = render.render_prediction(scene, _record(h, w, labelled=False), tmp_path / "u.png")
     colours = {to_hex(t.get_color()) for t in fig.axes[1].texts}
     assert viz.PREDICTED in colours and viz.FALSE_POSITIVE not in colours and viz.MISSED not in colours
 
 
 def test_plots_write_pngs(scene, tmp_path):
     rng = np.random.default_rng(0)
-    viz.feature_map_figure([("a", scene, rng.random((4, 7)), rng.random((7, 7)))] * 2, tmp_path / "fm.png")
-    viz.f1_bar_chart(
+    render.feature_map_figure([("a", scene, rng.random((4, 7)), rng.random((7, 7)))] * 2, tmp_path / "fm.png")
+    charts.f1_bar_chart(
         dict(zip(ACTION_KEYS, rng.random(4))), dict(zip(EXPLANATION_KEYS, rng.random(21))), "t", tmp_path / "f1.png"
     )
     targets = rng.random((30, 4)) > 0.5
     targets[:, 3] = False  # an action without positives still draws
-    viz.pr_curves(np.clip(targets + rng.normal(0, 0.4, (30, 4)), 0, 1), targets, path=tmp_path / "pr.png")
-    viz.label_frequency_chart(
+    charts.pr_curves(np.clip(targets + rng.normal(0, 0.4, (30, 4)), 0, 1), targets, path=tmp_path / "pr.png")
+    charts.label_frequency_chart(
         {"train": (30, [5, 4, 3, 2], list(range(21))), "test": (4, [1, 1, 0, 0], [1] * 21)}, path=tmp_path / "freq.png"
     )
     for name in ("fm", "f1", "pr", "freq"):
@@ -104,7 +104,7 @@ def test_precision_recall_matches_scikit_learn(seed):
     rng = np.random.default_rng(seed)
     targets = (rng.random(50) > 0.6).astype(int)
     scores = np.round(rng.random(50), 1)  # many ties
-    precision, recall, ap = viz.precision_recall(scores, targets)
+    precision, recall, ap = charts.precision_recall(scores, targets)
     assert ap == pytest.approx(average_precision_score(targets, scores))
     p_ref, r_ref, _ = precision_recall_curve(targets, scores)
     # scikit-learn lists thresholds lowest first and appends (recall 0, precision 1)

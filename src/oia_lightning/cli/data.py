@@ -79,7 +79,7 @@ def _check(args: argparse.Namespace) -> int:
 
 def _stats(args: argparse.Namespace) -> int:
     from oia_lightning.data.inspect import stats
-    from oia_lightning.outputs.viz import label_frequency_chart
+    from oia_lightning.outputs.charts import label_frequency_chart
 
     report = stats(args.root, keep_confused=args.keep_confused)
     print(json.dumps(report.to_dict(), indent=2) if args.json else report.to_text())

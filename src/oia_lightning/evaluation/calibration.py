@@ -196,7 +196,7 @@ class Calibration(Callback):
         logger = self.logger
         if trainer.is_global_zero and logger is not None and hasattr(logger, "run_id"):
             from oia_lightning.outputs.callbacks import TEST_FIGURES_DIR
-            from oia_lightning.outputs.viz import reliability_diagram
+            from oia_lightning.outputs.charts import reliability_diagram
 
             with tempfile.TemporaryDirectory(prefix="oia-calibration-") as tmp:
                 curves = {}

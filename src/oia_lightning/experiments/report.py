@@ -310,9 +310,9 @@ class Report:
 
 
 def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
-    """One :func:`oia_lightning.outputs.viz.table_chart` per table into ``folder`` (``<prefix>table<N>.png``),
+    """One :func:`oia_lightning.outputs.charts.table_chart` per table into ``folder`` (``<prefix>table<N>.png``),
     of the rows with a finished seed or a published number (a row with neither has no bar)."""
-    from oia_lightning.outputs.viz import table_chart
+    from oia_lightning.outputs.charts import table_chart
 
     paths = []
     for table, results in report.tables:
@@ -336,7 +336,7 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
         if cells["hit@1"].values
     ]
     if rows:
-        from oia_lightning.outputs.viz import grounding_chart
+        from oia_lightning.outputs.charts import grounding_chart
 
         path = folder / f"{prefix}grounding.png"
         grounding_chart(rows, path, report.test_split)

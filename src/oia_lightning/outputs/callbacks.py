@@ -165,7 +165,7 @@ class PredictionWriter(Callback):
             truncated at the start. Each batch's lines go out in one write and are synced to disk;
             on an exception the file is cut back to its last complete line. Under several
             processes each writes ``<stem>.rank<r><suffix>``.
-        render_dir: folder for one PNG per image (:func:`oia_lightning.outputs.viz.render_prediction`).
+        render_dir: folder for one PNG per image (:func:`oia_lightning.outputs.render.render_prediction`).
         thresholds: JSON file of per-label thresholds (see :meth:`Thresholds.load`); None = 0.5.
         feature_maps: PNG path of the feature-map figure of the first ``FEATURE_MAP_IMAGES`` images.
         html_dir: folder for the page that browses the predictions (:mod:`oia_lightning.outputs.html`),
@@ -271,7 +271,7 @@ class PredictionWriter(Callback):
             self._write("".join(json.dumps(r, allow_nan=False) + "\n" for r in records).encode("utf-8"))
         self.count += len(records)
         if self.render_dir is not None:
-            from oia_lightning.outputs.viz import render_prediction
+            from oia_lightning.outputs.render import render_prediction
 
             for i, record in enumerate(records):
                 image = original_image(record, batch, i, self._paths)
@@ -295,7 +295,7 @@ class PredictionWriter(Callback):
     def on_predict_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self._close()
         if self.feature_maps is not None and self._maps:
-            from oia_lightning.outputs.viz import feature_map_figure
+            from oia_lightning.outputs.render import feature_map_figure
 
             feature_map_figure(self._maps, self.feature_maps)
         done = [f"{self.count} images"]
@@ -338,7 +338,7 @@ class PredictionWriter(Callback):
 @torch.no_grad()
 def feature_map_items(module: LightningModule, batch: dict, limit: int) -> list:
     """Up to ``limit`` ``(name, image, backbone map (h, w), global-module map (p, p) or None)``
-    for :func:`oia_lightning.outputs.viz.feature_map_figure`. A map is the mean absolute activation over
+    for :func:`oia_lightning.outputs.render.feature_map_figure`. A map is the mean absolute activation over
     channels, cropped to its image's part of a padded batch."""
     if "image" not in batch or limit <= 0:
         return []
@@ -406,7 +406,7 @@ class TestFigures(Callback):
         self._explanations.append(batch["explanations"].detach()[keep].cpu())
         if self._rendered >= self.num_renders:
             return
-        from oia_lightning.outputs.viz import render_prediction
+        from oia_lightning.outputs.render import render_prediction
 
         rows = pl_module.prediction_rows(outputs, batch)
         classes, selects = detector_classes(pl_module), selects_objects(pl_module)
@@ -430,7 +430,7 @@ class TestFigures(Callback):
             self._dir.cleanup()
 
     def _plots(self, trainer: Trainer) -> None:
-        from oia_lightning.outputs.viz import f1_bar_chart, label_frequency_chart, pr_curves
+        from oia_lightning.outputs.charts import f1_bar_chart, label_frequency_chart, pr_curves
 
         out = Path(self._dir.name)
         metrics = trainer.callback_metrics

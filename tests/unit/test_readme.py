@@ -1,5 +1,6 @@
-"""The README's demo numbers are the recorded run's (docs/results/demo.json, which `make demo`
-writes to outputs/demo.json), so they cannot drift from what the project measured."""
+"""The numbers the README and the docs quote are the recorded runs' (docs/results/demo.json, which
+`make demo` writes to outputs/demo.json; the suites' reports in docs/results/; the benchmarks' in
+benchmarks/results/), so they cannot drift from what the project measured."""
 
 from __future__ import annotations
 
@@ -10,20 +11,32 @@ from oia_lightning.experiments import demo
 
 REPO = Path(__file__).resolve().parents[2]
 RECORDED = REPO / "docs" / "results" / "demo.json"
+#: The most lines the README may hold: what it is, how to run it, its results, where to read more.
+README_LINES = 150
 
 
-def test_readme_shows_the_recorded_demo_run():
+def _demo_page() -> str:
+    """docs/demo.md's "What it prints": the recorded demo's output and what it says."""
+    return (REPO / "docs" / "demo.md").read_text().split("## What it prints")[1].split("\n## ")[0]
+
+
+def test_the_readme_is_short():
+    lines = (REPO / "README.md").read_text().splitlines()
+    assert lines[0] == "# oia-lightning" and len(lines) <= README_LINES, len(lines)
+
+
+def test_the_demo_page_shows_the_recorded_demo_run():
     results = json.loads(RECORDED.read_text())
-    readme = (REPO / "README.md").read_text()
-    assert demo.summary(results) in readme
-    assert results["cpu"] in readme.split("## From the real data")[0]  # the demo's timing names its CPU
-    assert f"{results['minutes']['total']:.1f} min" in readme
+    page = _demo_page()
+    assert demo.summary(results) in page
+    assert results["cpu"] in page  # the demo's timing names its CPU
+    assert f"{results['minutes']['total']:.1f} min" in page
 
 
-def test_readme_reads_the_recorded_demo_run_right():
-    """The README's shortfalls and scores are the recorded run's, to the digit."""
+def test_the_demo_page_reads_the_recorded_demo_run_right():
+    """The demo page's shortfalls and scores are the recorded run's, to the digit."""
     results = json.loads(RECORDED.read_text())
-    readme = " ".join((REPO / "README.md").read_text().split("## From the real data")[0].split())  # reflow-proof
+    readme = " ".join(_demo_page().split())  # reflow-proof
     chosen = results["models"][results["chosen"]]
     action = chosen["action_mf1"]
     if action < 0.80:
@@ -232,7 +245,7 @@ def test_speed_page_quotes_the_pooled_memory_benchmark():
 
 
 def test_the_computed_gpu_times_follow_from_the_configs():
-    """README's and docs/speed.md's GPU times are computed (no GPU has run them): the formula
+    """docs/speed.md's GPU times are computed (no GPU has run them): the formula
     on the shipped detector config's epochs and the data sets' sizes gives the figures quoted."""
     import yaml
 
@@ -242,10 +255,8 @@ def test_the_computed_gpu_times_follow_from_the_configs():
     val_h = 10_000 * epochs * infer_s_per_image / 3600
     cache_min = (16_082 + 2_270 + 4_572) * infer_s_per_image / 60  # BDD-OIA's splits (BDD-OIA-FACTS)
     speed = " ".join((REPO / "docs" / "speed.md").read_text().split())
-    readme = " ".join((REPO / "README.md").read_text().split())
     assert f"| {pretrain_h:.1f} h |" in speed and f"| {val_h:.1f} h |" in speed and f"| {cache_min:.1f} min |" in speed
     assert f"x {epochs} epochs" in speed
-    assert f"about {pretrain_h:.1f} h on one V100 and the feature cache {cache_min:.1f} min" in readme
 
 
 def test_readme_names_every_experiment_the_commands_log_to():
@@ -271,9 +282,9 @@ def test_readme_names_every_experiment_the_commands_log_to():
         assert f"`{name}`" in readme, name
 
 
-def test_readme_defines_the_grounding_and_calibration_numbers_with_their_sources():
-    readme = " ".join((REPO / "README.md").read_text().split())
-    section = readme.split("## Explanations you can check")[1].split("## ")[0]
+def test_the_explanations_page_defines_the_grounding_and_calibration_numbers_with_their_sources():
+    page = " ".join((REPO / "docs" / "explanations.md").read_text().split())
+    section = page.split("## Is an explanation grounded, and is a probability a frequency?")[1].split("In detail:")[0]
     for term in (
         "grounding hit@1",
         "random object",
@@ -419,8 +430,8 @@ def test_the_new_detector_suite_is_its_recorded_report():
     assert hit1 in page
 
 
-def test_the_readme_s_summary_of_the_tables_is_the_recorded_report():
-    """The README's "What the paper's tables say": the small-fpn suite's CSV, to the digit."""
+def test_the_tables_page_s_summary_of_the_tables_is_the_recorded_report():
+    """docs/tables.md's "What the paper's tables say": the small-fpn suite's CSV, to the digit."""
     import csv
 
     rows = {
@@ -428,7 +439,8 @@ def test_the_readme_s_summary_of_the_tables_is_the_recorded_report():
         for r in csv.DictReader((REPO / "docs" / "results" / "small-fpn.csv").open())
         if r["metrics"] == "test" and r["n_seeds"] == "3"
     }
-    readme = " ".join((REPO / "README.md").read_text().split("**What the paper's tables say")[1].split("##")[0].split())
+    page = (REPO / "docs" / "tables.md").read_text()
+    readme = " ".join(page.split("**What the paper's tables say")[1].split("\n\n")[0].split())
     cell = lambda name, column: _cell(rows[name][f"{column} mean"], rows[name][f"{column} std"])  # noqa: E731
     assert f"test action mF1 {cell('top10', 'act mF1')} and explanation mF1 {cell('top10', 'expl mF1')}" in readme
     assert (
@@ -527,7 +539,9 @@ def test_the_sealed_rows_are_their_recorded_report():
     assert f"missed by {float(resnet['act mF1 mean']) - float(tokens['act mF1 mean']):.3f}" in text
 
 
-def test_the_readme_s_sealed_findings_are_the_recorded_report():
+def test_the_readme_s_results_are_the_recorded_sealed_report():
+    """The README's results table: each cell from docs/results/sealed-tokens-sealed.* (the CSV's
+    test rows, the report's grounding, objects-removed and counterfactual tables), to the digit."""
     import csv
 
     results = REPO / "docs" / "results"
@@ -536,24 +550,22 @@ def test_the_readme_s_sealed_findings_are_the_recorded_report():
     for r in csv.DictReader((results / "sealed-tokens-sealed.csv").open()):
         if r["metrics"] == "test":
             rows.setdefault(r["ablation"], r)
-    readme = " ".join(
-        (REPO / "README.md").read_text().split("**The final rows, on the sealed split**")[1].split("##")[0].split()
-    )
-    cell = lambda name, column: _cell(rows[name][f"{column} mean"], rows[name][f"{column} std"])  # noqa: E731
-    tokens, resnet = "object_tokens", "baseline_resnet101"
-    assert f"(explanation mF1 {cell(tokens, 'expl mF1')} against {cell(resnet, 'expl mF1')})" in readme
-    assert (
-        f"(action mF1 {cell(tokens, 'act mF1')} against {cell(resnet, 'act mF1')}; the paper's model {cell('top10', 'act mF1')})"
-        in readme
-    )
+    section = (REPO / "README.md").read_text().split("## Results")[1].split("\n## ")[0]
+    assert "sealed split" in section and "docs/results/sealed-tokens-sealed.md" in section
+    shown = [line for line in section.splitlines() if line.startswith("| ") and "(`" in line]
+    assert [line.split("(`")[1].split("`)")[0] for line in shown] == ["top10", "baseline_resnet101", "object_tokens"]
     mean = lambda c: c.split(" ±")[0]  # noqa: E731
-    g, o = _report_cells(md, "## Grounding and calibration", tokens), _report_cells(md, "## Objects removed", tokens)
-    c, rc = _report_cells(md, "## Counterfactual scenes", tokens), _report_cells(md, "## Counterfactual scenes", resnet)
-    pct = lambda v: f"{100 * float(mean(v)):.1f}%"  # noqa: E731
-    assert f"falls from {mean(o['object-caused mF1'])} to {mean(o['without objects'])}" in readme
-    assert f"a cause in {pct(g['per label'])} per label (a random kept object {pct(g['random'])})" in readme
-    assert f"(area {mean(g['deletion AUC: evidence'])} against {mean(g['detector order'])})" in readme
-    assert (
-        f"keeps {pct(c['stability'])} of the labels" in readme and f"only {pct(c['flip accuracy'])} of those" in readme
-    )
-    assert f"below the ResNet's {pct(rc['flip accuracy'])}" in readme
+    for line in shown:
+        ablation = line.split("(`")[1].split("`)")[0]
+        r = rows[ablation]
+        g = _report_cells(md, "## Grounding and calibration", ablation)
+        o = _report_cells(md, "## Objects removed", ablation)
+        c = _report_cells(md, "## Counterfactual scenes", ablation)
+        expected = [
+            _cell(r["act mF1 mean"], r["act mF1 std"]),
+            _cell(r["expl mF1 mean"], r["expl mF1 std"]),
+            "–" if g["per label"] == "–" else f"{mean(g['per label'])} ({mean(g['random'])})",
+            f"{mean(o['object-caused mF1'])} -> {mean(o['without objects'])}",
+            f"{mean(c['flip accuracy'])} / {mean(c['stability'])}",
+        ]
+        assert [x.strip() for x in line.strip("|").split("|")][1:] == expected, ablation

@@ -491,17 +491,29 @@ def _report_cells(md: str, section: str, ablation: str) -> dict[str, str]:
     return dict(zip(header, (c.strip() for c in line.strip("|").split("|")), strict=True))
 
 
-def test_the_sealed_rows_are_their_recorded_report():
-    """docs/tables.md's sealed-split table: every cell from docs/results/sealed-tokens-sealed.*."""
+def _sealed_report() -> tuple[str, dict[str, dict[str, str]]]:
+    """The sealed suite's report Markdown and its CSV's test rows by ablation."""
     import csv
 
     results = REPO / "docs" / "results"
-    md = (results / "sealed-tokens-sealed.md").read_text()
-    assert "sealed split" in md.splitlines()[0] and "the **sealed** test split" in md
-    rows = {}
+    rows: dict[str, dict[str, str]] = {}
     for r in csv.DictReader((results / "sealed-tokens-sealed.csv").open()):
         if r["metrics"] == "test":
             rows.setdefault(r["ablation"], r)
+    return (results / "sealed-tokens-sealed.md").read_text(), rows
+
+
+def _sealed_cells(md: str, ablation: str) -> tuple[dict[str, str], dict[str, str], dict[str, str]]:
+    """One row's grounding, objects-removed and counterfactual cells of the sealed report."""
+    sections = ("## Grounding and calibration", "## Objects removed", "## Counterfactual scenes")
+    g, o, c = (_report_cells(md, s, ablation) for s in sections)
+    return g, o, c
+
+
+def test_the_sealed_rows_are_their_recorded_report():
+    """docs/tables.md's sealed-split table: every cell from docs/results/sealed-tokens-sealed.*."""
+    md, rows = _sealed_report()
+    assert "sealed split" in md.splitlines()[0] and "the **sealed** test split" in md
     section = (REPO / "docs" / "tables.md").read_text().split("<!-- suite: sealed-tokens -->")[1].split("\n## ")[0]
     shown = [line for line in section.splitlines() if line.startswith("| ") and "(`" in line]
     assert len(shown) == 4
@@ -509,9 +521,7 @@ def test_the_sealed_rows_are_their_recorded_report():
     for line in shown:
         ablation = line.split("(`")[1].split("`)")[0]
         r = rows[ablation]
-        g = _report_cells(md, "## Grounding and calibration", ablation)
-        o = _report_cells(md, "## Objects removed", ablation)
-        c = _report_cells(md, "## Counterfactual scenes", ablation)
+        g, o, c = _sealed_cells(md, ablation)
         ground = (
             "–"
             if g["per label"] == "–"
@@ -542,14 +552,7 @@ def test_the_sealed_rows_are_their_recorded_report():
 def test_the_readme_s_results_are_the_recorded_sealed_report():
     """The README's results table: each cell from docs/results/sealed-tokens-sealed.* (the CSV's
     test rows, the report's grounding, objects-removed and counterfactual tables), to the digit."""
-    import csv
-
-    results = REPO / "docs" / "results"
-    md = (results / "sealed-tokens-sealed.md").read_text()
-    rows = {}
-    for r in csv.DictReader((results / "sealed-tokens-sealed.csv").open()):
-        if r["metrics"] == "test":
-            rows.setdefault(r["ablation"], r)
+    md, rows = _sealed_report()
     section = (REPO / "README.md").read_text().split("## Results")[1].split("\n## ")[0]
     assert "sealed split" in section and "docs/results/sealed-tokens-sealed.md" in section
     shown = [line for line in section.splitlines() if line.startswith("| ") and "(`" in line]
@@ -558,9 +561,7 @@ def test_the_readme_s_results_are_the_recorded_sealed_report():
     for line in shown:
         ablation = line.split("(`")[1].split("`)")[0]
         r = rows[ablation]
-        g = _report_cells(md, "## Grounding and calibration", ablation)
-        o = _report_cells(md, "## Objects removed", ablation)
-        c = _report_cells(md, "## Counterfactual scenes", ablation)
+        g, o, c = _sealed_cells(md, ablation)
         expected = [
             _cell(r["act mF1 mean"], r["act mF1 std"]),
             _cell(r["expl mF1 mean"], r["expl mF1 std"]),

@@ -101,3 +101,38 @@ def test_a_renamed_detector_file_is_the_same_detector(detector_files, tmp_path):
     _model(renamed).on_load_checkpoint(older)  # a record that kept the name among the weights: accepted too
     with pytest.raises(DetectorMismatchError, match=r"a\.pt"):
         _model(detector_files["b"]).on_load_checkpoint(older)
+
+
+#: The component class paths the shipped configs named before the package was split into layers
+#: (commit 74ce6d5), which the checkpoints and MLflow config artifacts of that time record.
+RECORDED_CLASS_PATHS = (
+    "oia_lightning.models.backbones.FasterRCNNBackbone",
+    "oia_lightning.models.backbones.ResNetBackbone",
+    "oia_lightning.models.geometry.ObjectGeometry",
+    "oia_lightning.models.global_module.GlobalModule",
+    "oia_lightning.models.heads.GlobalHead",
+    "oia_lightning.models.heads.LabelQueryHead",
+    "oia_lightning.models.heads.LayoutOIAHead",
+    "oia_lightning.models.heads.OIAHead",
+    "oia_lightning.models.object_tokens.ObjectTokenHead",
+    "oia_lightning.models.scene_branch.ResNetSceneBranch",
+    "oia_lightning.models.scene_branch.SceneBranch",
+    "oia_lightning.models.selectors.AllObjectsSelector",
+    "oia_lightning.models.selectors.LocalSelector",
+    "oia_lightning.models.selectors.RandomSelector",
+    "oia_lightning.models.selectors.TopKSelector",
+    "oia_lightning.models.oia_module.OIAModule",
+    "oia_lightning.data.datamodule.OIADataModule",
+)
+
+
+def test_the_class_paths_older_checkpoints_record_still_name_their_classes():
+    import importlib
+
+    from torch import nn
+
+    for path in RECORDED_CLASS_PATHS:
+        module, _, name = path.rpartition(".")
+        cls = getattr(importlib.import_module(module), name)
+        assert isinstance(cls, type) and cls.__name__ == name, path
+        assert issubclass(cls, nn.Module) or name == "OIADataModule", path

@@ -47,7 +47,7 @@ HOOKS = HERE / "hooks"
 # that every benchmark's work happens in the process it measures.
 MODEL = [
     "--config",
-    str(CONFIGS / "top10.yaml"),
+    str(CONFIGS / "paper/top10.yaml"),
     "--model.backbone.init_args.weights",
     "null",
     "--data.image_size",
@@ -354,7 +354,7 @@ def bench_train_side_by_side(work: Path, rounds: int, steps: int, skip: int) -> 
 
 DEMO = [
     "--config",
-    str(CONFIGS / "demo.yaml"),
+    str(CONFIGS / "demo/demo.yaml"),
     "--model.backbone.init_args.weights",
     "null",
     "--trainer.accelerator",
@@ -472,7 +472,7 @@ def bench_trainable(work: Path, rounds: int, steps: int, batch: int = 128) -> di
 
 
 def bench_fused_optimizer(work: Path, rounds: int, steps: int, batch: int = 16) -> dict:
-    """A training step of the demo's model (``configs/demo.yaml``: Adam, ``fused: true``) on
+    """A training step of the demo's model (``configs/demo/demo.yaml``: Adam, ``fused: true``) on
     in-memory cached batches of ``batch`` (the demo's batch size), with the config's optimizer
     against the same one unfused (torch's default on CPU, one tensor at a time), alternating
     round by round; and the optimizer step alone over the demo detector's parameters (AdamW)."""
@@ -484,7 +484,7 @@ def bench_fused_optimizer(work: Path, rounds: int, steps: int, batch: int = 16) 
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     optimizers = {"fused": model.configure_optimizers()["optimizer"]}
-    assert optimizers["fused"].defaults.get("fused"), "configs/top10.yaml no longer asks for the fused optimizer"
+    assert optimizers["fused"].defaults.get("fused"), "configs/paper/top10.yaml no longer asks for the fused optimizer"
     optimizers["default"] = torch.optim.Adam(params, **{**optimizers["fused"].defaults, "fused": None})
     detector = [p for p in build_detector("fasterrcnn_mobilenet_v3_large_320_fpn").parameters() if p.requires_grad]
     for p in detector:
@@ -519,7 +519,7 @@ def bench_fused_optimizer(work: Path, rounds: int, steps: int, batch: int = 16) 
 
 BRANCH = [
     "--config",
-    str(CONFIGS / "demo_branch.yaml"),
+    str(CONFIGS / "demo/demo_branch.yaml"),
     "--model.backbone.init_args.weights",
     "null",
     "--trainer.accelerator",
@@ -529,9 +529,9 @@ BRANCH = [
 
 #: The scene benchmarks' demo configs: the frozen scene, the light branch, the ResNet-18 branch.
 SCENE_CONFIGS = {
-    "scene_frozen": "demo_beyond.yaml",
-    "scene_branch": "demo_branch.yaml",
-    "scene_resnet": "demo_resnet.yaml",
+    "scene_frozen": "demo/demo_beyond.yaml",
+    "scene_branch": "demo/demo_branch.yaml",
+    "scene_resnet": "demo/demo_resnet.yaml",
 }
 
 
@@ -861,7 +861,7 @@ def table(r: dict) -> str:
         ),
         ("two demo trainings at once, each one's images/s over one alone (min)", f("train_two_at_once_ratio", 2), ""),
         (
-            "demo training step, batch 16, fused Adam (configs/top10.yaml), s",
+            "demo training step, batch 16, fused Adam (configs/paper/top10.yaml), s",
             f"{r['fused_step_s']['fused']:.3f}" if r.get("fused_step_s") else "-",
             f"{r['fused_speedup']:.2f} x unfused; detector's AdamW step alone {r['fused_detector_optimizer_speedup']:.2f} x"
             if r.get("fused_speedup")

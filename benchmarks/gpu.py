@@ -67,7 +67,7 @@ PAPER_FRAME = (720, 1280)
 # The paper's full model with a random ResNet-50-FPN detector on native frames, bf16 where it helps.
 MODEL = [
     "--config",
-    str(CONFIGS / "top10.yaml"),
+    str(CONFIGS / "paper/top10.yaml"),
     "--model.backbone.init_args.weights",
     "null",
     "--model.backbone.init_args.precision",

@@ -6,7 +6,7 @@
 The frozen detector keeps its detections scoring above ``score_threshold`` (0.4), halves the
 threshold while fewer than ``min_objects`` survive, and keeps at most ``max_objects`` (12 at demo
 scale; ``FasterRCNNBackbone``). For each ``min_objects`` this builds the feature cache of
-``configs/demo.yaml`` (the paper's full model at demo scale) with it, counts on the val split the
+``configs/demo/demo.yaml`` (the paper's full model at demo scale) with it, counts on the val split the
 objects kept per frame and the labelled objects that one of them covers at IoU >= 0.5
 (class-agnostic), and trains the model once per seed (``oia fit``, the checkpoint picked on val
 action mF1, into the MLflow experiment ``oia-kept-objects``). The record holds each setting's best
@@ -26,7 +26,7 @@ import torch
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "kept_objects.json"
-CONFIG = "configs/demo.yaml"
+CONFIG = "configs/demo/demo.yaml"
 EXPERIMENT = "oia-kept-objects"
 
 

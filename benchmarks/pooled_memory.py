@@ -1,4 +1,4 @@
-"""Peak memory of the selector + geometry + head forward with every object kept (``query_head.yaml``:
+"""Peak memory of the selector + geometry + head forward with every object kept (``configs/beyond/query_head.yaml``:
 AllObjectsSelector, ObjectGeometry, LabelQueryHead), its slots pooled before gathering (as the
 model runs) against the (B, k, C, 7, 7) slot maps built first (as it ran before: gathered maps,
 the scene copied k times, the geometry added over 7x7, then averaged by the head).
@@ -12,7 +12,7 @@ the activations the head keeps for the backward pass, without it only what the f
 torch function returned (``torch.overrides.TorchFunctionMode``; a view counts the memory it holds); beside them the slot maps' size by
 arithmetic, B * k * (C_o + C_g) * 49 * 4 bytes. Channels: C_o = 256, the ROI features of both
 detectors (MobileNetV3-FPN at demo scale, ResNet-50-FPN at the paper's); C_g = 64 at demo scale
-(``configs/scale/demo/GlobalModule.yaml``), 256 at the paper's (``configs/top10.yaml``). Every
+(``configs/scale/demo/GlobalModule.yaml``), 256 at the paper's (``configs/paper/top10.yaml``). Every
 image holds k objects (the detectors keep up to 100). No GPU is needed.
 """
 

@@ -13,9 +13,10 @@ from tiny import CONFIGS, TINY_DATA, TINY_DETECTOR
 
 from oia_lightning.data.object_labels import box_label_coverage
 from oia_lightning.experiments import ablations
-from oia_lightning.experiments.ablations import Suite, execute, plan_run, run_suite, suite_lock
+from oia_lightning.experiments.runner import execute, run_suite, suite_lock
+from oia_lightning.experiments.suite import Suite, SuiteError
 from oia_lightning.runtime import runs, tracking
-from oia_lightning.runtime.runs import FIT_DONE_TAG
+from oia_lightning.runtime.runs import FIT_DONE_TAG, plan_run
 
 
 def _experiment() -> str:
@@ -279,7 +280,7 @@ def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
 
 def test_one_runner_per_suite(in_tmp_cwd):
     with suite_lock("e", "s"):
-        with pytest.raises(ablations.SuiteError, match="another runner"):
+        with pytest.raises(SuiteError, match="another runner"):
             with suite_lock("e", "s"):
                 pass
         with suite_lock("e", "other"):  # another suite may run beside it
@@ -304,7 +305,7 @@ def test_tables_cover_the_paper_and_configs_exist():
     paper_rows = ablations.paper.ablations(tuple(t.number for t in ablations.paper.TABLES if t.in_paper))
     assert len(paper_rows) == 12
     assert {"top10_oracle", "query_head", "query_head_oracle", "top10_geometry", "top10_layout"} <= set(names)
-    assert all((CONFIGS / f"{n}.yaml").is_file() for n in names)
+    assert all(ablations.paper.config_path(n, CONFIGS).is_file() for n in names)
 
 
 @pytest.mark.slow
@@ -345,7 +346,14 @@ def test_real_smoke_suite_of_two_configs(tiny_root, mlflow_store, in_tmp_cwd):
 def test_oracle_objects_come_from_the_run_data_root(tiny_root, tmp_path):
     from oia_lightning.experiments.cache import load_components
 
-    args = ["--config", str(CONFIGS / "top10_oracle.yaml"), "--data.root", str(tiny_root), *TINY_DETECTOR, *TINY_DATA]
+    args = [
+        "--config",
+        str(CONFIGS / "oracle" / "top10_oracle.yaml"),
+        "--data.root",
+        str(tiny_root),
+        *TINY_DETECTOR,
+        *TINY_DATA,
+    ]
     model, _ = load_components(args)
     assert model.backbone.object_labels == str(tiny_root) and model.backbone.labels_digest() is not None
     other = tmp_path / "det.json"
@@ -381,6 +389,19 @@ def test_suite_skips_oracle_rows_on_a_root_without_box_labels(tiny_root, tmp_pat
     assert box_label_coverage(tiny_root / "labels" / "det_20" / "det_val.json", tiny_root) == (n["val"], total)
 
 
+def test_the_suite_finds_the_project_s_configs_from_any_folder(mlflow_store, in_tmp_cwd, capsys):
+    """`oia ablations` run from a folder without configs/ (a dry run): the configs are the project's,
+    or those --configs names."""
+    assert not (in_tmp_cwd / "configs").exists()
+    assert ablations.main(["--dry-run", "--tables", "4", "--seeds", "0", "--only", "top5", "random10"]) == 0
+    out = capsys.readouterr().out
+    assert f"--config {CONFIGS / 'paper' / 'top5.yaml'} " in out and "2/2 runs ok" in out
+    empty = in_tmp_cwd / "elsewhere"
+    empty.mkdir()
+    assert ablations.main(["--dry-run", "--tables", "4", "--configs", str(empty)]) == 1
+    assert "no paper/local_only.yaml" in capsys.readouterr().err
+
+
 def test_scale_follows_the_data_unless_told(tiny_root):
     parse = ablations.parse_args
     assert ablations.build_suite(parse(["--data", str(tiny_root), "--tables", "4"]))[0].demo
@@ -394,7 +415,7 @@ def test_explanations_only_picks_its_checkpoint_on_explanations_with_oia_fit_alo
     args = [
         "fit",
         "--config",
-        str(CONFIGS / "lambda_inf.yaml"),
+        str(CONFIGS / "paper" / "lambda_inf.yaml"),
         "--data.root",
         str(tiny_root),
         *TINY_DETECTOR,
@@ -423,7 +444,7 @@ def test_an_oracle_checkpoint_tests_with_the_config_that_trained_it(tiny_root, m
 
     common = [
         "--config",
-        str(CONFIGS / "top10_oracle.yaml"),
+        str(CONFIGS / "oracle" / "top10_oracle.yaml"),
         "--data.root",
         str(tiny_root),
         *TINY_DETECTOR,
@@ -461,7 +482,7 @@ def test_a_run_s_schedule_is_part_of_its_identity(mlflow_store, in_tmp_cwd):
     assert execute(suite, "top10", 0, runner=FakeCLI(exp)).ok
     again = _suite(exp, in_tmp_cwd)  # the shipped configs' own schedule
     assert again.schedule("top10") != "5"
-    with pytest.raises(ablations.SuiteError, match="top10 has runs of 5 epochs"):
+    with pytest.raises(SuiteError, match="top10 has runs of 5 epochs"):
         run_suite(again, [("top10", 0)], runner=FakeCLI(exp))
     again.extra = ["--trainer.max_epochs", "5"]  # the same schedule, said in EXTRA
     assert again.schedule("top10") == "5" and run_suite(again, [("top10", 0)], runner=FakeCLI(exp))[0].action == "skip"
@@ -503,7 +524,7 @@ def test_on_real_data_a_failed_cache_stops_the_suite_before_any_run(mlflow_store
     exp = _experiment()
     cli = FakeCLI(exp)
     real = _suite(exp, in_tmp_cwd, use_cache=True)  # a data root that is not synthetic scenes
-    with pytest.raises(ablations.SuiteError, match="feature cache of top10 failed .*No space left"):
+    with pytest.raises(SuiteError, match="feature cache of top10 failed .*No space left"):
         run_suite(real, [("top10", 0)], runner=cli)
     assert cli.calls == []
     demo = Suite(suite="d", experiment=exp, data=in_tmp_cwd, demo=True, configs=CONFIGS, log_dir=in_tmp_cwd / "logs")

@@ -251,7 +251,7 @@ def test_features_refuse_augmentation(tiny_root, tmp_path):
 
 @pytest.mark.slow  # seconds: the CLI end to end
 def test_cli_cache_then_validate_from_it(tiny_root, mlflow_store, in_tmp_cwd, capsys):
-    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    args = ["--config", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     assert cache.main([*args, "--splits", "val", "--no_progress"]) == 0
     folder = cache.default_folder(
         json.loads(next(in_tmp_cwd.glob("data/cache/*/key.json")).read_text())["key"], tiny_root
@@ -377,7 +377,7 @@ def test_a_cache_the_disk_cannot_hold_is_refused_before_any_shard(tiny_root, tmp
     import shutil
     from collections import namedtuple
 
-    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    args = ["--config", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     usage = namedtuple("usage", "total used free")
     monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10**9, 10**9 - 1000, 1000))  # 1 kB free
     out = tmp_path / "cache"

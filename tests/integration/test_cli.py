@@ -11,12 +11,14 @@ from tiny import CONFIGS, TINY_DATA, TINY_DETECTOR
 from oia_lightning.cli import cli_main, main
 from oia_lightning.runtime import tracking
 
-SHIPPED = sorted(p.name for p in CONFIGS.glob("*.yaml"))
+# Every model config, by its path under configs/ (the paper's, beyond it, oracle objects, the demo's).
+SHIPPED = sorted(p.relative_to(CONFIGS).as_posix() for p in CONFIGS.glob("*/*.yaml") if p.parent.name != "detector")
 
 
 def _tiny(config: str, root) -> list[str]:
     args = ["--config", str(CONFIGS / config), "--data.root", str(root), *TINY_DATA]
-    if config.startswith("baseline"):
+    name = Path(config).name
+    if name.startswith("baseline"):
         return args + [
             "--model.backbone.init_args.architecture",
             "resnet18",
@@ -27,34 +29,25 @@ def _tiny(config: str, root) -> list[str]:
         ]
     if "oracle" in config:  # oracle objects: the tiny scenes' own boxes
         args += ["--model.backbone.init_args.object_labels", str(root)]
-    if config.startswith("query_head"):  # every object: the tiny detector keeps at most 12
+    if name.startswith("query_head"):  # every object: the tiny detector keeps at most 12
         args += ["--model.selector.init_args.k", "12"]
     return args + TINY_DETECTOR
 
 
 def test_every_config_is_shipped():
-    expected = {
-        "top10",
-        "top5",
-        "random10",
-        "local_only",
-        "global_only",
-        "baseline_resnet101",
-        "local_selector",
-        "demo",
-    }
+    expected = {"top10", "top5", "random10", "local_only", "global_only", "baseline_resnet101", "local_selector"}
     expected |= {f"lambda_{x}" for x in ("0", "0.01", "0.1", "inf")}  # lambda = 1 is top10 itself
-    assert expected <= {n.removesuffix(".yaml") for n in SHIPPED}
+    assert {f"paper/{n}.yaml" for n in expected} | {"demo/demo.yaml"} <= set(SHIPPED)
 
 
 # One config of each component kind in the fast set (the paper's model, the end-to-end baseline,
 # label queries, the trainable scene branch, oracle objects); every other shipped config is slow.
 FAST_CONFIGS = {
-    "top10.yaml",
-    "baseline_resnet101.yaml",
-    "query_head.yaml",
-    "top10_layout_branch.yaml",
-    "top10_oracle.yaml",
+    "paper/top10.yaml",
+    "paper/baseline_resnet101.yaml",
+    "beyond/query_head.yaml",
+    "beyond/layout_scene_branch.yaml",
+    "oracle/top10_oracle.yaml",
 }
 
 
@@ -73,7 +66,7 @@ def _history(run_id: str, key: str) -> list[tuple[int, float]]:
 @pytest.mark.slow  # seconds: the CLI end to end
 def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     config = in_tmp_cwd / "resume.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: resume-test\n")
+    config.write_text(f"base: {CONFIGS / 'demo/demo.yaml'}\nexperiment: resume-test\n")
     base = [
         "--config",
         str(config),
@@ -170,7 +163,7 @@ def test_a_checkpoint_from_before_an_argument_was_added_is_the_model_at_its_defa
 def _one_batch_fit(cwd, root, name: str):
     """The demo's model fitted on one batch into experiment ``<name>-test``: its arguments and CLI."""
     config = cwd / f"{name}.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: {name}-test\n")
+    config.write_text(f"base: {CONFIGS / 'demo/demo.yaml'}\nexperiment: {name}-test\n")
     base = ["--config", str(config), "--data.root", str(root), *TINY_DATA, *TINY_DETECTOR]
     one = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"]
     return base, cli_main(["fit", *base, *one])
@@ -220,7 +213,7 @@ def _runs(experiment: str) -> list:
 
 @pytest.mark.slow  # seconds: the CLI end to end
 def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store, in_tmp_cwd, capsys):
-    (in_tmp_cwd / "alias.yaml").write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: alias-test\n")
+    (in_tmp_cwd / "alias.yaml").write_text(f"base: {CONFIGS / 'demo/demo.yaml'}\nexperiment: alias-test\n")
     common = ["--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     cli = cli_main(["fit", "--config", "alias.yaml", *common, "--trainer.max_epochs", "1"])
     fit_id = cli.trainer.logger.run_id
@@ -272,7 +265,7 @@ def test_ckpt_alias_finds_the_one_run_of_the_experiment(tiny_root, mlflow_store,
 
 @pytest.mark.slow  # seconds: the CLI end to end
 def test_nan_loss_stops_with_the_step(tiny_root, mlflow_store, in_tmp_cwd, capsys):
-    args = _tiny("demo.yaml", tiny_root) + [
+    args = _tiny("demo/demo.yaml", tiny_root) + [
         "--experiment",
         "nan-test",
         "--trainer.max_epochs",
@@ -293,14 +286,23 @@ def test_nan_loss_stops_with_the_step(tiny_root, mlflow_store, in_tmp_cwd, capsy
 
 def test_unknown_key_is_a_parser_error(tiny_root, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main(["fit", *_tiny("demo.yaml", tiny_root), "--model.selector.init_args.kk", "3"])
+        main(["fit", *_tiny("demo/demo.yaml", tiny_root), "--model.selector.init_args.kk", "3"])
     assert exit_info.value.code != 0
     assert "kk" in capsys.readouterr().err
 
 
 def test_missing_data_root_is_one_sentence(tmp_path, mlflow_store, in_tmp_cwd, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        main(["fit", "--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tmp_path / "nowhere"), *TINY_DETECTOR])
+        main(
+            [
+                "fit",
+                "--config",
+                str(CONFIGS / "demo/demo.yaml"),
+                "--data.root",
+                str(tmp_path / "nowhere"),
+                *TINY_DETECTOR,
+            ]
+        )
     assert exit_info.value.code == 1
     err = capsys.readouterr().err.strip()
     assert str(tmp_path / "nowhere") in err and "oia data synth" in err and "oia data check" in err
@@ -390,7 +392,7 @@ def test_an_ablation_switch_tests_a_checkpoint_into_a_run_of_its_own(tiny_root, 
     from oia_lightning.cli import CHECKPOINT_RUN_TAG
 
     config = in_tmp_cwd / "ablate.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo_beyond.yaml'}\nexperiment: ablate-test\n")
+    config.write_text(f"base: {CONFIGS / 'demo/demo_beyond.yaml'}\nexperiment: ablate-test\n")
     base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     base += ["--model.head.init_args.scene_logits", "true"]
     one = ["--trainer.max_epochs", "1", "--trainer.limit_train_batches", "1", "--trainer.limit_val_batches", "1"]
@@ -420,7 +422,7 @@ def test_a_checkpoint_brings_its_own_detector_and_c_is_config(tiny_root, mlflow_
     det = FasterRCNNBackbone(arch, weights=None, seed=3).detector
     torch.save({"architecture": arch, "state_dict": det.state_dict()}, trained_with)
     small = [a for a in TINY_DETECTOR if a not in ("--model.backbone.init_args.weights", "null")]
-    base = ["-c", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *small]
+    base = ["-c", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *small]
     base += ["--experiment", "own-detector"]
     cli_main(["fit", *base, "--model.backbone.init_args.weights", str(trained_with), "--trainer.max_steps", "1"])
     capsys.readouterr()
@@ -449,7 +451,7 @@ def test_a_run_records_what_ran_it_and_system_metrics_when_asked(tiny_root, mlfl
 
     monkeypatch.setenv("MLFLOW_ENABLE_SYSTEM_METRICS_LOGGING", "true")
     monkeypatch.setenv("MLFLOW_SYSTEM_METRICS_SAMPLING_INTERVAL", "0.2")
-    base = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    base = ["--config", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     fit = cli_main(["fit", *base, "--experiment", "provenance", "--trainer.max_steps", "2"])
     run = tracking.client().get_run(fit.trainer.logger.run_id)
     tags = run.data.tags
@@ -472,7 +474,7 @@ def test_a_killed_run_resumes_from_its_step_checkpoint(tiny_root, mlflow_store, 
     tests = Path(__file__).resolve().parents[1] / "support"  # cli_helpers
     env = {k: v for k, v in os.environ.items() if k != tracking.RUN_ID_ENV}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tests), env.get("PYTHONPATH")]))
-    base = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    base = ["--config", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     base += ["--experiment", "step-checkpoints", "--trainer.max_epochs", "1", "--checkpoint_every_n_steps", "2"]
     killed = [*base, "--trainer.callbacks+=cli_helpers.HardExitAt", "--trainer.callbacks.step", "5"]
     proc = subprocess.run(

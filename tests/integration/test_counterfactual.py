@@ -112,7 +112,7 @@ def test_counterfactual_metrics_per_kind_and_part():
 
 def _fit_and_test(root, experiment: str):
     """The demo config, tiny, trained one step and tested: (its CLI arguments, the fit's CLI)."""
-    base = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(root), *TINY_DATA, *TINY_DETECTOR]
+    base = ["--config", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(root), *TINY_DATA, *TINY_DETECTOR]
     base += ["--experiment", experiment]
     fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "1"])
     cli_main(["test", *base, "--ckpt_path", "last", "--num_renders", "0"])

@@ -75,7 +75,7 @@ def odd_root(tmp_path_factory) -> Path:
 def ddp_args(odd_root, mlflow_store, tmp_path_factory) -> list[str]:
     args = [
         "--config",
-        str(CONFIGS / "demo.yaml"),
+        str(CONFIGS / "demo/demo.yaml"),
         "--data.root",
         str(odd_root),
         *TINY_DATA,
@@ -187,7 +187,7 @@ def test_torchrun_starts_one_run_of_two_cpu_processes_on_a_new_store(tiny_root, 
     }
     env.update(MLFLOW_TRACKING_URI=store, PYTHONPATH=os.pathsep.join(filter(None, [str(TESTS), env.get("PYTHONPATH")])))
     torchrun = Path(sys.executable).with_name("torchrun")
-    args = ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+    args = ["--config", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     args += [*DDP, "--trainer.max_epochs", "1", "--experiment", "torchrun-test"]
     proc = subprocess.run(
         [str(torchrun), "--nproc_per_node", "2", "--master_port", "29541", "-m", "oia_lightning.cli", "fit", *args],

@@ -25,7 +25,14 @@ def test_an_exported_model_predicts_what_oia_predict_does(tiny_root, mlflow_stor
         detector,
     )
     small = [a for a in TINY_DETECTOR if a not in ("--model.backbone.init_args.weights", "null")]
-    base = ["--config", str(CONFIGS / "demo_object_tokens.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *small]
+    base = [
+        "--config",
+        str(CONFIGS / "demo/demo_object_tokens.yaml"),
+        "--data.root",
+        str(tiny_root),
+        *TINY_DATA,
+        *small,
+    ]
     base += ["--experiment", "export-test"]
     cli_main(["fit", *base, "--model.backbone.init_args.weights", str(detector), "--trainer.max_steps", "2"])
     records = in_tmp_cwd / "pred.jsonl"

@@ -23,7 +23,7 @@ SCALE = [f"scale/demo/{name}.yaml" for name in ("run", "FasterRCNNBackbone", "Gl
 
 def test_without_objects_the_paper_s_head_sees_nothing_and_gives_every_frame_the_same_logits(tiny_root):
     model, datamodule = load_components(
-        ["--config", str(CONFIGS / "demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
+        ["--config", str(CONFIGS / "demo/demo.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     )
     datamodule.setup("test")
     batch = next(iter(datamodule.test_dataloader()))
@@ -45,9 +45,9 @@ def tested(tiny_root, mlflow_store, tmp_path_factory):
     """The logged test metrics of the paper's model and of the only-global-branch model (one tiny step each)."""
     folder = tmp_path_factory.mktemp("faithfulness")
     configs = {
-        "top10": f"base: {CONFIGS / 'demo.yaml'}\nexperiment: faithfulness-test\n",
-        "object_tokens": f"base: {CONFIGS / 'demo_object_tokens.yaml'}\nexperiment: faithfulness-test\n",
-        "global_only": f"base: [{', '.join(str(CONFIGS / c) for c in ['global_only.yaml', *SCALE])}]\n"
+        "top10": f"base: {CONFIGS / 'demo/demo.yaml'}\nexperiment: faithfulness-test\n",
+        "object_tokens": f"base: {CONFIGS / 'demo/demo_object_tokens.yaml'}\nexperiment: faithfulness-test\n",
+        "global_only": f"base: [{', '.join(str(CONFIGS / c) for c in ['paper/global_only.yaml', *SCALE])}]\n"
         "experiment: faithfulness-test\n",
     }
     metrics = {}

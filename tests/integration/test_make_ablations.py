@@ -43,11 +43,11 @@ def _make(cwd: Path, store: str, *args: str) -> subprocess.CompletedProcess:
 
 
 def _work(tmp_path: Path) -> Path:
-    """An empty working folder holding what the Makefile and the suite read from the cwd."""
+    """An empty working folder holding what the Makefile reads from the cwd (the suite finds the
+    project's configs from any folder)."""
     work = tmp_path / "work"
     work.mkdir()
-    for name in ("configs", "pyproject.toml"):
-        (work / name).symlink_to(REPO / name)
+    (work / "pyproject.toml").symlink_to(REPO / "pyproject.toml")
     return work
 
 

@@ -76,7 +76,7 @@ def test_max_pooling_and_the_temperature():
 
 def test_the_object_token_model_trains_tests_and_predicts_through_the_cli(tiny_root, mlflow_store, in_tmp_cwd):
     (in_tmp_cwd / "tokens.yaml").write_text(
-        f"base: {CONFIGS / 'demo_object_tokens.yaml'}\nexperiment: object-tokens-test\n"
+        f"base: {CONFIGS / 'demo/demo_object_tokens.yaml'}\nexperiment: object-tokens-test\n"
     )
     base = ["--config", str(in_tmp_cwd / "tokens.yaml"), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     fit = cli_main(["fit", *base, "--trainer.max_epochs", "1", "--trainer.max_steps", "2"])

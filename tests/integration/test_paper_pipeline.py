@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from oia_lightning.experiments import ablations, paper, pipeline
+from oia_lightning.experiments.suite import Suite
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "configs"
@@ -59,18 +60,18 @@ def test_a_kept_or_given_detector_is_not_trained_again(tmp_path, monkeypatch):
 
 
 def test_offline_suite_rows_get_random_weights_instead_of_a_download(tmp_path):
-    offline = ablations.Suite(suite="s", experiment="e", data=tmp_path, demo=False, offline=True, configs=CONFIGS)
+    offline = Suite(suite="s", experiment="e", data=tmp_path, demo=False, offline=True, configs=CONFIGS)
 
     def weights(suite, row):
         args = suite.scale_args(row)
         return [a for i, a in enumerate(args) if i and args[i - 1] == "--model.backbone.init_args.weights"]
 
     assert weights(offline, "baseline_resnet101") == ["null"] and weights(offline, "top10") == ["null"]
-    with_detector = ablations.Suite(
+    with_detector = Suite(
         suite="s", experiment="e", data=tmp_path, demo=False, offline=True, detector="d.pt", configs=CONFIGS
     )
     assert weights(with_detector, "top10") == ["d.pt"] and weights(with_detector, "baseline_resnet101") == ["null"]
-    online = ablations.Suite(suite="s", experiment="e", data=tmp_path, demo=False, configs=CONFIGS)
+    online = Suite(suite="s", experiment="e", data=tmp_path, demo=False, configs=CONFIGS)
     assert weights(online, "baseline_resnet101") == []
 
 
@@ -112,8 +113,7 @@ def test_make_paper_quick_end_to_end_on_the_real_layouts(tmp_path):
     bdd = _bdd100k(tmp_path / "bdd100k", Path(scenes))
     work = tmp_path / "work"
     work.mkdir()
-    for name in ("configs", "pyproject.toml"):
-        (work / name).symlink_to(REPO / name)
+    (work / "pyproject.toml").symlink_to(REPO / "pyproject.toml")  # the Makefile's; the configs are the project's
     store = f"sqlite:///{tmp_path / 'mlflow.db'}"
     env = {**os.environ, "MLFLOW_TRACKING_URI": store}
     env.pop("MAKEFLAGS", None)

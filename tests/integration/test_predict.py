@@ -41,7 +41,7 @@ def trained(tiny_root, mlflow_store, tmp_path_factory):
     """A config and the run of one tiny training step (so `--ckpt_path last` finds it)."""
     folder = tmp_path_factory.mktemp("predict")
     config = folder / "predict.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: predict-test\n")
+    config.write_text(f"base: {CONFIGS / 'demo/demo.yaml'}\nexperiment: predict-test\n")
     base = ["--config", str(config), "--data.root", str(tiny_root), *TINY_DATA, *TINY_DETECTOR]
     cwd = os.getcwd()
     os.chdir(folder)
@@ -389,7 +389,7 @@ def test_fit_stops_at_an_unreadable_frame_naming_it(workers, tiny_root, mlflow_s
     whole = victim.image_path.read_bytes()
     victim.image_path.write_bytes(whole[: len(whole) // 3])  # cut short on disk after `oia data check` passed
     config = in_tmp_cwd / "bad.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: bad-frame\n")
+    config.write_text(f"base: {CONFIGS / 'demo/demo.yaml'}\nexperiment: bad-frame\n")
     with pytest.raises(SystemExit) as exit_info:
         main(
             [

@@ -17,7 +17,7 @@ from oia_lightning.runtime import tracking
 
 
 def _rows() -> dict[str, dict[str, str]]:
-    return {a: tracking.row_params(load_config(CONFIGS / f"{a}.yaml")["model"]) for a in paper.ablations()}
+    return {a: tracking.row_params(load_config(paper.config_path(a, CONFIGS))["model"]) for a in paper.ablations()}
 
 
 def test_row_params_tell_every_row_apart():
@@ -104,7 +104,7 @@ def test_an_existing_experiment_becomes_a_training_experiment(mlflow_store):
 def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_store, in_tmp_cwd):
     experiment = f"ui-{uuid.uuid4().hex[:8]}"
     config = in_tmp_cwd / "named.yaml"
-    config.write_text(f"base: {CONFIGS / 'demo.yaml'}\nexperiment: {experiment}\n")
+    config.write_text(f"base: {CONFIGS / 'demo/demo.yaml'}\nexperiment: {experiment}\n")
     base = [
         "--config",
         str(config),
@@ -151,7 +151,7 @@ def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_stor
 
 @pytest.mark.parametrize("seed, expected", [(0, "top10-s0"), (True, "top10"), (None, "top10")])
 def test_default_run_name(seed, expected):
-    assert tracking.default_run_name("configs/top10.yaml", seed) == expected
+    assert tracking.default_run_name("configs/paper/top10.yaml", seed) == expected
     assert tracking.default_run_name("configs/detector/demo.yaml", 1, "detector") == "detector-demo-s1"
 
 

@@ -9,6 +9,20 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / "configs"
 
+
+def demo_row(demo_config: str | Path) -> str:
+    """The suite row (``experiments/paper.py``) a demo config (``configs/demo/``) scales down: the
+    row whose config is the demo config's ``base:``."""
+    import yaml
+
+    from oia_lightning.experiments import paper
+
+    demo_config = Path(demo_config)
+    base = (demo_config.parent / yaml.safe_load(demo_config.read_text())["base"]).resolve()
+    (row,) = [a for a, f in paper.CONFIG_FILES.items() if (CONFIGS / f).resolve() == base]
+    return row
+
+
 # Overrides that make any shipped config tiny: a small random detector, few objects, small batches.
 TINY_DETECTOR = [
     "--model.backbone.init_args.architecture",

@@ -13,8 +13,8 @@ from oia_lightning.cli import load_config
 from oia_lightning.experiments import paper
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
-# Not ablations: the demo's scale-down of the full model and of the model beyond the paper.
-NOT_ABLATIONS = {p.stem for p in CONFIGS.glob("demo*.yaml")}
+# The model configs, by role (the demo's scale-downs, configs/demo/, are not ablations).
+MODEL_ROLES = ("paper", "beyond", "oracle")
 
 
 def _with_defaults(value):
@@ -40,8 +40,8 @@ def _with_defaults(value):
 
 
 def resolved(name: str) -> dict:
-    """The config ``configs/<name>.yaml`` with its ``base:`` chain merged and defaults filled in."""
-    return _with_defaults(load_config(CONFIGS / f"{name}.yaml"))
+    """The config of the ablation ``name`` with its ``base:`` chain merged and defaults filled in."""
+    return _with_defaults(load_config(paper.config_path(name, CONFIGS)))
 
 
 def _leaves(value, prefix: str = "") -> dict[str, object]:
@@ -63,14 +63,18 @@ def _allowed(key: str, prefixes: tuple[str, ...]) -> bool:
 
 
 def shipped_model_configs() -> list[str]:
-    return sorted(p.stem for p in CONFIGS.glob("*.yaml") if p.stem not in NOT_ABLATIONS)
+    """The ablations of the shipped model configs (every file must be some row's)."""
+    rows = {f: a for a, f in paper.CONFIG_FILES.items()}
+    files = sorted(p.relative_to(CONFIGS).as_posix() for role in MODEL_ROLES for p in (CONFIGS / role).glob("*.yaml"))
+    assert set(files) <= set(rows), "model configs no ablation names (paper.CONFIG_FILES)"
+    return sorted(rows[f] for f in files)
 
 
 def test_every_shipped_config_and_table_row_has_its_allowed_changes():
     assert set(shipped_model_configs()) <= set(paper.CHANGES), "configs without a paper.CHANGES entry"
     for ablation in paper.ablations():
         assert ablation in paper.CHANGES, f"{ablation}: a table row without a paper.CHANGES entry"
-        assert (CONFIGS / f"{ablation}.yaml").is_file()
+        assert paper.config_path(ablation, CONFIGS).is_file()
 
 
 @pytest.mark.parametrize("ablation", sorted(paper.CHANGES))

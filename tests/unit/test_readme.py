@@ -214,7 +214,7 @@ def test_speed_page_quotes_the_fused_optimizer_benchmark():
     ):
         assert value in section, value
     # What the page says the configs do, they do.
-    for config in ("top10.yaml", "detector/demo.yaml"):
+    for config in ("paper/top10.yaml", "detector/demo.yaml"):
         assert "fused: true" in (REPO / "configs" / config).read_text(), config
 
 
@@ -257,7 +257,13 @@ def test_readme_names_every_experiment_the_commands_log_to():
     readme = " ".join((REPO / "README.md").read_text().split())
     names = {
         yaml.safe_load((REPO / "configs" / c).read_text())["experiment"]
-        for c in ("top10.yaml", "demo.yaml", "demo_beyond.yaml", "detector/demo.yaml", "detector/bdd100k.yaml")
+        for c in (
+            "paper/top10.yaml",
+            "demo/demo.yaml",
+            "demo/demo_beyond.yaml",
+            "detector/demo.yaml",
+            "detector/bdd100k.yaml",
+        )
     }
     names.add(runs.DEFAULT_EXPERIMENT)
     for quick in (False, True):
@@ -327,7 +333,7 @@ def test_the_demo_candidate_is_the_best_object_induced_row_by_val():
     less than half), the one with the best val action mF1: never a choice made on test."""
     import csv
 
-    import yaml
+    from tiny import demo_row
 
     from oia_lightning.experiments.demo import DEMO_BEYOND
 
@@ -342,7 +348,7 @@ def test_the_demo_candidate_is_the_best_object_induced_row_by_val():
         and not r["ablation"].endswith("_oracle")  # oracle objects need the box labels at test time
     }
     (candidate,) = DEMO_BEYOND
-    row = Path(yaml.safe_load((REPO / candidate).read_text())["base"][0]).stem
+    row = demo_row(candidate)
     assert rows[row] == max(rows.values()), (row, rows)
     assert "top10_layout_resnet_drop" in removed and "top10_layout_resnet_drop" not in induced  # the ResNet decides
 
@@ -465,7 +471,7 @@ def test_the_detector_page_shows_the_kept_objects_choice_as_recorded():
         seeds = " / ".join(f"{x['action_mf1']:.3f}" for x in v["seeds"].values())
         assert f"| {m} | {v['kept']:.1f} | {v['recall']:.3f} | {seeds} | {v['val_action_mf1']:.3f} |" in page, m
     best = max(r["settings"].values(), key=lambda v: v["val_action_mf1"])["min_objects"]
-    shipped = yaml.safe_load((REPO / "configs" / "top10.yaml").read_text())["model"]["backbone"]["init_args"]
+    shipped = yaml.safe_load((REPO / "configs" / "paper" / "top10.yaml").read_text())["model"]["backbone"]["init_args"]
     scale = yaml.safe_load((REPO / "configs" / "scale" / "demo" / "FasterRCNNBackbone.yaml").read_text())
     assert scale["model"]["backbone"]["init_args"].get("min_objects", shipped["min_objects"]) == best
 

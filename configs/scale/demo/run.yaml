@@ -1,7 +1,8 @@
 # The demo scale: the shipped configs shrunk to finish on a 2-core CPU, on the built-in synthetic
 # scenes. `oia ablations` on synthetic scenes composes these files after each row's config
-# (`--config ROW --config run.yaml --config <component>.yaml ...`), and configs/demo*.yaml list
-# them in `base:`, so the demo's models are the suite's rows at this scale.
+# (`--config ROW --config run.yaml --config <component>.yaml ...`), and the demo's configs
+# (configs/demo/) compose the same ones with `scale: ../scale/demo` (oia_lightning/cli/scale.py),
+# so the demo's models are the suite's rows at this scale.
 # This file applies to every run; a file named after a component's class, to every config that
 # uses that class.
 trainer:

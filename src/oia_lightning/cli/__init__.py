@@ -1,12 +1,12 @@
 """``oia``: the Lightning CLI (fit, validate, test, predict) plus the project's own commands.
 
-    oia fit --config configs/top10.yaml [--trainer.max_epochs 5 ...]
-    oia fit --config configs/top10.yaml --ckpt_path last     # resume into the same MLflow run
-    oia test --config configs/top10.yaml --ckpt_path best    # test the best checkpoint, same run
+    oia fit --config configs/paper/top10.yaml [--trainer.max_epochs 5 ...]
+    oia fit --config configs/paper/top10.yaml --ckpt_path last     # resume into the same MLflow run
+    oia test --config configs/paper/top10.yaml --ckpt_path best    # test the best checkpoint, same run
                                                              # (figures logged: see callbacks.TestFigures)
     # `last`/`best`: of the one training run of the same config files, data root and seed;
     # `--ckpt_path run:<id>[/last|/best]` picks a run, a file path a checkpoint.
-    oia predict --config configs/top10.yaml --ckpt_path best --output preds.jsonl [--render DIR]
+    oia predict --config configs/paper/top10.yaml --ckpt_path best --output preds.jsonl [--render DIR]
         [--data.images DIR] [--thresholds FILE.json] [--feature_maps FILE.png]   # see callbacks.py
     oia data check|stats|synth ...
     oia detector fit|validate|test|export ...   oia cache ...   oia ablations ...   oia report ...
@@ -30,6 +30,7 @@ from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 
+from oia_lightning.cli.scale import SCALE_KEY, scale_files
 from oia_lightning.data.datamodule import OIADataModule, test_split_of
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
 from oia_lightning.evaluation.measurements import measurements
@@ -62,7 +63,8 @@ _ABSENT = object()  # an argument a record leaves out
 def load_config(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     """A config file with its ``base:`` chain merged (interpolations left for the CLI to resolve).
 
-    ``base:`` names one file or a list of files (relative to this one), merged in order, this
+    ``base:`` names one file or a list of files (relative to this one), merged in order, then the
+    files of the folder ``scale:`` names (relative to this one; :mod:`oia_lightning.cli.scale`), this
     file's own keys last."""
     from omegaconf import OmegaConf
 
@@ -76,12 +78,15 @@ def load_config(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     except Exception as err:  # yaml and omegaconf errors alike
         raise UsageError(f"Cannot read config {path}: {err}") from err
     data = OmegaConf.to_container(conf, resolve=False) or {}
-    base = data.pop(BASE_KEY, None)
-    if base is None:
+    base, scale = data.pop(BASE_KEY, None), data.pop(SCALE_KEY, None)
+    if base is None and scale is None:
         return data
-    merged: dict = {}
-    for name in base if isinstance(base, list) else [base]:
-        merged = merge_configs(merged, load_config(path.parent / str(name), _seen + (path.resolve(),)))
+    seen, merged = _seen + (path.resolve(),), {}
+    for name in base if isinstance(base, list) else [] if base is None else [base]:
+        merged = merge_configs(merged, load_config(path.parent / str(name), seen))
+    if scale is not None:  # the files that apply to the components this file ends up with
+        for file in scale_files(merge_configs(merged, data), path.parent / str(scale)):
+            merged = merge_configs(merged, load_config(file, seen))
     return merge_configs(merged, data)
 
 

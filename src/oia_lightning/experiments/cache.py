@@ -1,7 +1,7 @@
 """The feature cache: the frozen backbone runs once per image, every run after it reads its outputs.
 
-    oia cache --config configs/top10.yaml [--data.root DIR] [--out DIR] [--splits train val]
-    oia fit   --config configs/top10.yaml --data.features DIR
+    oia cache --config configs/paper/top10.yaml [--data.root DIR] [--out DIR] [--splits train val]
+    oia fit   --config configs/paper/top10.yaml --data.features DIR
 
 The same config (and command-line overrides) that trains builds the cache. Per image it holds
 what the trainable part needs, the :class:`~oia_lightning.data.outputs.BackboneOutput`:

@@ -27,21 +27,23 @@ from oia_lightning.evaluation.calibration import CALIBRATED_PREFIX
 from oia_lightning.experiments.cache import ensure_cache
 from oia_lightning.labels import ACTION_KEYS
 from oia_lightning.metrics import all_positive_baseline, majority_baseline
-from oia_lightning.runtime import precision, threads, tracking
+from oia_lightning.runtime import paths, precision, threads, tracking
 
 #: The demo's candidates beyond the paper (suite rows at demo scale); the one with the best val
-#: action mF1 is shown. The default is the object-token model (configs/demo_object_tokens.yaml:
+#: action mF1 is shown. The default is the object-token model (configs/demo/demo_object_tokens.yaml:
 #: every explanation that objects cause scored per object and pooled, so that it goes with its
 #: objects; its settings chosen on val, docs/explanations.md). Others to pass with --beyond: the
 #: scene-layout model with the ResNet-18 scene branch and drop-path on its read-out, its
-#: explanations decided by their training odds (configs/demo_resnet_adjusted.yaml; it decides
+#: explanations decided by their training odds (configs/demo/demo_resnet_adjusted.yaml; it decides
 #: through the ResNet beside its objects: objects removed, it keeps its object-caused explanations),
-#: the same without the adjustment (configs/demo_resnet_drop.yaml) or with explanations weighted by
-#: their rarity (configs/demo_resnet_balanced.yaml), the scene-layout model alone
-#: (configs/demo_beyond.yaml) and the light scene branch (configs/demo_branch.yaml).
-DEMO_BEYOND = ("configs/demo_object_tokens.yaml",)
+#: the same without the adjustment (demo_resnet_drop.yaml) or with explanations weighted by their
+#: rarity (demo_resnet_balanced.yaml), the scene-layout model alone (demo_beyond.yaml) and the light
+#: scene branch (demo_branch.yaml). The configs are the project's (oia_lightning.runtime.paths), from
+#: any working folder; the data, the detector and the results are where their options say.
+DEMO_CONFIG = str(paths.config("demo/demo.yaml"))
+DEMO_BEYOND = (str(paths.config("demo/demo_object_tokens.yaml")),)
 DETECTOR = "data/detector/demo.pt"
-DETECTOR_CONFIG = "configs/detector/demo.yaml"
+DETECTOR_CONFIG = str(paths.config("detector/demo.yaml"))
 RESULTS = "outputs/demo.json"
 
 
@@ -53,7 +55,7 @@ def _targets(root: str, split: str) -> tuple[torch.Tensor, torch.Tensor]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m oia_lightning.experiments.demo", description=__doc__)
     parser.add_argument("--data", default="data/synthetic", help="dataset folder (default: %(default)s)")
-    parser.add_argument("--config", default="configs/demo.yaml", help="the paper's model (default: %(default)s)")
+    parser.add_argument("--config", default=DEMO_CONFIG, help="the paper's model (default: %(default)s)")
     parser.add_argument(
         "--beyond",
         nargs="*",

@@ -1,7 +1,7 @@
 """``oia export``: a trained model as an MLflow model that others can run without this repository.
 
-    oia export --config configs/demo_object_tokens.yaml --ckpt_path CKPT --out DIR [overrides ...]
-    oia export --config configs/demo_object_tokens.yaml --ckpt_path best --out DIR
+    oia export --config configs/demo/demo_object_tokens.yaml --ckpt_path CKPT --out DIR [overrides ...]
+    oia export --config configs/demo/demo_object_tokens.yaml --ckpt_path best --out DIR
 
 It writes an MLflow model (the ``python_function`` flavour) into ``DIR``, holding everything a
 prediction needs: the frozen detector's weights file (``artifacts/detector.pt``, when the backbone has

@@ -1,9 +1,11 @@
 """The paper's experiments (Tables 3-6): which config makes each row, and the published numbers.
 
-Every row names an *ablation*: a config in ``configs/`` (``configs/<ablation>.yaml``). The suite
-runner trains each ablation once per seed; a row that appears in several tables (the full model,
-``top10``) reuses the same runs. lambda = 1 in Table 3 *is* the full model, so its row shows the
-``top10`` runs (there is no separate config for it).
+Every row names an *ablation*, the name its runs carry (MLflow tag ``ablation``), and
+:data:`CONFIG_FILES` maps each to its config under ``configs/``: the paper's rows in ``paper/``,
+this project's beyond the paper in ``beyond/``, their oracle-object variants in ``oracle/``. The
+suite runner trains each ablation once per seed; a row that appears in several tables (the full
+model, ``top10``) reuses the same runs. lambda = 1 in Table 3 *is* the full model, so its row shows
+the ``top10`` runs (there is no separate config for it).
 
 The published numbers are the paper's test-split results (facts sheet, section 4), on the real
 BDD-OIA data; ``None`` where the paper prints none.
@@ -20,6 +22,9 @@ checks every shipped config against this list, so an unequal row cannot creep in
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+
+from oia_lightning.runtime import paths
 
 #: Report columns: (heading, metric name after ``test/``).
 COLUMNS: tuple[tuple[str, str], ...] = (
@@ -125,6 +130,54 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     "top10_layout_resnet_residual": ("top10_layout_resnet_drop", ("model.head.init_args.scene_logits_residual",)),
     "top10_layout_resnet_residual_balanced": ("top10_layout_resnet_residual", ("model.explanation_balance",)),
 }
+
+
+#: ablation -> its config, under the configs folder. The names are those of the suite's runs
+#: (their ``ablation`` tag), kept when the files moved, so that every existing run is still found;
+#: the rows beyond the paper are named after the ``top10`` config they started from.
+CONFIG_FILES: dict[str, str] = {
+    **{
+        name: f"paper/{name}.yaml"
+        for name in (
+            "top10",
+            "top5",
+            "random10",
+            "local_only",
+            "global_only",
+            "lambda_0",
+            "lambda_0.01",
+            "lambda_0.1",
+            "lambda_inf",
+            "single_action",
+            "baseline_resnet101",
+            "local_selector",
+        )
+    },
+    "top10_oracle": "oracle/top10_oracle.yaml",
+    "query_head_oracle": "oracle/query_head_oracle.yaml",
+    "object_tokens_oracle": "oracle/object_tokens_oracle.yaml",
+    "top10_layout_resnet_drop_oracle": "oracle/layout_resnet_drop_oracle.yaml",
+    "top10_layout_resnet_balanced_oracle": "oracle/layout_resnet_balanced_oracle.yaml",
+    "top10_geometry": "beyond/geometry.yaml",
+    "top10_layout": "beyond/layout.yaml",
+    "top10_layout_geometry": "beyond/layout_geometry.yaml",
+    "query_head": "beyond/query_head.yaml",
+    "object_tokens": "beyond/object_tokens.yaml",
+    "top10_branch": "beyond/scene_branch.yaml",
+    "top10_layout_branch": "beyond/layout_scene_branch.yaml",
+    "top10_layout_resnet": "beyond/layout_resnet.yaml",
+    "top10_layout_resnet_drop": "beyond/layout_resnet_drop.yaml",
+    "top10_layout_resnet_balanced": "beyond/layout_resnet_balanced.yaml",
+    "baseline_resnet101_balanced": "beyond/baseline_resnet101_balanced.yaml",
+    "top10_layout_resnet_adjusted": "beyond/layout_resnet_adjusted.yaml",
+    "top10_layout_resnet_residual": "beyond/layout_resnet_residual.yaml",
+    "top10_layout_resnet_residual_balanced": "beyond/layout_resnet_residual_balanced.yaml",
+}
+
+
+def config_path(ablation: str, configs: str | Path | None = None) -> Path:
+    """The config of ``ablation`` in ``configs`` (default: the project's, :mod:`oia_lightning.runtime.paths`)."""
+    return paths.config(CONFIG_FILES[ablation], configs)
 
 
 _ = None

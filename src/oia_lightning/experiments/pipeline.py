@@ -37,9 +37,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from oia_lightning.runtime import tracking
+from oia_lightning.runtime import paths, tracking
 
-DETECTOR_CONFIG = "configs/detector/bdd100k.yaml"
+DETECTOR_CONFIG = str(paths.config("detector/bdd100k.yaml"))
 STEPS = ("data check", "detector", "tables", "report")
 # --quick: the detector's steps and val batches, and the frames of each BDD-OIA split every run and
 # the cache read, so that a first look takes minutes on any data.
@@ -170,7 +170,7 @@ def needed_weights(plan: Plan) -> list[tuple[str, str, str]]:
         if model.get("weights_backbone"):
             needed.append((model["architecture"], model["weights_backbone"], "weights_backbone"))
     for ablation in paper.ablations(plan.tables):
-        backbone = (load_config(Path("configs") / f"{ablation}.yaml").get("model") or {}).get("backbone") or {}
+        backbone = (load_config(paper.config_path(ablation)).get("model") or {}).get("backbone") or {}
         init = backbone.get("init_args") or {}
         weights = init.get("weights")
         if backbone.get("class_path", "").endswith("ResNetBackbone") and weights and not Path(str(weights)).suffix:

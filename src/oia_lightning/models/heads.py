@@ -120,7 +120,7 @@ class LayoutOIAHead(OIAHead):
     to all 25 logits, summed with the branches'. With a scene branch
     (:class:`~oia_lightning.models.scene_branch.ResNetSceneBranch`) it makes the end-to-end image
     baseline (:class:`GlobalHead` on an average-pooled network) a part of the model, so the objects
-    and the layout add to it instead of competing with it (``configs/top10_layout_resnet.yaml``).
+    and the layout add to it instead of competing with it (``configs/beyond/layout_resnet.yaml``).
     ``scene_logits_only`` > 0: in training, each image with that probability is predicted by the
     read-out alone (the rest of the head's logits dropped, as drop-path drops a branch), so that the
     read-out learns to predict by itself and is not left to the faster-fitting frozen features.

@@ -21,7 +21,7 @@ So the evidence of an object-caused explanation *is* the objects that score it: 
 (``OIAModule.object_evidence``) removes its share of the pooled logit and nothing else, and
 ``oia test``'s objects-removed scores (:mod:`oia_lightning.evaluation.faithfulness`) take the 14 back to b.
 Needs a global module and a selector that keeps objects one per slot
-(:class:`~oia_lightning.models.selectors.AllObjectsSelector`). ``configs/object_tokens.yaml``.
+(:class:`~oia_lightning.models.selectors.AllObjectsSelector`). ``configs/beyond/object_tokens.yaml``.
 """
 
 from __future__ import annotations

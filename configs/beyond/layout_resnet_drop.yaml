@@ -1,7 +1,7 @@
-# Beyond the paper: top10_layout_resnet.yaml with drop-path on the head: in training, half the
+# Beyond the paper: layout_resnet.yaml with drop-path on the head: in training, half the
 # images are predicted by the scene's direct read-out alone (LayoutOIAHead(scene_logits_only)),
 # so that the ResNet branch learns to predict by itself and is not left to the frozen features.
-base: top10_layout_resnet.yaml
+base: layout_resnet.yaml
 model:
   head:
     init_args:

@@ -1,5 +1,5 @@
 # Beyond the paper: the full model with both object geometry and the scene-layout head.
-base: top10.yaml
+base: ../paper/top10.yaml
 model:
   geometry:
     class_path: oia_lightning.models.geometry.ObjectGeometry

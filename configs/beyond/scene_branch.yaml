@@ -1,8 +1,8 @@
-# Beyond the paper: the full model (top10.yaml) with a scene branch, a light network trained with
+# Beyond the paper: the full model (paper/top10.yaml) with a scene branch, a light network trained with
 # the OIA loss on each frame reduced to 180x320, its 7x7 map beside the global module's
 # (oia_lightning/models/scene_branch.py). The frozen detector still runs once per frame (cached,
 # the reduced frame with it); the branch trains at its own learning rate.
-base: top10.yaml
+base: ../paper/top10.yaml
 model:
   backbone:
     init_args:

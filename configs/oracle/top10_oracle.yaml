@@ -3,7 +3,7 @@
 # label, score 1). How far the paper's model gets when detection is perfect. The boxes come from the
 # run's data root (labels/det_20/det_{split}.json: BDD100K's layout, and `oia data synth`'s);
 # `--model.backbone.init_args.object_labels DIR_OR_FILE` takes them from elsewhere.
-base: top10.yaml
+base: ../paper/top10.yaml
 model:
   backbone:
     init_args:

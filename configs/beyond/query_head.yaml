@@ -2,7 +2,7 @@
 # attends over every object (up to 100, with its box, class and score) and the global module's
 # 49 scene positions (a transformer decoder); each query gives its label's logit. The idea behind
 # the best published BDD-OIA results, on the paper's inputs: it trains from the same cache.
-base: top10.yaml
+base: ../paper/top10.yaml
 model:
   selector:
     class_path: oia_lightning.models.selectors.AllObjectsSelector

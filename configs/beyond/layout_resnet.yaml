@@ -3,7 +3,7 @@
 # its 7x7 map beside the global module's, and the head's direct read-out of the scene's channel
 # means added to every logit (LayoutOIAHead(scene_logits=true)), so the ResNet baseline's own path
 # is part of the model and the objects add to it.
-base: top10_layout_branch.yaml
+base: layout_scene_branch.yaml
 model:
   scene_branch:
     class_path: oia_lightning.models.scene_branch.ResNetSceneBranch

@@ -1,0 +1,6 @@
+# A demo candidate beyond the paper: the ResNet scene branch model with drop-path on its read-out
+# (beyond/layout_resnet_drop.yaml) at demo scale, the synthetic suite's top10_layout_resnet_drop row.
+# `make demo` trains the candidates beside demo.yaml from the same feature cache.
+base: ../beyond/layout_resnet_drop.yaml
+scale: ../scale/demo
+experiment: oia-demo

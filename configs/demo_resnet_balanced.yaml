@@ -1,6 +1,0 @@
-# A demo candidate beyond the paper: the ResNet scene branch model with drop-path on its read-out and
-# explanations weighted by their rarity (top10_layout_resnet_balanced.yaml) at demo scale, the synthetic
-# suite's top10_layout_resnet_balanced row. `make demo` trains the candidates beside demo.yaml from the
-# same feature cache.
-base: [top10_layout_resnet_balanced.yaml, scale/demo/run.yaml, scale/demo/FasterRCNNBackbone.yaml, scale/demo/GlobalModule.yaml, scale/demo/TopKSelector.yaml, scale/demo/ResNetSceneBranch.yaml, scale/demo/LayoutOIAHead.yaml]
-experiment: oia-demo

@@ -1,7 +1,0 @@
-# Oracle objects for the object-token model: object_tokens.yaml with the objects from the box labels
-# (see top10_oracle.yaml).
-base: object_tokens.yaml
-model:
-  backbone:
-    init_args:
-      objects: labels

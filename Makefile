@@ -107,7 +107,7 @@ ablations: $(STAMP) $(if $(DATA_ROOT),,$(DEMO_DATA)/train_25k_images_actions.jso
 #              [STRATEGY=ddp] [PRECISION=bf16-mixed] [LAUNCHER=slurm PARTITION=p GPUS=N TIMEOUT_MIN=M]
 #              [EXTRA="cli overrides of every OIA run"]
 # DETECTOR skips the pre-training; QUICK=1 is an offline first look (random weights, 1 epoch, 1 seed,
-# the first 48 frames of each split, 20 detector steps).
+# Table 4 unless TABLES, the first 32 frames of each split at 360x640, 8 detector steps: minutes).
 DETECTOR_CONFIG ?=
 DEVICES ?=
 STRATEGY ?=

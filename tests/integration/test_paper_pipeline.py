@@ -32,6 +32,11 @@ def test_the_plan_runs_the_paper_settings_and_quick_stays_apart():
 
     quick = _plan("--bdd100k", "bdd", "--quick")
     assert (
+        full.tables == (3, 4, 5, 6)
+        and quick.tables == (4,)
+        and _plan("--bdd100k", "b", "--quick", "--tables", "3").tables == (3,)
+    )
+    assert (
         quick.seeds == (0,) and quick.epochs == 1 and quick.suite != full.suite and quick.experiment != full.experiment
     )
     assert (
@@ -90,60 +95,104 @@ def _bdd100k(root: Path, scenes: Path) -> Path:
     return root
 
 
-@pytest.mark.slow
-def test_make_paper_quick_end_to_end_on_the_real_layouts(tmp_path):
+def _make_paper_quick(work: Path, oia: Path, bdd: Path, env: dict[str, str], timeout: int):
+    cmd = ["make", "--no-print-directory", "-f", str(REPO / "Makefile"), f"VENV={REPO / '.venv'}", "paper"]
+    cmd += [f"DATA_ROOT={oia}", f"BDD100K_ROOT={bdd}", "QUICK=1", "JOBS=2"]
+    return subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def quick_paper(tmp_path_factory):
+    """``make paper QUICK=1`` once on BDD-OIA's and BDD100K's real layouts at 1280x720 (6/3/3 and
+    4/2 frames), in a folder of its own: (work folder, BDD-OIA root, BDD100K root, env, its run)."""
     from oia_lightning.data.synthetic import generate
 
-    oia = generate(
-        tmp_path / "bdd-oia",
-        train=6,
-        val=3,
-        test=3,
-        sealed=0,
-        edits=False,
-        height=720,
-        width=1280,
-        seed=1,
-        progress=False,
-    )["root"]
-    scenes = generate(tmp_path / "scenes", train=4, val=2, test=0, height=720, width=1280, seed=2, progress=False)[
-        "root"
-    ]
+    tmp_path = tmp_path_factory.mktemp("paper")
+    size = {"height": 720, "width": 1280, "progress": False}
+    oia = generate(tmp_path / "bdd-oia", train=6, val=3, test=3, sealed=0, edits=False, seed=1, **size)["root"]
+    scenes = generate(tmp_path / "scenes", train=4, val=2, test=0, seed=2, **size)["root"]
     bdd = _bdd100k(tmp_path / "bdd100k", Path(scenes))
     work = tmp_path / "work"
     work.mkdir()
     for name in ("configs", "pyproject.toml"):
         (work / name).symlink_to(REPO / name)
-    store = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    env = {**os.environ, "MLFLOW_TRACKING_URI": store}
+    env = {**os.environ, "MLFLOW_TRACKING_URI": f"sqlite:///{tmp_path / 'mlflow.db'}"}
     env.pop("MAKEFLAGS", None)
-    cmd = [
-        "make",
-        "--no-print-directory",
-        "-f",
-        str(REPO / "Makefile"),
-        f"VENV={REPO / '.venv'}",
-        "paper",
-        f"DATA_ROOT={oia}",
-        f"BDD100K_ROOT={bdd}",
-        "QUICK=1",
-        "JOBS=2",
-    ]
-    first = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=3000)
+    return work, Path(oia), bdd, env, _make_paper_quick(work, Path(oia), bdd, env, timeout=3000)
+
+
+@pytest.mark.slow
+def test_make_paper_quick_end_to_end_on_the_real_layouts(quick_paper):
+    work, oia, bdd, env, first = quick_paper
     log = first.stdout + first.stderr
     assert first.returncode == 0, log[-5000:]
     for step in range(1, 5):
         assert f"[{step}/4]" in log
-    rows = paper.ablations((3, 4, 5, 6))
-    assert f"{len(rows)}/{len(rows)} runs ok" in log, log[-5000:]
+    rows = paper.ablations(pipeline.QUICK_TABLES)
+    assert f"{len(rows)}/{len(rows)} runs ok" in log, log[-5000:]  # Table 4's rows, none failed
     assert (work / "data" / "detector" / "bdd100k-quick.pt").is_file()
     report = (work / "outputs" / "paper-quick" / "report.md").read_text()
-    assert "## Table 3:" in report and "## Table 6:" in report and "## Table 7:" not in report
+    assert "## Table 4:" in report and "## Table 3:" not in report and "## Table 5:" not in report
 
-    again = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=1200)
+    again = _make_paper_quick(work, oia, bdd, env, timeout=1200)
     log = again.stdout + again.stderr
     assert again.returncode == 0, log[-5000:]
     assert "kept data/detector/bdd100k-quick.pt" in log and " skip: ok " in log  # nothing trained again
+
+
+def _readme_by_hand() -> list[list[str]]:
+    """The README's "One model by hand" commands, each split into its arguments (comments dropped)."""
+    import shlex
+
+    readme = (REPO / "README.md").read_text()
+    block = readme.split("One model by hand:")[1].split("```bash\n")[1].split("```")[0]
+    return [shlex.split(line.split("  # ")[0]) for line in block.splitlines() if line.strip()]
+
+
+@pytest.mark.slow
+def test_the_readme_s_by_hand_commands_run_as_written(quick_paper, tmp_path):
+    """Each command of the README's "One model by hand", as written, in a folder holding the data
+    where the README puts it (BDD-OIA in data/bdd-oia, the pre-trained detector in
+    data/detector/bdd100k.pt: here ``make paper QUICK=1``'s), one epoch instead of 50 and frames at
+    half size: fit, resume, test and predict with ``--ckpt_path`` and no detector named, export."""
+    import av
+    import cv2
+    import mlflow
+
+    work, oia, _, env, first = quick_paper
+    assert first.returncode == 0
+    here = tmp_path / "here"
+    (here / "data" / "detector").mkdir(parents=True)
+    (here / "configs").symlink_to(REPO / "configs")
+    (here / "data" / "bdd-oia").symlink_to(oia)
+    shutil.copy(work / "data" / "detector" / "bdd100k-quick.pt", here / "data" / "detector" / "bdd100k.pt")
+    frames = sorted((oia / "data").glob("*.jpg"))[:2]
+    (here / "dashcam").mkdir()
+    for f in frames:
+        shutil.copy(f, here / "dashcam" / f.name)
+    with av.open(str(here / "drive.mp4"), "w") as video:
+        stream = video.add_stream("libx264", rate=10)
+        stream.width, stream.height, stream.pix_fmt = 1280, 720, "yuv420p"
+        for i in range(6):
+            image = cv2.cvtColor(cv2.imread(str(frames[i % 2])), cv2.COLOR_BGR2RGB)
+            video.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
+        video.mux(stream.encode())
+    commands = _readme_by_hand()
+    assert [c[1] for c in commands] == ["fit", "fit", "test", "predict", "predict", "export"]
+    quick = ["--trainer.max_epochs", "1", "--data.image_size", "[360, 640]", "--data.num_workers", "0"]
+    for command in commands:
+        oia_cli = str(REPO / command[0])  # .venv/bin/oia of this checkout
+        args = command[1:] + (quick if command[1] in ("fit", "test", "predict") else [])
+        run = subprocess.run([oia_cli, *args], cwd=here, env=env, capture_output=True, text=True, timeout=1200)
+        assert run.returncode == 0, f"{' '.join(command)}\n{(run.stdout + run.stderr)[-4000:]}"
+    assert (
+        len((here / "preds.jsonl").read_text().splitlines()) == 2 and len(list((here / "renders").glob("*.png"))) == 2
+    )
+    assert len((here / "drive.jsonl").read_text().splitlines()) == 2 and (here / "page" / "index.html").is_file()
+    assert (here / "top10-model" / "MLmodel").is_file()
+    mlflow.set_tracking_uri(env["MLFLOW_TRACKING_URI"])
+    runs = mlflow.search_runs(experiment_names=["oia"], output_format="list")
+    assert len(runs) == 1, [r.info.run_name for r in runs]  # fit, resume and test: one run
 
 
 def test_a_root_without_its_test_split_stops_make_paper_before_the_detector(tmp_path, monkeypatch, capsys):
@@ -236,8 +285,10 @@ def test_quick_is_small_on_any_data(tiny_root):
     quick = _plan("--bdd100k", "bdd", "--quick")
     suite = quick.suite_args()
     assert suite[suite.index("--data.max_samples") + 1] == str(pipeline.QUICK_SAMPLES)
+    assert suite[suite.index("--data.image_size") + 1] == "[360, 640]"  # half of BDD's frames
     detector = quick.detector_args()
     assert detector[detector.index("--trainer.limit_train_batches") + 1] == str(pipeline.QUICK_STEPS)
+    assert detector[detector.index("--model.min_size") + 1 :][:3] == ["360", "--model.max_size", "640"]
     assert "--data.max_samples" not in _plan("--bdd100k", "bdd").suite_args()  # never on a real run
     small = OIADataModule(str(tiny_root), max_samples=3, num_workers=0)
     assert (

@@ -628,4 +628,3 @@ def main(argv: list[str] | None = None) -> None:
     except KNOWN_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
-

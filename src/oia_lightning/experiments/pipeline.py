@@ -23,9 +23,12 @@ Four steps, each skipped when it is done, so that a re-run goes on where the las
 4. **report**: the tables beside the paper's numbers, ``OUT/report.md`` (with a CSV and figures).
 
 ``--quick`` runs every step offline for a first look and for tests: random initial weights (no
-download), one epoch, one seed, ``QUICK_STEPS`` detector steps and val batches and the first
+download), one epoch, one seed, Table 4 alone (``QUICK_TABLES``, unless ``--tables``),
+``QUICK_STEPS`` detector steps of ``QUICK_DETECTOR_BATCH`` frames and as many val batches, the first
 ``QUICK_SAMPLES`` frames of each BDD-OIA split (``--data.max_samples``; the feature cache of those
-only), its own experiment names, detector file and output folder, so it never mixes with a real run.
+only), every frame at ``QUICK_IMAGE_SIZE`` (half of BDD's 720x1280: a 2-core CPU takes about 3 s a
+frame for the detector at full size), its own experiment names, detector file and output folder, so
+it never mixes with a real run.
 ``MLFLOW_TRACKING_URI`` is honoured throughout.
 """
 
@@ -41,12 +44,18 @@ from oia_lightning.runtime import tracking
 
 DETECTOR_CONFIG = "configs/detector/bdd100k.yaml"
 STEPS = ("data check", "detector", "tables", "report")
-# --quick: the detector's steps and val batches, and the frames of each BDD-OIA split every run and
-# the cache read, so that a first look takes minutes on any data.
-QUICK_STEPS = 20
-QUICK_SAMPLES = 48
+# --quick: the detector's steps (of so many frames) and val batches, the frames of each BDD-OIA
+# split every run and the cache read, and the size every frame is served at, so that a first look
+# takes minutes on any data (under 10 on a 2-core CPU: docs/speed.md).
+QUICK_STEPS = 8
+QUICK_DETECTOR_BATCH = 2
+QUICK_SAMPLES = 32
+QUICK_IMAGE_SIZE = (360, 640)
+QUICK_TABLES = (4,)  # the branches and the selector: the paper's model and four of its ablations
 QUICK_NOTE = (
-    f", quick: offline, 1 epoch, the first {QUICK_SAMPLES} frames of each split, {QUICK_STEPS} detector steps "
+    f", quick: offline, 1 epoch, Table {' '.join(map(str, QUICK_TABLES))} unless --tables, "
+    f"the first {QUICK_SAMPLES} frames of each split at "
+    f"{QUICK_IMAGE_SIZE[0]}x{QUICK_IMAGE_SIZE[1]}, {QUICK_STEPS} detector steps "
     "(a first look at the pipeline, never the tables)"
 )
 
@@ -85,6 +94,9 @@ class Plan:
         if self.quick:  # offline, one short epoch (--epochs is the OIA runs'; otherwise the paper's schedule)
             args += ["--model.weights_backbone", "null", "--trainer.max_epochs", "1"]
             args += ["--trainer.limit_train_batches", str(QUICK_STEPS), "--trainer.limit_val_batches", str(QUICK_STEPS)]
+            height, width = QUICK_IMAGE_SIZE  # torchvision's resize: the shorter side, the longer at most
+            args += ["--data.batch_size", str(QUICK_DETECTOR_BATCH), "--model.min_size", str(height)]
+            args += ["--model.max_size", str(width)]
         return args + list(self.trainer)
 
     def suite_args(self) -> list[str]:
@@ -111,7 +123,8 @@ class Plan:
             args += ["--epochs", str(self.epochs)]
         if self.quick:
             args += ["--offline"]
-        quick = ["--data.max_samples", str(QUICK_SAMPLES)] if self.quick else []  # a first look, minutes
+        size = f"[{QUICK_IMAGE_SIZE[0]}, {QUICK_IMAGE_SIZE[1]}]"
+        quick = ["--data.max_samples", str(QUICK_SAMPLES), "--data.image_size", size] if self.quick else []
         return [*args, *self.launch, "--", *quick, *self.trainer, *self.extra]
 
 
@@ -135,7 +148,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
         experiment="oia-paper-quick" if quick else "oia-paper",
         out=Path(args.out or ("outputs/paper-quick" if quick else "outputs/paper")),
         seeds=tuple(args.seeds if args.seeds is not None else ([0] if quick else [0, 1, 2])),
-        tables=tuple(args.tables),
+        tables=tuple(args.tables if args.tables is not None else (QUICK_TABLES if quick else (3, 4, 5, 6))),
         epochs=args.epochs if args.epochs is not None else (1 if quick else None),
         jobs=args.jobs,
         quick=quick,
@@ -247,7 +260,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--detector-config", default=DETECTOR_CONFIG, help="the pre-training config (default: %(default)s)"
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="default: 0 1 2 (--quick: 0)")
-    parser.add_argument("--tables", type=int, nargs="+", default=[3, 4, 5, 6], help="default: %(default)s")
+    parser.add_argument("--tables", type=int, nargs="+", default=None, help="default: 3 4 5 6 (--quick: 4)")
     parser.add_argument(
         "--epochs", type=int, default=None, help="OIA epochs per run (default: the configs'; --quick: 1)"
     )

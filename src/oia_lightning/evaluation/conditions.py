@@ -17,11 +17,12 @@ import re
 from pathlib import Path
 
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_info
 
 from oia_lightning.data.bdd_oia import DatasetError, load_json
 from oia_lightning.data.datamodule import test_split_of
+from oia_lightning.evaluation.evaluator import TestEvaluator
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS
 from oia_lightning.metrics import MultilabelF1Scores
 
@@ -60,7 +61,7 @@ def read_conditions(source: Path, split: str) -> dict[str, dict[str, str]]:
     return out
 
 
-class ConditionScores(Callback):
+class ConditionScores(TestEvaluator):
     """At ``oia test``: the metrics per condition of the module docstring, when the test frames have any."""
 
     def __init__(self, source: str | None = None) -> None:
@@ -91,14 +92,14 @@ class ConditionScores(Callback):
 
     @torch.no_grad()
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
-        if not self.conditions or outputs is None or not hasattr(outputs, "explanation_logits"):
+        if not self.conditions or not self.scored(outputs):
             return
         actions = pl_module.action_decision_logits(outputs)
         explanations = pl_module.explanation_decision_logits(outputs)
-        padding = batch.get("padding")
+        kept = self.kept(batch, len(batch["file_name"])).tolist()
         for i, name in enumerate(batch["file_name"]):
-            if padding is not None and bool(padding[i]):
-                continue  # DDP's repeated frames: counted once
+            if not kept[i]:
+                continue
             frame = self.conditions.get(name)
             if frame is None:
                 self.frames[-1] += 1
@@ -113,9 +114,7 @@ class ConditionScores(Callback):
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not self.conditions:
             return
-        frames = self.frames
-        if trainer.world_size > 1:
-            frames = trainer.strategy.reduce(frames, reduce_op="sum")
+        frames = self.summed(trainer, self.frames)
         values = {f"{PREFIX}unlabelled_frames": float(frames[-1])}
         for n, g in enumerate(self.groups):
             action_f1, explanation_f1 = self.scores[g]  # torchmetrics reduces their states over ranks

@@ -24,10 +24,11 @@ still shows them (the counterfactual scenes of ``oia data synth`` erase them).
 from __future__ import annotations
 
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch import LightningModule, Trainer
 
 from oia_lightning.data.objects import FIELDS, BatchObjects
 from oia_lightning.data.outputs import BackboneOutput
+from oia_lightning.evaluation.evaluator import TestEvaluator
 from oia_lightning.labels import NUM_ACTIONS, NUM_EXPLANATIONS, OBJECT_CAUSED
 from oia_lightning.metrics import MultilabelF1Scores, predicted_labels
 
@@ -49,11 +50,12 @@ def without_objects(features: BackboneOutput) -> BackboneOutput:
     )
 
 
-class ObjectsRemoved(Callback):
+class ObjectsRemoved(TestEvaluator):
     """At ``oia test``: the metrics of the module docstring (one more run of the trainable part a
     batch, the frozen backbone's outputs reused). Sums are reduced over DDP ranks."""
 
     SEEN = ("as seen", "removed")
+    NEEDS = "features"  # the backbone's outputs, to take the objects from
 
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         device = pl_module.device
@@ -67,7 +69,7 @@ class ObjectsRemoved(Callback):
 
     @torch.no_grad()
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
-        if outputs is None or not hasattr(outputs, "features"):
+        if not self.scored(outputs):
             return
         if outputs.selection is None:  # no objects to remove: the model's outputs as they are
             removed = outputs
@@ -75,8 +77,7 @@ class ObjectsRemoved(Callback):
             removed = pl_module.decide(
                 without_objects(outputs.features), outputs.selection.scene, batch.get("file_name")
             )
-        keep = ~batch["padding"] if "padding" in batch else torch.ones(len(batch["actions"]), dtype=torch.bool)
-        keep = keep.to(self.sums.device)
+        keep = self.kept(batch, len(batch["actions"]), self.sums.device)
         predicted = []
         for seen, out in zip(self.SEEN, (outputs, removed), strict=True):
             explanations = pl_module.explanation_decision_logits(out)[keep]
@@ -87,9 +88,7 @@ class ObjectsRemoved(Callback):
         self.sums += torch.stack([keep.sum(), kept, *predicted]).to(self.sums)
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        sums = self.sums
-        if trainer.world_size > 1:
-            sums = trainer.strategy.reduce(sums, reduce_op="sum")
+        sums = self.summed(trainer, self.sums)
         frames = float(sums[0].clamp(min=1))
         values = {"test/objects_kept": float(sums[1]) / frames}
         for n, (seen, prefix) in enumerate(zip(self.SEEN, ("test/", PREFIX), strict=True)):

@@ -15,7 +15,7 @@ from oia_lightning.data.object_labels import box_label_coverage
 from oia_lightning.experiments import ablations
 from oia_lightning.experiments.ablations import Suite, execute, plan_run, run_suite, suite_lock
 from oia_lightning.runtime import runs, tracking
-from oia_lightning.runtime.runs import FIT_DONE_TAG
+from oia_lightning.runtime.tags import CHECKPOINT_RUN_TAG, EPOCHS_TAG, FIT_DONE_TAG, TEST_SPLIT_TAG
 
 
 def _experiment() -> str:
@@ -67,7 +67,7 @@ class FakeCLI:
         elif "--data.test_split" in args:  # another split: a run of its own, as `oia test` makes it
             tags = json.loads(args[args.index("--tags") + 1])
             split = args[args.index("--data.test_split") + 1]
-            tags.update({runs.TEST_SPLIT_TAG: split, runs.CHECKPOINT_RUN_TAG: self._run_of(ckpt)})
+            tags.update({TEST_SPLIT_TAG: split, CHECKPOINT_RUN_TAG: self._run_of(ckpt)})
             run_id = tracking.create_run(self.experiment, name, tags)
             c.log_metric(run_id, runs.DONE_METRIC, 0.6)
         else:
@@ -220,7 +220,7 @@ def test_the_sealed_split_scores_each_finished_checkpoint_once_in_a_run_of_its_o
     trained = runs.find_runs(exp, "s", "top10", 0)
     sealed = runs.find_runs(exp, "s", "top10", 0, split="sealed")
     assert len(trained) == 1 and len(sealed) == 1 and sealed[0].info.run_id != trained[0].info.run_id
-    assert sealed[0].data.tags[runs.CHECKPOINT_RUN_TAG] == trained[0].info.run_id
+    assert sealed[0].data.tags[CHECKPOINT_RUN_TAG] == trained[0].info.run_id
     cli3 = FakeCLI(exp)
     assert execute(suite, "top10", 0, runner=cli3).ok and cli3.calls == []  # scored once
     command = suite.test_command("top10", 0, Path("best.ckpt"), "sealed")
@@ -245,7 +245,7 @@ def test_commands_carry_tags_seed_scale_and_extra(tmp_path):
     assert tags == {
         "suite": "s",
         "ablation": "top5",
-        "seed": "3",
+        "oia.seed": "3",
         "checkpoint_monitor": "val/action_mf1",
         "data": "synthetic",
         "detector": "det.pt",
@@ -457,7 +457,7 @@ def test_a_run_s_schedule_is_part_of_its_identity(mlflow_store, in_tmp_cwd):
     exp = _experiment()
     suite = _suite(exp, in_tmp_cwd)
     suite.epochs = 5
-    assert suite.tags("top10", 0)[runs.EPOCHS_TAG] == "5" and suite.schedule("top5") == "5"
+    assert suite.tags("top10", 0)[EPOCHS_TAG] == "5" and suite.schedule("top5") == "5"
     assert execute(suite, "top10", 0, runner=FakeCLI(exp)).ok
     again = _suite(exp, in_tmp_cwd)  # the shipped configs' own schedule
     assert again.schedule("top10") != "5"

@@ -10,6 +10,7 @@ from tiny import CONFIGS, TINY_DATA, TINY_DETECTOR
 
 from oia_lightning.cli import cli_main, main
 from oia_lightning.runtime import tracking
+from oia_lightning.runtime.tags import RESUMED_WITH_TAG
 
 SHIPPED = sorted(p.name for p in CONFIGS.glob("*.yaml"))
 
@@ -129,8 +130,7 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
     # The second resume changed max_epochs (3 -> 4): MLflow keeps the first value, a tag the new.
     run = tracking.client().get_run(run_id)
     assert (
-        run.data.params["trainer.max_epochs"] == "3"
-        and run.data.tags[f"{tracking.RESUMED_WITH_TAG}trainer.max_epochs"] == "4"
+        run.data.params["trainer.max_epochs"] == "3" and run.data.tags[f"{RESUMED_WITH_TAG}trainer.max_epochs"] == "4"
     )
 
     # test on the best checkpoint of that run logs into the same run

@@ -14,6 +14,7 @@ import pytest
 from oia_lightning.experiments import paper, report
 from oia_lightning.experiments.paper import COLUMNS
 from oia_lightning.runtime import runs, tracking
+from oia_lightning.runtime.tags import ABLATION_TAG, CHECKPOINT_RUN_TAG, EPOCHS_TAG, KIND_TAG, SEED_TAG, TEST_SPLIT_TAG
 
 
 def _run(exp, ablation, seed, values=None, status="FINISHED", suite="known", tags=None):
@@ -152,7 +153,7 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     assert out.read_text().startswith("# The paper's tables: suite `known`")
     assert out.with_suffix(".csv").read_text().startswith("metrics,table,row,ablation")
     assert "## Table 3:" in capsys.readouterr().out
-    summaries = [r for r in runs.search(store) if r.data.tags.get(runs.KIND_TAG) == "summary"]
+    summaries = [r for r in runs.search(store) if r.data.tags.get(KIND_TAG) == "summary"]
     assert len(summaries) == 1 and summaries[0].data.tags["suite"] == "known"
     names = {a.path for a in tracking.client().list_artifacts(summaries[0].info.run_id)}
     assert {"report.md", "report.csv", "report-per-class.csv"} <= names
@@ -162,7 +163,7 @@ def test_report_command_writes_files_and_reuses_one_summary_run(store, in_tmp_cw
     for n in (t.number for t in paper.TABLES):  # beside the Markdown too
         assert cv2.imread(str(out.parent / f"tables-table{n}.png")) is not None
     # the summary run is not a suite run: it never shows up as one
-    assert all(r.data.tags.get(runs.KIND_TAG) != "summary" for r in runs.find_runs(store, "known"))
+    assert all(r.data.tags.get(KIND_TAG) != "summary" for r in runs.find_runs(store, "known"))
 
 
 def test_report_errors_say_what_exists(store, capsys):
@@ -246,8 +247,7 @@ def test_a_row_in_two_tables_is_named_in_the_grounding_table_as_where_it_comes_f
     run = SimpleNamespace(
         info=SimpleNamespace(status="FINISHED", start_time=1),
         data=SimpleNamespace(
-            tags={report.ABLATION_TAG: "a", report.SEED_TAG: "0"},
-            metrics={DONE_METRIC: 1.0, "test/grounding_hit1": 0.5},
+            tags={ABLATION_TAG: "a", SEED_TAG: "0"}, metrics={DONE_METRIC: 1.0, "test/grounding_hit1": 0.5}
         ),
     )
     rows = [
@@ -274,6 +274,34 @@ def test_the_csv_has_the_val_score_that_picked_each_row_s_checkpoints(store):
     )
 
 
+def test_a_loss_monitor_s_checkpoint_score_is_its_lowest(mlflow_store):
+    c = tracking.client()
+    exp = f"report-loss-{uuid.uuid4().hex[:8]}"
+    run_id = _run(exp, "top10", 0, _metrics(0.5), tags={"checkpoint_monitor": "val/loss"})
+    for step, value in enumerate([0.5, 0.3, 0.4]):
+        c.log_metric(run_id, "val/loss", value, step=step)
+    rows = list(csv.DictReader(io.StringIO(report.build_report(exp, "known").csv)))
+    full = next(r for r in rows if r["metrics"] == "test" and r["ablation"] == "top10")
+    assert full["val monitor"] == "val/loss" and float(full["val mean"]) == pytest.approx(0.3)
+
+
+def test_runs_of_an_older_suite_tagged_seed_are_read_as_before(mlflow_store):
+    """Older suites tagged their runs' seed ``seed``; the suite now writes the CLI's ``oia.seed``
+    only, and both are read."""
+    exp = f"report-{uuid.uuid4().hex[:8]}"
+    old = tracking.create_run(exp, "top10-s1", {"suite": "mixed", "ablation": "top10", "seed": "1"})
+    c = tracking.client()
+    for key, value in _metrics(0.5).items():
+        c.log_metric(old, key, value)
+    c.set_terminated(old, "FINISHED")
+    new = _run(exp, "top10", 0, _metrics(0.7), suite="mixed")
+    assert runs.run_tags("mixed", "top10", 0) == {"suite": "mixed", "ablation": "top10", SEED_TAG: "0"}
+    assert [r.info.run_id for r in runs.find_runs(exp, "mixed", "top10", 1)] == [old]
+    assert [r.info.run_id for r in runs.find_runs(exp, "mixed", "top10", 0)] == [new]
+    md = report.build_report(exp, "mixed").markdown
+    assert "2 of 2 runs finished, seeds 0, 1;" in md and "0.600 ± 0.141" in md
+
+
 def test_report_says_how_many_runs_ran_uncommitted_code(mlflow_store):
     exp = f"report-{uuid.uuid4().hex[:8]}"
     for seed, dirty in enumerate(("false", "true", "true")):
@@ -289,7 +317,7 @@ def test_the_sealed_split_is_tabled_from_its_own_runs_and_named(store):
     `--test-split sealed` tables only those runs (their val score read from the training run), and the
     protocol line says which split; the counterfactual table comes with the metrics."""
     trained = _run(store, "object_tokens", 0, {**_metrics(0.60), "val/action_mf1": 0.8}, suite="sealing")
-    sealed = {runs.TEST_SPLIT_TAG: "sealed", runs.CHECKPOINT_RUN_TAG: trained}
+    sealed = {TEST_SPLIT_TAG: "sealed", CHECKPOINT_RUN_TAG: trained}
     flips = {
         "test/counterfactual/flip_accuracy": 0.9,
         "test/counterfactual/stability": 0.95,
@@ -311,8 +339,8 @@ def test_the_sealed_split_is_tabled_from_its_own_runs_and_named(store):
 
 
 def test_runs_of_different_schedules_in_one_row_are_flagged(store):
-    _run(store, "top5", 0, _metrics(0.4), suite="schedules", tags={runs.EPOCHS_TAG: "5"})
-    _run(store, "top5", 1, _metrics(0.4), suite="schedules", tags={runs.EPOCHS_TAG: "50"})
+    _run(store, "top5", 0, _metrics(0.4), suite="schedules", tags={EPOCHS_TAG: "5"})
+    _run(store, "top5", 1, _metrics(0.4), suite="schedules", tags={EPOCHS_TAG: "50"})
     md = report.build_report(store, "schedules").markdown
     assert "`top5` runs of different schedules pooled (epochs 5, 50): not one row" in md
 

@@ -13,11 +13,12 @@ from tiny import CONFIGS, TINY_DATA, TINY_DETECTOR
 
 from oia_lightning.cli import cli_main, load_config
 from oia_lightning.experiments import paper
-from oia_lightning.runtime import tracking
+from oia_lightning.runtime import mlflow_logging, tracking
+from oia_lightning.runtime.params import row_params
 
 
 def _rows() -> dict[str, dict[str, str]]:
-    return {a: tracking.row_params(load_config(CONFIGS / f"{a}.yaml")["model"]) for a in paper.ablations()}
+    return {a: row_params(load_config(CONFIGS / f"{a}.yaml")["model"]) for a in paper.ablations()}
 
 
 def test_row_params_tell_every_row_apart():
@@ -68,7 +69,7 @@ def test_row_params_tell_every_row_apart():
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.
-    assert tracking.row_params(load_config(CONFIGS / "detector" / "demo.yaml")["model"]) == {}
+    assert row_params(load_config(CONFIGS / "detector" / "demo.yaml")["model"]) == {}
 
 
 def test_dataset_digest_follows_the_label_files(tiny_root, tmp_path):
@@ -76,7 +77,7 @@ def test_dataset_digest_follows_the_label_files(tiny_root, tmp_path):
 
     from oia_lightning.data.datamodule import OIADataModule
 
-    record = tracking.describe_dataset(OIADataModule(str(tiny_root)))
+    record = mlflow_logging.describe_dataset(OIADataModule(str(tiny_root)))
     assert record.name == tiny_root.name and record.sizes == {
         "train": 11,
         "val": 6,
@@ -85,10 +86,10 @@ def test_dataset_digest_follows_the_label_files(tiny_root, tmp_path):
     assert len(record.label_files) == 6  # actions and reasons of three splits
     copy = tmp_path / tiny_root.name
     shutil.copytree(tiny_root, copy)
-    assert tracking.describe_dataset(OIADataModule(str(copy))).digest == record.digest  # content, not place
+    assert mlflow_logging.describe_dataset(OIADataModule(str(copy))).digest == record.digest  # content, not place
     reasons = copy / "test_25k_images_reasons.json"
     reasons.write_text(reasons.read_text().replace("1", "0", 1))
-    assert tracking.describe_dataset(OIADataModule(str(copy))).digest != record.digest
+    assert mlflow_logging.describe_dataset(OIADataModule(str(copy))).digest != record.digest
 
 
 def test_an_existing_experiment_becomes_a_training_experiment(mlflow_store):
@@ -150,9 +151,13 @@ def test_a_run_is_named_typed_sourced_and_has_its_dataset(tiny_root, mlflow_stor
 
 
 @pytest.mark.parametrize("seed, expected", [(0, "top10-s0"), (True, "top10"), (None, "top10")])
-def test_default_run_name(seed, expected):
-    assert tracking.default_run_name("configs/top10.yaml", seed) == expected
-    assert tracking.default_run_name("configs/detector/demo.yaml", 1, "detector") == "detector-demo-s1"
+def test_run_name(seed, expected):
+    assert tracking.run_name("top10", seed) == expected
+    assert tracking.run_name("demo", 1, "detector") == "detector-demo-s1"
+    assert tracking.run_name(None, 2, subcommand="validate") == "oia-validate-s2"
+    # A suite's row keeps its whole name (the suite's and the CLI's runs are named alike).
+    assert tracking.run_name("lambda_0.1", 0, subcommand="test") == "lambda_0.1-test-s0"
+    assert tracking.run_name("demo", 0, "detector", "test") == "detector-demo-test-s0"
 
 
 def test_two_runs_logging_one_dataset_at_once_both_get_it(tiny_root, mlflow_store, monkeypatch, capsys):
@@ -164,10 +169,10 @@ def test_two_runs_logging_one_dataset_at_once_both_get_it(tiny_root, mlflow_stor
 
     from oia_lightning.data.datamodule import OIADataModule
 
-    record = tracking.describe_dataset(OIADataModule(str(tiny_root)))
+    record = mlflow_logging.describe_dataset(OIADataModule(str(tiny_root)))
     experiment = f"ds-{uuid.uuid4().hex[:8]}"
     first, second = (tracking.create_run(experiment, None, {}) for _ in range(2))
-    tracking.log_dataset(first, record, "fit")
+    mlflow_logging.log_dataset(first, record, "fit")
     real = MlflowClient.log_inputs
     refusals = iter([True])  # the first call of the second run is refused, as when both inserted at once
 
@@ -179,14 +184,14 @@ def test_two_runs_logging_one_dataset_at_once_both_get_it(tiny_root, mlflow_stor
         return real(self, run_id, datasets=datasets, **kwargs)
 
     monkeypatch.setattr(MlflowClient, "log_inputs", racing)
-    monkeypatch.setattr(tracking.time, "sleep", lambda s: None)
-    tracking.log_dataset(second, record, "fit")
+    monkeypatch.setattr(mlflow_logging.time, "sleep", lambda s: None)
+    mlflow_logging.log_dataset(second, record, "fit")
     c = tracking.client()
     assert [d.dataset.digest for d in c.get_run(second).inputs.dataset_inputs] == [record.digest]
 
     third = tracking.create_run(experiment, None, {})
     monkeypatch.setattr(MlflowClient, "log_inputs", lambda *a, **k: (_ for _ in ()).throw(MlflowException("locked")))
-    tracking.log_dataset(third, record, "fit")  # no exception: the run goes on
+    mlflow_logging.log_dataset(third, record, "fit")  # no exception: the run goes on
     assert "dataset input of run" in capsys.readouterr().err and not c.get_run(third).inputs.dataset_inputs
 
 

@@ -252,14 +252,14 @@ def test_readme_names_every_experiment_the_commands_log_to():
     import yaml
 
     from oia_lightning.experiments import pipeline
-    from oia_lightning.runtime import runs
+    from oia_lightning.runtime.tags import SUITE_EXPERIMENT
 
     readme = " ".join((REPO / "README.md").read_text().split())
     names = {
         yaml.safe_load((REPO / "configs" / c).read_text())["experiment"]
         for c in ("top10.yaml", "demo.yaml", "demo_beyond.yaml", "detector/demo.yaml", "detector/bdd100k.yaml")
     }
-    names.add(runs.DEFAULT_EXPERIMENT)
+    names.add(SUITE_EXPERIMENT)
     for quick in (False, True):
         plan = pipeline.make_plan(
             pipeline.build_parser().parse_args(["--data", "d", "--bdd100k", "b"] + (["--quick"] if quick else []))

@@ -38,12 +38,22 @@ from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.weights import file_sha256
 from oia_lightning.outputs.callbacks import LearningRates, PredictionWriter, add_predict_arguments, add_test_arguments
 from oia_lightning.runtime import precision, threads, tracking
+from oia_lightning.runtime.checkpoints import ALIASES, BEST, DEFAULT_MONITOR, LAST, Monitor, run_checkpoint
 from oia_lightning.runtime.compat import check_cli_hooks
-from oia_lightning.runtime.runs import CHECKPOINT_RUN_TAG, TEST_SPLIT_TAG
+from oia_lightning.runtime.mlflow_logging import OIAMLFlowLogger, TrackingCallback
+from oia_lightning.runtime.params import flatten_config, row_params
+from oia_lightning.runtime.tags import (
+    CHECKPOINT_RUN_TAG,
+    CONFIG_TAG,
+    DATA_ROOT_TAG,
+    DEFAULT_EXPERIMENT,
+    SEED_TAG,
+    SUBCOMMAND_TAG,
+    TEST_SPLIT_TAG,
+)
 
 BASE_KEY = "base"
 WEIGHTS_ARG = "--model.backbone.init_args.weights"
-CHECKPOINT_ALIASES = ("last", "best")
 RUN_PREFIX = "run:"  # --ckpt_path run:<id>[/last|/best]
 # Model arguments that may change between a checkpoint and the config resuming or testing it.
 # (The frozen detector's weights and seed are checked by the model: see OIAModule.check_detector.)
@@ -241,7 +251,7 @@ class OIACLI(LightningCLI):
     config_names: list[str] = []
     raw_args: list[str] = []  # the command line as given (before the config files are expanded)
     runs_subcommand = True  # False: parse, check and build, then stop (oia export)
-    checkpoint_monitor: str = "val/action_mf1"  # the default of --checkpoint_monitor (set by cli_main)
+    checkpoint_monitor: str = DEFAULT_MONITOR.metric  # the default of --checkpoint_monitor (set by cli_main)
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         # The arguments are always this process's own command line (or a wrapper's, such as the
@@ -250,9 +260,7 @@ class OIACLI(LightningCLI):
         super().__init__(*args, **kwargs)
 
     def add_arguments_to_parser(self, parser) -> None:
-        parser.add_argument(
-            "--experiment", type=str, default=tracking.DEFAULT_EXPERIMENT, help="MLflow experiment name"
-        )
+        parser.add_argument("--experiment", type=str, default=DEFAULT_EXPERIMENT, help="MLflow experiment name")
         parser.add_argument(
             "--run_name", type=str | None, default=None, help="MLflow run name (default: <config stem>-s<seed>)"
         )
@@ -305,7 +313,7 @@ class OIACLI(LightningCLI):
         ckpt = cfg.get("ckpt_path")
         if not ckpt:
             return
-        if ckpt in CHECKPOINT_ALIASES or ckpt.startswith(RUN_PREFIX):
+        if ckpt in ALIASES or ckpt.startswith(RUN_PREFIX):
             cfg.ckpt_path = str(self._resolve_checkpoint(ckpt, sub, cfg))
         path = Path(cfg.ckpt_path)
         if not path.is_file():
@@ -364,13 +372,13 @@ class OIACLI(LightningCLI):
         data root and seed), or of the run ``run:<id>`` names (``/last`` or ``/best``; by default
         ``last`` to resume, ``best`` to evaluate)."""
         how = (
-            f"Pick one with --ckpt_path {RUN_PREFIX}<run id> (its {'last' if sub == 'fit' else 'best'}.ckpt; "
+            f"Pick one with --ckpt_path {RUN_PREFIX}<run id> (its {LAST if sub == 'fit' else BEST}.ckpt; "
             f"or {RUN_PREFIX}<run id>/best, /last), or pass a checkpoint file."
         )
         if ckpt.startswith(RUN_PREFIX):
             run_id, _, alias = ckpt[len(RUN_PREFIX) :].partition("/")
-            alias = alias or ("last" if sub == "fit" else "best")
-            if alias not in CHECKPOINT_ALIASES:
+            alias = alias or (LAST if sub == "fit" else BEST)
+            if alias not in ALIASES:
                 raise UsageError(
                     f"--ckpt_path {ckpt}: expected {RUN_PREFIX}<run id>, {RUN_PREFIX}<run id>/last or /best."
                 )
@@ -381,8 +389,8 @@ class OIACLI(LightningCLI):
             identity = self._run_identity(cfg)
             runs = tracking.matching_runs(cfg.experiment, identity)
             what = (
-                f"training run of config {identity[tracking.CONFIG_TAG] or '(none)'} on data "
-                f"{identity[tracking.DATA_ROOT_TAG] or '(none)'} with seed {identity[tracking.SEED_TAG]} "
+                f"training run of config {identity[CONFIG_TAG] or '(none)'} on data "
+                f"{identity[DATA_ROOT_TAG] or '(none)'} with seed {identity[SEED_TAG]} "
                 f"in experiment {cfg.experiment!r} of {tracking.tracking_uri()}"
             )
             if not runs:
@@ -391,7 +399,7 @@ class OIACLI(LightningCLI):
                 found = "; ".join(tracking.describe_run(r) for r in runs[:5]) + ("; ..." if len(runs) > 5 else "")
                 raise UsageError(f"--ckpt_path {ckpt}: {len(runs)} runs are the {what}: {found}. {how}")
             run_id = runs[0].info.run_id
-        path = tracking.checkpoint_dir(run_id) / f"{alias}.ckpt"
+        path = run_checkpoint(run_id, alias)
         if not path.is_file():
             raise UsageError(f"--ckpt_path {ckpt}: run {run_id} has no {path.name} (looked in {path.parent}).")
         return path
@@ -437,9 +445,8 @@ class OIACLI(LightningCLI):
         sub = self.subcommand
         kind = "" if isinstance(self.model, OIAModule) else "detector"
         config = self._config_name()
-        if sub != "fit":
-            config = f"{Path(config).stem if config else 'oia'}-{sub}"
-        return tracking.default_run_name(config, self.config[sub].get("seed_everything"), kind)
+        stem = Path(config).stem if config else None
+        return tracking.run_name(stem, self.config[sub].get("seed_everything"), kind, sub)
 
     def _command(self) -> str:
         return "oia " + ("" if isinstance(self.model, OIAModule) else "detector ") + self.subcommand
@@ -490,7 +497,7 @@ class OIACLI(LightningCLI):
         )
         run_id = (os.environ.get(tracking.RUN_ID_ENV) if rank > 0 else None) or joined
         if run_id is None and rank == 0:
-            tags = {**self._run_identity(cfg), tracking.SUBCOMMAND_TAG: sub, **cfg.tags}
+            tags = {**self._run_identity(cfg), SUBCOMMAND_TAG: sub, **cfg.tags}
             if self.resume_run_id is not None:
                 tags[CHECKPOINT_RUN_TAG] = self.resume_run_id
             if sub in ("fit", "test"):
@@ -499,7 +506,7 @@ class OIACLI(LightningCLI):
         if run_id is not None:
             os.environ[tracking.RUN_ID_ENV] = run_id
         tracking.client()  # the store ready before any logger opens it (torchrun's ranks start together)
-        logger = tracking.OIAMLFlowLogger(
+        logger = OIAMLFlowLogger(
             experiment_name=cfg.experiment,
             tracking_uri=tracking.tracking_uri(),
             run_id=run_id,
@@ -509,20 +516,20 @@ class OIACLI(LightningCLI):
         ckpt_dir = tracking.checkpoint_dir(run_id) if run_id is not None else None
         config_yaml = self._parser(sub).dump(cfg, skip_none=False)
         resolved = yaml.safe_load(config_yaml)
-        params = tracking.flatten_config(
+        params = flatten_config(
             {k: v for k, v in resolved.items() if k in ("model", "data", "trainer", "seed_everything")}
         )
         params = {k: v for k, v in params.items() if v != "None" or not k.startswith("trainer.")}
-        params.update(tracking.row_params(resolved.get("model") or {}))
-        callbacks = [tracking.TrackingCallback(logger, config_yaml, params, ckpt_dir)]
+        params.update(row_params(resolved.get("model") or {}))
+        callbacks = [TrackingCallback(logger, config_yaml, params, ckpt_dir)]
         if sub == "fit":
             callbacks.append(LearningRates())
             callbacks.append(
                 ModelCheckpoint(
                     dirpath=ckpt_dir,
-                    filename="best",
+                    filename=BEST,
                     monitor=cfg.checkpoint_monitor,
-                    mode="min" if cfg.checkpoint_monitor.endswith("loss") else "max",
+                    mode=Monitor(cfg.checkpoint_monitor).mode,
                     save_last=True,
                     save_top_k=1,
                     auto_insert_metric_name=False,
@@ -534,7 +541,7 @@ class OIACLI(LightningCLI):
                 callbacks.append(
                     ModelCheckpoint(
                         dirpath=ckpt_dir,
-                        filename="last",
+                        filename=LAST,
                         every_n_train_steps=every,
                         save_top_k=1,
                         enable_version_counter=False,
@@ -558,7 +565,7 @@ def cli_main(
     args: list[str],
     model_class: type = OIAModule,
     datamodule_class: type = OIADataModule,
-    checkpoint_monitor: str = "val/action_mf1",
+    checkpoint_monitor: str = DEFAULT_MONITOR.metric,
     cli_class: type[OIACLI] | None = None,
 ) -> OIACLI:
     """Run a Lightning subcommand in-process (the tests call this). ``oia detector`` passes its
@@ -628,4 +635,3 @@ def main(argv: list[str] | None = None) -> None:
     except KNOWN_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
-

@@ -51,20 +51,11 @@ from pathlib import Path
 from oia_lightning.data.object_labels import box_label_coverage
 from oia_lightning.experiments import paper
 from oia_lightning.runtime import launchers, tracking
+from oia_lightning.runtime.checkpoints import BEST, DEFAULT_MONITOR, LAST, run_checkpoint
+from oia_lightning.runtime.params import class_name
 from oia_lightning.runtime.processes import inherited_by_children, run_cli, spread_over_gpus, tail, terminate_children
-from oia_lightning.runtime.runs import (
-    DATA_TAG,
-    DEFAULT_EXPERIMENT,
-    DETECTOR_TAG,
-    DONE_METRIC,
-    EPOCHS_TAG,
-    FIT_DONE_TAG,
-    MONITOR_TAG,
-    find_runs,
-    is_done,
-    plan_run,
-    run_tags,
-)
+from oia_lightning.runtime.runs import DONE_METRIC, find_runs, is_done, plan_run, run_tags
+from oia_lightning.runtime.tags import DATA_TAG, DETECTOR_TAG, EPOCHS_TAG, FIT_DONE_TAG, MONITOR_TAG, SUITE_EXPERIMENT
 
 CONFIGS = Path("configs")
 LOG_DIR = Path("mlruns") / "ablation-logs"
@@ -120,7 +111,7 @@ class Suite:
     def _component(self, ablation: str, part: str) -> str:
         """The class name of a model component of the ablation's config ("" for none)."""
         value = self.model_config(ablation).get(part) or {}
-        return str(value.get("class_path", "")).rsplit(".", 1)[-1] if isinstance(value, dict) else ""
+        return class_name(value.get("class_path", "")) if isinstance(value, dict) else ""
 
     def uses_detector(self, ablation: str) -> bool:
         return self._component(ablation, "backbone") == "FasterRCNNBackbone"
@@ -142,7 +133,7 @@ class Suite:
         ``oia fit`` alone reads it; explanation F1_all for explanations only), else action mF1."""
         from oia_lightning.cli import load_config
 
-        return str(load_config(self.config_path(ablation)).get("checkpoint_monitor") or "val/action_mf1")
+        return str(load_config(self.config_path(ablation)).get("checkpoint_monitor") or DEFAULT_MONITOR.metric)
 
     def scale_files(self, ablation: str) -> list[Path]:
         """The demo-scale config files of an ablation (:data:`DEMO_SCALE`): ``run.yaml``, then the
@@ -254,7 +245,7 @@ class Suite:
             "--experiment",
             self.experiment,
             "--run_name",
-            f"{ablation}-s{seed}",
+            tracking.run_name(ablation, seed),
             "--tags",
             json.dumps(self.tags(ablation, seed)),
             "--seed_everything",
@@ -276,7 +267,7 @@ class Suite:
         return cmd + (["--data.test_split", split] if split != "test" else [])
 
     def log_file(self, ablation: str, seed: int) -> Path:
-        return self.log_dir / self.experiment / self.suite / f"{ablation}-s{seed}.log"
+        return self.log_dir / self.experiment / self.suite / f"{tracking.run_name(ablation, seed)}.log"
 
 
 @dataclass
@@ -304,8 +295,7 @@ def _execute_split(suite: Suite, ablation: str, seed: int, dev: Outcome, runner)
     start = time.time()
     split, code, log = suite.test_split, 0, suite.log_file(ablation, seed).with_suffix(f".{suite.test_split}.log")
     if not any(is_done(r) for r in find_runs(suite.experiment, suite.suite, ablation, seed, split)):
-        ckpt = tracking.checkpoint_dir(dev.run_id)
-        checkpoint = ckpt / "best.ckpt" if (ckpt / "best.ckpt").is_file() else ckpt / "last.ckpt"
+        checkpoint = run_checkpoint(dev.run_id, BEST, fallback=LAST)
         suite.feature_args(ablation)
         code = runner(suite.test_command(ablation, seed, checkpoint, split), log)
         dev.action, dev.seconds = f"{dev.action} + {split}", dev.seconds + time.time() - start
@@ -351,8 +341,7 @@ def _execute_dev(suite: Suite, ablation: str, seed: int, dry_run: bool, runner) 
             out.seconds = time.time() - start
             return out
         c.set_tag(run_id, FIT_DONE_TAG, "true")
-        ckpt = tracking.checkpoint_dir(run_id)
-        checkpoint = ckpt / "best.ckpt" if (ckpt / "best.ckpt").is_file() else ckpt / "last.ckpt"
+        checkpoint = run_checkpoint(run_id, BEST, fallback=LAST)
     code = runner(suite.test_command(ablation, seed, checkpoint), log)
     out.seconds = time.time() - start
     if code != 0:
@@ -486,7 +475,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument(
         "--suite", default=None, help="the suite tag (default: 'demo' on the synthetic scenes, else 'main')"
     )
-    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
+    parser.add_argument("--experiment", default=SUITE_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
     parser.add_argument(
         "--tables",
         type=int,

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from oia_lightning.runtime import tracking
+from oia_lightning.runtime.checkpoints import BEST, LAST, run_checkpoint
+from oia_lightning.runtime.params import class_name
 
 DETECTOR_CONFIG = "configs/detector/bdd100k.yaml"
 STEPS = ("data check", "detector", "tables", "report")
@@ -173,7 +175,7 @@ def needed_weights(plan: Plan) -> list[tuple[str, str, str]]:
         backbone = (load_config(Path("configs") / f"{ablation}.yaml").get("model") or {}).get("backbone") or {}
         init = backbone.get("init_args") or {}
         weights = init.get("weights")
-        if backbone.get("class_path", "").endswith("ResNetBackbone") and weights and not Path(str(weights)).suffix:
+        if class_name(backbone.get("class_path", "")) == "ResNetBackbone" and weights and not Path(str(weights)).suffix:
             needed.append((init.get("architecture", "resnet101"), str(weights), "weights"))
     return list(dict.fromkeys(needed))
 
@@ -224,13 +226,13 @@ def ensure_detector(plan: Plan) -> str:
     args = plan.detector_args()
     if runs:
         run = runs[0]
-        folder = tracking.checkpoint_dir(run.info.run_id)
-        if run.info.status == "FINISHED" and (folder / "best.ckpt").is_file():
-            export_checkpoint(folder / "best.ckpt", plan.detector)
+        best = run_checkpoint(run.info.run_id, BEST)
+        if run.info.status == "FINISHED" and best.is_file():
+            export_checkpoint(best, plan.detector)
             return f"exported {plan.detector} from the finished run {run.info.run_id}"
-        if (folder / "last.ckpt").is_file():
+        if run_checkpoint(run.info.run_id, LAST).is_file():
             print(f"      resuming the detector run {run.info.run_id} from its last checkpoint", flush=True)
-            args += ["--ckpt_path", f"run:{run.info.run_id}/last"]
+            args += ["--ckpt_path", f"run:{run.info.run_id}/{LAST}"]
     plan.detector.parent.mkdir(parents=True, exist_ok=True)
     detector_cli.fit(args, out=str(plan.detector))
     return f"pre-trained {plan.detector} ({plan.detector_config} on {plan.bdd100k})"

@@ -48,20 +48,21 @@ from oia_lightning.experiments.report_columns import (
 )
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, SINGLE_ACTION_RULE
 from oia_lightning.runtime import tracking
-from oia_lightning.runtime.runs import (
+from oia_lightning.runtime.checkpoints import DEFAULT_MONITOR, Monitor
+from oia_lightning.runtime.runs import find_runs, is_done, run_seed, search
+from oia_lightning.runtime.tags import (
     ABLATION_TAG,
     CHECKPOINT_RUN_TAG,
     DATA_TAG,
-    DEFAULT_EXPERIMENT,
     DETECTOR_TAG,
     EPOCHS_TAG,
+    GIT_DIRTY_TAG,
     KIND_TAG,
     MONITOR_TAG,
-    SEED_TAG,
+    REPORT_UPDATED_TAG,
+    SUITE_EXPERIMENT,
     SUITE_TAG,
-    find_runs,
-    is_done,
-    search,
+    SUMMARY,
 )
 
 METRIC_SETS = {
@@ -129,17 +130,17 @@ def row_result(
     finished: dict[str, object] = {}
     flags = []
     for r in sorted(mine, key=lambda r: r.info.start_time or 0, reverse=True):
-        seed = r.data.tags.get(SEED_TAG, "?")
+        seed = run_seed(r)
         if is_done(r):
             if seed in finished:
                 flags.append(f"seed {seed}: duplicate finished run {r.info.run_id} ignored")
             else:
                 finished[seed] = r
     for r in mine:
-        seed = r.data.tags.get(SEED_TAG, "?")
+        seed = run_seed(r)
         if not is_done(r) and seed not in finished:
             flags.append(f"seed {seed}: unfinished ({r.info.status}, no test metrics), run {r.info.run_id}")
-    present = {r.data.tags.get(SEED_TAG, "?") for r in mine}
+    present = {run_seed(r) for r in mine}
     missing = [s for s in expected_seeds if s not in present]
     if missing:
         flags.append(f"seed{'s' if len(missing) > 1 else ''} {', '.join(missing)}: missing (no run)")
@@ -157,7 +158,7 @@ def row_result(
         for key in keys:
             metric = f"{prefix}/{group}_f1_{key}"
             per_class[key] = Cell([r.data.metrics[metric] for r in finished.values() if metric in r.data.metrics], None)
-    monitors = {r.data.tags.get(MONITOR_TAG, "val/action_mf1") for r in finished.values()}
+    monitors = {r.data.tags.get(MONITOR_TAG, DEFAULT_MONITOR.metric) for r in finished.values()}
     monitor = monitors.pop() if len(monitors) == 1 else ""
     scores = {} if scores is None else scores
     for r in finished.values():
@@ -178,7 +179,7 @@ def checkpoint_score(run, monitor: str) -> float | None:
     history = [m.value for m in tracking.client().get_metric_history(trained, monitor)]
     if not history:
         return None
-    return min(history) if monitor.endswith("loss") else max(history)
+    return Monitor(monitor).best(history)
 
 
 def grounding_results(
@@ -198,7 +199,7 @@ def grounding_results(
             key=lambda r: r.info.start_time or 0,
             reverse=True,
         ):
-            finished.setdefault(r.data.tags.get(SEED_TAG, "?"), r)
+            finished.setdefault(run_seed(r), r)
         cells = {
             c: Cell([r.data.metrics[m] for r in finished.values() if m in r.data.metrics], None) for c, m in columns
         }
@@ -297,7 +298,7 @@ def find_all(experiment: str) -> list:
     """Every suite run of ``experiment`` (the summary runs left out)."""
     if tracking.client().get_experiment_by_name(experiment) is None:
         raise ReportError(f"no experiment {experiment!r} in {tracking.tracking_uri()}; run `make ablations` first")
-    return [r for r in search(experiment) if SUITE_TAG in r.data.tags and r.data.tags.get(KIND_TAG) != "summary"]
+    return [r for r in search(experiment) if SUITE_TAG in r.data.tags and r.data.tags.get(KIND_TAG) != SUMMARY]
 
 
 @dataclass
@@ -366,10 +367,10 @@ def build_report(
                 else f" (score them with `oia ablations --suite {suite} --test-split {test_split}`)"
             )
         )
-    seeds = sorted({r.data.tags.get(SEED_TAG, "?") for r in runs}, key=_seed_key)
+    seeds = sorted({run_seed(r) for r in runs}, key=_seed_key)
     synthetic = any(r.data.tags.get(DATA_TAG) == "synthetic" for r in runs)
     roots = sorted({r.data.params.get("data.root", "?") for r in runs})
-    monitors = sorted({r.data.tags.get(MONITOR_TAG, "val/action_mf1") for r in runs})
+    monitors = sorted({r.data.tags.get(MONITOR_TAG, DEFAULT_MONITOR.metric) for r in runs})
     labels_files = sorted(
         {
             r.data.params.get("data.single_action_labels", "None")
@@ -378,7 +379,7 @@ def build_report(
         }
     )
     commits = sorted({r.data.tags.get("mlflow.source.git.commit", "?")[:10] for r in runs})
-    dirty = sum(r.data.tags.get(tracking.GIT_DIRTY_TAG) == "true" for r in runs)
+    dirty = sum(r.data.tags.get(GIT_DIRTY_TAG) == "true" for r in runs)
     if dirty:  # the commit alone does not say what those runs ran
         commits.append(f"{dirty} run(s) with uncommitted changes to src/ or configs/")
     detectors = sorted({r.data.tags[DETECTOR_TAG] for r in runs if DETECTOR_TAG in r.data.tags})
@@ -485,14 +486,14 @@ def summary_run(experiment: str, suite: str) -> str:
     exp_id = tracking.get_or_create_experiment(experiment)
     found = c.search_runs(
         [exp_id],
-        f"tags.{SUITE_TAG} = '{suite}' and tags.`{KIND_TAG}` = 'summary'",
+        f"tags.{SUITE_TAG} = '{suite}' and tags.`{KIND_TAG}` = '{SUMMARY}'",
         max_results=1,
         order_by=["attributes.start_time ASC"],
     )
     if found:
         return found[0].info.run_id
     return tracking.create_run(
-        experiment, f"report-{suite}", {SUITE_TAG: suite, KIND_TAG: "summary"}, source="oia report"
+        experiment, f"report-{suite}", {SUITE_TAG: suite, KIND_TAG: SUMMARY}, source="oia report"
     )
 
 
@@ -506,7 +507,7 @@ def log_report(experiment: str, suite: str, report: Report) -> str:
     with tempfile.TemporaryDirectory(prefix="oia-report-") as folder:
         write_figures(report, Path(folder))
         c.log_artifacts(run_id, folder, "figures" if report.test_split == "test" else f"figures-{report.test_split}")
-    c.set_tag(run_id, "report.updated", time.strftime("%Y-%m-%d %H:%M:%S"))
+    c.set_tag(run_id, REPORT_UPDATED_TAG, time.strftime("%Y-%m-%d %H:%M:%S"))
     c.set_terminated(run_id, "FINISHED")
     return run_id
 
@@ -515,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="oia report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
+    parser.add_argument("--experiment", default=SUITE_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
     parser.add_argument("--suite", default=None, help="suite tag (default: the suite of the newest run)")
     parser.add_argument("--tables", type=int, nargs="+", default=None, help="only these tables (default: all)")
     parser.add_argument("--out", default=None, help="also write the Markdown here (and a .csv beside it)")

@@ -1,8 +1,9 @@
-"""The MLflow tags and lookups that the ablation suite writes and the report reads.
+"""The ablation suite's runs as the suite writes them and the report reads them.
 
-A suite's training run carries ``suite``, ``ablation`` and ``seed``; the report's summary run
-``oia.kind = summary``. Both :mod:`oia_lightning.experiments.ablations` and :mod:`oia_lightning.experiments.report` find
-their runs here, so neither imports the other for them.
+A suite's training run carries ``suite``, ``ablation`` and the seed (``oia.seed``; older runs
+``seed``, read as well); the report's summary run ``oia.kind = summary`` (the names:
+:mod:`oia_lightning.runtime.tags`). Both :mod:`oia_lightning.experiments.ablations` and
+:mod:`oia_lightning.experiments.report` find their runs here, so neither imports the other for them.
 """
 
 from __future__ import annotations
@@ -11,26 +12,30 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from oia_lightning.runtime import tracking
+from oia_lightning.runtime.checkpoints import BEST, LAST, run_checkpoint
+from oia_lightning.runtime.tags import (
+    ABLATION_TAG,
+    FIT_DONE_TAG,
+    KIND_TAG,
+    LEGACY_SEED_TAG,
+    SEED_TAG,
+    SUITE_TAG,
+    SUMMARY,
+    TEST_SPLIT_TAG,
+)
 
-SUITE_TAG = "suite"
-ABLATION_TAG = "ablation"
-SEED_TAG = "seed"
-KIND_TAG = "oia.kind"  # "summary" on the report's run
-FIT_DONE_TAG = "oia.fit_done"
-MONITOR_TAG = "checkpoint_monitor"
-EPOCHS_TAG = "oia.epochs"  # the schedule a suite's run trained on (trainer.max_epochs)
-DATA_TAG = "data"  # "synthetic" on runs of the synthetic scenes
-DETECTOR_TAG = "detector"  # the detector weights of a detector config (file name and sha256 prefix)
-# On a run that tests: the split it scored ("test", or "sealed" for a final table: a run of its own
-# beside the training run, whose checkpoint it names with ``oia.checkpoint_run``). No tag: "test".
-TEST_SPLIT_TAG = "oia.test_split"
-CHECKPOINT_RUN_TAG = "oia.checkpoint_run"
 DONE_METRIC = "test/action_mf1"
-DEFAULT_EXPERIMENT = "oia-ablations"
 
 
 def run_tags(suite: str, ablation: str, seed: int) -> dict[str, str]:
     return {SUITE_TAG: suite, ABLATION_TAG: ablation, SEED_TAG: str(seed)}
+
+
+def run_seed(run) -> str:
+    """The seed of a suite's ``run`` ("?" for none): its ``seed`` tag where an older suite wrote one
+    (that suite's seed, whatever the run's ``--seed_everything``), else ``oia.seed``."""
+    tags = run.data.tags
+    return tags.get(LEGACY_SEED_TAG) or tags.get(SEED_TAG) or "?"
 
 
 def search(experiment: str, filter_string: str = "") -> list:
@@ -51,10 +56,15 @@ def find_runs(
     clauses = [f"tags.{SUITE_TAG} = '{suite}'"]
     if ablation is not None:
         clauses.append(f"tags.{ABLATION_TAG} = '{ablation}'")
-    if seed is not None:
-        clauses.append(f"tags.{SEED_TAG} = '{seed}'")
     found = search(experiment, " and ".join(clauses))
-    return [r for r in found if r.data.tags.get(KIND_TAG) != "summary" and test_split(r) == split]
+    # The seed compared here, not in the filter: a run may carry it under either tag.
+    return [
+        r
+        for r in found
+        if r.data.tags.get(KIND_TAG) != SUMMARY
+        and test_split(r) == split
+        and (seed is None or run_seed(r) == str(seed))
+    ]
 
 
 def is_done(run) -> bool:
@@ -80,10 +90,9 @@ def plan_run(runs: list) -> Plan:
     resumable = []
     stale = []
     for r in runs:
-        ckpt = tracking.checkpoint_dir(r.info.run_id)
-        best, last = ckpt / "best.ckpt", ckpt / "last.ckpt"
-        if r.data.tags.get(FIT_DONE_TAG) == "true" and (best.is_file() or last.is_file()):
-            resumable.append(Plan("test", r.info.run_id, best if best.is_file() else last))
+        tested, last = run_checkpoint(r.info.run_id, BEST, fallback=LAST), run_checkpoint(r.info.run_id, LAST)
+        if r.data.tags.get(FIT_DONE_TAG) == "true" and tested.is_file():
+            resumable.append(Plan("test", r.info.run_id, tested))
         elif last.is_file():
             resumable.append(Plan("resume", r.info.run_id, last))
         else:

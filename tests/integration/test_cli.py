@@ -140,31 +140,31 @@ def test_fit_interrupt_resume_same_run(tiny_root, mlflow_store, in_tmp_cwd):
 
 def test_a_checkpoint_recording_the_heads_retired_label_counts_is_the_same_model():
     """Checkpoints from before the heads lost ``num_actions``/``num_explanations`` record them."""
-    from oia_lightning.cli import _architecture
+    from oia_lightning.cli.checkpoints import architecture
 
     head = {"class_path": "oia_lightning.models.heads.OIAHead", "init_args": {"hidden": 256, "dropout": 0.2}}
     older = {"head": {**head, "init_args": {**head["init_args"], "num_actions": 4, "num_explanations": 21}}}
-    assert _architecture(older) == _architecture({"head": head})
+    assert architecture(older) == architecture({"head": head})
 
 
 def test_a_checkpoint_from_before_an_argument_was_added_is_the_model_at_its_default():
     """A record saved before ``LayoutOIAHead`` took ``scene_logits`` lacks it: the model at the
     default (what it trained with); a record of another value is another model, named."""
-    from oia_lightning.cli import _architecture, _describe_difference
+    from oia_lightning.cli.checkpoints import architecture, describe_difference
 
     head = {"class_path": "oia_lightning.models.heads.LayoutOIAHead", "init_args": {"hidden": 256, "dropout": 0.2}}
     now = {"head": {**head, "init_args": {**head["init_args"], "scene_logits": False, "scene_logits_only": 0.0}}}
-    assert _architecture({"head": head}) == _architecture(now)
+    assert architecture({"head": head}) == architecture(now)
     direct = {"head": {**head, "init_args": {**head["init_args"], "scene_logits": True}}}
-    assert _architecture({"head": head}) != _architecture(direct)
-    assert _describe_difference(_architecture({"head": head}), _architecture(direct)) == (
+    assert architecture({"head": head}) != architecture(direct)
+    assert describe_difference(architecture({"head": head}), architecture(direct)) == (
         "head.scene_logits: checkpoint the default, config True"
     )
     branch = {
         "class_path": "oia_lightning.models.scene_branch.SceneBranch",
         "init_args": {"channels": [32, 64, 96, 128]},
     }
-    assert _architecture({"scene_branch": branch})["scene_branch"]["init_args"] == {}  # a tuple default, as a list
+    assert architecture({"scene_branch": branch})["scene_branch"]["init_args"] == {}  # a tuple default, as a list
 
 
 def _one_batch_fit(cwd, root, name: str):
@@ -387,7 +387,7 @@ def test_an_ablation_switch_tests_a_checkpoint_into_a_run_of_its_own(tiny_root, 
     """`oia test --model.head.init_args.scene_logits_alone true` on a trained checkpoint: the same
     model (not refused), tested into a new run that names the training run, whose own test metrics
     stay those of the model as trained."""
-    from oia_lightning.cli import CHECKPOINT_RUN_TAG
+    from oia_lightning.runtime.tags import CHECKPOINT_RUN_TAG
 
     config = in_tmp_cwd / "ablate.yaml"
     config.write_text(f"base: {CONFIGS / 'demo_beyond.yaml'}\nexperiment: ablate-test\n")

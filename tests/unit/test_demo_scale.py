@@ -7,10 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from oia_lightning.cli import OIACLI, expand_configs, load_config
-from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.cli import OIACLI, build_cli, load_config
 from oia_lightning.experiments.ablations import DEMO_DATA, DEMO_SCALE, Suite
-from oia_lightning.models.oia_module import OIAModule
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 # Every demo config (configs/demo*.yaml): each is a suite row at demo scale.
@@ -24,17 +22,7 @@ class _ParseOnly(OIACLI):
 
 def parsed(args: list[str]) -> dict:
     """The config ``oia fit ARGS`` runs with (no config file names, no experiment name)."""
-    expanded, _ = expand_configs(args)
-    cli = _ParseOnly(
-        OIAModule,
-        OIADataModule,
-        args=expanded,
-        run=False,
-        parser_kwargs={"parser_mode": "omegaconf"},
-        save_config_callback=None,
-        seed_everything_default=0,
-        auto_configure_optimizers=False,
-    )
+    cli = build_cli(args, cli_class=_ParseOnly, run=False)
     config = cli.config.as_dict()
     for key in ("config", "experiment"):
         config.pop(key, None)

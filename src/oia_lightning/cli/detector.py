@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from oia_lightning.cli import OIACLI, cli_main
+from oia_lightning.cli.lightning import OIACLI, cli_main
 from oia_lightning.detector.datamodule import DetectionDataModule
 from oia_lightning.detector.module import DetectorModule, export_checkpoint, save_export
 from oia_lightning.errors import KNOWN_ERRORS, UsageError

@@ -391,26 +391,13 @@ def _build_locked(
 # ------------------------------------------------------------------ from a training config
 def load_components(config_args: Sequence[str]):
     """The model and data module a training config (``--config FILE`` plus overrides) builds."""
-    from oia_lightning.cli import OIACLI, expand_configs
-    from oia_lightning.data.datamodule import OIADataModule
-    from oia_lightning.models.oia_module import OIAModule
+    from oia_lightning.cli.lightning import OIACLI, build_cli
 
     class ConfigOnly(OIACLI):
         def instantiate_trainer(self, **kwargs):  # the cache needs no trainer (nor an MLflow run)
             return None
 
-    expanded, names = expand_configs(list(config_args))
-    OIACLI.config_names = names
-    cli = ConfigOnly(
-        OIAModule,
-        OIADataModule,
-        args=expanded,
-        run=False,
-        parser_kwargs={"parser_mode": "omegaconf"},
-        save_config_callback=None,
-        seed_everything_default=0,
-        auto_configure_optimizers=False,
-    )
+    cli = build_cli(config_args, cli_class=ConfigOnly, run=False)
     return cli.model, cli.datamodule
 
 

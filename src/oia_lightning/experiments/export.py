@@ -138,7 +138,7 @@ def _resolve(config_args: list[str]) -> dict:
     arguments would run (its checkpoint alias and detector resolved as there; nothing predicted)."""
     import yaml
 
-    from oia_lightning.cli import OIACLI, cli_main
+    from oia_lightning.cli.lightning import OIACLI, cli_main
 
     class Resolved(OIACLI):
         runs_subcommand = False  # parsed, checked and built: not run

@@ -161,7 +161,7 @@ def needed_weights(plan: Plan) -> list[tuple[str, str, str]]:
     """The torchvision weights the plan will load, as (architecture, weights name, part): the
     detector's ImageNet backbone when it is pre-trained, and every table row's backbone that names
     torchvision weights (the ResNet baseline); none with ``--quick`` (random weights throughout)."""
-    from oia_lightning.cli import load_config
+    from oia_lightning.cli.config import load_config
     from oia_lightning.experiments import paper
 
     if plan.quick:
@@ -213,6 +213,7 @@ def _done(start: float, where: str) -> None:
 def ensure_detector(plan: Plan) -> str:
     """Step 1: the detector file, kept, resumed, exported from a finished run or pre-trained."""
     from oia_lightning.cli import detector as detector_cli
+    from oia_lightning.cli.checkpoints import run_reference
     from oia_lightning.detector.module import export_checkpoint
 
     if not plan.train_detector:
@@ -232,7 +233,7 @@ def ensure_detector(plan: Plan) -> str:
             return f"exported {plan.detector} from the finished run {run.info.run_id}"
         if run_checkpoint(run.info.run_id, LAST).is_file():
             print(f"      resuming the detector run {run.info.run_id} from its last checkpoint", flush=True)
-            args += ["--ckpt_path", f"run:{run.info.run_id}/{LAST}"]
+            args += ["--ckpt_path", run_reference(run.info.run_id, LAST)]
     plan.detector.parent.mkdir(parents=True, exist_ok=True)
     detector_cli.fit(args, out=str(plan.detector))
     return f"pre-trained {plan.detector} ({plan.detector_config} on {plan.bdd100k})"

@@ -4,7 +4,7 @@
 ``last.ckpt`` (the newest, to resume) in the run's checkpoint folder
 (:func:`oia_lightning.runtime.tracking.checkpoint_dir`). :func:`run_checkpoint` is the one lookup
 of them by name; the command line's ``--ckpt_path best|last|run:<id>`` is read by
-:mod:`oia_lightning.cli`.
+:mod:`oia_lightning.cli.checkpoints`.
 """
 
 from __future__ import annotations

@@ -441,7 +441,7 @@ def _template_shard(pool: Path, rows: int, index: int, shapes: dict, rng) -> Pat
     ``shapes["global"]`` and per frame N objects ``shapes["objects"]``, N uniform in ``shapes["counts"]``."""
     import numpy as np
 
-    from oia_lightning.experiments import cache
+    from oia_lightning.experiments import cache_writer
 
     path = pool / f"rows{rows}-{index}"
     if path.is_dir():
@@ -464,7 +464,7 @@ def _template_shard(pool: Path, rows: int, index: int, shapes: dict, rng) -> Pat
                 "classes": rng.integers(1, 11, n),
             }
         )
-    cache._write_shard(path, records, shapes["dtype"])
+    cache_writer.write_shard(path, records, shapes["dtype"])
     return path
 
 
@@ -492,7 +492,7 @@ def generated_cache(work: Path, name: str, s: Settings, device, frames: dict) ->
     import numpy as np
 
     from oia_lightning.data.features import KEY_FILE, MANIFEST_FILE, PLAN_FILE, shard_dir, split_dir
-    from oia_lightning.experiments import cache
+    from oia_lightning.experiments import cache, cache_writer
 
     template = template_cache(work, s, device)
     key = json.loads((template / KEY_FILE).read_text())["key"]
@@ -516,7 +516,7 @@ def generated_cache(work: Path, name: str, s: Settings, device, frames: dict) ->
         pool.mkdir(parents=True, exist_ok=True)
         size = cache.DEFAULT_SHARD_SIZE
         folder.mkdir(parents=True)
-        cache._write_json(
+        cache_writer.write_json(
             folder / KEY_FILE,
             {"key": key, "command": f"benchmarks/gpu.py: generated features of the shapes of {template}"},
         )
@@ -525,7 +525,7 @@ def generated_cache(work: Path, name: str, s: Settings, device, frames: dict) ->
             names = [f"{split}-{i:06d}.jpg" for i in range(n)]
             _write_labels(root, split, names, rng, *shapes["orig_size"])
             split_dir(folder, split).mkdir(parents=True)
-            cache._write_json(
+            cache_writer.write_json(
                 split_dir(folder, split) / PLAN_FILE,
                 {"shard_size": size, "images": [{"file_name": f, "bytes": 0} for f in names]},
             )

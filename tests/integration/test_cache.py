@@ -17,7 +17,7 @@ from torch import nn
 from oia_lightning.cli import cli_main, main
 from oia_lightning.data import features
 from oia_lightning.data.datamodule import OIADataModule
-from oia_lightning.experiments import cache
+from oia_lightning.experiments import cache, cache_writer
 from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import OIAHead
@@ -281,7 +281,7 @@ def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_
     held = FileLock(cache.lock_path(folder))
     held.acquire()
     folder.mkdir()
-    cache._write_json(
+    cache_writer.write_json(
         folder / features.KEY_FILE,
         {"key": features.cache_key(backbone_cache_key(CountingBackbone()), None), "command": None},
     )
@@ -320,9 +320,11 @@ def test_shards_reach_the_disk_before_their_rename(tiny_root, tmp_path, monkeypa
     import os
 
     events: list[tuple[str, str]] = []
-    sync, replace = cache._fsync, os.replace
-    monkeypatch.setattr(cache, "_fsync", lambda p: (events.append(("fsync", str(p))), sync(p))[1])
-    monkeypatch.setattr(cache.os, "replace", lambda a, b: (events.append(("replace", f"{a} -> {b}")), replace(a, b))[1])
+    sync, replace = cache_writer.sync_to_disk, os.replace
+    monkeypatch.setattr(cache_writer, "sync_to_disk", lambda p: (events.append(("fsync", str(p))), sync(p))[1])
+    monkeypatch.setattr(
+        cache_writer.os, "replace", lambda a, b: (events.append(("replace", f"{a} -> {b}")), replace(a, b))[1]
+    )
     folder = cache.build(
         tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False
     )

@@ -51,7 +51,6 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -60,7 +59,6 @@ from oia_lightning.data.datamodule import test_split_of
 from oia_lightning.data.features import (
     DTYPES,
     KEY_FILE,
-    MANIFEST_FILE,
     PLAN_FILE,
     CacheError,
     cache_key,
@@ -70,149 +68,18 @@ from oia_lightning.data.features import (
     shard_dir,
     split_dir,
 )
-from oia_lightning.data.outputs import BackboneOutput
 from oia_lightning.errors import KNOWN_ERRORS
-from oia_lightning.models.weights import backbone_cache_key, file_sha256
+from oia_lightning.experiments.cache_writer import (
+    backbone_records,
+    check_free_disk,
+    record_bytes,
+    write_json,
+    write_shard,
+)
+from oia_lightning.models.weights import backbone_cache_key
 
 DEFAULT_SHARD_SIZE = 32
 DEFAULT_ROOT = Path("data") / "cache"
-
-
-# ---------------------------------------------------------------------------- the shards
-def _encode(array: np.ndarray, dtype: str, where: Path) -> tuple[np.ndarray, int]:
-    """``array`` in ``dtype``, and the power of two it was divided by first (0 unless needed).
-
-    float16 holds ordinary feature magnitudes to 0.05%; a random detector's features can lie far
-    outside its range (a random MobileNet's are ~1e-7), so such an array is scaled by a power of
-    two (exact) to bring its largest value near 1, and read back in float32."""
-    if not np.isfinite(array).all():
-        raise CacheError(f"The backbone produced non-finite outputs (NaN or inf) for images of {where.parent.parent}.")
-    scale = float(np.abs(array).max()) if array.size else 0.0
-    exponent = 0
-    for _ in range(2):
-        out = (array * np.float32(2.0**-exponent)).astype(dtype)
-        err = float(np.abs(out.astype(np.float32) * np.float32(2.0**exponent) - array).max()) if array.size else 0.0
-        if dtype == "float32" or err <= 1e-3 * scale:
-            return out, exponent
-        exponent = int(np.floor(np.log2(scale)))
-    raise CacheError(
-        f"Backbone outputs do not fit {dtype} in {where.parent.parent}: build the cache with --dtype float32."
-    )
-
-
-def _fsync(path: Path) -> None:
-    """Flush a file's (or a folder's entries') data to disk."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_shard(path: Path, records: list[dict], dtype: str) -> None:
-    """Write one shard atomically: into a temporary folder, synced, then renamed to ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    counts = [len(r["scores"]) for r in records]
-    arrays = {
-        "global": np.stack([r["global"] for r in records]),
-        "boxes": np.concatenate([r["boxes"] for r in records]).astype(np.float32).reshape(-1, 4),
-        "scores": np.concatenate([r["scores"] for r in records]).astype(np.float32),
-        "classes": np.concatenate([r["classes"] for r in records]).astype(np.int64),
-        "offsets": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
-    }
-    if records[0]["objects"] is not None:
-        arrays["objects"] = np.concatenate([r["objects"] for r in records])
-    if records[0].get("scene") is not None:  # the frames a scene branch reads, as uint8
-        arrays["scene"] = np.stack([r["scene"] for r in records])
-    exponents = {}
-    for name in ("global", "objects"):
-        if name in arrays:
-            arrays[name], exponents[name] = _encode(arrays[name], dtype, path)
-    info = {}
-    for name, array in arrays.items():
-        file = tmp / f"{name}.npy"
-        np.save(file, array)
-        info[name] = {
-            "shape": list(array.shape),
-            "dtype": str(array.dtype),
-            "bytes": file.stat().st_size,
-            "sha256": file_sha256(file),
-        }
-        if exponents.get(name):
-            info[name]["exponent"] = exponents[name]  # stored values are value / 2**exponent
-    manifest = {
-        "file_names": [r["file_name"] for r in records],
-        "orig_sizes": [r["orig_size"] for r in records],
-        "arrays": info,
-    }
-    (tmp / MANIFEST_FILE).write_text(json.dumps(manifest))
-    # On disk before the rename: after a crash a shard in place is whole, never a name on empty files.
-    for file in tmp.iterdir():
-        _fsync(file)
-    _fsync(tmp)
-    if path.exists():
-        shutil.rmtree(path)
-    os.replace(tmp, path)
-    _fsync(path.parent)
-
-
-# --------------------------------------------------------------------------------- build
-def record_bytes(records: list[dict], dtype: str) -> int:
-    """About what ``records`` take on disk: the feature maps in ``dtype``, the rest as written."""
-    item = np.dtype(dtype).itemsize
-    total = 0
-    for r in records:
-        total += sum(r[k].size * item for k in ("global", "objects") if r.get(k) is not None)
-        total += r["boxes"].size * 4 + r["scores"].size * 4 + r["classes"].size * 8 + 8
-        total += r["scene"].nbytes if r.get("scene") is not None else 0
-    return total
-
-
-def check_free_disk(folder: Path, need: int, what: str) -> None:
-    """Refuse, before writing, a cache that the disk under ``folder`` cannot hold (both sizes named)."""
-    free = shutil.disk_usage(folder).free
-    if need > free:
-        raise CacheError(
-            f"{folder}: {what} needs about {need / 1e9:.1f} GB more and {free / 1e9:.1f} GB are free: free some "
-            f"space, or put the cache on a larger disk (--out)"
-        )
-
-
-def _records(out: BackboneOutput, batch: dict) -> list[dict]:
-    """One batch of backbone outputs -> per-image numpy records (float32; cast when written)."""
-    objects = out.objects
-    has_objects = objects is not None
-    if has_objects:  # each field to the host once, then each image's rows
-        rows = {k: getattr(objects, k).cpu() for k in ("features", "boxes", "scores", "classes")}
-        per_image = {
-            k: [r.numpy() for r in objects.per_image(t if k == "classes" else t.float())] for k, t in rows.items()
-        }
-    recs = []
-    for i, name in enumerate(batch["file_name"]):
-        recs.append(
-            {
-                "file_name": name,
-                "orig_size": [int(v) for v in batch["orig_size"][i]],
-                "global": out.global_features[i].float().cpu().numpy(),
-                "objects": per_image["features"][i] if has_objects else None,
-                "boxes": per_image["boxes"][i] if has_objects else np.zeros((0, 4), np.float32),
-                "scores": per_image["scores"][i] if has_objects else np.zeros(0, np.float32),
-                "classes": per_image["classes"][i] if has_objects else np.zeros(0, np.int64),
-                "scene": None if out.scene_image is None else out.scene_image[i].cpu().numpy(),
-            }
-        )
-    return recs
-
-
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1))
-    _fsync(tmp)
-    os.replace(tmp, path)
-    _fsync(path.parent)
 
 
 def lock_path(folder: Path) -> Path:
@@ -311,7 +178,7 @@ def _build_locked(
         shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
     if not key_path.is_file():
-        _write_json(key_path, {"key": key, "command": command})
+        write_json(key_path, {"key": key, "command": command})
 
     if splits is None:  # what the config reads: the dev splits, and the sealed ones when it tests on them
         tested = test_split_of(datamodule)
@@ -341,7 +208,7 @@ def _build_locked(
         if plan is None:
             split_folder.mkdir(parents=True, exist_ok=True)
             plan = {"shard_size": shard_size, "images": images}
-            _write_json(plan_path, plan)
+            write_json(plan_path, plan)
         size = plan["shard_size"]
         for stale in split_folder.glob(".shard-*.tmp-*"):  # left by an interrupted build (the lock is ours)
             shutil.rmtree(stale, ignore_errors=True)
@@ -374,7 +241,7 @@ def _build_locked(
                 images_in = (
                     images_in.to(device) if isinstance(images_in, Tensor) else [im.to(device) for im in images_in]
                 )
-                records = _records(backbone(images_in, file_names=batch["file_name"]), batch)
+                records = backbone_records(backbone(images_in, file_names=batch["file_name"]), batch)
                 if bar.n == 0:  # sized from the first batch, before any shard is written
                     need = record_bytes(records, dtype) * len(flat) // max(len(records), 1)
                     check_free_disk(folder, need, f"the {split} split's cache ({len(flat)} frames)")
@@ -382,7 +249,7 @@ def _build_locked(
                 bar.update(len(batch["file_name"]))
                 while shard_index is not None and len(buffer) >= len(shard_samples):
                     n = len(shard_samples)
-                    _write_shard(shard_dir(folder, split, shard_index), buffer[:n], dtype)
+                    write_shard(shard_dir(folder, split, shard_index), buffer[:n], dtype)
                     buffer = buffer[n:]
                     shard_index, shard_samples = next(pending, (None, None))
         bar.close()

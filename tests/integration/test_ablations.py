@@ -333,7 +333,7 @@ def test_real_smoke_suite_of_two_configs(tiny_root, mlflow_store, in_tmp_cwd):
         assert run.info.status == "FINISHED"
         m = run.data.metrics
         assert {"val/action_mf1", "test/action_mf1", "test/explanation_f1_all", "test_tuned/action_mf1"} <= set(m)
-        assert run.data.params["model.selector.k"] == "10" and run.data.tags["seed"] == "0"
+        assert run.data.params["model.selector.k"] == "10" and run.data.tags["oia.seed"] == "0"
     assert tracking.client().get_run(outcomes[1].run_id).data.params["model.action_loss"] == "softmax"
 
     again = run_suite(suite, jobs)

@@ -10,7 +10,7 @@ from the data root's ``labels/det_20/det_{split}.json``; on a root without box l
 as released) they are skipped with one line saying so, and the suite still succeeds.
 
 Every ablation (a config of :mod:`~oia_lightning.experiments.paper`) x seed is one MLflow run
-in one experiment, tagged ``suite``, ``ablation`` and ``seed``. Each run is ``oia fit`` (the checkpoint picked on val)
+in one experiment, tagged ``suite``, ``ablation`` and ``oia.seed``. Each run is ``oia fit`` (the checkpoint picked on val)
 then ``oia test`` of that run's best checkpoint, logged into the same run, with per-class
 thresholds tuned on val logged beside as ``test_tuned/...``. Every CLI call runs in its own
 process: a failing run is recorded and the others go on; the summary lists what failed.

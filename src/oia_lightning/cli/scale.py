@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from oia_lightning.runtime.params import class_name
+
 SCALE_KEY = "scale"
 RUN_FILE = "run.yaml"
 #: The model's components whose class may have a file of its own in a scale, in the order composed.
@@ -21,7 +23,7 @@ PARTS = ("backbone", "global_module", "selector", "head", "scene_branch", "geome
 def component(config: dict, part: str) -> str:
     """The class name of the model component ``part`` of a merged config ("" for none)."""
     value = (config.get("model") or {}).get(part) or {}
-    return str(value.get("class_path", "")).rsplit(".", 1)[-1] if isinstance(value, dict) else ""
+    return class_name(value.get("class_path", "")) if isinstance(value, dict) else ""
 
 
 def scale_files(config: dict, folder: str | Path) -> list[Path]:

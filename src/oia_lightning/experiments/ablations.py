@@ -10,7 +10,7 @@ from the data root's ``labels/det_20/det_{split}.json``; on a root without box l
 as released) they are skipped with one line saying so, and the suite still succeeds.
 
 Every ablation (a row of :mod:`~oia_lightning.experiments.paper`, its config there named) x seed is one MLflow run
-in one experiment, tagged ``suite``, ``ablation`` and ``seed``. Each run is ``oia fit`` (the checkpoint picked on val)
+in one experiment, tagged ``suite``, ``ablation`` and ``oia.seed``. Each run is ``oia fit`` (the checkpoint picked on val)
 then ``oia test`` of that run's best checkpoint, logged into the same run, with per-class
 thresholds tuned on val logged beside as ``test_tuned/...``. Every CLI call runs in its own
 process: a failing run is recorded and the others go on; the summary lists what failed.
@@ -54,7 +54,7 @@ from oia_lightning.experiments import paper
 from oia_lightning.experiments.runner import run_suite, summary
 from oia_lightning.experiments.suite import DEMO_DATA, DEMO_DETECTOR_FILE, DEMO_SCALE, Suite, SuiteError, is_synthetic
 from oia_lightning.runtime import launchers, paths, tracking
-from oia_lightning.runtime.runs import DEFAULT_EXPERIMENT
+from oia_lightning.runtime.tags import SUITE_EXPERIMENT
 
 DEMO_THREADS = 1  # 2 cores shared by the data workers (and often other work): 1 thread per run is faster
 
@@ -79,7 +79,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument(
         "--suite", default=None, help="the suite tag (default: 'demo' on the synthetic scenes, else 'main')"
     )
-    parser.add_argument("--experiment", default=DEFAULT_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
+    parser.add_argument("--experiment", default=SUITE_EXPERIMENT, help="MLflow experiment (default: %(default)s)")
     parser.add_argument(
         "--tables",
         type=int,

@@ -41,6 +41,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from oia_lightning.runtime import paths, tracking
+from oia_lightning.runtime.checkpoints import BEST, LAST, run_checkpoint
+from oia_lightning.runtime.params import class_name
 
 DETECTOR_CONFIG = str(paths.config("detector/bdd100k.yaml"))
 STEPS = ("data check", "detector", "tables", "report")
@@ -172,7 +174,7 @@ def needed_weights(plan: Plan) -> list[tuple[str, str, str]]:
     """The torchvision weights the plan will load, as (architecture, weights name, part): the
     detector's ImageNet backbone when it is pre-trained, and every table row's backbone that names
     torchvision weights (the ResNet baseline); none with ``--quick`` (random weights throughout)."""
-    from oia_lightning.cli import load_config
+    from oia_lightning.cli.config import load_config
     from oia_lightning.experiments import paper
 
     if plan.quick:
@@ -186,7 +188,7 @@ def needed_weights(plan: Plan) -> list[tuple[str, str, str]]:
         backbone = (load_config(paper.config_path(ablation)).get("model") or {}).get("backbone") or {}
         init = backbone.get("init_args") or {}
         weights = init.get("weights")
-        if backbone.get("class_path", "").endswith("ResNetBackbone") and weights and not Path(str(weights)).suffix:
+        if class_name(backbone.get("class_path", "")) == "ResNetBackbone" and weights and not Path(str(weights)).suffix:
             needed.append((init.get("architecture", "resnet101"), str(weights), "weights"))
     return list(dict.fromkeys(needed))
 
@@ -224,6 +226,7 @@ def _done(start: float, where: str) -> None:
 def ensure_detector(plan: Plan) -> str:
     """Step 1: the detector file, kept, resumed, exported from a finished run or pre-trained."""
     from oia_lightning.cli import detector as detector_cli
+    from oia_lightning.cli.checkpoints import run_reference
     from oia_lightning.detector.module import export_checkpoint
 
     if not plan.train_detector:
@@ -237,13 +240,13 @@ def ensure_detector(plan: Plan) -> str:
     args = plan.detector_args()
     if runs:
         run = runs[0]
-        folder = tracking.checkpoint_dir(run.info.run_id)
-        if run.info.status == "FINISHED" and (folder / "best.ckpt").is_file():
-            export_checkpoint(folder / "best.ckpt", plan.detector)
+        best = run_checkpoint(run.info.run_id, BEST)
+        if run.info.status == "FINISHED" and best.is_file():
+            export_checkpoint(best, plan.detector)
             return f"exported {plan.detector} from the finished run {run.info.run_id}"
-        if (folder / "last.ckpt").is_file():
+        if run_checkpoint(run.info.run_id, LAST).is_file():
             print(f"      resuming the detector run {run.info.run_id} from its last checkpoint", flush=True)
-            args += ["--ckpt_path", f"run:{run.info.run_id}/last"]
+            args += ["--ckpt_path", run_reference(run.info.run_id, LAST)]
     plan.detector.parent.mkdir(parents=True, exist_ok=True)
     detector_cli.fit(args, out=str(plan.detector))
     return f"pre-trained {plan.detector} ({plan.detector_config} on {plan.bdd100k})"

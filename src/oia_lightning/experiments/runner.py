@@ -15,8 +15,10 @@ from pathlib import Path
 
 from oia_lightning.experiments.suite import Suite, SuiteError
 from oia_lightning.runtime import tracking
+from oia_lightning.runtime.checkpoints import BEST, LAST, run_checkpoint
 from oia_lightning.runtime.processes import inherited_by_children, run_cli, spread_over_gpus, tail, terminate_children
-from oia_lightning.runtime.runs import DONE_METRIC, FIT_DONE_TAG, find_runs, is_done, plan_run
+from oia_lightning.runtime.runs import DONE_METRIC, find_runs, is_done, plan_run
+from oia_lightning.runtime.tags import FIT_DONE_TAG
 
 
 @dataclass
@@ -44,8 +46,7 @@ def _execute_split(suite: Suite, ablation: str, seed: int, dev: Outcome, runner)
     start = time.time()
     split, code, log = suite.test_split, 0, suite.log_file(ablation, seed).with_suffix(f".{suite.test_split}.log")
     if not any(is_done(r) for r in find_runs(suite.experiment, suite.suite, ablation, seed, split)):
-        ckpt = tracking.checkpoint_dir(dev.run_id)
-        checkpoint = ckpt / "best.ckpt" if (ckpt / "best.ckpt").is_file() else ckpt / "last.ckpt"
+        checkpoint = run_checkpoint(dev.run_id, BEST, fallback=LAST)
         suite.feature_args(ablation)
         code = runner(suite.test_command(ablation, seed, checkpoint, split), log)
         dev.action, dev.seconds = f"{dev.action} + {split}", dev.seconds + time.time() - start
@@ -91,8 +92,7 @@ def _execute_dev(suite: Suite, ablation: str, seed: int, dry_run: bool, runner) 
             out.seconds = time.time() - start
             return out
         c.set_tag(run_id, FIT_DONE_TAG, "true")
-        ckpt = tracking.checkpoint_dir(run_id)
-        checkpoint = ckpt / "best.ckpt" if (ckpt / "best.ckpt").is_file() else ckpt / "last.ckpt"
+        checkpoint = run_checkpoint(run_id, BEST, fallback=LAST)
     code = runner(suite.test_command(ablation, seed, checkpoint), log)
     out.seconds = time.time() - start
     if code != 0:

@@ -15,8 +15,10 @@ from pathlib import Path
 
 from oia_lightning.cli.scale import component, scale_files
 from oia_lightning.experiments import paper
-from oia_lightning.runtime import paths
-from oia_lightning.runtime.runs import DATA_TAG, DETECTOR_TAG, EPOCHS_TAG, MONITOR_TAG, find_runs, run_tags
+from oia_lightning.runtime import paths, tracking
+from oia_lightning.runtime.checkpoints import DEFAULT_MONITOR
+from oia_lightning.runtime.runs import find_runs, run_tags
+from oia_lightning.runtime.tags import DATA_TAG, DETECTOR_TAG, EPOCHS_TAG, MONITOR_TAG
 
 LOG_DIR = Path("mlruns") / "ablation-logs"
 # Demo scale: the synthetic scenes that `make demo` uses (the generator's defaults), small models, few epochs.
@@ -89,7 +91,7 @@ class Suite:
     def monitor(self, ablation: str) -> str:
         """The val metric that picks the checkpoint: the config's ``checkpoint_monitor`` (as
         ``oia fit`` alone reads it; explanation F1_all for explanations only), else action mF1."""
-        return str(self.config(ablation).get("checkpoint_monitor") or "val/action_mf1")
+        return str(self.config(ablation).get("checkpoint_monitor") or DEFAULT_MONITOR.metric)
 
     def scale_files(self, ablation: str) -> list[Path]:
         """The demo-scale config files of an ablation (:data:`DEMO_SCALE`): ``run.yaml``, then the
@@ -193,7 +195,7 @@ class Suite:
             "--experiment",
             self.experiment,
             "--run_name",
-            f"{ablation}-s{seed}",
+            tracking.run_name(ablation, seed),
             "--tags",
             json.dumps(self.tags(ablation, seed)),
             "--seed_everything",
@@ -215,7 +217,7 @@ class Suite:
         return cmd + (["--data.test_split", split] if split != "test" else [])
 
     def log_file(self, ablation: str, seed: int) -> Path:
-        return self.log_dir / self.experiment / self.suite / f"{ablation}-s{seed}.log"
+        return self.log_dir / self.experiment / self.suite / f"{tracking.run_name(ablation, seed)}.log"
 
 
 def is_synthetic(root: Path) -> bool:

@@ -44,3 +44,19 @@ def test_a_monitor_s_mode_follows_its_metric(metric, mode, best):
     monitor = Monitor(metric)
     assert monitor.mode == mode and monitor.best([0.5, 0.3, 0.7]) == best
     assert DEFAULT_MONITOR == Monitor("val/action_mf1")
+
+
+def test_a_run_recorded_under_a_config_s_former_path_is_the_same_run(mlflow_store, tmp_path):
+    """A run made before ``configs/top10.yaml`` moved to ``configs/paper/top10.yaml`` (its config tag
+    the old path) is found by the moved config's identity, as ``--ckpt_path last|best`` looks it up."""
+    from oia_lightning.runtime import paths
+    from oia_lightning.runtime.tags import SUBCOMMAND_TAG
+
+    configs = paths.configs_dir()
+    now = tracking.run_identity([str(configs / "paper" / "top10.yaml")], str(tmp_path), 7)
+    before = {**now, tracking.CONFIG_TAG: str(configs.resolve() / "top10.yaml")}
+    experiment = f"moved-{uuid.uuid4().hex[:8]}"
+    old = tracking.create_run(experiment, "top10-s7", {**before, SUBCOMMAND_TAG: "fit"})
+    other = {**now, tracking.CONFIG_TAG: str(configs.resolve() / "top5.yaml")}
+    tracking.create_run(experiment, "top5-s7", {**other, SUBCOMMAND_TAG: "fit"})
+    assert [r.info.run_id for r in tracking.matching_runs(experiment, now)] == [old]

@@ -21,6 +21,7 @@ import subprocess
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
+from oia_lightning.runtime import paths
 from oia_lightning.runtime.tags import (
     CONFIG_TAG,
     DATA_ROOT_TAG,
@@ -202,7 +203,18 @@ def matching_runs(experiment: str, identity: dict[str, str], subcommand: str = "
     :func:`run_identity`), newest first. (Compared here, not in a filter string, so that a path
     may hold any character.)"""
     runs = search_runs(experiment, f"tags.`{SUBCOMMAND_TAG}` = '{subcommand}'")
-    return [r for r in runs if all(r.data.tags.get(k) == v for k, v in identity.items())]
+    accepted = {**{k: {v} for k, v in identity.items()}, CONFIG_TAG: former_identities(identity.get(CONFIG_TAG, ""))}
+    return [r for r in runs if all(r.data.tags.get(k) in values for k, values in accepted.items())]
+
+
+def former_identities(config_tag: str) -> set[str]:
+    """The config tag ``config_tag`` and every one a run recorded before its configs moved
+    (``configs/moved.yaml``: a run of ``configs/top10.yaml`` is one of ``configs/paper/top10.yaml``)."""
+    import itertools
+
+    files = [f for f in config_tag.split("; ") if f]
+    choices = [[f, *map(str, paths.former_paths(f))] for f in files]
+    return {"; ".join(c) for c in itertools.product(*choices)} | {config_tag}
 
 
 def describe_run(run) -> str:

@@ -43,6 +43,10 @@ class CountingBackbone(nn.Module):
         self.frozen = True
 
     global_channels = object_channels = 4
+    # The rest of the backbone contract (oia_lightning.models.contracts.Backbone).
+    global_size = scene_image = None
+    persistent = True
+    objects = "detected"
 
     def forward(self, images, file_names=None) -> BackboneOutput:
         if self.fail_after is not None and self.images_seen + len(images) > self.fail_after:

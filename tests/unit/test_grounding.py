@@ -35,6 +35,8 @@ class SumHead(torch.nn.Module):
     """Explanation logits = sum over slots of (slot j's mean feature x weight j + bias j if the slot
     is real): it reads both the features (as OIAHead) and the mask (as LabelQueryHead)."""
 
+    attention = None  # it does not attend (the head contract)
+
     def __init__(self, weights: torch.Tensor, bias: torch.Tensor) -> None:
         super().__init__()
         self.weights, self.bias = weights, bias  # (k, 21) each

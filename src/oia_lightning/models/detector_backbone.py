@@ -160,6 +160,7 @@ class FasterRCNNBackbone(nn.Module):
         self.eval()
 
     KEY_OPTIONAL = ("scene_image",)
+    global_size = None  # its feature map follows each image's size (the backbone contract)
 
     # A frozen detector can be rebuilt from its weights, so checkpoints leave it out;
     # a random one cannot, so it is saved with the model.

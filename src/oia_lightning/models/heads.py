@@ -52,6 +52,7 @@ class OIAHead(nn.Module):
     """
 
     reads_scene = False  # whether the layers depend on the scene's channels and positions too
+    attention = None  # it does not attend over its objects (the head contract)
 
     def __init__(
         self,
@@ -295,6 +296,8 @@ class GlobalHead(nn.Module):
     linear layer (no non-linearity, as released) before the action logits: the authors'
     only-global predictor is ``hidden=128, action_hidden=64``.
     """
+
+    attention = None  # it reads no objects (the head contract)
 
     def __init__(
         self,

@@ -50,6 +50,7 @@ class ObjectTokenHead(nn.Module):
     learning starts from the label's rarity."""
 
     reads_scene = True
+    attention = None  # it scores its objects, it does not attend over them (the head contract)
 
     def __init__(
         self,

@@ -8,6 +8,9 @@ rare each is in the training split: ``explanation_balance``). The explanations' 
 same odds after training instead (``explanation_adjustment``), the loss and the actions unchanged. ``lambda =
 0`` trains actions only; "lambda = infinity" (explanations only) is ``action_weight: 0``.
 
+Each component states what the module reads of it (:mod:`~oia_lightning.models.contracts`, checked
+when the model is built).
+
 Ablations are configurations: ``selector: null`` with a :class:`GlobalHead` is the only-global
 branch (and, with a :class:`ResNetBackbone`, the paper's baseline); ``global_module: null``
 drops the scene context from the object tensors (only-local, local selector).
@@ -28,8 +31,8 @@ from oia_lightning.data.outputs import BackboneOutput
 from oia_lightning.errors import NonFiniteLossError
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
+from oia_lightning.models.contracts import wire_components
 from oia_lightning.models.detector_record import DETECTOR_KEY, check_detector, detector_record
-from oia_lightning.models.heads import GlobalHead
 from oia_lightning.models.label_odds import explanation_pos_weight
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
 from oia_lightning.models.weights import backbone_cache_key
@@ -165,7 +168,8 @@ class OIAModule(LightningModule):
         # The first training step whose loss was not finite, as (step, epoch, batch, loss); kept on
         # the device, so that no step waits for the host (checked every NON_FINITE_CHECK_EVERY steps).
         self._first_bad: Tensor | None = None
-        self._wire()
+        # Each component as its contract states, built from the sizes the others give.
+        wire_components(backbone, head, global_module, selector, geometry, scene_branch)
         self.metrics = nn.ModuleDict(
             {
                 f"{stage}_{kind}": MultilabelF1Scores(n)
@@ -180,48 +184,6 @@ class OIAModule(LightningModule):
         self.eval_losses = nn.ModuleDict({stage: SplitMeans(LOSS_TERMS) for stage in ("val", "test")})
         if channels_last:
             self.to(memory_format=torch.channels_last)
-
-    def _wire(self) -> None:
-        """Let channel counts follow the inputs: build what was left ``None``."""
-        bb = self.backbone
-        if self.scene_branch is not None:
-            if self.global_module is None:
-                raise ValueError("a scene branch adds to the global module's map: it needs a global module")
-            if self.scene_branch.pool_size != self.global_module.pool_size:
-                raise ValueError(
-                    f"scene branch pools to {self.scene_branch.pool_size}, the global module to {self.global_module.pool_size}"
-                )
-            if getattr(bb, "scene_image", None) is None:
-                raise ValueError(
-                    "a scene branch reads the backbone's reduced frames: set model.backbone.init_args.scene_image [h, w]"
-                )
-        if self.global_module is not None:
-            self.global_module.build(bb.global_channels)
-            scene_channels = self.global_module.out_channels + (
-                self.scene_branch.out_channels if self.scene_branch is not None else 0
-            )
-            scene_size = self.global_module.pool_size**2
-        else:
-            scene_channels = bb.global_channels
-            scene_size = None if not hasattr(bb, "global_size") else bb.global_size[0] * bb.global_size[1]
-        if self.selector is None:
-            if not isinstance(self.head, GlobalHead):
-                raise ValueError("without a selector the head must be a GlobalHead")
-            if self.head.pool == "flatten" and scene_size is None:
-                raise ValueError(
-                    "GlobalHead(pool='flatten') needs a global module (or a backbone of fixed output size)"
-                )
-            self.head.build(scene_channels, scene_size or 1)
-            return
-        if bb.object_channels == 0:
-            raise ValueError(f"{type(bb).__name__} detects no objects: use `selector: null` with a GlobalHead")
-        if isinstance(self.head, GlobalHead):
-            raise ValueError("a GlobalHead reads the scene alone: use `selector: null` with it")
-        scene = (scene_channels, scene_size) if self.global_module is not None else (0, 0)
-        channels = self.selector.build(bb.object_channels, scene[0])
-        if self.geometry is not None:
-            self.geometry.build(channels, bb.num_classes)
-        self.head.build(channels, self.selector.k, *scene)
 
     # ----------------------------------------------------------------- forward
     def encode(self, batch: dict) -> BackboneOutput:
@@ -242,7 +204,7 @@ class OIAModule(LightningModule):
         if cache is not None:
             cache.check_backbone(backbone_cache_key(self.backbone))
         # Oracle objects come from box labels of the unmirrored frame.
-        if getattr(self.backbone, "objects", None) == "labels" and stage == "fit":
+        if self.backbone.objects == "labels" and stage == "fit":
             if (getattr(getattr(datamodule, "hparams", None), "hflip", 0) or 0) > 0:
                 raise ValueError(
                     "objects: labels (oracle objects) cannot train with data.hflip: the label boxes are not mirrored"
@@ -319,7 +281,7 @@ class OIAModule(LightningModule):
         if self.selector is None:
             actions, explanations = self.head(scene if scene is not None else feats.global_features)
             return OIAOutput(actions, explanations, feats)
-        if getattr(self.selector, "takes_file_names", False):  # e.g. RandomSelector: draws seeded by the frames' names
+        if self.selector.takes_file_names:  # e.g. RandomSelector: draws seeded by the frames' names
             selection = self.selector(feats.objects, scene, file_names=file_names)
         else:
             selection = self.selector(feats.objects, scene)
@@ -523,9 +485,10 @@ class OIAModule(LightningModule):
 
     @torch.no_grad()
     def object_attention(self, out: OIAOutput) -> Tensor | None:
-        """(B, k, 21): for a head that attends over its objects (``LabelQueryHead``), each
-        explanation query's attention on each kept object (zero in empty slots); else ``None``."""
-        if out.selection is None or not hasattr(self.head, "attention") or not self.has_object_slots:
+        """(B, k, 21): for a head that attends over its objects (``LabelQueryHead``: its ``attention``
+        is not None), each explanation query's attention on each kept object (zero in empty slots);
+        else ``None``."""
+        if out.selection is None or self.head.attention is None or not self.has_object_slots:
             return None
         weights, _ = self.head.attention(out.selection)
         k = out.selection.mask.shape[1]
@@ -618,7 +581,7 @@ class OIAModule(LightningModule):
     # ------------------------------------------------------------- checkpoints
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         # A frozen backbone with reloadable weights is rebuilt from them, not stored.
-        if not getattr(self.backbone, "persistent", True):
+        if not self.backbone.persistent:
             state = checkpoint["state_dict"]
             for key in [k for k in state if k.startswith("backbone.")]:
                 del state[key]

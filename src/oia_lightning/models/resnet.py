@@ -21,6 +21,9 @@ class ResNetBackbone(nn.Module):
     is resized to ``input_size`` (the paper: 224x224) and normalised here.
     """
 
+    objects = None  # it detects none (the backbone contract)
+    scene_image = None  # it outputs no reduced frames
+
     def __init__(
         self,
         architecture: ResNetArchitecture = "resnet101",

@@ -185,6 +185,7 @@ class _ScoringSelector(nn.Module):
     """
 
     uses_global_for_score = True
+    takes_file_names = False  # the selector contract: forward takes no file names
 
     def __init__(
         self, k: int = 10, in_channels: int | None = None, hidden: tuple[int, int] = (256, 16), hard: bool = False
@@ -305,6 +306,8 @@ class AllObjectsSelector(nn.Module):
     """Keeps the first k objects in the backbone's order (the detector's, highest score first):
     no choice, every object up to k. For heads that attend over all objects themselves."""
 
+    takes_file_names = False
+
     def __init__(self, k: int = 100) -> None:
         super().__init__()
         if k < 1:
@@ -326,6 +329,7 @@ class AllObjectsPooled(nn.Module):
     """Averages all of an image's objects into one slot (k = 1)."""
 
     k = 1
+    takes_file_names = False
 
     def build(self, object_channels: int, global_channels: int) -> int:
         return object_channels + global_channels

@@ -20,6 +20,7 @@ from oia_lightning.evaluation.calibration import (
 from oia_lightning.evaluation.grounding import ALL as ALL_NAMES
 from oia_lightning.evaluation.grounding import RECALL_NAMES, explanation_scores, frame_scores, near_boxes, recall_scores
 from oia_lightning.labels import EXPLANATION_KEYS
+from oia_lightning.models.action_rule import MULTI_LABEL
 from oia_lightning.models.oia_module import OIAModule, OIAOutput
 from oia_lightning.models.selectors import Selection
 
@@ -168,7 +169,7 @@ class _Logged(SimpleNamespace):
 
 
 def _test_ece(batches: list[dict], world_size: int = 1) -> dict[str, float]:
-    callback, module = Calibration(), _Logged(action_loss="bce", all_gather=lambda t: t[None])
+    callback, module = Calibration(), _Logged(action_rule=MULTI_LABEL, all_gather=lambda t: t[None])
     trainer = SimpleNamespace(datamodule=None, world_size=world_size, is_global_zero=True)
     callback.on_test_start(trainer, module)
     for i, batch in enumerate(batches):

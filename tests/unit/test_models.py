@@ -12,6 +12,7 @@ from oia_lightning.data.datamodule import EvalShardSampler
 from oia_lightning.data.objects import BatchObjects
 from oia_lightning.metrics import MultilabelF1Scores
 from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, WeightsError
+from oia_lightning.models.explanation_prior import ExplanationPrior
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
 from oia_lightning.models.oia_module import OIAModule, explanation_pos_weight
@@ -556,7 +557,7 @@ def test_logit_adjustment_moves_only_the_explanation_decisions():
     assert model.explanation_odds[0].item() == pytest.approx(3.0)
     assert torch.equal(model.explanation_pos_weight, torch.ones(21))  # the loss is the paper's
     model.explanation_odds.copy_(torch.linspace(0.2, 5.0, 21))
-    model.explanation_adjustment = 0.5
+    model.prior = ExplanationPrior(adjustment=0.5)
     d = model.explanation_odds**0.5
     batch = {
         "image": torch.randint(0, 255, (3, 3, 32, 32), dtype=torch.uint8),

@@ -169,3 +169,30 @@ def test_predict_writes_what_the_metrics_score_at_the_edge():
     actions, explanations = _scored(model, out)
     assert record["predicted_actions"] == actions == ["forward", "right"]
     assert record["predicted_explanations"] == explanations == ["f_follow_traffic"]
+
+
+def test_the_action_rule_follows_the_config_key_and_answers_its_readers():
+    from oia_lightning.evaluation.calibration import Calibration
+    from oia_lightning.evaluation.thresholds import ValTunedThresholds
+    from oia_lightning.models.action_rule import MULTI_LABEL, SINGLE_ACTION, action_rule
+
+    assert action_rule("bce") is MULTI_LABEL and action_rule("softmax") is SINGLE_ACTION
+    with pytest.raises(ValueError, match="action_loss must be one of bce, softmax, got 'sigmoid'"):
+        action_rule("sigmoid")
+    logits = torch.tensor([[0.1, 2.0, -1.0, 0.0]])
+    assert MULTI_LABEL.thresholded and not SINGLE_ACTION.thresholded
+    torch.testing.assert_close(MULTI_LABEL.probabilities(logits), torch.sigmoid(logits))
+    torch.testing.assert_close(SINGLE_ACTION.probabilities(logits), torch.softmax(logits, 1))
+    assert MULTI_LABEL.decisions(logits).tolist() == [[True, True, False, False]]
+    assert SINGLE_ACTION.decisions(logits).tolist() == [[False, True, False, False]]
+    # The module and the test-time callbacks ask the rule the config names.
+    out = OIAOutput(logits, torch.zeros(1, 21), features=None)
+    for loss, rule in (("bce", MULTI_LABEL), ("softmax", SINGLE_ACTION)):
+        model = OIAModule(
+            ResNetBackbone("resnet18", weights=None, input_size=(32, 32)), GlobalHead(hidden=None), action_loss=loss
+        )
+        assert model.action_rule is rule and model.hparams.action_loss == loss  # the config key stays
+        torch.testing.assert_close(model.action_probabilities(out), rule.probabilities(logits))
+        calibrated, _ = Calibration._logits(model, out)
+        assert (calibrated is None) == (loss == "softmax")  # no per-action probability to calibrate
+        torch.testing.assert_close(ValTunedThresholds._scores(model, out)[0], rule.decision_logits(logits))

@@ -15,8 +15,8 @@ at ``oia test``:
   val-tuned thresholds; ``test_calibrated/ece_<group>`` the test ECE with them;
 * the reliability diagram, before and after, as ``figures/test/reliability.png``.
 
-A softmax action head (one action) has no per-action probability to calibrate: its actions are
-left out.
+A softmax action head (one action; its action rule is not ``thresholded``) has no per-action
+probability to calibrate: its actions are left out.
 """
 
 from __future__ import annotations
@@ -122,8 +122,8 @@ class Calibration(Callback):
 
     @staticmethod
     def _logits(pl_module: LightningModule, out) -> tuple[Tensor | None, Tensor]:
-        softmax = getattr(pl_module, "action_loss", "bce") == "softmax"
-        return (None if softmax else out.action_logits.float()), explanation_scores(pl_module, out)
+        actions = out.action_logits.float() if pl_module.action_rule.thresholded else None
+        return actions, explanation_scores(pl_module, out)
 
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:

@@ -8,8 +8,9 @@ so the two are never mixed:
     oia test --config FILE --ckpt_path CKPT --trainer.callbacks+=oia_lightning.evaluation.thresholds.ValTunedThresholds
 
 The thresholds are also written to the run as ``thresholds_val.json`` (the format ``oia predict
---thresholds`` reads). A softmax action head predicts one action by its argmax, so its action
-thresholds stay 0.5 (tuning them would turn it back into a multi-label predictor).
+--thresholds`` reads). A softmax action head predicts one action by its argmax (its action rule
+is not ``thresholded``), so its action thresholds stay 0.5 (tuning them would turn it back into a
+multi-label predictor).
 """
 
 from __future__ import annotations
@@ -90,8 +91,7 @@ class ValTunedThresholds(Callback):
 
     @staticmethod
     def _scores(pl_module: LightningModule, out) -> tuple[Tensor, Tensor]:
-        decide = getattr(pl_module, "action_decision_logits", None)
-        actions = decide(out) if decide is not None else out.action_logits
+        actions = pl_module.action_rule.decision_logits(out.action_logits)
         return actions, explanation_scores(pl_module, out)  # thresholds on what oia predict reports
 
     @torch.no_grad()
@@ -109,10 +109,9 @@ class ValTunedThresholds(Callback):
             logits["explanation"].append(e.float().cpu())
             targets["action"].append(batch["actions"].cpu())
             targets["explanation"].append(batch["explanations"].cpu())
-        softmax_actions = getattr(pl_module, "action_loss", "bce") == "softmax"
         for kind in ("action", "explanation"):
             probs, true = torch.sigmoid(torch.cat(logits[kind])), torch.cat(targets[kind])
-            if kind == "action" and softmax_actions:
+            if kind == "action" and not pl_module.action_rule.thresholded:
                 thr = torch.full((true.shape[1],), 0.5)
             else:
                 thr = tune_thresholds(probs, true)

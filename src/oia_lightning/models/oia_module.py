@@ -3,10 +3,10 @@
 One image's path: the frozen backbone gives a global feature map and N objects; the global module turns the map
 into scene context (B, C_g, 7, 7); the selector scores each object-scene tensor and keeps the k action-inducing
 objects; the head predicts 4 action and 21 explanation logits. Loss: ``action_weight * L_A + lambda * L_E``
-(both BCE with logits; actions weighted per class by ``action_pos_weight``; explanations, optionally, by how
-rare each is in the training split: ``explanation_balance``). The explanations' decisions may be moved by the
-same odds after training instead (``explanation_adjustment``), the loss and the actions unchanged. ``lambda =
-0`` trains actions only; "lambda = infinity" (explanations only) is ``action_weight: 0``.
+(both BCE with logits; actions weighted per class by ``action_pos_weight``, or a softmax's cross-entropy:
+:mod:`~oia_lightning.models.action_rule`; explanations, optionally, by how rare each is in the training
+split, whose odds may also move their decisions after training: :mod:`~oia_lightning.models.explanation_prior`).
+``lambda = 0`` trains actions only; "lambda = infinity" (explanations only) is ``action_weight: 0``.
 
 Each component states what the module reads of it (:mod:`~oia_lightning.models.contracts`, checked
 when the model is built).
@@ -29,19 +29,28 @@ from torch.nn import functional as F
 
 from oia_lightning.data.outputs import BackboneOutput
 from oia_lightning.errors import NonFiniteLossError
-from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS, single_action
+from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS
 from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
+from oia_lightning.models.action_rule import action_rule, masked_sum
 from oia_lightning.models.contracts import wire_components
 from oia_lightning.models.detector_record import DETECTOR_KEY, check_detector, detector_record
+from oia_lightning.models.explanation_prior import ExplanationPrior
 from oia_lightning.models.label_odds import explanation_pos_weight
+from oia_lightning.models.non_finite import NON_FINITE_CHECK_EVERY, NonFiniteWatch
 from oia_lightning.models.selectors import AllObjectsPooled, Selection
 from oia_lightning.models.weights import backbone_cache_key
 from oia_lightning.runtime.compat import cli_hyperparameters
 
-# Training steps between the checks for a non-finite loss. Each check is one collective over the
-# DDP ranks (and one host sync); between checks the steps queue on the device undisturbed.
-NON_FINITE_CHECK_EVERY = 8
-_NO_STEP = float("inf")
+# Importable from here as before (tests and older code name them by this module).
+__all__ = [
+    "LOSS_TERMS",
+    "NON_FINITE_CHECK_EVERY",
+    "NonFiniteLossError",
+    "OIAModule",
+    "OIAOutput",
+    "explanation_pos_weight",
+]
+
 # The loss terms, L_A and L_E, as :meth:`OIAModule.losses` names them.
 LOSS_TERMS = ("action_loss", "explanation_loss")
 # What a prediction row carries of each image's objects (BatchObjects fields).
@@ -78,23 +87,21 @@ class OIAModule(LightningModule):
         action_pos_weight: BCE positive-class weight per action (F, S, L, R).
         explanation_balance: each explanation's BCE positive-class weight is (negatives /
             positives) ** ``explanation_balance`` in the training split, counted when fitting
-            starts (0, the paper: 1 for every label; 0.5: the square root of the odds, so that a
-            label on in 4% of the frames weighs about 5 times a common one). Rare labels are
-            otherwise never predicted at the 0.5 threshold the metrics use. The weights are kept
-            in the checkpoint. A weight w moves the logit that fits the data by log w, so the
-            explanations' probabilities (:meth:`explanation_probabilities`) are
-            ``sigmoid(logit - log w)``, calibrated, while the decisions stay ``logit > 0``.
+            starts and kept in the checkpoint (0, the paper: 1 for every label; 0.5: the square
+            root of the odds, so that a label on in 4% of the frames weighs about 5 times a common
+            one). Rare labels are otherwise never predicted at the 0.5 threshold the metrics use.
+            The probabilities undo the weights; the decisions stay ``logit > 0``
+            (:class:`~oia_lightning.models.explanation_prior.ExplanationPrior`).
         explanation_adjustment: post-hoc logit adjustment (Menon et al., ICLR 2021): each
-            explanation is decided when ``logit + log d > 0``, d = ``explanation_odds`` (negatives /
-            positives in the training split, counted when fitting starts, kept in the checkpoint) **
-            ``explanation_adjustment``; 0 (the paper): ``logit > 0``. The loss, actions and
-            probabilities are unchanged: only which explanations are predicted moves, and a
-            checkpoint can be evaluated at another value (``--model.explanation_adjustment A``).
+            explanation is decided when ``logit + explanation_adjustment * log d > 0``, d the
+            training split's odds against it (``explanation_odds``, counted when fitting starts,
+            kept in the checkpoint); 0 (the paper): ``logit > 0``. Only which explanations are
+            predicted moves, and a checkpoint can be evaluated at another value
+            (``--model.explanation_adjustment A``).
         action_loss: ``"bce"``, the paper's multiple actions (one sigmoid each), or ``"softmax"``,
             its Table 6 single action: a 4-way softmax trained with cross-entropy on one action per
-            image (the batch's ``single_action`` (B,) when the data module has a label file, else
-            :func:`~oia_lightning.labels.single_action` of its labels). Its prediction, for the
-            metrics, is the one-hot argmax, scored against the multi-label truth.
+            image, predicted by its one-hot argmax, scored against the multi-label truth
+            (:mod:`~oia_lightning.models.action_rule`; the module's ``action_rule``).
         channels_last: keep 4-D weights (and so activations) in the channels-last memory layout,
             which oneDNN (CPU) and cuDNN run faster, above all under bf16 autocast
             (``trainer.precision: bf16-mixed``).
@@ -146,28 +153,23 @@ class OIAModule(LightningModule):
         self.head = head
         self.explanation_weight = explanation_weight
         self.action_weight = action_weight
-        self.action_loss = action_loss
+        self.action_rule = action_rule(action_loss)
         self.register_buffer(
             "action_pos_weight", torch.tensor(action_pos_weight, dtype=torch.float32), persistent=False
         )
-        if not 0.0 <= explanation_balance <= 1.0:
-            raise ValueError(f"explanation_balance must be in [0, 1] (0: no balancing), got {explanation_balance}")
-        self.explanation_balance = explanation_balance
-        if explanation_adjustment < 0:
-            raise ValueError(f"explanation_adjustment must be >= 0 (0: none), got {explanation_adjustment}")
-        self.explanation_adjustment = explanation_adjustment
-        # Set from the training split's label counts when fitting starts (see setup); 1 until then.
+        self.prior = ExplanationPrior(explanation_balance, explanation_adjustment)
+        # The prior's tensors, set from the training split's label counts when fitting starts (see
+        # setup), 1 until then: the loss's weights w and the odds d, raised to the adjustment at use
+        # (a checkpoint can be evaluated at another explanation_adjustment).
         self.register_buffer("explanation_pos_weight", torch.ones(NUM_EXPLANATIONS))
-        # The training split's odds per explanation (counted when fitting starts), raised to the
-        # adjustment at use: a checkpoint can be evaluated at another explanation_adjustment.
         self.register_buffer("explanation_odds", torch.ones(NUM_EXPLANATIONS))
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
         # Set (by `oia ... --allow_other_detector true`) to load a checkpoint whose detector differs.
         self.allow_other_detector = False
-        # The first training step whose loss was not finite, as (step, epoch, batch, loss); kept on
-        # the device, so that no step waits for the host (checked every NON_FINITE_CHECK_EVERY steps).
-        self._first_bad: Tensor | None = None
+        # The first training step whose loss was not finite, kept on the device (checked every
+        # NON_FINITE_CHECK_EVERY steps), so that no step waits for the host.
+        self.non_finite = NonFiniteWatch()
         # Each component as its contract states, built from the sizes the others give.
         wire_components(backbone, head, global_module, selector, geometry, scene_branch)
         self.metrics = nn.ModuleDict(
@@ -197,7 +199,7 @@ class OIAModule(LightningModule):
     def setup(self, stage: str) -> None:
         # Features cached by another backbone than this one are refused, never silently used.
         datamodule = getattr(self.trainer, "datamodule", None)
-        needed = self.explanation_balance > 0 or self.explanation_adjustment > 0
+        needed = self.prior.uses_odds
         if stage == "fit" or needed:  # fitting always counts the odds (kept for any later adjustment)
             self.count_explanation_weights(datamodule, required=stage == "fit" and needed)
         cache = getattr(datamodule, "feature_cache", None)
@@ -214,16 +216,13 @@ class OIAModule(LightningModule):
         """Set ``explanation_odds`` and, with ``explanation_balance``, ``explanation_pos_weight`` from
         ``datamodule``'s training split; without one, raise when ``required``, else leave them: a
         checkpoint restores its own (:meth:`on_load_checkpoint`)."""
-        setting = "explanation_balance" if self.explanation_balance > 0 else "explanation_adjustment"
-        try:
-            odds = explanation_pos_weight(datamodule, 1.0, setting)
-        except ValueError:  # no split_data, or no training split here (DatasetError)
-            if required:
-                raise
+        odds = self.prior.training_odds(datamodule, required)
+        if odds is None:
             return
         self.explanation_odds.copy_(odds)
-        if self.explanation_balance > 0:
-            self.explanation_pos_weight.copy_(odds.pow(self.explanation_balance))
+        weights = self.prior.pos_weight(odds)
+        if weights is not None:
+            self.explanation_pos_weight.copy_(weights)
 
     def explanation_probabilities(self, out: OIAOutput) -> Tensor:
         """(B, 21) the explanations' probabilities: ``sigmoid(logit - log w)`` with w the loss's
@@ -233,19 +232,17 @@ class OIAModule(LightningModule):
 
     def explanation_probability_logits(self, out: OIAOutput) -> Tensor:
         """(B, 21) float: the logits of :meth:`explanation_probabilities`."""
-        return out.explanation_logits.float() - self.explanation_pos_weight.log()
+        return self.prior.probability_logits(out.explanation_logits, self.explanation_pos_weight)
 
     def explanation_decision_logits(self, out: OIAOutput) -> Tensor:
         """(B, 21) scores the explanation metrics threshold at 0: the logits plus
         ``explanation_adjustment * log(explanation_odds)`` (the paper's: the logits)."""
-        if self.explanation_adjustment == 0:
-            return out.explanation_logits
-        return out.explanation_logits.float() + self.explanation_adjustment * self.explanation_odds.log()
+        return self.prior.decision_logits(out.explanation_logits, self.explanation_odds)
 
     def explanation_cuts(self) -> Tensor:
         """(21,) the probability (:meth:`explanation_probabilities`) above which each explanation is
         decided: 1 / (1 + w d), w the loss's weights, d the decisions' (the paper's: 0.5)."""
-        return 1.0 / (1.0 + self.explanation_pos_weight * self.explanation_odds.pow(self.explanation_adjustment))
+        return self.prior.cuts(self.explanation_pos_weight, self.explanation_odds)
 
     def scene(self, feats: BackboneOutput) -> Tensor | None:
         """The global module's output (B, C, 7, 7), each image's from its own part of the feature
@@ -308,54 +305,32 @@ class OIAModule(LightningModule):
             if keep is None
             else keep
         )
-        if self.action_loss == "softmax":
-            target = self.single_action_targets(batch)
-            known = rows & (target >= 0)  # -1: a frame the single-action label file does not name
-            per_image = F.cross_entropy(out.action_logits, target.clamp(min=0), reduction="none")
-            action = _masked_sum(per_image, known)
-        else:
-            per_label = F.binary_cross_entropy_with_logits(
-                out.action_logits, batch["actions"], pos_weight=self.action_pos_weight, reduction="none"
-            )
-            action = _masked_sum(per_label, rows[:, None].expand_as(per_label))
+        action = self.action_rule.loss_sum(out.action_logits, batch, rows, self.action_pos_weight)
         per_label = F.binary_cross_entropy_with_logits(
             out.explanation_logits, batch["explanations"], pos_weight=self.explanation_pos_weight, reduction="none"
         )
-        return {"action_loss": action, "explanation_loss": _masked_sum(per_label, rows[:, None].expand_as(per_label))}
+        return {"action_loss": action, "explanation_loss": masked_sum(per_label, rows[:, None].expand_as(per_label))}
 
     def objective(self, means: dict[str, Tensor]) -> Tensor:
         """``action_weight * L_A + lambda * L_E`` from the terms' means (a batch's or a split's)."""
         return self.action_weight * means["action_loss"] + self.explanation_weight * means["explanation_loss"]
 
-    def single_action_targets(self, batch: dict) -> Tensor:
-        """(B,) long: the one action per image of the softmax action head (-1 where unknown)."""
-        if "single_action" in batch:
-            return batch["single_action"]
-        rows = zip(batch["actions"].tolist(), batch["explanations"].tolist(), strict=True)
-        return torch.tensor([single_action(a, e) for a, e in rows], device=batch["actions"].device)
-
     def action_probabilities(self, out: OIAOutput) -> Tensor:
         """(B, 4) action probabilities: one sigmoid per action, or the softmax head's softmax."""
-        if self.action_loss == "softmax":
-            return torch.softmax(out.action_logits.float(), dim=1)
-        return torch.sigmoid(out.action_logits.float())
+        return self.action_rule.probabilities(out.action_logits)
 
     def action_decision_logits(self, out: OIAOutput) -> Tensor:
         """(B, 4) scores the action metrics threshold at 0: the logits, or for the softmax head its
         one-hot argmax as +1 (predicted) / -1 (not)."""
-        if self.action_loss != "softmax":
-            return out.action_logits
-        return (
-            F.one_hot(out.action_logits.argmax(dim=1), out.action_logits.shape[1]).to(out.action_logits.dtype) * 2 - 1
-        )
+        return self.action_rule.decision_logits(out.action_logits)
 
     # ---------------------------------------------------------------- training
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         out = self(batch)
         losses = self.losses(out, batch)
-        self._note_non_finite(losses["loss"].detach(), batch_idx)
+        self.non_finite.note(losses["loss"].detach(), self.global_step, self.current_epoch, batch_idx)
         if (batch_idx + 1) % NON_FINITE_CHECK_EVERY == 0 or batch_idx + 1 == self.trainer.num_training_batches:
-            self._raise_if_non_finite()
+            self.non_finite.check(self.all_gather)
         bs = len(batch["file_name"])
         # The epoch's losses as one point each (an interrupted epoch leaves none behind, so a
         # resumed run repeats no point), and the step's loss every ``log_every_n_steps``.
@@ -366,39 +341,10 @@ class OIAModule(LightningModule):
         self.log("loss", losses["loss"], prog_bar=True, logger=False, on_step=True, on_epoch=False, batch_size=bs)
         return losses["loss"]
 
-    def _note_non_finite(self, loss: Tensor, batch_idx: int) -> None:
-        """Remember the first step whose ``loss`` is NaN or infinite, without a host sync."""
-        if self._first_bad is None or self._first_bad.device != loss.device:
-            self._first_bad = torch.tensor([_NO_STEP, 0, 0, 0], dtype=torch.float64, device=loss.device)
-        here = loss.double().expand(4).clone()  # (step, epoch, batch, loss)
-        here[0], here[1], here[2] = self.global_step, self.current_epoch, batch_idx  # scalar fills: no host copy
-        first_here = ~torch.isfinite(loss) & (self._first_bad[0] == _NO_STEP)
-        self._first_bad = torch.where(first_here, here, self._first_bad)
-
-    def _raise_if_non_finite(self) -> None:
-        """Raise :class:`NonFiniteLossError` on every rank when the loss of any rank went non-finite.
-
-        A collective: every rank calls it at the same point (every ``NON_FINITE_CHECK_EVERY``
-        batches, at an epoch's last batch, before validation), so no rank is left waiting. Not in
-        an epoch-end hook: there rank 0's progress bar syncs the logged metrics first, and a
-        collective of ours would meet the others' in another order."""
-        if self._first_bad is None:
-            return
-        gathered = self.all_gather(self._first_bad).view(-1, 4).cpu()  # (world size, 4)
-        rank = int(gathered[:, 0].argmin())
-        step, epoch, batch_idx, loss = gathered[rank].tolist()
-        if step == _NO_STEP:
-            return
-        where = f" on rank {rank}" if len(gathered) > 1 else ""
-        raise NonFiniteLossError(
-            f"The training loss became {loss} at step {int(step)}{where} (epoch {int(epoch)}, batch {int(batch_idx)}); "
-            f"the run stops, earlier checkpoints are kept."
-        )
-
     def on_validation_start(self) -> None:
         # Before validation, and so before the checkpoints it triggers: never save diverged weights.
         if self.trainer.state.fn == "fit":
-            self._raise_if_non_finite()
+            self.non_finite.check(self.all_gather)
 
     def _eval_step(self, batch: dict, stage: str) -> OIAOutput:
         out = self(batch)
@@ -509,7 +455,7 @@ class OIAModule(LightningModule):
         e = self.explanation_probabilities(out).cpu()
         # The decisions the metrics score (logit > 0, or the softmax head's argmax), beside the
         # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
-        decided_a = predicted_labels(self.action_decision_logits(out)).cpu()
+        decided_a = self.action_rule.decisions(out.action_logits).cpu()
         decided_e = predicted_labels(self.explanation_decision_logits(out)).cpu()
         cuts = self.explanation_cuts().cpu()  # the probability above which each is decided
         objects = out.features.objects
@@ -529,7 +475,7 @@ class OIAModule(LightningModule):
                 "action_decisions": decided_a[i],
                 "explanation_decisions": decided_e[i],
                 "explanation_cuts": cuts,
-                "action_rule": "argmax" if self.action_loss == "softmax" else "threshold",
+                "action_rule": "threshold" if self.action_rule.thresholded else "argmax",
             }
             row.update({k: per_image[i] for k, per_image in detections.items()})
             if evidence is not None:  # per kept object (rank order), its effect on each explanation logit
@@ -605,9 +551,3 @@ class OIAModule(LightningModule):
         """Refuse ``checkpoint`` when it was trained on another frozen detector than this model's
         (:func:`~oia_lightning.models.detector_record.check_detector`)."""
         check_detector(checkpoint, self.backbone, self.allow_other_detector)
-
-
-def _masked_sum(values: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-    """The sum of ``values`` where ``mask`` (same shape, bool) is set, and how many are set."""
-    weights = mask.to(values.dtype)
-    return (values * weights).sum(), weights.sum()

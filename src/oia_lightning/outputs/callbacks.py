@@ -314,8 +314,7 @@ class PredictionWriter(Callback):
             self._video.close()
             done.append(f"the annotated video in {self._video.path} ({self._video.frames} frames)")
         threshold = "0.5" if self.thresholds.source == "default" else f"thresholds of {self.thresholds.source}"
-        moved = getattr(pl_module, "explanation_balance", 0) > 0 or getattr(pl_module, "explanation_adjustment", 0) > 0
-        if self.thresholds.source == "default" and moved:
+        if self.thresholds.source == "default" and pl_module.prior.uses_odds:
             # Its probabilities undo its loss's weights w; its decisions are logit + log d > 0.
             threshold += (
                 "; the explanations above 1 / (1 + w d), w their weight in its loss and d in its decisions:"
@@ -398,8 +397,7 @@ class TestFigures(Callback):
     ) -> None:
         if not trainer.is_global_zero or outputs is None or not hasattr(outputs, "action_logits"):
             return
-        probabilities = getattr(pl_module, "action_probabilities", None)  # the softmax head's are a softmax
-        probs = probabilities(outputs) if probabilities is not None else torch.sigmoid(outputs.action_logits.float())
+        probs = pl_module.action_rule.probabilities(outputs.action_logits)  # the softmax head's are a softmax
         keep = ~batch["padding"] if "padding" in batch else slice(None)  # DDP's padding: counted once
         self._probs.append(probs.detach()[keep].cpu())
         self._targets.append(batch["actions"].detach()[keep].cpu())

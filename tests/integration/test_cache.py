@@ -370,10 +370,10 @@ def test_predicted_boxes_are_mapped_back_to_the_original_frame_when_resized(tiny
     with torch.no_grad():
         rows = model.predict_step(batch, 0)
     for row in rows:
-        assert row["input_size"].tolist() == list(size) and row["orig_size"].tolist() == [64, 112]
+        assert row.input_size.tolist() == list(size) and row.orig_size.tolist() == [64, 112]
         record = prediction_record(row)
         assert record["image_size"] == [64, 112]
-        for obj, box in zip(record["objects"], row["boxes"].tolist(), strict=True):
+        for obj, box in zip(record["objects"], row.boxes.tolist(), strict=True):
             assert obj["box"] == pytest.approx([box[0] * 2, box[1] * 2, box[2] * 2, box[3] * 2], abs=0.06)
 
 

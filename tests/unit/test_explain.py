@@ -1,11 +1,15 @@
 """The sentence builder for every explanation key, thresholds files, and the JSON record of one image."""
 
 import json
+from dataclasses import replace
+from pathlib import Path
 
 import pytest
 import torch
 
 from oia_lightning.labels import ACTION_KEYS, ACTIONS, EXPLANATION_KEYS, EXPLANATIONS, GROUP_HEADINGS, Group
+from oia_lightning.models.action_rule import SINGLE_ACTION
+from oia_lightning.models.prediction import PredictionRow
 from oia_lightning.outputs.explain import Thresholds, class_name, explanation_text, prediction_record
 
 _ACTION_OF = {
@@ -17,6 +21,8 @@ _ACTION_OF = {
     Group.NOT_RIGHT: "right",
 }
 _SENTENCE_OF = {a.key: a.sentence for a in ACTIONS}
+# The JSON lines oia predict wrote for the rows of _full_rows when a row was a dict of optional keys.
+GOLDEN = Path(__file__).with_name("golden_prediction_records.jsonl")
 
 
 @pytest.mark.parametrize("explanation", EXPLANATIONS, ids=lambda e: e.key)
@@ -77,22 +83,22 @@ def test_thresholds_file(tmp_path):
             Thresholds.load(path)
 
 
-def _row(**extra):
-    row = {
-        "file_name": "a.jpg",
-        "actions": torch.tensor([0.9, 0.2, 0.6, 0.1]),
-        "explanations": torch.tensor([0.1] * 21),
-        "boxes": torch.tensor([[10.0, 20.0, 30.0, 40.0], [0.0, 0.0, 56.0, 32.0], [5.0, 5.0, 6.0, 6.0]]),
-        "scores": torch.tensor([0.9, 0.8, 0.3]),
-        "classes": torch.tensor([3, 9, 1]),
-        "selected": torch.tensor([1, 0]),
-        "selection_scores": torch.tensor([0.5, 2.0, -1.0]),
-        "orig_size": torch.tensor([64, 112]),
-        "input_size": torch.tensor([32, 56]),
-    }
-    row["explanations"][EXPLANATION_KEYS.index("f_road_clear")] = 0.8
-    row.update(extra)
-    return row
+def _row(**extra) -> PredictionRow:
+    explanations = torch.tensor([0.1] * 21)
+    explanations[EXPLANATION_KEYS.index("f_road_clear")] = 0.8
+    row = PredictionRow(
+        "a.jpg",
+        torch.tensor([0.9, 0.2, 0.6, 0.1]),
+        explanations,
+        boxes=torch.tensor([[10.0, 20.0, 30.0, 40.0], [0.0, 0.0, 56.0, 32.0], [5.0, 5.0, 6.0, 6.0]]),
+        scores=torch.tensor([0.9, 0.8, 0.3]),
+        classes=torch.tensor([3, 9, 1]),
+        selected=torch.tensor([1, 0]),
+        selection_scores=torch.tensor([0.5, 2.0, -1.0]),
+        orig_size=torch.tensor([64, 112]),
+        input_size=torch.tensor([32, 56]),
+    )
+    return replace(row, **extra)
 
 
 def test_record_schema_boxes_in_original_pixels_and_ranks():
@@ -129,7 +135,7 @@ def test_record_with_labels_unknown_classes_and_no_selection():
 
 
 def test_record_without_objects():
-    row = {k: v for k, v in _row().items() if k not in ("boxes", "scores", "classes", "selected", "selection_scores")}
+    row = replace(_row(), boxes=None, scores=None, classes=None, selected=None, selection_scores=None)
     rec = prediction_record(row)
     assert rec["objects"] == []
 
@@ -149,3 +155,61 @@ def test_a_record_names_the_cut_its_models_decisions_make():
     assert prediction_record(_row(explanation_cuts=cuts), thresholds=tuned)["thresholds"]["explanations"][
         EXPLANATION_KEYS[0]
     ] == pytest.approx(0.05)
+
+
+def _full_rows() -> tuple[PredictionRow, PredictionRow]:
+    """A row with every field set (a video frame of a model with evidence, attention and cells),
+    and one with the required fields alone."""
+    g = torch.Generator().manual_seed(0)
+    e = torch.rand(21, generator=g) * 0.6
+    logits = torch.logit(e)
+    cuts = torch.full((21,), 0.5)
+    cuts[3] = 0.25
+    row = PredictionRow(
+        file_name="frame.jpg",
+        actions=torch.tensor([0.9, 0.2, 0.6, 0.1]),
+        explanations=e,
+        explanation_logits=logits,
+        action_decisions=torch.tensor([True, False, True, False]),
+        explanation_decisions=logits > 0,
+        explanation_cuts=cuts,
+        boxes=torch.tensor([[10.0, 20.0, 30.0, 40.0], [0.0, 0.0, 56.0, 32.0], [5.0, 5.0, 6.0, 6.0]]),
+        scores=torch.tensor([0.9, 0.8, 0.3]),
+        classes=torch.tensor([3, 9, 1]),
+        selected=torch.tensor([1, 0]),
+        selection_scores=torch.tensor([0.5, 2.0, float("-inf")]),
+        evidence_objects=torch.tensor([1, 0]),
+        evidence=torch.randn(2, 21, generator=g),
+        attention=torch.rand(2, 21, generator=g),
+        cell_evidence=torch.randn(6, 21, generator=g),
+        cell_grid=(2, 3),
+        orig_size=torch.tensor([64, 112]),
+        input_size=torch.tensor([32, 56]),
+        frame_index=torch.tensor(6),
+        time_s=torch.tensor(0.6, dtype=torch.float64),
+        true_actions=torch.tensor([1.0, 0.0, 0.0, 1.0]),
+        true_explanations=(torch.rand(21, generator=g) > 0.7).float(),
+    )
+    return row, PredictionRow("bare.jpg", torch.tensor([0.2, 0.7, 0.1, 0.6]), e.flip(0))
+
+
+def test_the_typed_row_writes_the_json_lines_the_dict_row_wrote():
+    row, bare = _full_rows()
+    tuned = Thresholds(
+        actions={"forward": 0.95, "stop": 0.1, "left": 0.5, "right": 0.5},
+        explanations=dict.fromkeys(EXPLANATION_KEYS, 0.45),
+        source="t.json",
+    )
+    records = [
+        prediction_record(row, None, ["car", "bus", "person", "x", "y", "z", "a", "b", "light"]),
+        # The softmax head's actions are its argmax whatever a thresholds file says; pooled objects: none selected.
+        prediction_record(replace(row, action_rule=SINGLE_ACTION), tuned, None, selects_objects=False),
+        prediction_record(row, tuned),
+        prediction_record(bare),
+    ]
+    lines = "".join(json.dumps(r, allow_nan=False) + "\n" for r in records)
+    assert lines == GOLDEN.read_text()  # byte for byte
+    assert records[1]["predicted_actions"] == ["forward", "left"] and records[2]["predicted_actions"] == [
+        "stop",
+        "left",
+    ]

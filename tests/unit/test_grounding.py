@@ -4,6 +4,7 @@ and calibration (ECE, the val temperature): the numbers on hand-made inputs."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from types import SimpleNamespace
 
 import pytest
@@ -21,7 +22,9 @@ from oia_lightning.evaluation.grounding import ALL as ALL_NAMES
 from oia_lightning.evaluation.grounding import RECALL_NAMES, explanation_scores, frame_scores, near_boxes, recall_scores
 from oia_lightning.labels import EXPLANATION_KEYS
 from oia_lightning.models.action_rule import MULTI_LABEL
-from oia_lightning.models.oia_module import OIAModule, OIAOutput
+from oia_lightning.models.evidence import cell_evidence, object_attention, object_evidence
+from oia_lightning.models.oia_module import OIAOutput
+from oia_lightning.models.prediction import PredictionRow
 from oia_lightning.models.selectors import Selection
 
 RED = EXPLANATION_KEYS.index("s_traffic_light")
@@ -57,7 +60,7 @@ def test_the_evidence_of_a_slot_is_what_removing_it_does_to_each_logit() -> None
     head = SumHead(torch.randn(k, 21), torch.randn(k, 21))
     _, logits = head(sel)
     module = SimpleNamespace(selector=object(), head=head, has_object_slots=True)
-    evidence = OIAModule.object_evidence(module, OIAOutput(logits[:, :4], logits, None, sel))
+    evidence = object_evidence(module, OIAOutput(logits[:, :4], logits, None, sel))
     expected = (features.mean(dim=(2, 3, 4))[..., None] * head.weights + head.bias) * mask[
         ..., None
     ]  # each slot's own term
@@ -65,7 +68,7 @@ def test_the_evidence_of_a_slot_is_what_removing_it_does_to_each_logit() -> None
     torch.testing.assert_close(evidence, expected)
     assert (evidence[1, 2] == 0).all()
     module.has_object_slots = False
-    assert OIAModule.object_evidence(module, OIAOutput(logits[:, :4], logits, None, sel)) is None
+    assert object_evidence(module, OIAOutput(logits[:, :4], logits, None, sel)) is None
 
 
 # --- the grounding score ---------------------------------------------------------------------------
@@ -86,7 +89,7 @@ def test_hit_at_1_and_3_the_references_and_the_deletion_drop() -> None:
     assert explanation_scores(boxes, scores, weights, 1.0, torch.tensor([[0.0, 0, 10, 30]]))["hit3"] == 0.0
 
 
-def _row(decided: list[int], true: list[int]) -> dict:
+def _row(decided: list[int], true: list[int]) -> PredictionRow:
     e = torch.zeros(21)
     decisions = torch.zeros(21, dtype=torch.bool)
     truth = torch.zeros(21)
@@ -94,19 +97,20 @@ def _row(decided: list[int], true: list[int]) -> dict:
     truth[true] = 1
     evidence = torch.zeros(2, 21)
     evidence[:, RED] = torch.tensor([0.1, 3.0])  # kept object 1 (the light) argues for the red light
-    return {
-        "file_name": "a.jpg",
-        "explanations": torch.sigmoid(e),
-        "explanation_logits": e,
-        "explanation_decisions": decisions,
-        "true_explanations": truth,
-        "boxes": torch.tensor([[5.0, 5, 10, 10], [20, 2, 24, 12], [0, 0, 1, 1]]),
-        "scores": torch.tensor([0.9, 0.8, 0.3]),
-        "evidence_objects": torch.tensor([0, 1]),
-        "evidence": evidence,
-        "orig_size": torch.tensor([40, 60]),
-        "input_size": torch.tensor([20, 30]),  # the model saw half size
-    }
+    return PredictionRow(
+        "a.jpg",
+        torch.full((4,), 0.5),
+        torch.sigmoid(e),
+        explanation_logits=e,
+        explanation_decisions=decisions,
+        true_explanations=truth,
+        boxes=torch.tensor([[5.0, 5, 10, 10], [20, 2, 24, 12], [0, 0, 1, 1]]),
+        scores=torch.tensor([0.9, 0.8, 0.3]),
+        evidence_objects=torch.tensor([0, 1]),
+        evidence=evidence,
+        orig_size=torch.tensor([40, 60]),
+        input_size=torch.tensor([20, 30]),  # the model saw half size
+    )
 
 
 def test_a_frame_scores_its_true_predicted_explanations_with_a_cause_in_the_frame_s_pixels() -> None:
@@ -229,11 +233,11 @@ def test_label_queries_attention_is_the_decoder_s_own_pass_and_skips_empty_slots
     torch.testing.assert_close(weights.sum(-1), torch.ones(2, 25))
     assert (weights[1, :, 1:3] == 0).all()  # the empty slots get no attention
     module = SimpleNamespace(selector=object(), head=head, has_object_slots=True)
-    per_object = OIAModule.object_attention(module, OIAOutput(want_a, want_e, None, sel))
+    per_object = object_attention(module, OIAOutput(want_a, want_e, None, sel))
     assert per_object.shape == (2, 3, 21)
     torch.testing.assert_close(per_object[0], weights[0, 4:, :3].T)
     assert (
-        OIAModule.object_attention(
+        object_attention(
             SimpleNamespace(
                 selector=object(), head=SumHead(torch.zeros(3, 21), torch.zeros(3, 21)), has_object_slots=True
             ),
@@ -251,22 +255,22 @@ def test_a_record_ranks_the_objects_by_evidence_and_by_attention_for_each_predic
     evidence, attention = torch.zeros(2, 21), torch.zeros(2, 21)
     evidence[:, RED] = torch.tensor([0.2, 1.5])  # object 2 matters more when removed
     attention[:, RED] = torch.tensor([0.6, 0.1])  # but object 0 is looked at more
-    row = {
-        "file_name": "a.jpg",
-        "actions": torch.full((4,), 0.2),
-        "explanations": e,
-        "boxes": torch.tensor([[0.0, 0, 5, 5], [1, 1, 2, 2], [3, 3, 9, 9]]),
-        "scores": torch.tensor([0.9, 0.5, 0.4]),
-        "classes": torch.tensor([1, 2, 3]),
-        "evidence_objects": torch.tensor([0, 2]),
-        "evidence": evidence,
-        "attention": attention,
-    }
+    row = PredictionRow(
+        "a.jpg",
+        torch.full((4,), 0.2),
+        e,
+        boxes=torch.tensor([[0.0, 0, 5, 5], [1, 1, 2, 2], [3, 3, 9, 9]]),
+        scores=torch.tensor([0.9, 0.5, 0.4]),
+        classes=torch.tensor([1, 2, 3]),
+        evidence_objects=torch.tensor([0, 2]),
+        evidence=evidence,
+        attention=attention,
+    )
     record = prediction_record(row)
     assert record["predicted_explanations"] == ["s_traffic_light"]
     assert record["evidence"] == {"s_traffic_light": [{"object": 2, "weight": 1.5}, {"object": 0, "weight": 0.2}]}
     assert record["attention"] == {"s_traffic_light": [{"object": 0, "weight": 0.6}, {"object": 2, "weight": 0.1}]}
-    assert "attention" not in prediction_record({k: v for k, v in row.items() if k != "attention"})
+    assert "attention" not in prediction_record(replace(row, attention=None))
 
 
 def test_the_evidence_of_a_scene_cell_is_what_zeroing_it_does_after_the_scene() -> None:
@@ -291,10 +295,10 @@ def test_the_evidence_of_a_scene_cell_is_what_zeroing_it_does_after_the_scene() 
             scene=scene,
         ),
     )
-    cells = OIAModule.cell_evidence(module, out)
+    cells = cell_evidence(module, out)
     torch.testing.assert_close(cells, torch.einsum("bcn,cnk->bnk", scene.flatten(2), weights))
     module.global_module = None
-    assert OIAModule.cell_evidence(module, out) is None
+    assert cell_evidence(module, out) is None
 
 
 def test_the_cells_of_a_cause_are_those_its_box_overlaps_or_its_curve_passes() -> None:
@@ -308,10 +312,10 @@ def test_the_cells_of_a_cause_are_those_its_box_overlaps_or_its_curve_passes() -
 
 def test_a_frame_scores_the_top_cell_against_a_lane_cause() -> None:
     row = _row([LEFT_SOLID], [LEFT_SOLID])
-    row["cell_grid"] = (7, 7)
+    row.cell_grid = (7, 7)
     cells = torch.zeros(49, 21)
     cells[7 * 6 + 0, LEFT_SOLID] = 2.0  # bottom-left cell, where the left line is
-    row["cell_evidence"] = cells
+    row.cell_evidence = cells
     line = Cause(
         lane_ids=("3",), lanes=(((25.0, 20.0), (0.0, 39.0)),)
     )  # in the 40x60 frame, from mid-left to bottom-left

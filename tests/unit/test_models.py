@@ -508,10 +508,10 @@ def test_balanced_probabilities_undo_the_weights_and_keep_the_decisions():
     logits = out.explanation_logits.float()
     expected = torch.sigmoid(logits - weights.log())
     assert torch.allclose(model.explanation_probabilities(out), expected)
-    assert torch.allclose(torch.stack([r["explanations"] for r in rows]), expected)
+    assert torch.allclose(torch.stack([r.explanations for r in rows]), expected)
     # The decisions the metrics score stay logit > 0, whatever the weights.
-    assert torch.equal(torch.stack([r["explanation_decisions"] for r in rows]), logits > 0)
-    assert torch.allclose(rows[0]["explanation_cuts"], 1 / (1 + weights))  # the probability each decision cuts
+    assert torch.equal(torch.stack([r.explanation_decisions for r in rows]), logits > 0)
+    assert torch.allclose(rows[0].explanation_cuts, 1 / (1 + weights))  # the probability each decision cuts
     # Calibration scores the same probabilities, and val-tuned thresholds cut them (as oia predict does).
     assert torch.allclose(torch.sigmoid(Calibration._logits(model, out)[1]), expected)
     assert torch.allclose(torch.sigmoid(ValTunedThresholds._scores(model, out)[1]), expected)
@@ -574,9 +574,9 @@ def test_logit_adjustment_moves_only_the_explanation_decisions():
     assert loss.item() == pytest.approx(F.binary_cross_entropy_with_logits(logits, batch["explanations"]).item())
     decided = logits + d.log() > 0
     assert not torch.equal(decided, logits > 0)  # the check below can tell them apart
-    assert torch.equal(torch.stack([r["explanation_decisions"] for r in pred]), decided)
-    assert torch.allclose(torch.stack([r["explanations"] for r in pred]), torch.sigmoid(logits))
-    assert torch.allclose(pred[0]["explanation_cuts"], 1 / (1 + d))
+    assert torch.equal(torch.stack([r.explanation_decisions for r in pred]), decided)
+    assert torch.allclose(torch.stack([r.explanations for r in pred]), torch.sigmoid(logits))
+    assert torch.allclose(pred[0].explanation_cuts, 1 / (1 + d))
     # The metrics score the moved decisions; the actions' are untouched.
     scored = model.metrics["val_explanation"].compute()
     expected = MultilabelF1Scores(21)

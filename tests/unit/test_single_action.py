@@ -164,7 +164,7 @@ def test_predict_writes_what_the_metrics_score_at_the_edge():
 
     # A logit of 1e-9 is a prediction for the metrics (logit > 0); its float32 sigmoid is exactly 0.5.
     model, out, row = _rows("bce", [1e-9, -1e-9, 0.0, 5.0])
-    assert float(row["actions"][0]) == 0.5
+    assert float(row.actions[0]) == 0.5
     record = prediction_record(row)
     actions, explanations = _scored(model, out)
     assert record["predicted_actions"] == actions == ["forward", "right"]

@@ -61,6 +61,7 @@ from torchvision.ops import box_iou
 from oia_lightning.data.causes import Cause, causes_path, read_causes
 from oia_lightning.data.datamodule import test_split_of
 from oia_lightning.labels import EXPLANATION_KEYS
+from oia_lightning.models.prediction import PredictionRow
 
 PREFIX = "test/grounding_"
 IOU = 0.5
@@ -145,52 +146,49 @@ def explanation_scores(
 
 
 def frame_scores(
-    row: Mapping, causes: Mapping[str, Cause | None], iou: float = IOU
+    row: PredictionRow, causes: Mapping[str, Cause | None], iou: float = IOU
 ) -> list[tuple[str, dict[str, float]]]:
     """Every scored explanation of one prediction row (``OIAModule.prediction_rows``, with its
     evidence and true labels) against the frame's causes: ``[(key, explanation_scores)]``. The
     row's boxes are mapped from the model's input pixels to the frame's, as ``oia predict`` does."""
-    if row.get("true_explanations") is None:
+    if row.true_explanations is None:
         return []
-    kept = row.get("evidence_objects")
+    kept = row.evidence_objects
     objects = kept is not None and len(kept) > 0
     if objects:
-        boxes = row["boxes"][kept].float()
-        if row.get("orig_size") is not None and row.get("input_size") is not None:
-            (oh, ow), (ih, iw) = row["orig_size"].tolist(), row["input_size"].tolist()
+        boxes = row.boxes[kept].float()
+        if row.orig_size is not None and row.input_size is not None:
+            (oh, ow), (ih, iw) = row.orig_size.tolist(), row.input_size.tolist()
             boxes = boxes * torch.tensor([ow / iw, oh / ih, ow / iw, oh / ih])
-    size = row.get("orig_size") if row.get("orig_size") is not None else row.get("input_size")
-    cells = row.get("cell_evidence") is not None and size is not None
-    logits = row["explanation_logits"]
+    size = row.orig_size if row.orig_size is not None else row.input_size
+    cells = row.cell_evidence is not None and size is not None
+    logits = row.explanation_logits
     out = []
     for j, key in enumerate(EXPLANATION_KEYS):
         cause = causes.get(key)
-        if cause is None or row["true_explanations"][j] < 0.5:
+        if cause is None or row.true_explanations[j] < 0.5:
             continue
         values: dict[str, float] = {}
-        if cause.boxes and "evidence_objects" in row:  # the one set: every true explanation, predicted or not
+        if cause.boxes and kept is not None:  # the one set: every true explanation, predicted or not
             values.update(
                 recall_scores(
-                    boxes if objects else None,
-                    row["evidence"][:, j] if objects else None,
-                    torch.tensor(cause.boxes),
-                    iou,
+                    boxes if objects else None, row.evidence[:, j] if objects else None, torch.tensor(cause.boxes), iou
                 )
             )
-        if not bool(row["explanation_decisions"][j]):
+        if not bool(row.explanation_decisions[j]):
             if values:
                 out.append((key, values))
             continue
         if objects and cause.boxes:
             values.update(
                 explanation_scores(
-                    boxes, row["scores"][kept], row["evidence"][:, j], float(logits[j]), torch.tensor(cause.boxes), iou
+                    boxes, row.scores[kept], row.evidence[:, j], float(logits[j]), torch.tensor(cause.boxes), iou
                 )
             )
         if cells and (cause.boxes or cause.lanes):
-            grid = tuple(int(v) for v in row["cell_grid"])
+            grid = tuple(int(v) for v in row.cell_grid)
             holding = cause_cells(cause, grid, tuple(int(v) for v in size.tolist()))
-            top = int(torch.argmax(row["cell_evidence"][:, j]))
+            top = int(torch.argmax(row.cell_evidence[:, j]))
             values.update(cell_hit1=float(top in holding), cell_hit1_random=len(holding) / (grid[0] * grid[1]))
         if values:
             out.append((key, values))
@@ -252,10 +250,10 @@ class GroundingScore(Callback):
         for i, row in enumerate(pl_module.prediction_rows(outputs, batch, cells=self.cells)):
             if padding is not None and bool(padding[i]):
                 continue  # DDP's repeated frames: counted once
-            for key, values in frame_scores(row, self.causes.get(row["file_name"], {}), self.iou):
+            for key, values in frame_scores(row, self.causes.get(row.file_name, {}), self.iou):
                 j = EXPLANATION_KEYS.index(key)
-                if "all_hit1" in values and len(row.get("evidence_objects", ())) > 0:
-                    curves.append((i, j, row["evidence"][:, j], row["scores"][row["evidence_objects"]]))
+                if "all_hit1" in values and row.evidence_objects is not None and len(row.evidence_objects) > 0:
+                    curves.append((i, j, row.evidence[:, j], row.scores[row.evidence_objects]))
                 for n, name in enumerate(ALL):
                     if name in values:
                         self.sums[j, n] += values[name]

@@ -9,7 +9,8 @@ split, whose odds may also move their decisions after training: :mod:`~oia_light
 ``lambda = 0`` trains actions only; "lambda = infinity" (explanations only) is ``action_weight: 0``.
 
 Each component states what the module reads of it (:mod:`~oia_lightning.models.contracts`, checked
-when the model is built).
+when the model is built); the occlusion evidence and the prediction rows are in
+:mod:`~oia_lightning.models.evidence` and :mod:`~oia_lightning.models.prediction`.
 
 Ablations are configurations: ``selector: null`` with a :class:`GlobalHead` is the only-global
 branch (and, with a :class:`ResNetBackbone`, the paper's baseline); ``global_module: null``
@@ -18,7 +19,6 @@ drops the scene context from the object tensors (only-local, local selector).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -30,14 +30,16 @@ from torch.nn import functional as F
 from oia_lightning.data.outputs import BackboneOutput
 from oia_lightning.errors import NonFiniteLossError
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, NUM_ACTIONS, NUM_EXPLANATIONS
-from oia_lightning.metrics import MultilabelF1Scores, SplitMeans, predicted_labels
+from oia_lightning.metrics import MultilabelF1Scores, SplitMeans
 from oia_lightning.models.action_rule import action_rule, masked_sum
 from oia_lightning.models.contracts import wire_components
 from oia_lightning.models.detector_record import DETECTOR_KEY, check_detector, detector_record
 from oia_lightning.models.explanation_prior import ExplanationPrior
 from oia_lightning.models.label_odds import explanation_pos_weight
 from oia_lightning.models.non_finite import NON_FINITE_CHECK_EVERY, NonFiniteWatch
-from oia_lightning.models.selectors import AllObjectsPooled, Selection
+from oia_lightning.models.output import OIAOutput
+from oia_lightning.models.prediction import PredictionRow, prediction_rows
+from oia_lightning.models.selectors import AllObjectsPooled
 from oia_lightning.models.weights import backbone_cache_key
 from oia_lightning.runtime.compat import cli_hyperparameters
 
@@ -53,16 +55,6 @@ __all__ = [
 
 # The loss terms, L_A and L_E, as :meth:`OIAModule.losses` names them.
 LOSS_TERMS = ("action_loss", "explanation_loss")
-# What a prediction row carries of each image's objects (BatchObjects fields).
-DETECTIONS = ("boxes", "scores", "classes")
-
-
-@dataclass
-class OIAOutput:
-    action_logits: Tensor  # (B, 4)
-    explanation_logits: Tensor  # (B, 21)
-    features: BackboneOutput
-    selection: Selection | None = None
 
 
 class OIAModule(LightningModule):
@@ -390,120 +382,20 @@ class OIAModule(LightningModule):
     @property
     def has_object_slots(self) -> bool:
         """Whether each slot the head reads is one object (a selector that keeps objects, not one
-        that pools them): then :meth:`object_evidence` says what each kept object does."""
+        that pools them): then :mod:`~oia_lightning.models.evidence` says what each kept object does."""
         return self.selector is not None and not isinstance(self.selector, AllObjectsPooled)
 
-    @torch.no_grad()
-    def object_evidence(self, out: OIAOutput) -> Tensor | None:
-        """(B, k, 21): what each kept object does to each explanation, by occlusion: the
-        explanation logit minus its logit with that object's slot emptied (zero features, masked,
-        as a slot past the last object is), the scene and the other slots unchanged. Only the head
-        runs again, once per slot. Positive: the object argues for the explanation. Zero in empty
-        slots; ``None`` without object slots (no selector, or one that pools the objects)."""
-        sel = out.selection
-        if sel is None or not self.has_object_slots:
-            return None
-        base = out.explanation_logits.float()
-        deltas = [base - self.head(sel.emptied(j))[1].float() for j in range(sel.mask.shape[1])]
-        return torch.stack(deltas, dim=1) * sel.mask[..., None]
-
-    @torch.no_grad()
-    def cell_evidence(self, out: OIAOutput, file_names: list[str] | None = None) -> Tensor | None:
-        """(B, h*w, 21): what each cell of the scene map (the global module's 7x7, with the scene
-        branch's) does to each explanation, by occlusion: the logit minus the logit with that cell
-        zeroed in every channel, everything after the scene run again (the selector too, as it
-        scores objects with the scene). ``None`` without a global module."""
-        if self.global_module is None:
-            return None
-        scene = (
-            out.selection.scene
-            if out.selection is not None and out.selection.scene is not None
-            else self.scene(out.features)
-        )
-        base = out.explanation_logits.float()
-        h, w = scene.shape[-2:]
-        deltas = []
-        for cell in range(h * w):
-            hidden = scene.clone()
-            hidden[:, :, cell // w, cell % w] = 0
-            deltas.append(base - self.decide(out.features, hidden, file_names).explanation_logits.float())
-        return torch.stack(deltas, dim=1)
-
-    @torch.no_grad()
-    def object_attention(self, out: OIAOutput) -> Tensor | None:
-        """(B, k, 21): for a head that attends over its objects (``LabelQueryHead``: its ``attention``
-        is not None), each explanation query's attention on each kept object (zero in empty slots);
-        else ``None``."""
-        if out.selection is None or self.head.attention is None or not self.has_object_slots:
-            return None
-        weights, _ = self.head.attention(out.selection)
-        k = out.selection.mask.shape[1]
-        return weights[:, NUM_ACTIONS:, :k].transpose(1, 2) * out.selection.mask[..., None]
-
-    def predict_step(self, batch: dict, batch_idx: int) -> list[dict]:
-        """Per image: probabilities, detected objects and which were selected (tensors on CPU)."""
+    def predict_step(self, batch: dict, batch_idx: int) -> list[PredictionRow]:
+        """Per image: probabilities, detected objects, which were selected and their evidence, the
+        scene cells' evidence (tensors on CPU)."""
         if not batch["file_name"]:  # every image of the batch was unreadable (the writer says which)
             return []
         return self.prediction_rows(self(batch), batch, cells=True)
 
-    def prediction_rows(self, out: OIAOutput, batch: dict, cells: bool = False) -> list[dict]:
-        """``out`` of ``batch`` as one dict per image (see :meth:`predict_step`); ``cells``: with each
-        image's :meth:`cell_evidence` (``cell_evidence`` (h*w, 21), ``cell_grid`` (h, w)), as
-        ``oia predict`` writes."""
-        a = self.action_probabilities(out).cpu()
-        logits_e = out.explanation_logits.float().cpu()
-        e = self.explanation_probabilities(out).cpu()
-        # The decisions the metrics score (logit > 0, or the softmax head's argmax), beside the
-        # probabilities: a probability rounded to 0.5 in float32 must not flip a decision.
-        decided_a = self.action_rule.decisions(out.action_logits).cpu()
-        decided_e = predicted_labels(self.explanation_decision_logits(out)).cpu()
-        cuts = self.explanation_cuts().cpu()  # the probability above which each is decided
-        objects = out.features.objects
-        evidence = self.object_evidence(out) if objects is not None else None
-        attention = self.object_attention(out) if evidence is not None else None
-        cell_evidence = self.cell_evidence(out, batch.get("file_name")) if cells else None
-        grid = None if cell_evidence is None else (self.global_module.pool_size,) * 2
-        # Each image's detections: one copy to the host per field, then views per image.
-        detections = {} if objects is None else {k: objects.per_image(getattr(objects, k).cpu()) for k in DETECTIONS}
-        rows = []
-        for i, name in enumerate(batch["file_name"]):
-            row = {
-                "file_name": name,
-                "actions": a[i],
-                "explanations": e[i],
-                "explanation_logits": logits_e[i],
-                "action_decisions": decided_a[i],
-                "explanation_decisions": decided_e[i],
-                "explanation_cuts": cuts,
-                "action_rule": "threshold" if self.action_rule.thresholded else "argmax",
-            }
-            row.update({k: per_image[i] for k, per_image in detections.items()})
-            if evidence is not None:  # per kept object (rank order), its effect on each explanation logit
-                row["evidence_objects"] = out.selection.indices[i][out.selection.mask[i]].cpu()
-                row["evidence"] = evidence[i][out.selection.mask[i]].cpu()
-            if attention is not None:  # per kept object (rank order), each explanation query's attention on it
-                row["attention"] = attention[i][out.selection.mask[i]].cpu()
-            if cell_evidence is not None:
-                row["cell_evidence"], row["cell_grid"] = cell_evidence[i].cpu(), grid
-            if out.selection is not None:
-                sel = out.selection
-                row["selected"] = sel.indices[i][sel.mask[i]].cpu()
-                if sel.scores is not None:
-                    row["selection_scores"] = sel.image_scores(i).detach().cpu()
-            if "orig_size" in batch:
-                row["orig_size"] = batch["orig_size"][i].cpu()
-            if "frame_index" in batch:  # a video's frame
-                row["frame_index"], row["time_s"] = batch["frame_index"][i], batch["time_s"][i]
-            # The boxes' frame, inline or cached (a cached batch has no image): the backbone's input size.
-            if out.features.image_sizes is not None:
-                row["input_size"] = out.features.image_sizes[i].cpu()
-            elif "image" in batch:
-                row["input_size"] = torch.tensor(batch["image"][i].shape[-2:])
-            for key in ("actions", "explanations"):
-                if key in batch:
-                    row[f"true_{key}"] = batch[key][i].cpu()
-            rows.append(row)
-        return rows
+    def prediction_rows(self, out: OIAOutput, batch: dict, cells: bool = False) -> list[PredictionRow]:
+        """``out`` of ``batch`` as one :class:`~oia_lightning.models.prediction.PredictionRow` per
+        image; ``cells``: with each image's scene-cell evidence, as ``oia predict`` writes."""
+        return prediction_rows(self, out, batch, cells)
 
     # --------------------------------------------------------------- optimiser
     def configure_optimizers(self):

@@ -5,7 +5,8 @@
 * :func:`explanation_text`: a plain sentence from predicted action and explanation keys, grouped
   by action, e.g. "Stop or slow down: the traffic light is red; a pedestrian is in the way.
   Turn left is not possible: solid line on the left."
-* :func:`prediction_record`: one image's prediction (a row of ``OIAModule.predict_step``) as the
+* :func:`prediction_record`: one image's prediction (a
+  :class:`~oia_lightning.models.prediction.PredictionRow` of ``OIAModule.predict_step``) as the
   JSON object ``oia predict`` writes (schema in the function's docstring).
 """
 
@@ -21,6 +22,7 @@ from pathlib import Path
 import torch
 
 from oia_lightning.labels import ACTION_KEYS, ACTIONS, EXPLANATION_KEYS, EXPLANATIONS, GROUP_HEADINGS, Group, keys_of
+from oia_lightning.models.prediction import PredictionRow
 
 DEFAULT_THRESHOLD = 0.5  # sigmoid(logit) > 0.5, as the metrics decide
 CELLS = 3  # scene cells listed per explanation
@@ -149,46 +151,47 @@ def class_name(index: int, classes: Sequence[str] | None) -> str:
     return str(index)
 
 
-def _shown_thresholds(row: dict, thresholds: Thresholds) -> dict:
+def _shown_thresholds(row: PredictionRow, thresholds: Thresholds) -> dict:
     """The thresholds a record says it used: at the default ones, the probability above which the
-    model decides each explanation (``row["explanation_cuts"]``: 0.5, or 1 / (1 + w d) for a model
+    model decides each explanation (``row.explanation_cuts``: 0.5, or 1 / (1 + w d) for a model
     whose loss weighs an explanation's positives w times and whose decisions move its logit by
     log d), else the thresholds file's."""
     shown = thresholds.to_dict()
-    cuts = row.get("explanation_cuts")
+    cuts = row.explanation_cuts
     if thresholds.source == "default" and cuts is not None:
         shown["explanations"] = dict(zip(EXPLANATION_KEYS, (round(float(v), 4) for v in cuts), strict=True))
     return shown
 
 
-def _predicted(row: dict, thresholds: Thresholds, kind: str) -> list[str]:
-    """The predicted keys of ``kind``: the model's own decisions (``row["action_decisions"]``,
-    what the metrics score) at the default thresholds and always for the softmax head's actions
-    (its argmax: one action, whatever a thresholds file says), else the thresholds' cut."""
-    keys = ACTION_KEYS if kind == "actions" else EXPLANATION_KEYS
-    decisions = row.get(f"{kind[:-1]}_decisions")
-    argmax = kind == "actions" and row.get("action_rule") == "argmax"
+def _predicted(row: PredictionRow, thresholds: Thresholds, kind: str) -> list[str]:
+    """The predicted keys of ``kind``: the model's own decisions (``row.action_decisions``, what
+    the metrics score) at the default thresholds and always for the actions of a rule that no
+    threshold cuts (the softmax head's argmax: one action, whatever a thresholds file says), else
+    the thresholds' cut."""
+    if kind == "actions":
+        keys, decisions, probabilities = ACTION_KEYS, row.action_decisions, row.actions
+        argmax = not row.action_rule.thresholded
+    else:
+        keys, decisions, probabilities = EXPLANATION_KEYS, row.explanation_decisions, row.explanations
+        argmax = False
     if decisions is not None and (argmax or thresholds.source == "default"):
         return keys_of([bool(v) for v in decisions.tolist()], keys)
-    return thresholds.predicted(row[kind], kind)
+    return thresholds.predicted(probabilities, kind)
 
 
 def prediction_record(
-    row: dict, thresholds: Thresholds | None = None, classes: Sequence[str] | None = None, selects_objects: bool = True
+    row: PredictionRow,
+    thresholds: Thresholds | None = None,
+    classes: Sequence[str] | None = None,
+    selects_objects: bool = True,
 ) -> dict:
     """One image's prediction as a JSON-ready dict.
 
-    ``row`` is one element of ``OIAModule.predict_step``'s list (tensors: ``actions`` (4,),
-    ``explanations`` (21,) probabilities (the softmax head's actions: its softmax); optional
-    ``action_decisions`` (4,) / ``explanation_decisions`` (21,) bool, the predictions the metrics
-    score, with ``action_rule`` ``"threshold"`` or ``"argmax"`` (used at the default thresholds,
-    and always for argmax actions); optional ``boxes`` (N, 4) in the model's input
-    pixels, ``scores``/``classes`` (N,), ``selected`` (n <= k,) indices in rank order,
-    ``selection_scores`` (N,), ``orig_size``/``input_size`` (2,) as (height, width),
-    ``true_actions``/``true_explanations`` 0/1; ``evidence_objects`` (n,) indices and ``evidence``
-    (n, 21) the occlusion effect of each kept object on each explanation logit,
-    :meth:`OIAModule.object_evidence`). ``selects_objects=False`` for a selector whose
-    "selection" is not a choice among the objects (all objects pooled): none is marked selected.
+    ``row`` is one element of ``OIAModule.predict_step``'s list (its fields:
+    :class:`~oia_lightning.models.prediction.PredictionRow`). Its decisions, those the metrics
+    score, are the predictions at the default thresholds, and always for the actions of a rule
+    that no threshold cuts (argmax). ``selects_objects=False`` for a selector whose "selection" is
+    not a choice among the objects (all objects pooled): none is marked selected.
 
     Returns::
 
@@ -205,36 +208,36 @@ def prediction_record(
     ``evidence`` (for a model whose head reads one object per slot, else ``{}``): for each predicted
     explanation, every kept object ranked by its weight, highest first: how much the explanation's
     logit falls when that object is removed (negative: the object argues against it). A head that
-    attends over its objects (``LabelQueryHead``, ``row["attention"]``) adds ``"attention"``, the same
+    attends over its objects (``LabelQueryHead``, ``row.attention``) adds ``"attention"``, the same
     lists ranked by the explanation query's attention on each object (its share of the query's
     attention, averaged over heads and layers; the scene's tokens take the rest). A model with a
-    global module (``row["cell_evidence"]``, ``oia predict``) adds ``"cells"``: for each predicted
+    global module (``row.cell_evidence``, ``oia predict``) adds ``"cells"``: for each predicted
     explanation the ``CELLS`` scene cells ([row, column] of ``"cell_grid"``, 7x7) whose occlusion
     lowers its logit most, with that drop.
     """
     thresholds = thresholds or Thresholds()
-    actions = _floats(row["actions"])
-    explanations = _floats(row["explanations"])
+    actions = _floats(row.actions)
+    explanations = _floats(row.explanations)
     predicted_actions = _predicted(row, thresholds, "actions")
     predicted_explanations = _predicted(row, thresholds, "explanations")
 
-    orig = [int(v) for v in row["orig_size"]] if row.get("orig_size") is not None else None
-    inp = [int(v) for v in row["input_size"]] if row.get("input_size") is not None else None
+    orig = [int(v) for v in row.orig_size] if row.orig_size is not None else None
+    inp = [int(v) for v in row.input_size] if row.input_size is not None else None
     # Boxes come in the model's input pixels: map them back when the data module resized.
     sy, sx = (orig[0] / inp[0], orig[1] / inp[1]) if orig and inp else (1.0, 1.0)
     objects = []
-    boxes = row.get("boxes")
+    boxes = row.boxes
     if boxes is not None:
-        selected = [int(i) for i in row.get("selected", [])] if selects_objects else []
+        selected = [int(i) for i in row.selected] if selects_objects and row.selected is not None else []
         rank = {idx: r + 1 for r, idx in enumerate(selected)}
-        sel_scores = row.get("selection_scores")
+        sel_scores = row.selection_scores
         for i, box in enumerate(boxes.tolist()):
             x1, y1, x2, y2 = box
             objects.append(
                 {
                     "box": [round(x1 * sx, 1), round(y1 * sy, 1), round(x2 * sx, 1), round(y2 * sy, 1)],
-                    "score": round(float(row["scores"][i]), 4),
-                    "class": class_name(int(row["classes"][i]), classes),
+                    "score": round(float(row.scores[i]), 4),
+                    "class": class_name(int(row.classes[i]), classes),
                     "selected": i in rank,
                     "rank": rank.get(i),
                     "selection_score": None
@@ -245,7 +248,7 @@ def prediction_record(
 
     def ranked(weights) -> dict:
         """For each predicted explanation, the kept objects ranked by their weight, highest first."""
-        kept = [int(i) for i in row["evidence_objects"]]
+        kept = [int(i) for i in row.evidence_objects]
         per_object = weights.tolist()
         out = {}
         for key in predicted_explanations:
@@ -254,18 +257,18 @@ def prediction_record(
             out[key] = [{"object": obj, "weight": round(float(w), 4)} for obj, w in order]
         return out
 
-    evidence = ranked(row["evidence"]) if row.get("evidence") is not None and boxes is not None else {}
+    evidence = ranked(row.evidence) if row.evidence is not None and boxes is not None else {}
     cells = {}
-    if row.get("cell_evidence") is not None:  # the scene's cells, top CELLS of each predicted explanation
-        _, w = row["cell_grid"]
-        per_cell = row["cell_evidence"]
+    if row.cell_evidence is not None:  # the scene's cells, top CELLS of each predicted explanation
+        _, w = row.cell_grid
+        per_cell = row.cell_evidence
         for key in predicted_explanations:
             column = per_cell[:, EXPLANATION_KEYS.index(key)]
             top = torch.argsort(column, descending=True, stable=True)[:CELLS].tolist()
             cells[key] = [{"cell": [c // w, c % w], "weight": round(float(column[c]), 4)} for c in top]
-    attention = ranked(row["attention"]) if row.get("attention") is not None and boxes is not None else {}
+    attention = ranked(row.attention) if row.attention is not None and boxes is not None else {}
     record = {
-        "file_name": row["file_name"],
+        "file_name": row.file_name,
         "image_size": orig or inp,
         "actions": dict(zip(ACTION_KEYS, actions)),
         "explanations": dict(zip(EXPLANATION_KEYS, explanations)),
@@ -273,14 +276,14 @@ def prediction_record(
         "predicted_explanations": predicted_explanations,
         "objects": objects,
         "evidence": evidence,
-        **({"attention": attention} if row.get("attention") is not None else {}),
-        **({"cells": cells, "cell_grid": list(row["cell_grid"])} if row.get("cell_evidence") is not None else {}),
+        **({"attention": attention} if row.attention is not None else {}),
+        **({"cells": cells, "cell_grid": list(row.cell_grid)} if row.cell_evidence is not None else {}),
         "text": explanation_text(predicted_actions, predicted_explanations),
         "thresholds": _shown_thresholds(row, thresholds),
     }
-    if row.get("frame_index") is not None:  # a video's frame: where it is in the video
-        record["frame_index"], record["time_s"] = int(row["frame_index"]), float(row["time_s"])
-    if row.get("true_actions") is not None:
-        record["true_actions"] = keys_of([v > 0.5 for v in row["true_actions"].tolist()], ACTION_KEYS)
-        record["true_explanations"] = keys_of([v > 0.5 for v in row["true_explanations"].tolist()], EXPLANATION_KEYS)
+    if row.frame_index is not None:  # a video's frame: where it is in the video
+        record["frame_index"], record["time_s"] = int(row.frame_index), float(row.time_s)
+    if row.true_actions is not None:
+        record["true_actions"] = keys_of([v > 0.5 for v in row.true_actions.tolist()], ACTION_KEYS)
+        record["true_explanations"] = keys_of([v > 0.5 for v in row.true_explanations.tolist()], EXPLANATION_KEYS)
     return record

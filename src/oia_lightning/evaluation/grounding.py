@@ -2,8 +2,8 @@
 
 For every explanation that is on, predicted, and has a cause box in the data root's cause file
 (:mod:`oia_lightning.data.causes`, written by ``oia data synth``), the kept objects are ranked by
-their evidence (:meth:`OIAModule.object_evidence`: how much the explanation's logit falls when the
-object is removed), and:
+their evidence (:func:`~oia_lightning.models.evidence.object_evidence`: how much the explanation's
+logit falls when the object is removed), and:
 
 * ``hit1`` / ``hit3``: the top (any of the top three) evidence box overlaps a cause box with
   IoU >= 0.5, the pointing game of Zhang et al. (ECCV 2016) on boxes;
@@ -15,8 +15,9 @@ object is removed), and:
 * with ``oia test --grounding_cells true``, for a model with a global module, over the explanations
   that are on, predicted, and have any
   cause in the frame (a box, or a lane marking's curve: "solid line on the left"), ``cell_hit1``:
-  the 7x7 scene cell whose occlusion lowers the logit most (:meth:`OIAModule.cell_evidence`) holds
-  part of a cause (a cause box overlaps it, or a cause curve passes through it), beside
+  the 7x7 scene cell whose occlusion lowers the logit most
+  (:func:`~oia_lightning.models.evidence.cell_evidence`) holds part of a cause (a cause box
+  overlaps it, or a cause curve passes through it), beside
   ``cell_hit1_random``, the share of the 49 cells that do.
 
 :class:`GroundingScore` logs them at ``oia test`` as ``test/grounding_<name>`` (means over the

@@ -18,8 +18,9 @@ a bag:
   markings, "the road is clear", the turn lanes) and, with the 21 explanation logits, the 4 actions.
 
 So the evidence of an object-caused explanation *is* the objects that score it: removing an object
-(``OIAModule.object_evidence``) removes its share of the pooled logit and nothing else, and
-``oia test``'s objects-removed scores (:mod:`oia_lightning.evaluation.faithfulness`) take the 14 back to b.
+(:func:`~oia_lightning.models.evidence.object_evidence`) removes its share of the pooled logit and
+nothing else, and ``oia test``'s objects-removed scores (:mod:`oia_lightning.evaluation.faithfulness`)
+take the 14 back to b.
 Needs a global module and a selector that keeps objects one per slot
 (:class:`~oia_lightning.models.selectors.AllObjectsSelector`). ``configs/object_tokens.yaml``.
 """

@@ -12,6 +12,7 @@ from oia_lightning.data.datamodule import EvalShardSampler
 from oia_lightning.data.objects import BatchObjects
 from oia_lightning.metrics import MultilabelF1Scores
 from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, WeightsError
+from oia_lightning.models.explanation_prior import ExplanationPrior
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import GlobalHead, OIAHead
 from oia_lightning.models.oia_module import OIAModule, explanation_pos_weight
@@ -507,10 +508,10 @@ def test_balanced_probabilities_undo_the_weights_and_keep_the_decisions():
     logits = out.explanation_logits.float()
     expected = torch.sigmoid(logits - weights.log())
     assert torch.allclose(model.explanation_probabilities(out), expected)
-    assert torch.allclose(torch.stack([r["explanations"] for r in rows]), expected)
+    assert torch.allclose(torch.stack([r.explanations for r in rows]), expected)
     # The decisions the metrics score stay logit > 0, whatever the weights.
-    assert torch.equal(torch.stack([r["explanation_decisions"] for r in rows]), logits > 0)
-    assert torch.allclose(rows[0]["explanation_cuts"], 1 / (1 + weights))  # the probability each decision cuts
+    assert torch.equal(torch.stack([r.explanation_decisions for r in rows]), logits > 0)
+    assert torch.allclose(rows[0].explanation_cuts, 1 / (1 + weights))  # the probability each decision cuts
     # Calibration scores the same probabilities, and val-tuned thresholds cut them (as oia predict does).
     assert torch.allclose(torch.sigmoid(Calibration._logits(model, out)[1]), expected)
     assert torch.allclose(torch.sigmoid(ValTunedThresholds._scores(model, out)[1]), expected)
@@ -556,7 +557,7 @@ def test_logit_adjustment_moves_only_the_explanation_decisions():
     assert model.explanation_odds[0].item() == pytest.approx(3.0)
     assert torch.equal(model.explanation_pos_weight, torch.ones(21))  # the loss is the paper's
     model.explanation_odds.copy_(torch.linspace(0.2, 5.0, 21))
-    model.explanation_adjustment = 0.5
+    model.prior = ExplanationPrior(adjustment=0.5)
     d = model.explanation_odds**0.5
     batch = {
         "image": torch.randint(0, 255, (3, 3, 32, 32), dtype=torch.uint8),
@@ -573,9 +574,9 @@ def test_logit_adjustment_moves_only_the_explanation_decisions():
     assert loss.item() == pytest.approx(F.binary_cross_entropy_with_logits(logits, batch["explanations"]).item())
     decided = logits + d.log() > 0
     assert not torch.equal(decided, logits > 0)  # the check below can tell them apart
-    assert torch.equal(torch.stack([r["explanation_decisions"] for r in pred]), decided)
-    assert torch.allclose(torch.stack([r["explanations"] for r in pred]), torch.sigmoid(logits))
-    assert torch.allclose(pred[0]["explanation_cuts"], 1 / (1 + d))
+    assert torch.equal(torch.stack([r.explanation_decisions for r in pred]), decided)
+    assert torch.allclose(torch.stack([r.explanations for r in pred]), torch.sigmoid(logits))
+    assert torch.allclose(pred[0].explanation_cuts, 1 / (1 + d))
     # The metrics score the moved decisions; the actions' are untouched.
     scored = model.metrics["val_explanation"].compute()
     expected = MultilabelF1Scores(21)

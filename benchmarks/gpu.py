@@ -560,7 +560,7 @@ def generated_cache(work: Path, name: str, s: Settings, device, frames: dict) ->
 
 
 def resident_bytes(frames: int, objects_per_frame: float, shapes: dict) -> float:
-    """Bytes a split takes held on a device (as :class:`~oia_lightning.data.features.ResidentSplit`
+    """Bytes a split takes held on a device (as :class:`~oia_lightning.data.resident.ResidentSplit`
     counts them): per frame the scene map and the labels, per object its ROI features, box, score and class."""
     itemsize = 2 if shapes["dtype"] == "float16" else 4
     per_frame = math.prod(shapes["global"]) * itemsize + (4 + 21 + 2) * 4

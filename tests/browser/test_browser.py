@@ -7,7 +7,6 @@ runs, its run list loaded in headless Chromium, both names on the page. The serv
 from __future__ import annotations
 
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -16,10 +15,10 @@ import time
 import urllib.request
 
 import pytest
+from browser import CHROMIUM
 
 from oia_lightning.runtime import tracking
 
-CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
 SERVER_START_S = 180  # the UI server imports MLflow's whole web app: tens of seconds on a busy 2-core machine
 
 pytestmark = [

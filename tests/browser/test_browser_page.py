@@ -12,7 +12,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from test_browser import CHROMIUM
+from browser import CHROMIUM
 
 from oia_lightning.outputs.html import Page
 

@@ -11,59 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from counting import CountingBackbone, tiny_datamodule
 from tiny import CONFIGS, TINY_DATA, TINY_DETECTOR
-from torch import nn
 
 from oia_lightning.cli import cli_main, main
 from oia_lightning.data import features
 from oia_lightning.data.datamodule import OIADataModule
 from oia_lightning.experiments import cache, cache_writer
-from oia_lightning.models.backbones import BackboneOutput, FasterRCNNBackbone
+from oia_lightning.models.backbones import FasterRCNNBackbone
 from oia_lightning.models.global_module import GlobalModule
 from oia_lightning.models.heads import OIAHead
 from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.selectors import TopKSelector
 from oia_lightning.models.weights import backbone_cache_key, backbone_key
-
-
-class CountingBackbone(nn.Module):
-    """A cheap frozen backbone whose outputs follow the image, counting the images it sees.
-
-    Set ``fail_after`` to raise KeyboardInterrupt (as Ctrl-C would) once that many images went through.
-    """
-
-    def __init__(self, max_objects: int = 3, seed: int = 0, weights: str | None = None) -> None:
-        super().__init__()
-        self.max_objects = max_objects
-        self.seed = seed
-        self.weights = weights
-        self.fail_after: int | None = None
-        self.scale = 1.0  # of the feature maps
-        self.images_seen = 0
-        self.frozen = True
-
-    global_channels = object_channels = 4
-    # The rest of the backbone contract (oia_lightning.models.contracts.Backbone).
-    global_size = scene_image = None
-    persistent = True
-    objects = "detected"
-
-    def forward(self, images, file_names=None) -> BackboneOutput:
-        if self.fail_after is not None and self.images_seen + len(images) > self.fail_after:
-            raise KeyboardInterrupt
-        self.images_seen += len(images)
-        x = torch.stack([im.float() / 255 for im in images])  # (B, 3, H, W)
-        g = nn.functional.adaptive_avg_pool2d(x, (2, 3)).repeat(1, 2, 1, 1)[:, :4] * self.scale  # (B, 4, 2, 3)
-        n = [1 + int(im.float().mean()) % self.max_objects for im in images]
-        objs = [g[i, :, :1, :1].expand(k, 4, 7, 7) * torch.arange(1, k + 1).view(k, 1, 1, 1) for i, k in enumerate(n)]
-        boxes = [torch.arange(4 * k, dtype=torch.float32).view(k, 4) for k in n]
-        return BackboneOutput(
-            g, objs, boxes, [torch.linspace(1, 0.5, k) for k in n], [torch.ones(k, dtype=torch.long) for k in n]
-        )
-
-
-def _dm(root, **kwargs) -> OIADataModule:
-    return OIADataModule(root=str(root), batch_size=2, num_workers=0, **kwargs)
 
 
 def _arrays(folder, split="val") -> dict[str, np.ndarray]:
@@ -82,9 +42,9 @@ def test_cached_logits_match_the_detector_inline(tiny_root, tmp_path):
     backbone.detector.rpn._pre_nms_top_n["testing"] = 60
     backbone.detector.rpn._post_nms_top_n["testing"] = 30
     model = OIAModule(backbone, OIAHead(dropout=0.0), GlobalModule(), TopKSelector(k=5)).eval()
-    folder = cache.build(tmp_path / "c", backbone, _dm(tiny_root), splits=["val"], progress=False)
+    folder = cache.build(tmp_path / "c", backbone, tiny_datamodule(tiny_root), splits=["val"], progress=False)
 
-    inline, cached = _dm(tiny_root), _dm(tiny_root, features=str(folder))
+    inline, cached = tiny_datamodule(tiny_root), tiny_datamodule(tiny_root, features=str(folder))
     for dm in (inline, cached):
         dm.setup("validate")
     logits = []
@@ -112,8 +72,10 @@ def test_features_outside_float16_range_are_rescaled(tiny_root, tmp_path):
     backbone = CountingBackbone()
     for scale in (1e-7, 1e6):  # a random MobileNet's features are ~1e-7; float16 stops at 65504
         backbone.scale = scale
-        folder = cache.build(tmp_path / f"c{scale}", backbone, _dm(tiny_root), splits=["val"], progress=False)
-        sample = _dm(tiny_root).split_data("val").samples[0]
+        folder = cache.build(
+            tmp_path / f"c{scale}", backbone, tiny_datamodule(tiny_root), splits=["val"], progress=False
+        )
+        sample = tiny_datamodule(tiny_root).split_data("val").samples[0]
         got = features.FeatureCache(folder).split("val").item(sample.image_path.name)["features"]
         with torch.no_grad():
             want = backbone([cache_image(tiny_root, sample)])
@@ -121,7 +83,7 @@ def test_features_outside_float16_range_are_rescaled(tiny_root, tmp_path):
         torch.testing.assert_close(got["object_features"], want.object_features[0], rtol=1e-3, atol=0)
     backbone.scale = float("nan")
     with pytest.raises(features.CacheError, match="non-finite"):
-        cache.build(tmp_path / "nan", backbone, _dm(tiny_root), splits=["val"], progress=False)
+        cache.build(tmp_path / "nan", backbone, tiny_datamodule(tiny_root), splits=["val"], progress=False)
 
 
 def cache_image(root, sample) -> torch.Tensor:
@@ -132,24 +94,24 @@ def cache_image(root, sample) -> torch.Tensor:
 
 def test_another_key_is_refused(tiny_root, tmp_path):
     folder = cache.build(
-        tmp_path / "c", CountingBackbone(max_objects=3), _dm(tiny_root), splits=["val"], progress=False
+        tmp_path / "c", CountingBackbone(max_objects=3), tiny_datamodule(tiny_root), splits=["val"], progress=False
     )
     other = CountingBackbone(max_objects=4)
     with pytest.raises(features.CacheError, match=r"another key.*max_objects: cache 3, config 4"):
-        cache.build(folder, other, _dm(tiny_root), splits=["val"], progress=False)
+        cache.build(folder, other, tiny_datamodule(tiny_root), splits=["val"], progress=False)
     with pytest.raises(features.CacheError, match=r"another backbone.*max_objects"):
         features.FeatureCache(folder).check_backbone(backbone_cache_key(other))
     with pytest.raises(features.CacheError, match=r"random_seed: cache 0, config 1"):
         features.FeatureCache(folder).check_backbone(backbone_cache_key(CountingBackbone(seed=1)))
     with pytest.raises(features.CacheError, match="image size"):
-        _dm(tiny_root, features=str(folder), image_size=(32, 56))
+        tiny_datamodule(tiny_root, features=str(folder), image_size=(32, 56))
     with pytest.raises(features.CacheError, match="no test split"):
-        _dm(tiny_root, features=str(folder)).setup("test")
+        tiny_datamodule(tiny_root, features=str(folder)).setup("test")
     features.FeatureCache(folder).check_backbone(
         backbone_cache_key(CountingBackbone(max_objects=3))
     )  # the same key is accepted
     # --overwrite replaces it
-    cache.build(folder, other, _dm(tiny_root), splits=["val"], overwrite=True, progress=False)
+    cache.build(folder, other, tiny_datamodule(tiny_root), splits=["val"], overwrite=True, progress=False)
     features.FeatureCache(folder).check_backbone(backbone_cache_key(other))
 
 
@@ -171,21 +133,21 @@ def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):
     interrupted = CountingBackbone()
     interrupted.fail_after = 4
     with pytest.raises(KeyboardInterrupt):
-        cache.build(folder, interrupted, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+        cache.build(folder, interrupted, tiny_datamodule(tiny_root), splits=["val"], shard_size=2, progress=False)
     done = sorted(p.name for p in (folder / "val").iterdir() if p.is_dir())
     assert done == ["shard-00000", "shard-00001"]  # whole shards only, no partial one
     with pytest.raises(features.CacheError, match="1 shard"):  # training refuses the incomplete split
-        _dm(tiny_root, features=str(folder)).setup("validate")
+        tiny_datamodule(tiny_root, features=str(folder)).setup("validate")
 
     backbone = CountingBackbone()
-    cache.build(folder, backbone, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    cache.build(folder, backbone, tiny_datamodule(tiny_root), splits=["val"], shard_size=2, progress=False)
     assert backbone.images_seen == 2  # only the missing shard
     again = CountingBackbone()
-    cache.build(folder, again, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    cache.build(folder, again, tiny_datamodule(tiny_root), splits=["val"], shard_size=2, progress=False)
     assert again.images_seen == 0
 
     fresh = cache.build(
-        tmp_path / "fresh", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False
+        tmp_path / "fresh", CountingBackbone(), tiny_datamodule(tiny_root), splits=["val"], shard_size=2, progress=False
     )
     resumed, whole = _arrays(folder), _arrays(fresh)
     assert resumed.keys() == whole.keys()
@@ -195,32 +157,32 @@ def test_interrupted_build_resumes_where_it_stopped(tiny_root, tmp_path):
 
 def test_truncated_or_corrupt_shards_are_rebuilt(tiny_root, tmp_path):
     folder = cache.build(
-        tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False
+        tmp_path / "c", CountingBackbone(), tiny_datamodule(tiny_root), splits=["val"], shard_size=2, progress=False
     )
     before = _arrays(folder)
     truncated = folder / "val" / "shard-00001" / "objects.npy"
     truncated.write_bytes(truncated.read_bytes()[:-40])
     with pytest.raises(features.CacheError, match="shard-00001: objects.npy is .* bytes"):
-        _dm(tiny_root, features=str(folder)).setup("validate")
+        tiny_datamodule(tiny_root, features=str(folder)).setup("validate")
     corrupt = folder / "val" / "shard-00002" / "global.npy"
     data = bytearray(corrupt.read_bytes())
     data[-1] ^= 0xFF  # same size, other content: only the checksum tells
     corrupt.write_bytes(bytes(data))
 
     backbone = CountingBackbone()
-    cache.build(folder, backbone, _dm(tiny_root), splits=["val"], shard_size=2, progress=False)
+    cache.build(folder, backbone, tiny_datamodule(tiny_root), splits=["val"], shard_size=2, progress=False)
     assert backbone.images_seen == 4  # the two damaged shards, nothing else
     after = _arrays(folder)
     for name in before:
         assert np.array_equal(after[name], before[name]), name
-    dm = _dm(tiny_root, features=str(folder))
+    dm = tiny_datamodule(tiny_root, features=str(folder))
     dm.setup("validate")
     assert len(list(dm.val_dataloader())) == 3
 
 
 def test_every_shard_is_opened_once_per_process(tiny_root, tmp_path, monkeypatch):
     folder = cache.build(
-        tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=1, progress=False
+        tmp_path / "c", CountingBackbone(), tiny_datamodule(tiny_root), splits=["val"], shard_size=1, progress=False
     )
     opened = []
     real = features._Shard.__init__
@@ -248,9 +210,9 @@ def test_opening_every_shard_raises_the_open_file_limit(monkeypatch):
 
 
 def test_features_refuse_augmentation(tiny_root, tmp_path):
-    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], progress=False)
+    folder = cache.build(tmp_path / "c", CountingBackbone(), tiny_datamodule(tiny_root), splits=["val"], progress=False)
     with pytest.raises(ValueError, match="hflip"):
-        _dm(tiny_root, features=str(folder), hflip=0.5)
+        tiny_datamodule(tiny_root, features=str(folder), hflip=0.5)
 
 
 @pytest.mark.slow  # seconds: the CLI end to end
@@ -296,7 +258,7 @@ def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_
 
     def second() -> None:
         try:
-            cache.build(folder, CountingBackbone(), _dm(tiny_root), splits=["val"], progress=False)
+            cache.build(folder, CountingBackbone(), tiny_datamodule(tiny_root), splits=["val"], progress=False)
         except BaseException as err:  # noqa: BLE001 - reported below
             errors.append(err)
 
@@ -316,7 +278,7 @@ def test_a_second_builder_waits_and_deletes_nothing_of_the_first(tiny_root, tmp_
     held.release()  # the first builder is gone: its leftovers are stale now
     thread.join(60)
     assert not thread.is_alive() and not errors
-    assert len(features.FeatureCache(folder).split("val")) == len(_dm(tiny_root).split_data("val").samples)
+    assert len(features.FeatureCache(folder).split("val")) == len(tiny_datamodule(tiny_root).split_data("val").samples)
     assert not live.exists()
 
 
@@ -330,7 +292,7 @@ def test_shards_reach_the_disk_before_their_rename(tiny_root, tmp_path, monkeypa
         cache_writer.os, "replace", lambda a, b: (events.append(("replace", f"{a} -> {b}")), replace(a, b))[1]
     )
     folder = cache.build(
-        tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], shard_size=2, progress=False
+        tmp_path / "c", CountingBackbone(), tiny_datamodule(tiny_root), splits=["val"], shard_size=2, progress=False
     )
     renames = [i for i, (kind, what) in enumerate(events) if kind == "replace" and "/.shard-" in what]
     assert len(renames) == len(list((folder / "val").glob("shard-*"))) >= 2

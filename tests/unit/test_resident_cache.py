@@ -8,10 +8,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_cache import CountingBackbone, _dm
+from counting import CountingBackbone, tiny_datamodule
 
 from oia_lightning.data import features
-from oia_lightning.data.features import ResidentLoader, ResidentSplit, collate_features
+from oia_lightning.data import resident as resident_module
+from oia_lightning.data.features import collate_features
+from oia_lightning.data.resident import ResidentLoader, ResidentSplit
 from oia_lightning.experiments import cache
 from oia_lightning.models.backbones import BackboneOutput
 
@@ -20,9 +22,14 @@ def _cached(tiny_root, tmp_path, scale=1.0, shard_size=2):
     backbone = CountingBackbone()
     backbone.scale = scale
     folder = cache.build(
-        tmp_path / f"c{scale}", backbone, _dm(tiny_root), splits=["val"], shard_size=shard_size, progress=False
+        tmp_path / f"c{scale}",
+        backbone,
+        tiny_datamodule(tiny_root),
+        splits=["val"],
+        shard_size=shard_size,
+        progress=False,
     )
-    dm = _dm(tiny_root, features=str(folder))
+    dm = tiny_datamodule(tiny_root, features=str(folder))
     return dm.feature_cache.split("val"), dm.split_data("val").samples
 
 
@@ -56,7 +63,7 @@ def test_resident_batches_equal_the_memory_mapped_ones(tiny_root, tmp_path, scal
 
 def test_a_split_that_does_not_fit_is_refused_with_both_sizes(tiny_root, tmp_path, monkeypatch):
     split, samples = _cached(tiny_root, tmp_path)
-    monkeypatch.setattr(features, "_free_bytes", lambda device: 1000)
+    monkeypatch.setattr(resident_module, "_free_bytes", lambda device: 1000)
     with pytest.raises(features.CacheError, match=r"take 0\.00 GB, but cpu has 0\.00 GB free.*features_device: null"):
         ResidentSplit(split, samples, "cpu")
 
@@ -102,12 +109,12 @@ def test_validate_from_the_resident_cache_gives_the_same_metrics(tiny_root, tmp_
     from oia_lightning.models.oia_module import OIAModule
     from oia_lightning.models.selectors import TopKSelector
 
-    folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], progress=False)
+    folder = cache.build(tmp_path / "c", CountingBackbone(), tiny_datamodule(tiny_root), splits=["val"], progress=False)
     seed_everything(0)
     model = OIAModule(CountingBackbone(), OIAHead(dropout=0.0), GlobalModule(), TopKSelector(k=2))
     metrics = []
     for device in (None, "cpu"):
-        dm = _dm(tiny_root, features=str(folder), features_device=device)
+        dm = tiny_datamodule(tiny_root, features=str(folder), features_device=device)
         trainer = Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
         metrics.append(trainer.validate(model, datamodule=dm, verbose=False)[0])
         assert isinstance(trainer.val_dataloaders, ResidentLoader) == (device is not None)
@@ -117,7 +124,7 @@ def test_validate_from_the_resident_cache_gives_the_same_metrics(tiny_root, tmp_
 
 def test_features_device_needs_a_cache_and_a_known_device(tiny_root):
     with pytest.raises(ValueError, match="set data.features"):
-        _dm(tiny_root, features_device="cpu")
+        tiny_datamodule(tiny_root, features_device="cpu")
 
 
 def test_a_packed_batch_moves_and_pins_one_tensor_per_field(tiny_root, tmp_path, monkeypatch):

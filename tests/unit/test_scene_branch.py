@@ -10,7 +10,8 @@ from torch import nn
 
 from oia_lightning.data.bdd_oia import read_split
 from oia_lightning.data.datamodule import OIADataModule
-from oia_lightning.data.features import FeatureCache, ResidentSplit
+from oia_lightning.data.features import FeatureCache
+from oia_lightning.data.resident import ResidentSplit
 from oia_lightning.experiments import cache
 from oia_lightning.models.backbones import FasterRCNNBackbone, backbone_key
 from oia_lightning.models.global_module import GlobalModule

@@ -47,7 +47,8 @@ from oia_lightning.data.bdd_oia import (
     no_label_files_message,
     read_split,
 )
-from oia_lightning.data.features import CachedSplit, FeatureCache, ResidentLoader, ResidentSplit, collate_features
+from oia_lightning.data.features import CachedSplit, FeatureCache, collate_features
+from oia_lightning.data.resident import ResidentLoader, ResidentSplit
 from oia_lightning.data.transforms import (
     AugmentConfig,
     OIATransform,

@@ -186,7 +186,8 @@ def bench_data(work: Path, repeats: int) -> dict:
     import numpy as np
     import torch
 
-    from oia_lightning.data.datamodule import OIADataModule, collate
+    from oia_lightning.data.datamodule import OIADataModule
+    from oia_lightning.data.datasets import collate
     from oia_lightning.data.transforms import keep_freed_frames
 
     cv2.setNumThreads(1)  # as in a DataLoader worker

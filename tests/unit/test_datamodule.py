@@ -8,7 +8,8 @@ import torch
 from fixtures_oia import H, Rec, W, actions, make_root, reasons, write_jpeg
 
 from oia_lightning.data.bdd_oia import DatasetError
-from oia_lightning.data.datamodule import OIADataModule, collate
+from oia_lightning.data.datamodule import OIADataModule
+from oia_lightning.data.datasets import collate
 from oia_lightning.data.transforms import OIATransform, build_augmentations, flip_labels
 from oia_lightning.labels import (
     ACTION_FLIP,
@@ -219,7 +220,7 @@ def test_built_from_yaml_like_the_lightning_cli(tmp_path):
 
 @pytest.mark.parametrize(("n", "world"), [(7, 2), (9, 2), (6, 2), (5, 3), (1, 2)])
 def test_eval_shards_count_every_sample_once(n, world):
-    from oia_lightning.data.datamodule import EvalShardSampler, PaddingMarked
+    from oia_lightning.data.datasets import EvalShardSampler, PaddingMarked
 
     class Items(torch.utils.data.Dataset):
         def __len__(self):

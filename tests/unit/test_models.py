@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch.nn import functional as F
 
-from oia_lightning.data.datamodule import EvalShardSampler
+from oia_lightning.data.datasets import EvalShardSampler
 from oia_lightning.data.objects import BatchObjects
 from oia_lightning.metrics import MultilabelF1Scores
 from oia_lightning.models.backbones import FasterRCNNBackbone, ResNetBackbone, WeightsError

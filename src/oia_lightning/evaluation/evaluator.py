@@ -4,7 +4,7 @@ and tensors gathered from every rank.
 A measure (grounding, calibration, tuned thresholds, objects removed, conditions, corruptions, the
 test figures) is a :class:`TestEvaluator`: at ``oia test`` it collects what each batch gives in
 ``on_test_batch_end`` and computes and logs at ``on_test_epoch_end``. Under DDP the sampler pads a
-rank's share with repeated frames (``batch["padding"]``, :class:`~oia_lightning.data.datamodule.EvalShardSampler`),
+rank's share with repeated frames (``batch["padding"]``, :class:`~oia_lightning.data.datasets.EvalShardSampler`),
 which every measure leaves out so that each frame counts once.
 """
 

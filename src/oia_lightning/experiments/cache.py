@@ -157,7 +157,7 @@ def _build_locked(
     from tqdm.auto import tqdm
 
     from oia_lightning.data.bdd_oia import available_splits
-    from oia_lightning.data.datamodule import OIADataset, check_readable, collate
+    from oia_lightning.data.datasets import OIADataset, check_readable, collate
 
     key_path = folder / KEY_FILE
     if key_path.is_file():

@@ -72,7 +72,7 @@ class OIAPyfuncModel(mlflow.pyfunc.PythonModel):
         import pandas as pd
         import torch
 
-        from oia_lightning.data.datamodule import frame_batch
+        from oia_lightning.data.datasets import frame_batch
 
         if "path" not in model_input.columns:
             raise ValueError(

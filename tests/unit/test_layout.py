@@ -157,10 +157,17 @@ def test_the_private_import_check_finds_one_inside_a_function():
 
 
 #: The longest a module may grow before it is split by concern (a reader should see one at a time).
-MAX_LINES = 650
+MAX_LINES = 500
+#: The LightningModule composes the components and their loss; the rest lives beside it.
+MAX_MODULE_LINES = 450
 
 
 def test_no_module_is_longer_than_a_reader_can_hold():
     lengths = {str(f.relative_to(PACKAGE)): len(f.read_text().splitlines()) for f in PACKAGE.rglob("*.py")}
     assert max(lengths.values()) > 300  # the scan sees the package
     assert {f: n for f, n in lengths.items() if n > MAX_LINES} == {}
+
+
+def test_the_lightning_module_stays_slim():
+    lines = len((PACKAGE / "models" / "oia_module.py").read_text().splitlines())
+    assert 300 < lines <= MAX_MODULE_LINES, lines

@@ -25,9 +25,10 @@ import tempfile
 from pathlib import Path
 
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch import LightningModule, Trainer
 from torch import Tensor
 
+from oia_lightning.evaluation.evaluator import TestEvaluator
 from oia_lightning.evaluation.thresholds import explanation_scores, val_outputs
 from oia_lightning.labels import EXPLANATIONS, Group
 
@@ -110,7 +111,7 @@ def group_errors(
     return out
 
 
-class Calibration(Callback):
+class Calibration(TestEvaluator):
     """At ``oia test``: the ECE of the test split before and after temperatures fitted on val, and
     the reliability diagram (module docstring). ``logger``: where the figure goes (an MLflow logger
     with ``run_id``; None: no figure). Under DDP every rank's share is gathered, DDP's padding
@@ -128,13 +129,7 @@ class Calibration(Callback):
     @torch.no_grad()
     def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.temperatures: dict[str, float] = {"action": 1.0, "explanation": 1.0}
-        self.collected: dict[str, list[Tensor]] = {
-            "action": [],
-            "explanation": [],
-            "action_t": [],
-            "explanation_t": [],
-            "keep": [],
-        }
+        self.start_collecting()
         dm = trainer.datamodule
         if dm is None or not hasattr(dm, "split_loader"):
             return
@@ -151,27 +146,11 @@ class Calibration(Callback):
                 self.temperatures[kind] = fit_temperature(torch.cat(logits[kind]), torch.cat(logits[f"{kind}_t"]))
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
-        if outputs is None or not hasattr(outputs, "explanation_logits"):
+        if not self.scored(outputs):
             return
         a, e = self._logits(pl_module, outputs)
-        if a is not None:
-            self.collected["action"].append(a)
-            self.collected["action_t"].append(batch["actions"])
-        self.collected["explanation"].append(e)
-        self.collected["explanation_t"].append(batch["explanations"])
-        padding = batch.get("padding")
-        self.collected["keep"].append(
-            torch.ones(len(e), dtype=torch.bool, device=e.device) if padding is None else ~padding
-        )
-
-    def _gathered(self, trainer: Trainer, pl_module: LightningModule) -> dict[str, Tensor]:
-        """The collected tensors of every rank (each rank holds as many samples: DDP's padding makes
-        them equal), the padding dropped, on the CPU."""
-        out = {kind: torch.cat(parts) for kind, parts in self.collected.items() if parts}
-        if trainer.world_size > 1:
-            out = {kind: pl_module.all_gather(t).flatten(0, 1) for kind, t in out.items()}
-        keep = out.pop("keep")
-        return {kind: t[keep].cpu() for kind, t in out.items()}
+        actions = {} if a is None else {"action": a, "action_t": batch["actions"]}  # a softmax head's: none
+        self.collect(batch, explanation=e, explanation_t=batch["explanations"], **actions)
 
     def _pairs(
         self, scores: dict[str, Tensor], temperature: bool
@@ -185,9 +164,9 @@ class Calibration(Callback):
         return pair("action"), pair("explanation")
 
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        if not self.collected["explanation"]:
+        scores = self.gathered(trainer, pl_module)
+        if "explanation" not in scores:
             return
-        scores = self._gathered(trainer, pl_module)
         raw, calibrated = self._pairs(scores, False), self._pairs(scores, True)
         values = {f"test/{k}": v for k, v in group_errors(*raw, self.bins).items()}
         values.update({f"{CALIBRATED_PREFIX}/{k}": v for k, v in group_errors(*calibrated, self.bins).items()})

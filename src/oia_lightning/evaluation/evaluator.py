@@ -41,11 +41,15 @@ class TestEvaluator(Callback):
         """``values`` summed over the DDP ranks (themselves on one process)."""
         return trainer.strategy.reduce(values, reduce_op="sum") if trainer.world_size > 1 else values
 
+    def start_collecting(self) -> None:
+        """Empty the collection (at the start of a test)."""
+        self._collected: dict[str, list[Tensor]] = {}
+
     def collect(self, batch: dict[str, Any], **tensors: Tensor) -> None:
         """Keep this batch's tensors (each (B, ...), on any device) with its rows that count, for
-        :meth:`gathered`; the first call of a test starts the collection afresh."""
+        :meth:`gathered`."""
         if not hasattr(self, "_collected"):
-            self._collected: dict[str, list[Tensor]] = {}
+            self.start_collecting()
         size = len(next(iter(tensors.values())))
         for name, t in {**tensors, "_kept": self.kept(batch, size)}.items():
             self._collected.setdefault(name, []).append(t.detach())

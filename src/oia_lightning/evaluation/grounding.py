@@ -54,13 +54,14 @@ import zlib
 from collections.abc import Mapping
 
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
 from torchvision.ops import box_iou
 
 from oia_lightning.data.causes import Cause, causes_path, read_causes
 from oia_lightning.data.datamodule import test_split_of
+from oia_lightning.evaluation.evaluator import TestEvaluator
 from oia_lightning.labels import EXPLANATION_KEYS
 from oia_lightning.models.prediction import PredictionRow
 
@@ -218,11 +219,13 @@ def deletion_curves(
     return torch.sigmoid(chosen[..., 0])
 
 
-class GroundingScore(Callback):
+class GroundingScore(TestEvaluator):
     """At ``oia test``: the grounding score of the test split (module docstring), when the data root
     has a cause file for it and the model has object slots; with ``cells`` (``oia test
     --grounding_cells true``) also the scene cells' (49 more runs of the trainable part a batch: at
     demo scale about a minute more a test on 2 cores). Sums are reduced over DDP ranks."""
+
+    NEEDS = "selection"  # the kept objects, whose evidence is scored
 
     def __init__(self, iou: float = IOU, cells: bool = False) -> None:
         self.iou = iou
@@ -244,13 +247,13 @@ class GroundingScore(Callback):
         self.causes = read_causes(path)
 
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
-        if self.causes is None or outputs is None or not hasattr(outputs, "selection"):
+        if self.causes is None or not self.scored(outputs):
             return
-        padding = batch.get("padding")
+        kept = self.kept(batch, len(batch["file_name"])).tolist()
         curves = []  # (image, explanation, evidence of the kept slots, their detection scores)
         for i, row in enumerate(pl_module.prediction_rows(outputs, batch, cells=self.cells)):
-            if padding is not None and bool(padding[i]):
-                continue  # DDP's repeated frames: counted once
+            if not kept[i]:
+                continue
             for key, values in frame_scores(row, self.causes.get(row.file_name, {}), self.iou):
                 j = EXPLANATION_KEYS.index(key)
                 if "all_hit1" in values and row.evidence_objects is not None and len(row.evidence_objects) > 0:
@@ -282,10 +285,7 @@ class GroundingScore(Callback):
     def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if self.causes is None:
             return
-        both = torch.stack([self.sums, self.counts]).to(pl_module.device)
-        if trainer.world_size > 1:
-            both = trainer.strategy.reduce(both, reduce_op="sum")
-        sums, counts = both.cpu()
+        sums, counts = self.summed(trainer, torch.stack([self.sums, self.counts]).to(pl_module.device)).cpu()
         total, n_total = sums.sum(0), counts.sum(0)
         values = {}
         counted = ((NAMES[0], "count"), (CELL_NAMES[0], "cell_count"), (RECALL_NAMES[0], "all_count"))

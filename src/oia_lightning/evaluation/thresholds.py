@@ -20,10 +20,11 @@ from collections.abc import Iterator
 from typing import Any
 
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 
+from oia_lightning.evaluation.evaluator import TestEvaluator
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 from oia_lightning.metrics import MultilabelF1Scores
 
@@ -80,7 +81,7 @@ def explanation_scores(pl_module: LightningModule, out) -> Tensor:
     return out.explanation_logits.float() if scores is None else scores(out)
 
 
-class ValTunedThresholds(Callback):
+class ValTunedThresholds(TestEvaluator):
     """At ``oia test``: tune per-class thresholds on the val split, then log test metrics with them
     as ``test_tuned/{action,explanation}_{f1_all,mf1,f1_<key>}`` (single process; under DDP
     every rank tunes on the whole val split, so all ranks agree)."""
@@ -121,10 +122,10 @@ class ValTunedThresholds(Callback):
     def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         if not self.metrics:
             return
-        if outputs is None or not hasattr(outputs, "explanation_logits"):
+        if not self.scored(outputs):
             raise RuntimeError("ValTunedThresholds needs test_step to return the model's OIAOutput")
         a, e = self._scores(pl_module, outputs)
-        keep = ~batch["padding"] if "padding" in batch else slice(None)  # DDP's padding: counted once
+        keep = self.kept(batch, len(a), a.device)
         self.metrics["action"].update(a[keep], batch["actions"][keep])
         self.metrics["explanation"].update(e[keep], batch["explanations"][keep])
 

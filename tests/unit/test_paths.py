@@ -46,3 +46,8 @@ def test_former_paths_resolve_the_path_given_and_know_only_moved_files(in_tmp_cw
     assert paths.former_paths(CONFIGS / "scale" / "demo" / "run.yaml") == []  # never moved
     assert paths.former_paths(in_tmp_cwd / "paper" / "top10.yaml") == []  # not the configs folder's
     assert paths.former_paths(in_tmp_cwd / "paper" / "top10.yaml", in_tmp_cwd) == []  # a folder without moves
+
+
+def test_a_path_in_the_checkout_is_shown_from_its_root(tmp_path):
+    assert paths.shown(paths.config("detector/demo.yaml")) == "configs/detector/demo.yaml"
+    assert paths.shown(tmp_path / "x.yaml") == str(tmp_path / "x.yaml")

@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     print("\n" + summary(results))
     for config, run_id in runs.items():
-        print(f"MLflow run of {config}: {run_id}")
+        print(f"MLflow run of {paths.shown(config)}: {run_id}")
     print(f"in {tracking.tracking_uri()}. Browse them with:  make ui   (then open http://127.0.0.1:5000)")
     out = Path(args.results)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -279,7 +279,7 @@ def pretrain_detector(path: str, config: str, data: str) -> dict:
     Path(path + ".json").write_text(json.dumps(record) + "\n")
     return {
         "file": path,
-        "how": f"pre-trained with {config}",
+        "how": f"pre-trained with {paths.shown(config)}",
         **{k: v for k, v in record.items() if k not in ("config", "data")},
     }
 

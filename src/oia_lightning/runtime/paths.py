@@ -34,6 +34,15 @@ def config(name: str | Path, folder: str | Path | None = None) -> Path:
     return configs_dir(folder) / name
 
 
+def shown(path: str | Path) -> str:
+    """``path`` as a person reads it: relative to the checkout when it lies in it
+    (``configs/detector/demo.yaml``), else as given."""
+    try:
+        return Path(path).resolve().relative_to(CHECKOUT).as_posix()
+    except ValueError:
+        return str(path)
+
+
 def moved(folder: str | Path | None = None) -> dict[str, str]:
     """The configs folder's moves, old path -> new path under it ({} without a ``moved.yaml``)."""
     import yaml

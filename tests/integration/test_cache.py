@@ -247,6 +247,10 @@ def test_features_refuse_augmentation(tiny_root, tmp_path):
     folder = cache.build(tmp_path / "c", CountingBackbone(), _dm(tiny_root), splits=["val"], progress=False)
     with pytest.raises(ValueError, match="hflip"):
         _dm(tiny_root, features=str(folder), hflip=0.5)
+    # Image corruptions as augmentation: the train split is served as frames, the others from the cache.
+    dm = _dm(tiny_root, features=str(folder), corruption_augment=0.5)
+    assert dm.dataset("train").features is None and dm.dataset("val").features is not None
+    assert "image" in next(iter(dm.train_dataloader())) and "features" in next(iter(dm.val_dataloader()))
 
 
 @pytest.mark.slow  # seconds: the CLI end to end

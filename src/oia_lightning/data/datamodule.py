@@ -19,7 +19,8 @@ A batch is a dict:
 
 With ``features`` (a folder made by ``oia cache``) the splits' batches carry ``"features"``, the
 frozen backbone's cached :class:`~oia_lightning.data.outputs.BackboneOutput` (float16), in
-place of ``"image"``: nothing is decoded and the model skips its backbone.
+place of ``"image"``: nothing is decoded and the model skips its backbone (but for the train split
+with ``corruption_augment``: the corruptions act on frames, so those are decoded and detected).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -74,10 +75,12 @@ def _load(
     explanations: np.ndarray | None = None,
     single_action: int | None = None,
     features: CachedSplit | None = None,
+    corrupt: Callable[[np.ndarray, str], np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Decode and transform one frame into an item; labels (4,) and (21,) float32 or None;
     ``single_action`` an action index (-1 for unknown) or None. With ``features``, the frame's
-    cached backbone outputs stand in for it (no decoding, no transform)."""
+    cached backbone outputs stand in for it (no decoding, no transform). ``corrupt(frame, file
+    name)`` changes the decoded frame first (``oia test --corruptions``)."""
     if features is not None:
         item: dict[str, Any] = features.item(path.name)
     else:
@@ -86,6 +89,8 @@ def _load(
         except UnreadableImage as err:  # reported in the main process: see collate
             return {"file_name": path.name, "unreadable": err.reason}
         orig_size = torch.tensor(image.shape[:2], dtype=torch.long)
+        if corrupt is not None:
+            image = corrupt(image, path.name)
         if transform is not None:
             out = transform(image, actions, explanations)
             image, actions, explanations = out.image, out.actions, out.explanations
@@ -105,7 +110,8 @@ class OIADataset(Dataset):
     """The labelled samples of one split.
 
     Item: ``image`` (3, H, W) uint8, ``actions`` (4,) float32, ``explanations`` (21,) float32,
-    ``file_name`` str, ``orig_size`` (2,) long (height, width before resizing).
+    ``file_name`` str, ``orig_size`` (2,) long (height, width before resizing). ``corrupt(frame,
+    file name) -> frame``, if given, changes each decoded frame before the transform.
     """
 
     def __init__(
@@ -114,11 +120,13 @@ class OIADataset(Dataset):
         transform: OIATransform | None = None,
         single_actions: dict[str, int] | None = None,
         features: CachedSplit | None = None,
+        corrupt: Callable[[np.ndarray, str], np.ndarray] | None = None,
     ) -> None:
         self.samples = list(samples)
         self.transform = transform
         self.single_actions = single_actions
         self.features = features  # cached backbone outputs served instead of the frames
+        self.corrupt = corrupt
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -128,7 +136,7 @@ class OIADataset(Dataset):
         actions = np.asarray(s.actions, dtype=np.float32)
         explanations = np.asarray(s.explanations, dtype=np.float32)
         single = None if self.single_actions is None else self.single_actions.get(s.file_name, -1)
-        return _load(s.image_path, self.transform, actions, explanations, single, self.features)
+        return _load(s.image_path, self.transform, actions, explanations, single, self.features, self.corrupt)
 
 
 class ImageFolderDataset(Dataset):
@@ -331,6 +339,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         hflip: probability of mirroring a training frame; its labels are permuted with it.
         augment: training augmentations, a list of ``{name: <albumentations transform>, ...}``
             (see ``oia_lightning.data.transforms``); None for none (the paper's).
+        corruption_augment: the probability that a training frame gets one of ``oia test
+            --corruptions``' image corruptions, a kind and a severity at random
+            (:mod:`oia_lightning.data.corruptions`); 0 (the default, the paper's): none. With
+            ``features``, the train split is then served as frames (the detector runs on each).
         keep_confused: keep samples whose confuse bit is set (dropped by default, as the authors do).
         strict: refuse data with any problem (missing images, records in one label file only, ...)
             instead of dropping those records.
@@ -377,6 +389,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         frame_step: int = 1,
         test_split: str = "test",
         max_samples: int | None = None,
+        corruption_augment: float = 0.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)  # logged as flat `data.*` params by the tracking callback
@@ -388,7 +401,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             raise ValueError(f"batch_size must be >= 1 and num_workers >= 0, got {batch_size} and {num_workers}")
         self.root = Path(root).expanduser()
         # Built now, so that a bad augment config fails at construction rather than mid-epoch.
-        self.train_transform = OIATransform(image_size, augment, hflip)
+        self.train_transform = OIATransform(image_size, augment, hflip, corruption_augment=corruption_augment)
         self.eval_transform = OIATransform(image_size)
         self._splits: dict[str, SplitData] = {}
         self._datasets: dict[str, Dataset] = {}
@@ -458,7 +471,8 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             elif split in ALL_SPLITS:
                 transform = self.train_transform if split == "train" else self.eval_transform
                 samples = self.split_data(split).samples
-                cached = self.feature_cache.split(split) if self.feature_cache is not None else None
+                frames = split == "train" and self.hparams.corruption_augment  # corruptions act on frames
+                cached = self.feature_cache.split(split) if self.feature_cache is not None and not frames else None
                 if cached is not None:
                     cached.check_samples(samples)
                 ds = OIADataset(samples, transform, self._single_actions, cached)
@@ -477,7 +491,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         return batch
 
     def train_dataloader(self) -> DataLoader | ResidentLoader:
-        if self.hparams.features_device is not None:
+        if self.hparams.features_device is not None and not self.hparams.corruption_augment:
             return self._resident_loader("train", shuffle=True)
         return super().train_dataloader()
 

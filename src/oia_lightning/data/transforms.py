@@ -1,7 +1,8 @@
 """Decoding and augmenting BDD-OIA frames; the horizontal flip that carries the labels along.
 
 One frame goes: JPEG file -> :func:`decode_image` (OpenCV, RGB, (H, W, 3) uint8) ->
-:class:`OIATransform` (optional resize to ``image_size``, optional augmentations, optional
+:class:`OIATransform` (optional image corruptions at random, :mod:`oia_lightning.data.corruptions`,
+on the frame as decoded; optional resize to ``image_size``, optional augmentations, optional
 horizontal flip with the label permutation) -> :func:`to_tensor` ((3, H, W) uint8).
 
 The paper trains on the native 720x1280 frame with no augmentation, which is the default here.
@@ -45,6 +46,7 @@ import cv2
 import numpy as np
 import torch
 
+from oia_lightning.data.corruptions import RandomCorruptions
 from oia_lightning.labels import ACTION_FLIP, EXPLANATION_FLIP
 from oia_lightning.runtime.compat import shared_empty
 
@@ -209,6 +211,9 @@ class OIATransform:
         image_size: (H, W) to resize to; None keeps the native size (as the paper does).
         augment: albumentations entries (see the module docstring); None for none.
         hflip: probability of a horizontal flip, which also permutes the labels.
+        corruption_augment: probability that a frame gets one of the test-time image corruptions
+            (:class:`~oia_lightning.data.corruptions.RandomCorruptions`: a kind and a severity at
+            random), before the resize; 0 for none.
         seed: seed of the random transforms; None takes it from torch's seed, so
             ``seed_everything`` governs it. DataLoader workers reseed it (:func:`seed_worker`).
     """
@@ -219,28 +224,35 @@ class OIATransform:
         augment: Sequence[Mapping[str, Any]] | None = None,
         hflip: float = 0.0,
         seed: int | None = None,
+        corruption_augment: float = 0.0,
     ) -> None:
         steps = transform_steps(image_size, augment, hflip)
         self.image_size = image_size
         self.hflip = hflip
         self.compose: A.Compose | None = None
+        self.corruptions = RandomCorruptions(corruption_augment) if corruption_augment else None
         if steps:
             try:
                 # save_applied_params: the applied steps are reported, so a flip is known for sure.
                 self.compose = A.Compose(steps, strict=True, save_applied_params=True)
             except ValueError as e:
                 raise ValueError(f"augment: {e}") from None
+        if steps or self.corruptions is not None:
             self.set_random_seed(torch.initial_seed() if seed is None else seed)
 
     def set_random_seed(self, seed: int) -> None:
         """Reseed the random transforms (each DataLoader worker calls this with its own seed)."""
         if self.compose is not None:
             self.compose.set_random_seed(seed % 2**32)
+        if self.corruptions is not None:
+            self.corruptions.set_random_seed(seed + 1)  # a stream apart from the compose's
 
     def __call__(
         self, image: np.ndarray, actions: np.ndarray | None = None, explanations: np.ndarray | None = None
     ) -> Transformed:
         """image (H, W, 3) uint8 RGB -> (H', W', 3); labels permuted when the image is flipped."""
+        if self.corruptions is not None:
+            image = self.corruptions(image)
         if self.compose is None:
             return Transformed(image, actions, explanations, flipped=False)
         out = self.compose(image=image)

@@ -32,11 +32,11 @@ from lightning.pytorch.cli import LightningCLI
 
 from oia_lightning.data.datamodule import OIADataModule, test_split_of
 from oia_lightning.errors import KNOWN_ERRORS, DetectorMismatchError, UsageError
-from oia_lightning.evaluation.measurements import measurements
+from oia_lightning.evaluation.measurements import add_measurement_arguments, measurements
 from oia_lightning.models.detector_record import DETECTOR_KEY, find_recorded_detector
 from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.weights import file_sha256
-from oia_lightning.outputs.callbacks import LearningRates, PredictionWriter, add_predict_arguments, add_test_arguments
+from oia_lightning.outputs.callbacks import LearningRates, PredictionWriter, add_predict_arguments
 from oia_lightning.runtime import precision, threads, tracking
 from oia_lightning.runtime.compat import check_cli_hooks
 from oia_lightning.runtime.runs import CHECKPOINT_RUN_TAG, TEST_SPLIT_TAG
@@ -283,7 +283,7 @@ class OIACLI(LightningCLI):
 
     def _prepare_subcommand_parser(self, klass: type, subcommand: str, **kwargs: Any):
         parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
-        extra = {"predict": add_predict_arguments, "test": add_test_arguments}.get(subcommand)
+        extra = {"predict": add_predict_arguments, "test": add_measurement_arguments}.get(subcommand)
         if extra is not None:
             extra(parser)
         return parser
@@ -541,7 +541,7 @@ class OIACLI(LightningCLI):
                     )
                 )
         if sub == "test" and isinstance(self.model, OIAModule):
-            callbacks += measurements(logger, cfg.num_renders, cfg.grounding_cells, cfg.get("conditions"))
+            callbacks += measurements(logger, cfg.num_renders, cfg.grounding_cells, cfg.get("conditions"), cfg)
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)
@@ -628,4 +628,3 @@ def main(argv: list[str] | None = None) -> None:
     except KNOWN_ERRORS as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(1)
-

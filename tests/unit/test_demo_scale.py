@@ -68,6 +68,7 @@ def test_the_demo_config_is_its_suite_row_at_demo_scale(demo_config):
         "top10_layout_resnet_adjusted",
         "top10_layout_resnet_balanced",
         "object_tokens",
+        "object_tokens_augmented",
     }
     from_suite = parsed(["--config", str(suite.config_path(row)), *suite.scale_args(row)])
     from_demo = parsed(["--config", str(CONFIGS / f"{demo_config}.yaml"), "--data.root", str(DEMO_DATA)])

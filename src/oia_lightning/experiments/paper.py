@@ -124,6 +124,8 @@ CHANGES: dict[str, tuple[str, tuple[str, ...]]] = {
     # the read-out learning only where it predicts alone, and that model weighted
     "top10_layout_resnet_residual": ("top10_layout_resnet_drop", ("model.head.init_args.scene_logits_residual",)),
     "top10_layout_resnet_residual_balanced": ("top10_layout_resnet_residual", ("model.explanation_balance",)),
+    # trained with the test's image corruptions at random (oia_lightning.data.corruptions)
+    "object_tokens_augmented": ("object_tokens", ("data.corruption_augment",)),
 }
 
 
@@ -246,6 +248,23 @@ TABLES: tuple[Table, ...] = (
         "their gradient. Weighted by their rarity: each explanation's positives weigh (negatives / positives) "
         "** 0.5 in the training split's loss. Decided by their training odds: the drop-path model, trained the "
         "same, predicts an explanation when logit + 0.75 log(negatives / positives) > 0 (post-hoc logit adjustment).",
+        in_paper=False,
+    ),
+)
+# Robustness (docs/robustness.md): the paper's model, the baseline and the object-token model as table 8
+# (the last above) has them, and the object-token model trained with the corruptions it is tested on.
+_ROBUSTNESS_ROWS = ("top10", "baseline_resnet101", "object_tokens")
+TABLES += (
+    Table(
+        9,
+        "Robustness: image corruptions, and training with them",
+        (
+            *(r for r in TABLES[-1].rows if r.ablation in _ROBUSTNESS_ROWS),
+            Row("object tokens, trained with image corruptions at random", "object_tokens_augmented", NONE),
+        ),
+        "The clean test split; each row's scores under the image corruptions (`oia test --corruptions all`, "
+        "docs/robustness.md) are in the corruption tables below. Trained with image corruptions: half the "
+        "training frames get one kind at one severity at random, the kinds it is then tested on.",
         in_paper=False,
     ),
 )

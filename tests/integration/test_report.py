@@ -332,3 +332,37 @@ def test_the_report_tables_each_driving_condition(store):
         in table
     )
     assert "| 1 | 0.610 | 0.310 | 0.720 | 0.420 |" in table and "never guessed" in table
+
+
+def test_the_report_tables_and_draws_the_corruptions_against_the_paper_model(store, tmp_path):
+    from oia_lightning.evaluation.robustness import corruption_metrics
+
+    def logged(step: float, clean: float = 0.8) -> dict[str, float]:
+        """The metrics `oia test --corruptions fog,jpeg` logs for mF1s falling by ``step`` a severity."""
+        scores = {
+            (k, s): {"action": clean - step * s, "explanation": 0.4} for k in ("fog", "jpeg") for s in range(1, 6)
+        }
+        return corruption_metrics(scores, {"action": clean, "explanation": 0.5}, frames=6)
+
+    night = {"test/condition/timeofday_night/action_mf1": 0.6, "test/condition/timeofday_night/explanation_mf1": 0.3}
+    _run(store, "top10", 0, {**_metrics(0.5), **logged(0.1), **night}, suite="corruptions")
+    _run(store, "top10", 1, {**_metrics(0.5), **logged(0.1), **night}, suite="corruptions")
+    _run(store, "object_tokens_augmented", 0, {**_metrics(0.6), **logged(0.05)}, suite="corruptions")
+    rep = report.build_report(store, "corruptions", tables=(9,))
+    md = rep.markdown
+    table = md.split("## Image corruptions (not in the paper)")[1]
+    assert (
+        "| config | n | action clean | action corrupted | action drop | expl clean | expl corrupted | expl drop |"
+        in table
+    )
+    # top10: 0.8 clean, 0.7 .. 0.3 corrupted (mean 0.5, a drop of 0.375), twice
+    assert "| full model (top-10) (`top10`) | 2 | 0.800 ± 0.000 | 0.500 ± 0.000 | 0.375 ± 0.000 |" in table
+    assert "| fog | jpeg |" in md.split("## Image corruptions by kind, action mF1")[1]
+    # Against the paper's model: errors 0.25 .. 0.45 against 0.3 .. 0.7 (sums 1.75 and 2.5), clean 0.2 both.
+    mce = md.split("## Image corruptions: action mCE against the paper's model (not in the paper)")[1]
+    assert "| full model (top-10) (`top10`) | 1.000 | 1.000 | 1.000 | 1.000 |" in mce
+    assert "(`object_tokens_augmented`) | 0.700 | 0.500 | 0.700 | 0.700 |" in mce
+    names = [p.name for p in report.write_figures(rep, tmp_path)]
+    assert names[-3:] == ["corruptions-action.png", "corruptions-explanation.png", "conditions.png"]
+    for name in names[-3:]:
+        assert cv2.imread(str(tmp_path / name)) is not None

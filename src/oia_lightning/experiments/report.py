@@ -46,6 +46,7 @@ from oia_lightning.experiments.report_columns import (
     OBJECTS_REMOVED_COLUMNS,
     OBJECTS_REMOVED_NOTE,
 )
+from oia_lightning.experiments.report_robustness import Robustness, robustness, robustness_tables
 from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS, SINGLE_ACTION_RULE
 from oia_lightning.runtime import tracking
 from oia_lightning.runtime.runs import (
@@ -307,6 +308,7 @@ class Report:
     tables: list[tuple[paper.Table, list[RowResult]]] = field(default_factory=list)  # at threshold 0.5
     grounding: list[tuple[paper.Row, int, dict[str, Cell]]] = field(default_factory=list)
     test_split: str = "test"
+    robustness: Robustness = field(default_factory=Robustness)  # corruption and condition figures
 
 
 def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
@@ -341,7 +343,7 @@ def write_figures(report: Report, folder: Path, prefix: str = "") -> list[Path]:
         path = folder / f"{prefix}grounding.png"
         grounding_chart(rows, path, report.test_split)
         paths.append(path)
-    return paths
+    return paths + report.robustness.figures(folder, prefix, report.test_split)
 
 
 SPLIT_NOTES = {
@@ -467,16 +469,19 @@ def build_report(
             for what, kind in (("action", "action"), ("expl", "explanation"))
         )
         extra_tables += (("Driving conditions", columns, CONDITIONS_NOTE),)
+    extra_tables += robustness_tables(runs)
     for heading, columns, note in extra_tables:
         results = grounding if columns is GROUNDING_COLUMNS else grounding_results(runs, shown, columns)
         if results:
             md += [f"## {heading} (not in the paper)", "", grounding_markdown(results, columns), "", note, ""]
+    robust = robustness(runs, shown, grounding_results)
+    md += robust.markdown()
     buf = io.StringIO()
     if csv_records:
         writer = csv.DictWriter(buf, fieldnames=list(csv_records[0]))
         writer.writeheader()
         writer.writerows(csv_records)
-    return Report("\n".join(md).rstrip() + "\n", buf.getvalue(), charted, grounding, test_split)
+    return Report("\n".join(md).rstrip() + "\n", buf.getvalue(), charted, grounding, test_split, robust)
 
 
 def summary_run(experiment: str, suite: str) -> str:

@@ -78,3 +78,28 @@ def test_with_the_feature_cache_the_corrupted_frames_are_detected_inline(
         assert again[f"test/corruption/{kind}/action_ce"] == pytest.approx(1.0)
     assert again["test/corruption/action_mce"] == pytest.approx(1.0)
 
+
+def test_a_suite_s_finished_runs_are_scored_under_corruptions_against_the_paper_model(mlflow_store, in_tmp_cwd):
+    from oia_lightning.experiments.ablations import Suite
+    from oia_lightning.experiments.corruption_suite import corruption_commands
+    from oia_lightning.runtime.runs import DONE_METRIC, run_tags
+
+    def finished(ablation: str, seed: int, scored: bool = False) -> str:
+        run_id = tracking.create_run("corruption-suite", f"{ablation}-s{seed}", run_tags("robust", ablation, seed))
+        tracking.client().log_metric(run_id, DONE_METRIC, 0.5)
+        if scored:
+            tracking.client().log_metric(run_id, "test/corruption/action_mf1", 0.4)
+        tracking.client().set_terminated(run_id, "FINISHED")
+        return run_id
+
+    augmented, reference = finished("object_tokens_augmented", 0), finished("top10", 0)
+    finished("top10", 1, scored=True)
+    suite = Suite("robust", "corruption-suite", in_tmp_cwd, demo=True, configs=CONFIGS, use_cache=False)
+    jobs = [(a, s) for s in (0, 1) for a in ("object_tokens_augmented", "top10")]
+    todo, skipped = corruption_commands(suite, jobs, ["--corruptions", "all"])
+    assert [(a, s, r) for a, s, r, _ in todo] == [("top10", 0, reference), ("object_tokens_augmented", 0, augmented)]
+    first, second = todo[0][3], todo[1][3]
+    assert first[0] == "test" and first[-2:] == ["--corruptions", "all"]
+    assert str(tracking.checkpoint_dir(reference) / "last.ckpt") in first  # no best.ckpt: the last
+    assert second[-2:] == ["--corruption_reference", f"run:{reference}"]  # the paper's model of the same seed
+    assert {(a, s) for a, s, _ in skipped} == {("top10", 1), ("object_tokens_augmented", 1)}

@@ -142,3 +142,16 @@ def test_corruption_metrics_means_drops_and_the_mce_against_a_reference():
     assert values[f"{p}jpeg/action_relative_ce"] == pytest.approx(2.0)
     assert values[f"{p}action_relative_mce"] == pytest.approx(1.5)
     assert f"{p}explanation_mce" not in values  # the reference has no explanation scores
+
+
+def test_oia_data_corruptions_draws_every_kind_at_every_severity(tmp_path):
+    import cv2
+
+    from oia_lightning.cli import data
+
+    frame, _ = _frame()
+    cv2.imwrite(str(tmp_path / "frame.png"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    out = tmp_path / "grid.png"
+    assert data.main(["corruptions", "--out", str(out), "--image", str(tmp_path / "frame.png")]) == 0
+    grid = cv2.imread(str(out))
+    assert grid is not None and grid.shape[0] > grid.shape[1] / 2  # ten rows of six frames

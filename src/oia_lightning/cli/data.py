@@ -3,6 +3,7 @@
     oia data check --root DIR [--strict] [--keep-confused] [--quick] [--release]
     oia data stats --root DIR [--json] [--keep-confused] [--plot FILE.png]
     oia data synth --out DIR [--train N] [--val N] [--test N] [--sealed N] [--no-edits] [--height H] [--width W] [--seed S]
+    oia data corruptions --out FILE.png [--image FILE] [--scene N] [--seed S]
 
 :func:`main` takes the arguments after ``data`` and returns the exit status; errors are one line
 on stderr, never a traceback.
@@ -20,7 +21,7 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="oia data", description="Check, count and synthesise BDD-OIA data.")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="{check,stats,synth}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="{check,stats,synth,corruptions}")
 
     check = commands.add_parser("check", help="validate a BDD-OIA folder (labels and images)")
     check.add_argument("--root", required=True, help="the dataset folder (label files at its top or in data/)")
@@ -60,6 +61,14 @@ def _parser() -> argparse.ArgumentParser:
     synth.add_argument("--height", type=int, metavar="H", help="image height in pixels")
     synth.add_argument("--width", type=int, metavar="W", help="image width in pixels")
     synth.add_argument("--seed", type=int, metavar="S", help="random seed")
+
+    corruptions = commands.add_parser(
+        "corruptions", help="draw a frame under every image corruption at every severity (`oia test --corruptions`)"
+    )
+    corruptions.add_argument("--out", required=True, help="the PNG to write (docs/figures/corruptions.png)")
+    corruptions.add_argument("--image", help="an image file to corrupt (default: a synthetic scene, 224x384)")
+    corruptions.add_argument("--scene", type=int, default=2, metavar="N", help="the synthetic test scene (default: 2)")
+    corruptions.add_argument("--seed", type=int, default=0, metavar="S", help="the scenes' seed (default: 0)")
     return parser
 
 
@@ -100,13 +109,33 @@ def _synth(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _corruptions(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from oia_lightning.outputs.robustness_charts import corruption_grid
+
+    if args.image:
+        from oia_lightning.data.transforms import decode_image
+
+        image, name = decode_image(args.image), Path(args.image).name
+    else:
+        from oia_lightning.data.synthetic.rendering import render
+        from oia_lightning.data.synthetic.writing import sample_image
+
+        scene = sample_image(args.seed, "test", args.scene)
+        image, name = render(scene.scene)[0], scene.file_name
+    corruption_grid(image, name, args.out)
+    print(f"Drew {name} under every corruption at every severity in {args.out}")
+    return EXIT_OK
+
+
 def main(argv: list[str]) -> int:
     """Run ``oia data ARGV...``; returns the exit status (0 success, 1 failure, 2 usage)."""
     try:
         args = _parser().parse_args(argv)
     except SystemExit as e:  # argparse has printed the usage error (or the help)
         return e.code if isinstance(e.code, int) else EXIT_USAGE
-    run = {"check": _check, "stats": _stats, "synth": _synth}[args.command]
+    run = {"check": _check, "stats": _stats, "synth": _synth, "corruptions": _corruptions}[args.command]
     try:
         return run(args)
     except BrokenPipeError:  # the output went to a pager or `head` that stopped reading

@@ -3,6 +3,7 @@ corrupted frames run through the detector inline even when the clean test reads 
 
 from __future__ import annotations
 
+import hashlib
 import statistics
 
 import pytest
@@ -58,17 +59,21 @@ def test_with_the_feature_cache_the_corrupted_frames_are_detected_inline(
     config = test[1 : test.index("--ckpt_path")]
     folder = cache.ensure_cache(config, out=in_tmp_cwd / "cache", splits=["val", "test", "test_edits"], progress=False)
     test_names = {s.file_name for s in read_split(tiny_root, "test").samples}
-    detected: list[str] = []
+    detected: list[tuple[str, str]] = []  # (file name, sha256 of the pixels) of each test frame detected
     inline = FasterRCNNBackbone.forward
 
     def counting(self, images, file_names=None):
-        detected.extend(n for n in file_names or [] if n in test_names)
+        detected.extend(
+            (n, hashlib.sha256(im.numpy().tobytes()).hexdigest()) for n, im in zip(file_names or [], images)
+        )
         return inline(self, images, file_names)
 
     monkeypatch.setattr(FasterRCNNBackbone, "forward", counting)
     cached = cli_main([*test, "--data.features", str(folder), "--corruption_reference", f"run:{run_id}"])
     assert cached.trainer.logger.run_id == run_id
+    detected = [d for d in detected if d[0] in test_names]
     assert len(detected) == len(KINDS) * len(SEVERITIES) * FRAMES  # the corrupted frames, never a clean one
+    assert len(set(detected)) == len(detected)  # each frame detected corrupted, each corruption unlike the others
     again = tracking.client().get_run(run_id).data.metrics
     for kind in KINDS:
         for s in SEVERITIES:

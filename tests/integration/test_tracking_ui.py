@@ -17,7 +17,8 @@ from oia_lightning.runtime import tracking
 
 
 def _rows() -> dict[str, dict[str, str]]:
-    return {a: tracking.row_params(load_config(CONFIGS / f"{a}.yaml")["model"]) for a in paper.ablations()}
+    configs = {a: load_config(CONFIGS / f"{a}.yaml") for a in paper.ablations()}
+    return {a: tracking.row_params(c["model"], c.get("data")) for a, c in configs.items()}
 
 
 def test_row_params_tell_every_row_apart():
@@ -42,6 +43,7 @@ def test_row_params_tell_every_row_apart():
         "row.lambda": "1",
         "row.balance": "0",
         "row.adjustment": "0",
+        "row.corruption_augment": "0",
     }
     assert rows["top5"]["row.k"] == "5" and rows["random10"]["row.selector"] == "Random"
     assert [rows[f"lambda_{x}"]["row.lambda"] for x in ("0", "0.01", "0.1", "inf")] == ["0", "0.01", "0.1", "inf"]
@@ -65,6 +67,7 @@ def test_row_params_tell_every_row_apart():
     assert rows["top10_layout_resnet_balanced"]["row.balance"] == "0.5"
     assert rows["baseline_resnet101_balanced"]["row.balance"] == "0.5"
     assert rows["top10_layout_resnet_adjusted"]["row.adjustment"] == "0.75"
+    assert rows["object_tokens_augmented"]["row.corruption_augment"] == "0.5"
     # The same names for every config, so the compare view lines them up.
     assert len({tuple(p) for p in rows.values()}) == 1
     # A detector config has no table row.

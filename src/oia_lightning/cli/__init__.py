@@ -513,7 +513,7 @@ class OIACLI(LightningCLI):
             {k: v for k, v in resolved.items() if k in ("model", "data", "trainer", "seed_everything")}
         )
         params = {k: v for k, v in params.items() if v != "None" or not k.startswith("trainer.")}
-        params.update(tracking.row_params(resolved.get("model") or {}))
+        params.update(tracking.row_params(resolved.get("model") or {}, resolved.get("data")))
         callbacks = [tracking.TrackingCallback(logger, config_yaml, params, ckpt_dir)]
         if sub == "fit":
             callbacks.append(LearningRates())

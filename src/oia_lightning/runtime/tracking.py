@@ -385,7 +385,7 @@ def _component(model: dict, part: str) -> tuple[str, dict]:
     return name, value.get("init_args") or {}
 
 
-def row_params(model: dict) -> dict[str, str]:
+def row_params(model: dict, data: dict | None = None) -> dict[str, str]:
     """The few parameters that tell the rows of the paper's tables apart, under short names that
     stay the same for every config, from a resolved model config (``model:`` of ``--print_config``).
 
@@ -398,8 +398,9 @@ def row_params(model: dict) -> dict[str, str]:
     (``multi-label`` sigmoids or one ``softmax`` action), ``row.lambda`` (the explanation
     loss weight over the action loss weight; ``inf`` when actions are not trained) and
     ``row.balance`` (the explanation loss's ``explanation_balance``; 0 for the paper's) and
-    ``row.adjustment`` (the explanation decisions' ``explanation_adjustment``; 0 for the paper's). A config of
-    another kind of model (the detector's, with no ``backbone``) has none: ``{}``.
+    ``row.adjustment`` (the explanation decisions' ``explanation_adjustment``; 0 for the paper's); from
+    ``data``, ``row.corruption_augment`` (the share of training frames corrupted at random; 0 for the
+    paper's). A config of another kind of model (the detector's, with no ``backbone``) has none: ``{}``.
     """
     if "backbone" not in model:
         return {}
@@ -435,6 +436,7 @@ def row_params(model: dict) -> dict[str, str]:
         "row.lambda": "inf" if math.isinf(lam) else f"{lam:g}",
         "row.balance": f"{float(model.get('explanation_balance') or 0.0):g}",
         "row.adjustment": f"{float(model.get('explanation_adjustment') or 0.0):g}",
+        "row.corruption_augment": f"{float((data or {}).get('corruption_augment') or 0.0):g}",
     }
 
 

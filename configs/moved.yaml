@@ -41,3 +41,5 @@ demo_resnet.yaml: demo/demo_resnet.yaml
 demo_resnet_adjusted.yaml: demo/demo_resnet_adjusted.yaml
 demo_resnet_balanced.yaml: demo/demo_resnet_balanced.yaml
 demo_resnet_drop.yaml: demo/demo_resnet_drop.yaml
+object_tokens_augmented.yaml: beyond/object_tokens_augmented.yaml
+demo_object_tokens_augmented.yaml: demo/demo_object_tokens_augmented.yaml

@@ -24,6 +24,12 @@ LISTED = {
     "demo_beyond": ("top10_layout", "FasterRCNNBackbone", "GlobalModule", "TopKSelector", "LayoutOIAHead"),
     "demo_branch": ("top10_layout_branch", "FasterRCNNBackbone", "GlobalModule", "TopKSelector", "LayoutOIAHead"),
     "demo_object_tokens": ("object_tokens", "FasterRCNNBackbone", "GlobalModule", "AllObjectsSelector"),
+    "demo_object_tokens_augmented": (
+        "object_tokens_augmented",
+        "FasterRCNNBackbone",
+        "GlobalModule",
+        "AllObjectsSelector",
+    ),
     **{
         f"demo_resnet{suffix}": (
             f"top10_layout_resnet{suffix}",
@@ -71,6 +77,7 @@ def test_the_demo_config_is_its_suite_row_at_demo_scale(demo_config):
         "top10_layout_resnet_adjusted",
         "top10_layout_resnet_balanced",
         "object_tokens",
+        "object_tokens_augmented",
     }
     from_suite = parsed(["--config", str(suite.config_path(row)), *suite.scale_args(row)])
     from_demo = parsed(["--config", str(CONFIGS / "demo" / f"{demo_config}.yaml"), "--data.root", str(DEMO_DATA)])

@@ -26,11 +26,11 @@ from oia_lightning.cli.checkpoints import ablation_switched, check_same_model, n
 from oia_lightning.cli.config import expand_configs
 from oia_lightning.data.datamodule import OIADataModule, test_split_of
 from oia_lightning.errors import DetectorMismatchError, UsageError
-from oia_lightning.evaluation.measurements import measurements
+from oia_lightning.evaluation.measurements import add_measurement_arguments, measurements
 from oia_lightning.models.detector_record import DETECTOR_KEY, find_recorded_detector
 from oia_lightning.models.oia_module import OIAModule
 from oia_lightning.models.weights import file_sha256
-from oia_lightning.outputs.callbacks import LearningRates, PredictionWriter, add_predict_arguments, add_test_arguments
+from oia_lightning.outputs.callbacks import LearningRates, PredictionWriter, add_predict_arguments
 from oia_lightning.runtime import threads, tracking
 from oia_lightning.runtime.checkpoints import BEST, DEFAULT_MONITOR, LAST, Monitor
 from oia_lightning.runtime.compat import check_cli_hooks
@@ -99,7 +99,7 @@ class OIACLI(LightningCLI):
 
     def _prepare_subcommand_parser(self, klass: type, subcommand: str, **kwargs: Any):
         parser = super()._prepare_subcommand_parser(klass, subcommand, **kwargs)
-        extra = {"predict": add_predict_arguments, "test": add_test_arguments}.get(subcommand)
+        extra = {"predict": add_predict_arguments, "test": add_measurement_arguments}.get(subcommand)
         if extra is not None:
             extra(parser)
         return parser
@@ -278,7 +278,7 @@ class OIACLI(LightningCLI):
             {k: v for k, v in resolved.items() if k in ("model", "data", "trainer", "seed_everything")}
         )
         params = {k: v for k, v in params.items() if v != "None" or not k.startswith("trainer.")}
-        params.update(row_params(resolved.get("model") or {}))
+        params.update(row_params(resolved.get("model") or {}, resolved.get("data")))
         callbacks = [TrackingCallback(logger, config_yaml, params, ckpt_dir)]
         if sub == "fit":
             callbacks.append(LearningRates())
@@ -306,7 +306,7 @@ class OIACLI(LightningCLI):
                     )
                 )
         if sub == "test" and isinstance(self.model, OIAModule):
-            callbacks += measurements(logger, cfg.num_renders, cfg.grounding_cells, cfg.get("conditions"))
+            callbacks += measurements(logger, cfg.num_renders, cfg.grounding_cells, cfg.get("conditions"), cfg)
         kwargs["callbacks"] = list(existing) + callbacks
         kwargs["logger"] = logger
         return super().instantiate_trainer(**kwargs)

@@ -19,7 +19,8 @@ A batch is a dict:
 
 With ``features`` (a folder made by ``oia cache``) the splits' batches carry ``"features"``, the
 frozen backbone's cached :class:`~oia_lightning.data.outputs.BackboneOutput` (float16), in
-place of ``"image"``: nothing is decoded and the model skips its backbone.
+place of ``"image"``: nothing is decoded and the model skips its backbone (but for the train split
+with ``corruption_augment``: the corruptions act on frames, so those are decoded and detected).
 """
 
 from __future__ import annotations
@@ -124,6 +125,10 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         hflip: probability of mirroring a training frame; its labels are permuted with it.
         augment: training augmentations, a list of ``{name: <albumentations transform>, ...}``
             (see ``oia_lightning.data.transforms``); None for none (the paper's).
+        corruption_augment: the probability that a training frame gets one of ``oia test
+            --corruptions``' image corruptions, a kind and a severity at random
+            (:mod:`oia_lightning.data.corruptions`); 0 (the default, the paper's): none. With
+            ``features``, the train split is then served as frames (the detector runs on each).
         keep_confused: keep samples whose confuse bit is set (dropped by default, as the authors do).
         strict: refuse data with any problem (missing images, records in one label file only, ...)
             instead of dropping those records.
@@ -170,6 +175,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         frame_step: int = 1,
         test_split: str = "test",
         max_samples: int | None = None,
+        corruption_augment: float = 0.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(logger=False)  # logged as flat `data.*` params by the tracking callback
@@ -181,7 +187,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             raise ValueError(f"batch_size must be >= 1 and num_workers >= 0, got {batch_size} and {num_workers}")
         self.root = Path(root).expanduser()
         # Built now, so that a bad augment config fails at construction rather than mid-epoch.
-        self.train_transform = OIATransform(image_size, augment, hflip)
+        self.train_transform = OIATransform(image_size, augment, hflip, corruption_augment=corruption_augment)
         self.eval_transform = OIATransform(image_size)
         self._splits: dict[str, SplitData] = {}
         self._datasets: dict[str, Dataset] = {}
@@ -251,7 +257,8 @@ class OIADataModule(SplitLoaders, LightningDataModule):
             elif split in ALL_SPLITS:
                 transform = self.train_transform if split == "train" else self.eval_transform
                 samples = self.split_data(split).samples
-                cached = self.feature_cache.split(split) if self.feature_cache is not None else None
+                frames = split == "train" and self.hparams.corruption_augment  # corruptions act on frames
+                cached = self.feature_cache.split(split) if self.feature_cache is not None and not frames else None
                 if cached is not None:
                     cached.check_samples(samples)
                 ds = OIADataset(samples, transform, self._single_actions, cached)
@@ -270,7 +277,7 @@ class OIADataModule(SplitLoaders, LightningDataModule):
         return batch
 
     def train_dataloader(self) -> DataLoader | ResidentLoader:
-        if self.hparams.features_device is not None:
+        if self.hparams.features_device is not None and not self.hparams.corruption_augment:
             return self._resident_loader("train", shuffle=True)
         return super().train_dataloader()
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,10 +29,12 @@ def _load(
     explanations: np.ndarray | None = None,
     single_action: int | None = None,
     features: CachedSplit | None = None,
+    corrupt: Callable[[np.ndarray, str], np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Decode and transform one frame into an item; labels (4,) and (21,) float32 or None;
     ``single_action`` an action index (-1 for unknown) or None. With ``features``, the frame's
-    cached backbone outputs stand in for it (no decoding, no transform)."""
+    cached backbone outputs stand in for it (no decoding, no transform). ``corrupt(frame, file
+    name)`` changes the decoded frame first (``oia test --corruptions``)."""
     if features is not None:
         item: dict[str, Any] = features.item(path.name)
     else:
@@ -41,6 +43,8 @@ def _load(
         except UnreadableImage as err:  # reported in the main process: see collate
             return {"file_name": path.name, "unreadable": err.reason}
         orig_size = torch.tensor(image.shape[:2], dtype=torch.long)
+        if corrupt is not None:
+            image = corrupt(image, path.name)
         if transform is not None:
             out = transform(image, actions, explanations)
             image, actions, explanations = out.image, out.actions, out.explanations
@@ -60,7 +64,8 @@ class OIADataset(Dataset):
     """The labelled samples of one split.
 
     Item: ``image`` (3, H, W) uint8, ``actions`` (4,) float32, ``explanations`` (21,) float32,
-    ``file_name`` str, ``orig_size`` (2,) long (height, width before resizing).
+    ``file_name`` str, ``orig_size`` (2,) long (height, width before resizing). ``corrupt(frame,
+    file name) -> frame``, if given, changes each decoded frame before the transform.
     """
 
     def __init__(
@@ -69,11 +74,13 @@ class OIADataset(Dataset):
         transform: OIATransform | None = None,
         single_actions: dict[str, int] | None = None,
         features: CachedSplit | None = None,
+        corrupt: Callable[[np.ndarray, str], np.ndarray] | None = None,
     ) -> None:
         self.samples = list(samples)
         self.transform = transform
         self.single_actions = single_actions
         self.features = features  # cached backbone outputs served instead of the frames
+        self.corrupt = corrupt
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -83,7 +90,7 @@ class OIADataset(Dataset):
         actions = np.asarray(s.actions, dtype=np.float32)
         explanations = np.asarray(s.explanations, dtype=np.float32)
         single = None if self.single_actions is None else self.single_actions.get(s.file_name, -1)
-        return _load(s.image_path, self.transform, actions, explanations, single, self.features)
+        return _load(s.image_path, self.transform, actions, explanations, single, self.features, self.corrupt)
 
 
 class ImageFolderDataset(Dataset):

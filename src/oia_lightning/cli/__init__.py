@@ -3,7 +3,7 @@
     oia fit --config configs/paper/top10.yaml [--trainer.max_epochs 5 ...]
     oia fit --config configs/paper/top10.yaml --ckpt_path last     # resume into the same MLflow run
     oia test --config configs/paper/top10.yaml --ckpt_path best    # test the best checkpoint, same run
-                                                             # (figures logged: see callbacks.TestFigures)
+                                                             # (figures logged: see evaluation.figures)
     # `last`/`best`: of the one training run of the same config files, data root and seed;
     # `--ckpt_path run:<id>[/last|/best]` picks a run, a file path a checkpoint.
     oia predict --config configs/paper/top10.yaml --ckpt_path best --output preds.jsonl [--render DIR]

@@ -1,5 +1,5 @@
 """The callbacks ``oia test`` adds to a run of an OIA model, each measuring one thing beside the
-F1s the module logs itself: figures (:class:`~oia_lightning.outputs.callbacks.TestFigures`), grounding and
+F1s the module logs itself: figures (:class:`~oia_lightning.evaluation.figures.TestFigures`), grounding and
 the deletion curve (:mod:`oia_lightning.evaluation.grounding`), objects removed
 (:mod:`oia_lightning.evaluation.faithfulness`), counterfactual scenes (:mod:`oia_lightning.evaluation.counterfactual`),
 calibration (:mod:`oia_lightning.evaluation.calibration`), driving conditions (:mod:`oia_lightning.evaluation.conditions`)
@@ -13,9 +13,10 @@ from oia_lightning.evaluation.calibration import Calibration
 from oia_lightning.evaluation.conditions import ConditionScores
 from oia_lightning.evaluation.counterfactual import Counterfactuals
 from oia_lightning.evaluation.faithfulness import ObjectsRemoved
+from oia_lightning.evaluation.figures import TestFigures
 from oia_lightning.evaluation.grounding import GroundingScore
 from oia_lightning.evaluation.robustness import CorruptionScores, add_corruption_arguments
-from oia_lightning.outputs.callbacks import TestFigures, add_test_arguments
+from oia_lightning.outputs.callbacks import add_test_arguments
 
 
 def add_measurement_arguments(parser) -> None:

@@ -2,7 +2,7 @@
 
 The model writes the rows (:func:`prediction_rows`, ``OIAModule.predict_step``); their readers are
 ``oia predict``'s JSON record (:func:`~oia_lightning.outputs.explain.prediction_record`), the test
-renders (:class:`~oia_lightning.outputs.callbacks.TestFigures`) and the grounding score
+renders (:class:`~oia_lightning.evaluation.figures.TestFigures`) and the grounding score
 (:mod:`oia_lightning.evaluation.grounding`).
 """
 

@@ -4,9 +4,8 @@
   [--feature_maps FILE.png]``): one JSON line per image, written as each batch finishes, so an
   interrupted run leaves a valid JSONL file of the images done so far; optionally one rendered PNG
   per image and the feature-map figure of the first few images.
-* :class:`TestFigures` (added to ``oia test`` by the CLI): logs to the MLflow run the first N
-  rendered test images, the per-class F1 bar chart, precision-recall curves per action and the
-  split's label-frequency chart, under ``figures/test/``.
+* the helpers the test figures (:mod:`oia_lightning.evaluation.figures`) share with it: the
+  images' paths, the original frame of a record, a render's file name.
 """
 
 from __future__ import annotations
@@ -15,7 +14,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -27,8 +25,6 @@ from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from tqdm import tqdm
 
 from oia_lightning.data.bdd_oia import DatasetError
-from oia_lightning.data.datamodule import test_split_of
-from oia_lightning.labels import ACTION_KEYS, EXPLANATION_KEYS
 from oia_lightning.outputs.explain import Thresholds, prediction_record
 
 FEATURE_MAP_IMAGES = 4  # rows of the feature-map figure
@@ -96,7 +92,7 @@ def detector_classes(module: LightningModule) -> list[str] | None:
     return getattr(getattr(module, "backbone", None), "classes", None)
 
 
-def _image_paths(trainer: Trainer, split: str) -> dict[str, Path]:
+def image_paths(trainer: Trainer, split: str) -> dict[str, Path]:
     """File name -> image file of the data module's ``split`` dataset, where it can tell."""
     dm = getattr(trainer, "datamodule", None)
     try:
@@ -139,7 +135,7 @@ def original_image(record: dict, batch: dict, i: int, paths: dict[str, Path]) ->
     return image
 
 
-def _png_name(file_name: str) -> str:
+def png_name(file_name: str) -> str:
     return f"{Path(file_name).stem}.png"
 
 
@@ -238,7 +234,7 @@ class PredictionWriter(Callback):
         self._skip(trainer, list(getattr(dataset, "skipped", [])))  # files of other kinds in the folder
         self._classes = detector_classes(pl_module)
         self._selects = selects_objects(pl_module)
-        self._paths = _image_paths(trainer, "predict") if self.render_dir or self.html_dir else {}
+        self._paths = image_paths(trainer, "predict") if self.render_dir or self.html_dir else {}
         if self.html_dir is not None and trainer.is_global_zero:
             from oia_lightning.outputs.html import Page
 
@@ -278,7 +274,7 @@ class PredictionWriter(Callback):
                 if image is None:
                     rank_zero_warn(f"--render: no image for {record['file_name']}; skipped")
                     continue
-                render_prediction(image, record, self.render_dir / _png_name(record["file_name"]))
+                render_prediction(image, record, self.render_dir / png_name(record["file_name"]))
         if self._page is not None:
             for i, record in enumerate(records):
                 self._page.add(record, original_image(record, batch, i, self._paths))
@@ -363,89 +359,3 @@ def feature_map_items(module: LightningModule, batch: dict, limit: int) -> list:
 
 
 # ------------------------------------------------------------------------- test figures
-class TestFigures(Callback):
-    """At the end of ``oia test``, logs figures to the MLflow run of ``logger`` (rank 0 only).
-
-    Under ``figures/test/``: ``renders/<image>.png`` for the first ``num_renders`` test images,
-    ``f1_per_class.png`` (the logged per-class test F1), ``pr_curves.png`` (per action, from the
-    probabilities of the test images this process saw) and ``label_frequency.png`` (the split's
-    labels). Needs the module's ``test_step`` to return its :class:`~oia_lightning.models.oia_module.OIAOutput`.
-    """
-
-    __test__ = False  # not a pytest test class, despite the name
-
-    def __init__(self, logger, num_renders: int = 8) -> None:
-        self.logger = logger
-        self.num_renders = num_renders
-
-    def on_test_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        self._probs: list[torch.Tensor] = []
-        self._targets: list[torch.Tensor] = []
-        self._explanations: list[torch.Tensor] = []
-        self._dir = tempfile.TemporaryDirectory(prefix="oia-figures-")
-        self._rendered = 0
-        self._paths = _image_paths(trainer, test_split_of(trainer.datamodule)) if self.num_renders > 0 else {}
-
-    def on_test_batch_end(
-        self,
-        trainer: Trainer,
-        pl_module: LightningModule,
-        outputs: Any,
-        batch: Any,
-        batch_idx: int,
-        dataloader_idx: int = 0,
-    ) -> None:
-        if not trainer.is_global_zero or outputs is None or not hasattr(outputs, "action_logits"):
-            return
-        probs = pl_module.action_rule.probabilities(outputs.action_logits)  # the softmax head's are a softmax
-        keep = ~batch["padding"] if "padding" in batch else slice(None)  # DDP's padding: counted once
-        self._probs.append(probs.detach()[keep].cpu())
-        self._targets.append(batch["actions"].detach()[keep].cpu())
-        self._explanations.append(batch["explanations"].detach()[keep].cpu())
-        if self._rendered >= self.num_renders:
-            return
-        from oia_lightning.outputs.render import render_prediction
-
-        rows = pl_module.prediction_rows(outputs, batch)
-        classes, selects = detector_classes(pl_module), selects_objects(pl_module)
-        for i, row in enumerate(rows[: self.num_renders - self._rendered]):
-            record = prediction_record(row, None, classes, selects)
-            image = original_image(record, batch, i, self._paths)
-            if image is not None:
-                render_prediction(image, record, Path(self._dir.name) / "renders" / _png_name(record["file_name"]))
-                self._rendered += 1
-
-    def on_test_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        try:
-            if trainer.is_global_zero and self._probs:
-                self._plots(trainer)
-                self.logger.experiment.log_artifacts(self.logger.run_id, self._dir.name, TEST_FIGURES_DIR)
-        finally:
-            self._dir.cleanup()
-
-    def on_exception(self, trainer: Trainer, pl_module: LightningModule, exception: BaseException) -> None:
-        if hasattr(self, "_dir"):
-            self._dir.cleanup()
-
-    def _plots(self, trainer: Trainer) -> None:
-        from oia_lightning.outputs.charts import f1_bar_chart, label_frequency_chart, pr_curves
-
-        out = Path(self._dir.name)
-        metrics = trainer.callback_metrics
-        f1 = {
-            kind: {k: float(metrics[f"test/{kind}_f1_{k}"]) for k in keys if f"test/{kind}_f1_{k}" in metrics}
-            for kind, keys in (("action", ACTION_KEYS), ("explanation", EXPLANATION_KEYS))
-        }
-        if f1["action"] and f1["explanation"]:
-            f1_bar_chart(f1["action"], f1["explanation"], "Test per-class F1 (threshold 0.5)", out / "f1_per_class.png")
-        probs, targets = torch.cat(self._probs).numpy(), torch.cat(self._targets).numpy()
-        pr_curves(probs, targets, path=out / "pr_curves.png")
-        try:  # the whole split, as the reader has it
-            from oia_lightning.data.inspect import LabelStats
-
-            stats = LabelStats.of(trainer.datamodule.split_data(test_split_of(trainer.datamodule)).samples)
-            counts = (stats.samples, stats.actions, stats.explanations)
-        except AttributeError:  # a data module without the reader: the labels this test saw
-            expl = torch.cat(self._explanations)
-            counts = (len(targets), (targets > 0.5).sum(0).tolist(), (expl > 0.5).sum(0).tolist())
-        label_frequency_chart({"test": counts}, "Label frequency of the test split", out / "label_frequency.png")

@@ -402,7 +402,7 @@ def _demo_batches(work: Path, batch: int, count: int):
 
 def _per_image_forward(selector):
     """``selector.forward`` the earlier way, image by image (tests/support/per_image_selection.py)."""
-    sys.path.insert(0, str(ROOT / "tests"))
+    sys.path.insert(0, str(ROOT / "tests" / "support"))
     from per_image_selection import per_image_select
 
     from oia_lightning.models.selectors import Selection, as_objects
@@ -635,7 +635,10 @@ def bench_detector_train(work: Path, rounds: int, steps: int) -> dict:
     dm.setup("fit")
     batches = list(dm.train_dataloader())
     det = config["model"]
-    build = lambda: build_detector(det["architecture"], anchor_sizes=det["anchor_sizes"], **det["model_kwargs"])  # noqa: E731
+
+    def build():  # the demo's detector as configured (a config without anchor sizes: the architecture's)
+        return build_detector(det["architecture"], anchor_sizes=det.get("anchor_sizes"), **det.get("model_kwargs", {}))
+
     models = {"torchvision": build(), "prepared": prepare_for_cpu_training(build())}
     optimizers = {m: torch.optim.AdamW(model.parameters(), lr=1e-4) for m, model in models.items()}
     times: dict[str, list[float]] = {m: [] for m in models}

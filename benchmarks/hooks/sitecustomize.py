@@ -26,9 +26,10 @@ if _OUT:
             return
         key = getattr(module, "_bench_cache_key", None)
         if key is None:
-            from oia_lightning.data import features
+            from oia_lightning.data.features import key_digest
+            from oia_lightning.models.weights import backbone_key
 
-            key = module._bench_cache_key = features.key_digest(features.backbone_key(module))[:12]
+            key = module._bench_cache_key = key_digest(backbone_key(module))[:12]
         _images[key] = _images.get(key, 0) + len(args[0])
 
     torch.nn.modules.module.register_module_forward_pre_hook(_count)
